@@ -1,0 +1,52 @@
+# VLM-PBRS — `make up` runs one experiment, `make test` runs the tests. Both set themselves up.
+PYTHON ?= python3
+VENV   ?= .venv
+PY     := $(VENV)/bin/python
+# torch is pinned: on a CPU-only machine this pin picks the CPU wheel where one is provided;
+# on a GPU machine the same pin installs the CUDA build from PyPI.
+TORCH  ?= torch==2.13.0
+STAMP  := $(VENV)/.installed
+
+# make up overrides: STEPS, ACTORS, SEED, RUN, TASK, PROFILE, plus any ARGS="section.field=value ..."
+OVERRIDES := $(if $(STEPS),run.steps=$(STEPS)) $(if $(ACTORS),actors.count=$(ACTORS)) \
+             $(if $(SEED),run.seed=$(SEED)) $(if $(RUN),run.name=$(RUN)) $(if $(TASK),env.task=$(TASK)) $(ARGS)
+PROFILE_ARG := $(if $(PROFILE),--profile $(PROFILE))
+
+export MUJOCO_GL ?= egl
+
+.PHONY: up down test smoke bench bench-system bench-learner bench-relabel labeler install clean
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --upgrade --quiet pip
+	$(PY) -m pip install --quiet "$(TORCH)"
+	$(PY) -m pip install --quiet -e ".[test]"
+	touch $(STAMP)
+
+install: $(STAMP)
+
+up: $(STAMP)
+	$(PY) -m services.up $(PROFILE_ARG) $(OVERRIDES)
+
+smoke: $(STAMP)
+	$(PY) -m services.up --profile smoke $(OVERRIDES)
+
+down:
+	@$(PY) -m services.down 2>/dev/null || $(PYTHON) -m services.down
+
+test: $(STAMP)
+	$(PY) -m pytest -q
+
+bench: bench-system bench-learner bench-relabel
+
+bench-system: $(STAMP)
+	$(PY) bench/system_throughput.py
+
+bench-learner: $(STAMP)
+	$(PY) bench/sac_updates.py --threads 2 --batch 512
+
+bench-relabel: $(STAMP)
+	$(PY) bench/relabel.py
+
+clean:
+	rm -rf $(VENV) .pytest_cache

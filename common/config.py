@@ -1,0 +1,228 @@
+"""Run configuration: validated data, the paper's values as defaults.
+
+Resolution order, later wins: the defaults below (the paper's values; each says which
+table it comes from) → a profile from ``configs/<profile>.yaml`` (``cpu`` shrinks images,
+buffer and budgets for a machine without a GPU) → ``--config FILE`` → ``key.path=value``
+overrides from the command line. An invalid config raises ``ConfigError`` naming the
+field and what is wrong, before anything starts.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
+
+
+class ConfigError(ValueError):
+    pass
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+
+class ZenohSettings(_Section):
+    mode: Literal["peer", "client"] = "client"
+    connect: list[str] = ["tcp/127.0.0.1:7447"]     # the router's endpoint(s)
+    router_listen: list[str] = ["tcp/127.0.0.1:7447"]  # where `services.router` listens
+    multicast_scouting: bool = False                 # off: only explicit endpoints, nothing leaves loopback
+
+
+class RunSettings(_Section):
+    name: str = "default"
+    method: Literal["vlm-pbrs"] = "vlm-pbrs"
+    steps: int = Field(1_000_000, gt=0)   # env-step budget (paper: 1M training steps)
+    seed: int = 0
+    runs_dir: str = "runs"
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    checkpoint_every_steps: int = Field(20_000, gt=0)
+
+
+class EnvSettings(_Section):
+    task: str = "button-press"
+    image_size: int = Field(300, ge=16, le=1024)   # Table 2: 300×300 (Meta-World)
+    shadows: bool = False                          # rendering cost: see DESIGN.md figures
+
+
+class ActorSettings(_Section):
+    count: int = Field(2, ge=1, le=64)
+    chunk_steps: int = Field(50, ge=1, le=1000)    # env steps per published chunk
+    max_unacked_chunks: int = Field(2, ge=1)       # bounded lag: chunks in flight before the actor waits
+    resend_after_s: float = Field(10.0, gt=0)      # unacked chunks are sent again (nothing lost if the learner restarts)
+    torch_threads: int = Field(1, ge=1)
+
+
+class LabelerSettings(_Section):
+    backend: Literal["oracle"] = "oracle"
+    name: str = "default"                  # labeler namespace: runs naming the same labeler share it
+    accuracy: float = Field(1.0, ge=0.0, le=1.0)   # oracle ablation a: labels flipped with prob. 1-a
+    order_bias: float = Field(0.0, ge=0.0, le=1.0)
+    no_preference_rate: float = Field(0.0, ge=0.0, le=1.0)
+    same_state_tol: float = Field(1e-3, ge=0.0)
+    seed: int = 0
+    timeout_s: float = Field(30.0, gt=0)
+    max_batch_pairs: int = Field(256, ge=1)
+
+
+class PotentialSettings(_Section):
+    queries_per_round: int = Field(20, ge=1)      # M, Table 2
+    label_every_steps: int = Field(4000, ge=1)    # K, Table 2
+    query_budget: int = Field(20_000, ge=1)       # N, Table 2
+    lam: float = Field(0.9, gt=0.0)               # λ, Table 2: Φ = λσ(r_ψ) < goal reward 1
+    lr: float = Field(3e-4, gt=0)                 # Table 2
+    kernels: list[int] = [5, 3, 3, 3]             # Table 2
+    channels: list[int] = [16, 32, 64, 128]       # Table 2
+    strides: list[int] = [3, 2, 2, 2]             # Table 2
+    loss: Literal["ce", "mae"] = "ce"             # Eq. 4 / Eq. 5
+    updates_per_round: int = Field(100, ge=1)     # 𝒩_r (not given in the paper)
+    batch_size: int = Field(128, ge=1)            # D (not given in the paper)
+    reservoir_size: int = Field(20_000, ge=2)     # image buffer 𝓘, uniform over all seen images
+    torch_threads: int = Field(1, ge=1)
+
+    @model_validator(mode="after")
+    def _same_depth(self) -> "PotentialSettings":
+        if not (len(self.kernels) == len(self.channels) == len(self.strides)):
+            raise ValueError("kernels, channels and strides must have the same length")
+        return self
+
+
+class SACSettings(_Section):
+    hidden: int = Field(256, ge=1)                  # Table 3
+    layers: int = Field(3, ge=1)                    # Table 3
+    actor_lr: float = Field(3e-4, gt=0)             # Table 3 (Meta-World)
+    critic_lr: float = Field(3e-4, gt=0)            # Table 3
+    alpha_lr: float = Field(3e-4, gt=0)
+    batch_size: int = Field(512, ge=1)              # Table 3
+    init_temperature: float = Field(0.1, gt=0)      # Table 3
+    tau: float = Field(0.005, gt=0, le=1)           # Table 3 (Meta-World)
+    target_update_every: int = Field(2, ge=1)       # Table 3
+    gamma: float = Field(0.99, gt=0, le=1)          # Table 3, γ
+    replay_capacity: int = Field(200_000, ge=1)     # Table 3 (VLM-PBRS)
+    initial_exploration_steps: int = Field(10_000, ge=0)  # Table 3
+    updates_per_step: float = Field(1.0, gt=0)      # replay ratio 𝒩_π / T
+    policy_publish_every: int = Field(250, ge=1)    # gradient updates between policy broadcasts
+    relabel_batch: int = Field(1024, ge=1)          # images per Φ-recompute slice between updates
+    torch_threads: int = Field(1, ge=1)
+
+
+class EvalSettings(_Section):
+    every_steps: int = Field(10_000, ge=1)
+    episodes: int = Field(10, ge=1)
+
+
+class Config(_Section):
+    run: RunSettings = RunSettings()
+    zenoh: ZenohSettings = ZenohSettings()
+    env: EnvSettings = EnvSettings()
+    actors: ActorSettings = ActorSettings()
+    labeler: LabelerSettings = LabelerSettings()
+    potential: PotentialSettings = PotentialSettings()
+    sac: SACSettings = SACSettings()
+    eval: EvalSettings = EvalSettings()
+
+    @model_validator(mode="after")
+    def _consistent(self) -> "Config":
+        from common.envs import UnknownTask, task_spec  # envs imports heavy modules lazily
+
+        try:
+            task_spec(self.env.task)
+        except UnknownTask as e:
+            raise ValueError(str(e)) from None
+        if self.labeler.order_bias + self.labeler.no_preference_rate > 1:
+            raise ValueError("labeler.order_bias + labeler.no_preference_rate must be <= 1")
+        return self
+
+    def resolved_device(self) -> str:
+        if self.run.device != "auto":
+            return self.run.device
+        import torch
+
+        return "cuda" if torch.cuda.is_available() else "cpu"
+
+    def run_dir(self) -> Path:
+        return Path(self.run.runs_dir) / self.run.name
+
+
+def _set_path(tree: dict[str, Any], dotted: str, value: Any) -> None:
+    parts = dotted.split(".")
+    node = tree
+    for p in parts[:-1]:
+        node = node.setdefault(p, {})
+        if not isinstance(node, dict):
+            raise ConfigError(f"{dotted}: {p} is not a section")
+    node[parts[-1]] = value
+
+
+def _merge(base: dict[str, Any], top: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for k, v in top.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def _read_yaml(path: Path) -> dict[str, Any]:
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except (OSError, yaml.YAMLError) as e:
+        raise ConfigError(f"cannot read config {path}: {e}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: top level must be a mapping")
+    return data
+
+
+def default_profile() -> str:
+    """`paper` (the paper's values) where CUDA is present, `cpu` otherwise."""
+    try:
+        import torch
+
+        return "paper" if torch.cuda.is_available() else "cpu"
+    except ImportError:
+        return "cpu"
+
+
+def parse_override(item: str) -> tuple[str, Any]:
+    if "=" not in item:
+        raise ConfigError(f"override {item!r} is not of the form section.field=value")
+    key, raw = item.split("=", 1)
+    try:
+        value = yaml.safe_load(raw) if raw != "" else ""
+    except yaml.YAMLError:
+        value = raw
+    return key.strip(), value
+
+
+def load_config(profile: str | None = None, files: list[str | Path] = (), overrides: list[str] = ()) -> Config:
+    """Build the config from profile, files and ``a.b=c`` overrides; raise ConfigError if invalid."""
+    tree: dict[str, Any] = {}
+    profile = profile or os.environ.get("PBRS_PROFILE") or default_profile()
+    if profile != "paper":
+        path = CONFIG_DIR / f"{profile}.yaml"
+        if not path.exists():
+            known = sorted(p.stem for p in CONFIG_DIR.glob("*.yaml"))
+            raise ConfigError(f"unknown profile {profile!r}; known: {', '.join(['paper', *known])}")
+        tree = _merge(tree, _read_yaml(path))
+    for f in files:
+        tree = _merge(tree, _read_yaml(Path(f)))
+    for item in overrides:
+        key, value = parse_override(item)
+        _set_path(tree, key, value)
+    try:
+        return Config.model_validate(tree)
+    except ValidationError as e:
+        lines = []
+        for err in e.errors():
+            where = ".".join(str(p) for p in err["loc"]) or "config"
+            got = f" (got {err['input']!r})" if "input" in err and not isinstance(err["input"], dict) else ""
+            lines.append(f"  {where}: {err['msg']}{got}")
+        raise ConfigError("invalid config:\n" + "\n".join(lines)) from None
+
+
+def dump_config(cfg: Config, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False))

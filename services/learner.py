@@ -1,0 +1,221 @@
+"""Learner: replay buffer 𝓑, SAC on the shaped reward, full-buffer Φ relabel, policy broadcast.
+
+Algorithm 2, lines 7–10, with Algorithm 1's relabel step:
+  - every transition chunk goes into 𝓑 with Φ(s), Φ(s') under the newest potential;
+  - 𝒩_π = updates_per_step gradient updates per env step, on R' = r + γΦ(s') − Φ(s) (Eq. 1, 2),
+    Φ = λσ(r_ψ), Φ = 0 at terminal states (Eq. 6);
+  - a new potential version → Φ recomputed for every stored transition, in slices between updates;
+  - a chunk is acknowledged (Credit) once its updates are done, which holds the actors back.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import queue
+import threading
+import time
+from collections import deque
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from common import keys
+from common.config import Config
+from common.envs import TaskEnv
+from common.messages import Credit, TransitionChunk, Weights
+from common.preference import Potential, build_preference_model
+from common.replay import ReplayBuffer
+from common.runtime import service_main
+from common.sac import SAC
+from common.transport import Bus, LatestWeights
+
+log = logging.getLogger("learner")
+
+
+def _env_dims(task: str) -> tuple[int, int, np.ndarray, np.ndarray]:
+    env = TaskEnv(task, image_size=16, seed=0, render=False)
+    try:
+        return env.obs_dim, env.act_dim, env.action_low, env.action_high
+    finally:
+        env.close()
+
+
+def potential_from_weights(w: Weights, cfg: Config, device: str) -> Potential:
+    p = cfg.potential
+    model = build_preference_model(cfg.env.image_size, p.kernels, p.channels, p.strides)
+    model.load_state_dict({k: torch.from_numpy(np.array(v)) for k, v in w.tensors.items()})
+    return Potential(model, p.lam, device)
+
+
+class Learner:
+    def __init__(self, cfg: Config, bus: Bus):
+        self.cfg, self.bus = cfg, bus
+        s = cfg.sac
+        self.device = cfg.resolved_device()
+        obs_dim, act_dim, low, high = _env_dims(cfg.env.task)
+        size = cfg.env.image_size
+        self.buffer = ReplayBuffer(s.replay_capacity, obs_dim, act_dim, (size, size, 3), s.gamma, cfg.run.seed)
+        self.sac = SAC(obs_dim, act_dim, low, high, hidden=s.hidden, layers=s.layers, actor_lr=s.actor_lr,
+                       critic_lr=s.critic_lr, alpha_lr=s.alpha_lr, init_temperature=s.init_temperature,
+                       gamma=s.gamma, tau=s.tau, target_update_every=s.target_update_every,
+                       device=self.device, seed=cfg.run.seed)
+        self.env_steps = 0
+        self.updates_owed = 0.0                       # 𝒩_π accrued by env steps, not yet done
+        self.policy_version = 0
+        self.policy_msg: Weights | None = None
+        self.last_seq: dict[str, int] = {}            # stream -> highest chunk seq ingested
+        self.acked: dict[str, int] = {}
+        self.pending: deque[tuple[str, int, int]] = deque()  # (stream, seq, updates needed before ack)
+        self.duplicates = 0
+        self.relabel_started = 0.0
+        self.relabel_log: list[dict[str, float]] = []
+        self.ckpt = cfg.run_dir() / "checkpoints" / "learner.pt"
+        self._restore()
+
+    # ------------------------------------------------------------------ state
+    def _restore(self) -> None:
+        if not self.ckpt.exists():
+            return
+        state = torch.load(self.ckpt, map_location=self.device, weights_only=False)
+        self.sac.load_state_dict(state["sac"])
+        self.env_steps, self.policy_version = state["env_steps"], state["policy_version"]
+        log.info("resumed from %s: %d env steps, %d updates, policy v%d (replay starts empty)",
+                 self.ckpt, self.env_steps, self.sac.updates, self.policy_version)
+        self.publish_policy()
+
+    def checkpoint(self) -> None:
+        self.ckpt.parent.mkdir(parents=True, exist_ok=True)
+        tmp = self.ckpt.with_suffix(".tmp")
+        torch.save({"sac": self.sac.state_dict(), "env_steps": self.env_steps,
+                    "policy_version": self.policy_version}, tmp)
+        tmp.replace(self.ckpt)
+
+    # ------------------------------------------------------------------ inputs
+    def ingest(self, chunk: TransitionChunk) -> None:
+        stream = f"{chunk.actor}/{chunk.incarnation}"
+        last = self.last_seq.get(stream, -1)
+        if chunk.seq <= last:
+            self.duplicates += 1        # a re-send we already have: acknowledge it again
+            return
+        self.last_seq[stream] = chunk.seq
+        self.buffer.add(stream, chunk.obs, chunk.action, chunk.reward, chunk.next_obs, chunk.terminated,
+                        chunk.truncated, chunk.episode, chunk.episode_start, chunk.next_image, chunk.start_images)
+        n = chunk.steps
+        learning_from = self.cfg.sac.initial_exploration_steps
+        learning_steps = max(0, self.env_steps + n - max(learning_from, self.env_steps))
+        self.env_steps += n
+        self.updates_owed += learning_steps * self.cfg.sac.updates_per_step
+        self.pending.append((stream, chunk.seq, self.sac.updates + int(self.updates_owed)))
+
+    def on_potential(self, w: Weights) -> None:
+        fn = potential_from_weights(w, self.cfg, self.device)
+        self.buffer.begin_relabel(w.version, fn)
+        self.relabel_started = time.monotonic()
+        log.info("potential v%d received: recomputing Φ over %d stored transitions", w.version, self.buffer.size)
+
+    # ------------------------------------------------------------------ work
+    def can_update(self) -> bool:
+        return self.updates_owed >= 1 and self.buffer.size >= self.cfg.sac.batch_size
+
+    def update(self) -> dict[str, float]:
+        b = self.buffer.sample(self.cfg.sac.batch_size)
+        t = lambda a: torch.from_numpy(a).to(self.device, non_blocking=True)  # noqa: E731
+        info = self.sac.update(t(b.obs), t(b.action), t(b.reward), t(b.next_obs), t(b.terminated))
+        self.updates_owed -= 1
+        if self.policy_version == 0 or self.sac.updates % self.cfg.sac.policy_publish_every == 0:
+            self.publish_policy()
+        return info
+
+    def relabel_slice(self) -> None:
+        if self.buffer.relabel_step(self.cfg.sac.relabel_batch):
+            took = time.monotonic() - self.relabel_started
+            self.relabel_log.append({"potential/relabelled_version": float(self.buffer.version),
+                                     "potential/relabel_s": took, "potential/relabelled": float(self.buffer.size)})
+            log.info("relabelled %d transitions with potential v%d in %.2fs",
+                     self.buffer.size, self.buffer.version, took)
+
+    def acknowledge(self) -> bool:
+        changed = False
+        while self.pending and (self.pending[0][2] <= self.sac.updates or not self.can_update()):
+            stream, seq, _ = self.pending.popleft()
+            self.acked[stream] = max(seq, self.acked.get(stream, -1))
+            changed = True
+        return changed
+
+    def publish_credit(self) -> None:
+        self.bus.publish(keys.credit(self.cfg.run.name),
+                         Credit(acked=dict(self.acked), env_steps=self.env_steps, updates=self.sac.updates))
+
+    def publish_policy(self) -> None:
+        self.policy_version += 1
+        self.policy_msg = Weights(kind="policy", version=self.policy_version, env_steps=self.env_steps,
+                                  tensors={k: v.numpy() for k, v in self.sac.policy_state_dict().items()},
+                                  meta={"updates": self.sac.updates})
+        self.bus.publish(keys.policy(self.cfg.run.name), self.policy_msg)
+
+
+def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
+    torch.set_num_threads(cfg.sac.torch_threads)
+    run = cfg.run.name
+    bus = Bus(cfg.zenoh, run, "learner")
+    learner = Learner(cfg, bus)
+    chunks = bus.subscribe_queue(keys.all_transitions(run), TransitionChunk)
+    potential = LatestWeights(bus, keys.potential(run))
+    bus.serve_latest(keys.policy(run), lambda: learner.policy_msg)
+    potential.fetch()
+    t_report, updates_report = time.monotonic(), learner.sac.updates
+    next_ckpt = learner.env_steps + cfg.run.checkpoint_every_steps
+    info: dict[str, float] = {}
+    log.info("learner on %s: replay %d × %dpx, batch %d, %.2f updates per env step",
+             learner.device, cfg.sac.replay_capacity, cfg.env.image_size, cfg.sac.batch_size,
+             cfg.sac.updates_per_step)
+    try:
+        while not (stop.is_set() or bus.stop_requested.is_set()):
+            w = potential.take_new()
+            if w is not None:
+                learner.on_potential(w)
+            # take every chunk that has arrived; wait briefly only when there is nothing to do
+            idle = not learner.can_update() and not learner.buffer.relabel_pending
+            try:
+                learner.ingest(chunks.get(timeout=0.05 if idle else 0.0) if idle else chunks.get_nowait())
+                while True:
+                    learner.ingest(chunks.get_nowait())
+            except queue.Empty:
+                pass
+            if learner.buffer.relabel_pending:
+                learner.relabel_slice()
+            if learner.can_update():
+                info = learner.update()
+            if learner.acknowledge() or idle:
+                learner.publish_credit()
+            now = time.monotonic()
+            if now - t_report >= 5.0:
+                values = {"learner/updates": float(learner.sac.updates),
+                          "learner/updates_per_s": (learner.sac.updates - updates_report) / (now - t_report),
+                          "learner/env_steps": float(learner.env_steps),
+                          "replay/size": float(learner.buffer.size),
+                          "potential/version": float(learner.buffer.version),
+                          "learner/relabels": float(learner.buffer.relabels),
+                          "learner/policy_version": float(learner.policy_version),
+                          "learner/duplicate_chunks": float(learner.duplicates)}
+                values.update({f"sac/{k}": float(v) for k, v in info.items()})
+                for row in learner.relabel_log:
+                    values.update(row)
+                learner.relabel_log.clear()
+                bus.metrics(learner.env_steps, values)
+                t_report, updates_report = now, learner.sac.updates
+            if learner.env_steps >= next_ckpt:
+                learner.checkpoint()
+                next_ckpt += cfg.run.checkpoint_every_steps
+    finally:
+        if learner.env_steps:
+            learner.checkpoint()
+        log.info("stopping: %d env steps, %d updates, %d relabels", learner.env_steps,
+                 learner.sac.updates, learner.buffer.relabels)
+        bus.close()
+
+
+if __name__ == "__main__":
+    service_main("learner", main)

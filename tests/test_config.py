@@ -1,0 +1,45 @@
+"""Config: paper defaults, profiles, overrides, clear errors naming the field."""
+
+import pytest
+
+from common.config import ConfigError, load_config
+
+
+def test_paper_defaults():
+    cfg = load_config("paper")
+    assert (cfg.sac.hidden, cfg.sac.layers, cfg.sac.batch_size, cfg.sac.actor_lr) == (256, 3, 512, 3e-4)
+    assert (cfg.sac.gamma, cfg.sac.init_temperature, cfg.sac.tau, cfg.sac.target_update_every) == (0.99, 0.1, 0.005, 2)
+    assert cfg.sac.initial_exploration_steps == 10_000 and cfg.sac.replay_capacity == 200_000
+    p = cfg.potential
+    assert (p.queries_per_round, p.label_every_steps, p.query_budget, p.lam) == (20, 4000, 20_000, 0.9)
+    assert (p.kernels, p.channels, p.strides) == ([5, 3, 3, 3], [16, 32, 64, 128], [3, 2, 2, 2])
+    assert cfg.env.image_size == 300
+
+
+def test_cpu_profile_shrinks_and_overrides_win():
+    cfg = load_config("cpu", overrides=["run.steps=1234", "actors.count=3", "labeler.accuracy=0.7"])
+    assert cfg.env.image_size < 300 and cfg.sac.replay_capacity < 200_000
+    assert (cfg.run.steps, cfg.actors.count, cfg.labeler.accuracy) == (1234, 3, 0.7)
+
+
+@pytest.mark.parametrize("override, field", [
+    ("sac.batch_size=-1", "sac.batch_size"),
+    ("labeler.accuracy=1.5", "labeler.accuracy"),
+    ("sac.nonsense=1", "sac.nonsense"),
+    ("env.task=fly-to-moon", "fly-to-moon"),
+    ("potential.kernels=[5,3]", "same length"),
+    ("run.steps=many", "run.steps"),
+])
+def test_invalid_config_names_the_field(override, field):
+    with pytest.raises(ConfigError, match=field.replace(".", r"\.")):
+        load_config("paper", overrides=[override])
+
+
+def test_unknown_profile_lists_known_ones():
+    with pytest.raises(ConfigError, match="cpu"):
+        load_config("nope")
+
+
+def test_override_without_equals_sign():
+    with pytest.raises(ConfigError, match="section.field=value"):
+        load_config("paper", overrides=["run.steps"])

@@ -1,0 +1,83 @@
+"""Bradley–Terry cross-entropy (Eq. 4) and MAE (Eq. 5) on hand-computed values; the CNN shape."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from common.preference import Potential, PreferenceCNN, bradley_terry_ce, preference_accuracy, preference_mae
+
+
+def test_bt_ce_hand_computed():
+    s0 = torch.tensor([0.0, 1.0])
+    s1 = torch.tensor([0.0, 0.0])
+    y = torch.tensor([0, 1])
+    # pair 1: P[σ⁰≻σ¹] = 1/2, y=0 → −log ½ ; pair 2: P[σ¹≻σ⁰] = σ(−1), y=1 → −log σ(−1) = log(1+e)
+    expected = (math.log(2.0) + math.log(1.0 + math.e)) / 2
+    assert float(bradley_terry_ce(s0, s1, y)) == pytest.approx(expected, rel=1e-6)
+
+
+def test_bt_ce_excludes_no_preference():
+    s0 = torch.tensor([0.0, 5.0, -3.0])
+    s1 = torch.tensor([0.0, 0.0, 2.0])
+    with_nopref = bradley_terry_ce(s0, s1, torch.tensor([0, -1, -1]))
+    assert float(with_nopref) == pytest.approx(math.log(2.0), rel=1e-6)
+    assert float(bradley_terry_ce(s0, s1, torch.tensor([-1, -1, -1]))) == 0.0
+
+
+def test_bt_ce_gradient_moves_scores_towards_label():
+    s0 = torch.zeros(1, requires_grad=True)
+    s1 = torch.zeros(1, requires_grad=True)
+    bradley_terry_ce(s0, s1, torch.tensor([1])).backward()
+    assert s0.grad.item() == pytest.approx(0.5) and s1.grad.item() == pytest.approx(-0.5)
+
+
+def test_mae_hand_computed():
+    s0 = torch.tensor([math.log(3.0), 0.0, 9.0])
+    s1 = torch.tensor([0.0, 0.0, 0.0])
+    y = torch.tensor([0, 1, -1])
+    # pair 1: P0 = σ(ln 3) = 3/4, P1 = 1/4, y=0 → ½(| |0−1| − 3/4 | + |0 − 1/4|) = ½(1/4 + 1/4) = 1/4
+    # pair 2: P0 = P1 = 1/2, y=1 → ½(|0 − 1/2| + |1 − 1/2|) = 1/2 ; pair 3 excluded
+    assert float(preference_mae(s0, s1, y)) == pytest.approx((0.25 + 0.5) / 2, rel=1e-6)
+
+
+def test_accuracy_counts_only_labelled_pairs():
+    s0, s1 = torch.tensor([1.0, 0.0, 0.0]), torch.tensor([0.0, 1.0, 1.0])
+    assert preference_accuracy(s0, s1, torch.tensor([0, 0, -1])) == pytest.approx(0.5)
+
+
+def test_cnn_paper_architecture_and_potential_range():
+    net = PreferenceCNN(84)
+    convs = [m for m in net.conv if isinstance(m, torch.nn.Conv2d)]
+    assert [c.kernel_size[0] for c in convs] == [5, 3, 3, 3]
+    assert [c.out_channels for c in convs] == [16, 32, 64, 128]
+    assert [c.stride[0] for c in convs] == [3, 2, 2, 2]
+    images = np.random.default_rng(0).integers(0, 256, (5, 84, 84, 3), dtype=np.uint8)
+    phi = Potential(net, lam=0.9)(images)
+    assert phi.shape == (5,) and (phi > 0).all() and (phi < 0.9).all()
+
+
+def test_cnn_rejects_too_small_images():
+    with pytest.raises(ValueError, match="too small"):
+        PreferenceCNN(32)
+
+
+def test_cnn_learns_a_preference_from_labels():
+    """r_ψ trained with Eq. 4 ranks brighter images higher when labels say so."""
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+    net = PreferenceCNN(48, channels=(8, 8, 16, 16))
+    opt = torch.optim.Adam(net.parameters(), lr=1e-3)
+    def batch(n):
+        a, b = rng.integers(0, 256, n), rng.integers(0, 256, n)
+        i0 = np.broadcast_to(a[:, None, None, None], (n, 48, 48, 3)).astype(np.uint8)
+        i1 = np.broadcast_to(b[:, None, None, None], (n, 48, 48, 3)).astype(np.uint8)
+        return torch.from_numpy(i0.copy()), torch.from_numpy(i1.copy()), torch.from_numpy((b > a).astype(np.int64))
+    for _ in range(150):
+        x0, x1, y = batch(32)
+        loss = bradley_terry_ce(net(x0), net(x1), y)
+        opt.zero_grad(); loss.backward(); opt.step()
+    x0, x1, y = batch(200)
+    with torch.no_grad():
+        assert preference_accuracy(net(x0), net(x1), y) > 0.9
