@@ -31,6 +31,7 @@ class ZenohSettings(_Section):
     mode: Literal["peer", "client"] = "client"
     connect: list[str] = ["tcp/127.0.0.1:7447"]     # the router's endpoint(s)
     router_listen: list[str] = ["tcp/127.0.0.1:7447"]  # where `services.router` listens
+    start_router: bool = True                        # false: use a router already running (e.g. zenohd)
     multicast_scouting: bool = False                 # off: only explicit endpoints, nothing leaves loopback
 
 

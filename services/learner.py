@@ -70,7 +70,6 @@ class Learner:
         self.pending: deque[tuple[str, int, int]] = deque()  # (stream, seq, updates needed before ack)
         self.duplicates = 0
         self.relabel_started = 0.0
-        self.relabel_log: list[dict[str, float]] = []
         self.ckpt = cfg.run_dir() / "checkpoints" / "learner.pt"
         self._restore()
 
@@ -131,8 +130,10 @@ class Learner:
     def relabel_slice(self) -> None:
         if self.buffer.relabel_step(self.cfg.sac.relabel_batch):
             took = time.monotonic() - self.relabel_started
-            self.relabel_log.append({"potential/relabelled_version": float(self.buffer.version),
-                                     "potential/relabel_s": took, "potential/relabelled": float(self.buffer.size)})
+            # one metrics message per relabel, so every version's relabel is on record
+            self.bus.metrics(self.env_steps, {"potential/relabelled_version": float(self.buffer.version),
+                                              "potential/relabel_s": took,
+                                              "potential/relabelled": float(self.buffer.size)})
             log.info("relabelled %d transitions with potential v%d in %.2fs",
                      self.buffer.size, self.buffer.version, took)
 
@@ -201,9 +202,6 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
                           "learner/policy_version": float(learner.policy_version),
                           "learner/duplicate_chunks": float(learner.duplicates)}
                 values.update({f"sac/{k}": float(v) for k, v in info.items()})
-                for row in learner.relabel_log:
-                    values.update(row)
-                learner.relabel_log.clear()
                 bus.metrics(learner.env_steps, values)
                 t_report, updates_report = now, learner.sac.updates
             if learner.env_steps >= next_ckpt:

@@ -144,7 +144,7 @@ def main() -> int:
     run_dir.mkdir(parents=True, exist_ok=True)
     cfg_path = run_dir / "config.yaml"
     dump_config(cfg, cfg_path)
-    busy = [e for e in cfg.zenoh.router_listen if not _port_free(e)]
+    busy = [e for e in cfg.zenoh.router_listen if not _port_free(e)] if cfg.zenoh.start_router else []
     if busy:
         print(f"error: router endpoint {', '.join(busy)} is in use (a run still going? `make down` stops it)",
               file=sys.stderr)
@@ -156,8 +156,11 @@ def main() -> int:
     print(f"run {cfg.run.name}: {cfg.env.task}, {cfg.actors.count} actors, {cfg.run.steps} env steps, "
           f"{cfg.env.image_size}px, labeler {cfg.labeler.backend} (a={cfg.labeler.accuracy})\n"
           f"  folder {run_dir}   logs {run_dir / 'logs'}   router {', '.join(cfg.zenoh.router_listen)}", flush=True)
-    kids[0].start(env)
-    time.sleep(0.5)
+    router, kids = kids[0], kids[1:]
+    if cfg.zenoh.start_router:
+        router.start(env)
+        time.sleep(0.5)
+        kids.insert(0, router)
     bus = Bus(cfg.zenoh, cfg.run.name, "launcher")
     rec = Recorder(run_dir)
     bus.subscribe(keys.all_metrics(cfg.run.name), Metrics, rec.record)
@@ -170,8 +173,9 @@ def main() -> int:
         keys.all_alive(cfg.run.name),
         lambda s: log.info("%s %s", str(s.key_expr).split("/alive/", 1)[-1],
                            "joined" if s.kind == _PUT else "left"))
-    for k in kids[1:]:
-        k.start(env)
+    for k in kids:
+        if k is not router:
+            k.start(env)
     with open(run_dir / "pids", "w") as f:
         f.write("\n".join(str(k.proc.pid) for k in kids) + "\n")
     t0, t_print, reason = time.monotonic(), 0.0, "budget reached"
@@ -201,13 +205,13 @@ def main() -> int:
         wall = time.monotonic() - t0
         print(f"stopping ({reason})...", flush=True)
         bus.publish(keys.control(cfg.run.name), Control(command="stop", reason=reason))
-        _shutdown(kids[1:], grace_s=20.0)
+        _shutdown([k for k in kids if k is not router], grace_s=20.0)
         time.sleep(1.0)   # last metrics
         summary = _summary(cfg, rec, progress["env_steps"], wall, reason, kids)
         (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
         del presence
         bus.close()
-        _shutdown(kids[:1], grace_s=5.0)
+        _shutdown([k for k in kids if k is router], grace_s=5.0)
         rec.close()
         (run_dir / "pids").unlink(missing_ok=True)
         print(_format_summary(summary), flush=True)

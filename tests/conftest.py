@@ -1,0 +1,27 @@
+import os
+import socket
+
+import pytest
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture()
+def zenoh_router():
+    """A Zenoh router on a free loopback port, multicast off; yields its endpoint."""
+    import zenoh
+
+    from common.config import ZenohSettings
+    from common.transport import zenoh_config
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    settings = ZenohSettings(connect=[endpoint], router_listen=[endpoint])
+    router = zenoh.open(zenoh_config(settings, mode="router", listen=[endpoint]))
+    yield settings
+    router.close()

@@ -1,0 +1,82 @@
+"""The whole system: every service its own process over Zenoh on loopback, a few thousand env steps."""
+
+import csv
+import json
+import os
+import subprocess
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+import pytest
+
+from tests.conftest import free_port
+
+ROOT = Path(__file__).resolve().parent.parent
+pytestmark = pytest.mark.system
+
+
+@pytest.fixture(scope="module")
+def smoke_run(tmp_path_factory):
+    runs = tmp_path_factory.mktemp("runs")
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    cmd = [sys.executable, "-m", "services.up", "--profile", "smoke", "run.name=system", f"run.runs_dir={runs}",
+           f"zenoh.connect=[{endpoint}]", f"zenoh.router_listen=[{endpoint}]", "labeler.name=system-test"]
+    env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
+    proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+    run_dir = runs / "system"
+    logs = "\n".join(f"--- {p.name}\n{p.read_text()[-3000:]}" for p in sorted((run_dir / "logs").glob("*.log")))
+    assert proc.returncode == 0, f"launcher failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}\n{logs}"
+    rows = defaultdict(list)
+    with open(run_dir / "metrics.csv") as f:
+        for r in csv.DictReader(f):
+            rows[(r["source"], r["metric"])].append((int(r["env_step"]), float(r["value"])))
+    return run_dir, rows, proc.stdout
+
+
+def values(rows, source, metric):
+    return [v for _, v in rows[(source, metric)]]
+
+
+def test_run_reached_budget_and_wrote_its_folder(smoke_run):
+    run_dir, rows, stdout = smoke_run
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["reason"] == "budget reached" and summary["env_steps"] >= 2000
+    assert (run_dir / "config.yaml").exists()
+    assert list((run_dir / "tensorboard").glob("events.out.tfevents.*"))
+    assert (run_dir / "checkpoints" / "learner.pt").exists() and (run_dir / "checkpoints" / "potential.pt").exists()
+    assert "env steps" in stdout and "labels" in stdout          # progress was shown
+
+
+def test_at_least_two_potential_versions_and_labels_persisted(smoke_run):
+    run_dir, rows, _ = smoke_run
+    assert max(values(rows, "potential_trainer", "potential/version")) >= 2
+    rounds = sorted((run_dir / "preferences").glob("round-*.npz"))
+    assert len(rounds) >= 2
+    assert max(values(rows, "potential_trainer", "labels/count")) >= 20
+
+
+def test_learner_relabelled_the_whole_buffer_after_each_version(smoke_run):
+    run_dir, rows, _ = smoke_run
+    published = int(max(values(rows, "potential_trainer", "potential/version")))
+    relabelled = {int(v) for v in values(rows, "learner", "potential/relabelled_version")}
+    # each version is relabelled (the last one may arrive after the learner stopped)
+    assert set(range(1, published)) <= relabelled, (published, relabelled)
+    sizes = values(rows, "learner", "potential/relabelled")
+    capacity = 1500                              # configs/smoke.yaml: the ring wrapped before the end
+    assert max(sizes) == capacity, sizes
+
+
+def test_actors_received_increasing_policy_versions(smoke_run):
+    _, rows, _ = smoke_run
+    for actor in ("actor-0", "actor-1"):
+        seen = values(rows, actor, "actors/policy_version")
+        assert seen == sorted(seen) and max(seen) >= 2, (actor, seen)
+
+
+def test_evaluator_rows_and_no_rejections(smoke_run):
+    _, rows, _ = smoke_run
+    evals = rows[("evaluator", "eval/return_discounted")]
+    assert len(evals) >= 1 and all(0.0 <= v <= 100.0 for _, v in evals)
+    assert rows[("evaluator", "eval/success_rate")]
+    assert all(v == 0 for (s, m), vs in rows.items() if m == "messages/rejected" for _, v in vs)

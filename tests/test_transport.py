@@ -1,0 +1,122 @@
+"""In-process Zenoh on loopback: typed pub/sub, rejections counted, newest weights, labeler round trip."""
+
+import argparse
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from common import keys
+from common.config import load_config
+from common.messages import LabelReply, LabelRequest, Metrics, Weights, encode
+from common.transport import Bus, LatestWeights
+
+
+def wait_for(pred, timeout=5.0):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if pred():
+            return True
+        time.sleep(0.02)
+    return False
+
+
+def test_malformed_messages_are_counted_not_fatal(zenoh_router):
+    a = Bus(zenoh_router, "t", "a")
+    b = Bus(zenoh_router, "t", "b")
+    try:
+        got = []
+        b.subscribe("pbrs/t/x", Metrics, got.append)
+        time.sleep(0.3)
+        good = Metrics(source="a", env_step=1, wall_time=0.0, values={"v": 1.0})
+        a.session.put("pbrs/t/x", b"\x00garbage")
+        a.session.put("pbrs/t/x", encode(Weights(kind="policy", version=1, tensors={})))   # wrong type
+        a.publish("pbrs/t/x", good)
+        assert wait_for(lambda: len(got) == 1 and b.rejected == 2)
+        assert got[0] == good
+        assert b.rejected == 2
+    finally:
+        a.close()
+        b.close()
+
+
+def test_latest_weights_keeps_newest_and_serves_late_joiners(zenoh_router):
+    server = Bus(zenoh_router, "t", "learner")
+    late = None
+    try:
+        newest = {"msg": None}
+        server.serve_latest(keys.policy("t"), lambda: newest["msg"])
+        for v in (1, 3, 2):  # out of order: 3 must win
+            w = Weights(kind="policy", version=v, tensors={"w": np.full(2, v, np.float32)})
+            if newest["msg"] is None or v > newest["msg"].version:
+                newest["msg"] = w
+        late = Bus(zenoh_router, "t", "actor")
+        source = LatestWeights(late, keys.policy("t"))
+        source.fetch()
+        w = source.take_new()
+        assert w is not None and w.version == 3 and float(w.tensors["w"][0]) == 3.0
+        assert source.take_new() is None                  # nothing newer
+        server.publish(keys.policy("t"), Weights(kind="policy", version=2, tensors={}))
+        server.publish(keys.policy("t"), Weights(kind="policy", version=4, tensors={}))
+        assert wait_for(lambda: source._latest.version == 4)
+        assert source.take_new().version == 4
+    finally:
+        server.close()
+        if late:
+            late.close()
+
+
+def test_liveliness_shows_services_come_and_go(zenoh_router):
+    watcher = Bus(zenoh_router, "t", "launcher")
+    events = []
+    sub = watcher.session.liveliness().declare_subscriber(
+        keys.all_alive("t"), lambda s: events.append((str(s.key_expr), str(s.kind))))
+    try:
+        other = Bus(zenoh_router, "t", "learner")
+        assert wait_for(lambda: any(k.endswith("alive/learner/learner") and "PUT" in kind for k, kind in events))
+        other.close()
+        assert wait_for(lambda: any(k.endswith("alive/learner/learner") and "DELETE" in kind for k, kind in events))
+    finally:
+        del sub
+        watcher.close()
+
+
+def _label_request(n: int, size: int = 8) -> LabelRequest:
+    rng = np.random.default_rng(1)
+    t0 = rng.random((n, 2)).astype(np.float32)
+    t1 = rng.random((n, 2)).astype(np.float32)
+    imgs = np.zeros((n, size, size, 3), np.uint8)
+    return LabelRequest(run="t", request_id="r1", task="button-press", goal="Press a button.",
+                        images0=imgs, images1=imgs, truth0=t0, truth1=t1)
+
+
+def test_labeler_service_answers_oracle_labels_and_rejects_garbage(zenoh_router):
+    from services import labeler
+
+    cfg = load_config("paper", overrides=[f"zenoh.connect={zenoh_router.connect}", "labeler.name=t"])
+    stop = threading.Event()
+    thread = threading.Thread(target=labeler.main, args=(cfg, argparse.Namespace(), stop), daemon=True)
+    thread.start()
+    client = Bus(zenoh_router, "t", "potential_trainer")
+    try:
+        key = keys.labeler_queries("t")
+        req = _label_request(50)
+        reply = None
+        for _ in range(50):
+            reply = client.request(key, req, LabelReply, timeout_s=2.0)
+            if reply is not None:
+                break
+            time.sleep(0.1)
+        assert reply is not None and reply.request_id == "r1" and reply.backend == "oracle"
+        # a = 1: smaller object-to-goal distance wins (all distances differ here)
+        expected = [0 if a[0] < b[0] else 1 for a, b in zip(req.truth0, req.truth1)]
+        assert reply.labels == expected
+        # garbage gets an error reply (None here), and the labeler keeps serving
+        assert client.request(key, Metrics(source="x", env_step=0, wall_time=0, values={}), LabelReply, 2.0) is None
+        again = client.request(key, req, LabelReply, timeout_s=2.0)
+        assert again is not None and again.labels == expected
+    finally:
+        stop.set()
+        thread.join(5)
+        client.close()
