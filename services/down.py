@@ -15,7 +15,10 @@ from pathlib import Path
 def _ours(root: Path) -> set[int]:
     pids: set[int] = set()
     for f in root.glob("runs/*/pids"):
-        pids |= {int(p) for p in f.read_text().split() if p.isdigit()}
+        for line in f.read_text().splitlines():
+            words = line.split()
+            if words and words[-1].isdigit():
+                pids.add(int(words[-1]))
         f.unlink(missing_ok=True)
     for proc in Path("/proc").glob("[0-9]*"):
         try:

@@ -94,6 +94,13 @@ class Learner:
     # ------------------------------------------------------------------ inputs
     def ingest(self, chunk: TransitionChunk) -> None:
         stream = f"{chunk.actor}/{chunk.incarnation}"
+        b = self.buffer
+        if (chunk.next_image.shape[1:] != b.image_shape or chunk.obs.shape[1] != b.obs.shape[1]
+                or chunk.action.shape[1] != b.action.shape[1]):
+            self.bus.reject(stream, f"chunk shapes obs {chunk.obs.shape[1:]}, action {chunk.action.shape[1:]}, "
+                                    f"image {chunk.next_image.shape[1:]} do not match this run's "
+                                    f"{b.obs.shape[1:]}, {b.action.shape[1:]}, {b.image_shape}")
+            return
         last = self.last_seq.get(stream, -1)
         if chunk.seq <= last:
             self.duplicates += 1        # a re-send we already have: acknowledge it again
@@ -155,6 +162,8 @@ class Learner:
                                   tensors={k: v.numpy() for k, v in self.sac.policy_state_dict().items()},
                                   meta={"updates": self.sac.updates})
         self.bus.publish(keys.policy(self.cfg.run.name), self.policy_msg)
+        if self.policy_version == 1:
+            self.checkpoint()   # a restart must never reuse version numbers receivers already hold
 
 
 def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:

@@ -135,6 +135,10 @@ class PotentialTrainer:
         stream = f"{chunk.actor}/{chunk.incarnation}"
         if chunk.seq <= self.last_seq.get(stream, -1):
             return
+        if chunk.next_image.shape[1:] != self.reservoir.images.shape[1:]:
+            self.bus.reject(stream, f"image shape {chunk.next_image.shape[1:]}, this run uses "
+                                    f"{self.reservoir.images.shape[1:]}")
+            return
         self.last_seq[stream] = chunk.seq
         self.env_steps += chunk.steps
         self.reservoir.offer(chunk.start_images, chunk.start_truth)     # 𝓘 ← 𝓘 ∪ {I}

@@ -176,8 +176,7 @@ def main() -> int:
     for k in kids:
         if k is not router:
             k.start(env)
-    with open(run_dir / "pids", "w") as f:
-        f.write("\n".join(str(k.proc.pid) for k in kids) + "\n")
+    _write_pids(run_dir, kids)
     t0, t_print, reason = time.monotonic(), 0.0, "budget reached"
     try:
         while progress["env_steps"] < cfg.run.steps:
@@ -195,6 +194,7 @@ def main() -> int:
                     log.warning("%s exited with code %s; restarting (%d/%d), log %s",
                                 k.name, code, k.restarts, MAX_RESTARTS, k.log_path)
                     k.start(env)
+                    _write_pids(run_dir, kids)
             now = time.monotonic()
             if now - t_print >= 5.0:
                 print(_progress(rec, progress["env_steps"], cfg.run.steps, t0), flush=True)
@@ -221,6 +221,11 @@ def main() -> int:
 import zenoh  # noqa: E402
 
 _PUT = zenoh.SampleKind.PUT
+
+
+def _write_pids(run_dir: Path, kids: list[Child]) -> None:
+    """`<service> <pid>` per line: for `make down`, and for anyone who wants to kill one service."""
+    (run_dir / "pids").write_text("".join(f"{k.name} {k.proc.pid}\n" for k in kids if k.proc))
 
 
 def _shutdown(kids: list[Child], grace_s: float) -> None:

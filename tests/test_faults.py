@@ -1,0 +1,90 @@
+"""Faults: a service killed mid-run is restarted and the run goes on; no label is lost;
+garbage on the run's keys is counted, never fatal."""
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from common import keys
+from common.config import ZenohSettings
+from common.transport import zenoh_config
+from tests.conftest import free_port
+
+ROOT = Path(__file__).resolve().parent.parent
+pytestmark = pytest.mark.system
+
+
+def _metric(path: Path, source: str, metric: str) -> list[float]:
+    if not path.exists():
+        return []
+    with open(path) as f:
+        return [float(r["value"]) for r in csv.DictReader(f) if r["source"] == source and r["metric"] == metric]
+
+
+def _pids(run_dir: Path) -> dict[str, int]:
+    text = (run_dir / "pids").read_text() if (run_dir / "pids").exists() else ""
+    return {name: int(pid) for name, pid in (line.split() for line in text.splitlines() if line.strip())}
+
+
+def _wait(pred, timeout):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if pred():
+            return True
+        time.sleep(0.5)
+    return False
+
+
+def test_killed_services_are_restarted_and_no_label_is_lost(tmp_path):
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    run = "faults"
+    cmd = [sys.executable, "-m", "services.up", "--profile", "smoke", f"run.name={run}", f"run.runs_dir={tmp_path}",
+           "run.steps=2500", f"zenoh.connect=[{endpoint}]", f"zenoh.router_listen=[{endpoint}]",
+           "labeler.name=faults-test", "labeler.timeout_s=3", "actors.resend_after_s=3"]
+    env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    run_dir = tmp_path / run
+    metrics = run_dir / "metrics.csv"
+    garbage = None
+    try:
+        assert _wait(lambda: any(v >= 1 for v in _metric(metrics, "potential_trainer", "potential/version")), 300), \
+            "no potential version before the faults"
+        pids = _pids(run_dir)
+        # garbage on the transitions key: counted by learner and trainer, never fatal
+        garbage = zenoh.open(zenoh_config(ZenohSettings(connect=[endpoint])))
+        for _ in range(3):
+            garbage.put(keys.transitions(run, "intruder"), b"\x93garbage")
+        os.kill(pids["labeler"], signal.SIGKILL)
+        os.kill(pids["learner"], signal.SIGKILL)
+        os.kill(pids["actor-1"], signal.SIGKILL)
+        out, _ = proc.communicate(timeout=480)
+    finally:
+        if garbage is not None:
+            garbage.close()
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, out[-4000:]
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["reason"] == "budget reached", summary
+    assert {"labeler", "learner", "actor-1"} <= set(summary["restarts"]), summary["restarts"]
+    assert summary["messages_rejected"] >= 3
+    # labels: every round on disk is complete, and the trainer's count is exactly what is on disk
+    rounds = sorted((run_dir / "preferences").glob("round-*.npz"))
+    sizes = [len(np.load(r)["labels"]) for r in rounds]
+    assert sizes and all(n == 10 for n in sizes), sizes            # configs/smoke.yaml: M = 10
+    assert max(_metric(metrics, "potential_trainer", "labels/count")) == sum(sizes)
+    # the run kept learning after the faults: potential versions kept growing, and the
+    # restarted learner relabelled with them
+    versions = _metric(metrics, "potential_trainer", "potential/version")
+    assert max(versions) >= 3
+    assert max(_metric(metrics, "learner", "potential/relabelled_version")) >= 2
