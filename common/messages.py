@@ -173,6 +173,13 @@ class LabelReply(Message):
     labels: list[Literal[0, 1, -1]]
     backend: str
     answers: list[str] = []     # raw model answers (VLM backends), for inspection
+    parsed: list[bool] = []     # False: the answer held no label ("no label", sent as −1); empty: all parsed
+
+    def model_post_init(self, _: Any) -> None:
+        for name in ("answers", "parsed"):
+            got = getattr(self, name)
+            if got and len(got) != len(self.labels):
+                raise ValueError(f"{name} has {len(got)} entries for {len(self.labels)} labels")
 
 
 class Metrics(Message):

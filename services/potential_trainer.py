@@ -85,9 +85,10 @@ class PreferenceDataset:
         self._cat = None
 
     def add(self, i0: np.ndarray, i1: np.ndarray, y: np.ndarray, t0: np.ndarray, t1: np.ndarray,
-            answers: list[str]) -> None:
+            answers: list[str], parsed: list[bool]) -> None:
         tmp = self.folder / f".round-{self.rounds:06d}.tmp.npz"
-        np.savez(tmp, images0=i0, images1=i1, labels=y, truth0=t0, truth1=t1, answers=np.asarray(answers, dtype=str))
+        np.savez(tmp, images0=i0, images1=i1, labels=y, truth0=t0, truth1=t1, answers=np.asarray(answers, dtype=str),
+                 parsed=np.asarray(parsed or [True] * len(y), bool))
         tmp.replace(self.folder / f"round-{self.rounds:06d}.npz")
         self._append(i0, i1, y)
         self.rounds += 1
@@ -163,7 +164,7 @@ class PotentialTrainer:
             reply = self.bus.request(key, request, LabelReply, self.cfg.labeler.timeout_s)
             if reply is not None and reply.request_id == request.request_id and len(reply.labels) == m:
                 self.dataset.add(request.images0, request.images1, np.asarray(reply.labels, np.int8),
-                                 request.truth0, request.truth1, reply.answers)
+                                 request.truth0, request.truth1, reply.answers, reply.parsed)
                 return reply
             if reply is not None:
                 self.bus.reject(key, f"label reply for {reply.request_id} with {len(reply.labels)} labels, "
@@ -221,7 +222,7 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
     trainer = PotentialTrainer(cfg, bus)
     chunks = bus.subscribe_queue(keys.all_transitions(run), TransitionChunk)
     bus.serve_latest(keys.potential(run), lambda: trainer.weights)
-    label_counts = {0: 0, 1: 0, -1: 0}
+    label_counts = {0: 0, 1: 0, -1: 0, "none": 0}   # "none": the answer held no label
     t_report = time.monotonic()
     log.info("potential trainer: K=%d, M=%d, N=%d, reservoir %d, labeler %r",
              cfg.potential.label_every_steps, cfg.potential.queries_per_round, cfg.potential.query_budget,
@@ -239,8 +240,8 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
                 reply = trainer.query_labels(stop)
                 if reply is None:
                     break
-                for y in reply.labels:
-                    label_counts[y] += 1
+                for y, ok in zip(reply.labels, reply.parsed or [True] * len(reply.labels)):
+                    label_counts[y if ok else "none"] += 1
                 t1 = time.monotonic()
                 trainer.train()
                 trainer.next_round_at = trainer.env_steps + cfg.potential.label_every_steps
@@ -255,7 +256,7 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
                 bus.metrics(trainer.env_steps, {
                     "labels/count": float(trainer.dataset.count), "potential/version": float(trainer.version),
                     "labels/image1": float(label_counts[0]), "labels/image2": float(label_counts[1]),
-                    "labels/no_preference": float(label_counts[-1]),
+                    "labels/no_preference": float(label_counts[-1]), "labels/no_label": float(label_counts["none"]),
                     "potential/reservoir": float(trainer.reservoir.size), **trainer.stats})
                 t_report = now
     finally:
