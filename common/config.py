@@ -37,7 +37,9 @@ class ZenohSettings(_Section):
 
 class RunSettings(_Section):
     name: str = "default"
-    method: Literal["vlm-pbrs"] = "vlm-pbrs"
+    # sparse: the goal reward only; dense: the environment's hand-designed reward; rl-vlm-f: sparse
+    # + σ(r_ψ(s')) used directly as reward; vlm-pbrs: sparse + γΦ(s') − Φ(s) (the paper's method)
+    method: Literal["sparse", "dense", "rl-vlm-f", "vlm-pbrs"] = "vlm-pbrs"
     steps: int = Field(1_000_000, gt=0)   # env-step budget (paper: 1M training steps)
     seed: int = 0
     runs_dir: str = "runs"
@@ -47,7 +49,7 @@ class RunSettings(_Section):
 
 class EnvSettings(_Section):
     task: str = "button-press"
-    image_size: int = Field(300, ge=16, le=1024)   # Table 2: 300×300 (Meta-World)
+    image_size: int = Field(300, ge=16, le=1024)   # Table 2: 300×300 (Meta-World), 360×360 (Franka Kitchen)
     shadows: bool = False                          # rendering cost: see DESIGN.md figures
 
 
@@ -81,6 +83,7 @@ class PotentialSettings(_Section):
     channels: list[int] = [16, 32, 64, 128]       # Table 2
     strides: list[int] = [3, 2, 2, 2]             # Table 2
     loss: Literal["ce", "mae"] = "ce"             # Eq. 4 / Eq. 5
+    model: Literal["cnn", "resnet18"] = "cnn"     # Table 2: CNN (Meta-World), ResNet-18 (Franka Kitchen)
     updates_per_round: int = Field(100, ge=1)     # 𝒩_r (not given in the paper)
     batch_size: int = Field(128, ge=1)            # D (not given in the paper)
     reservoir_size: int = Field(20_000, ge=2)     # image buffer 𝓘, uniform over all seen images
@@ -96,15 +99,15 @@ class PotentialSettings(_Section):
 class SACSettings(_Section):
     hidden: int = Field(256, ge=1)                  # Table 3
     layers: int = Field(3, ge=1)                    # Table 3
-    actor_lr: float = Field(3e-4, gt=0)             # Table 3 (Meta-World)
+    actor_lr: float = Field(3e-4, gt=0)             # Table 3: 3e-4 (Meta-World), 1e-3 (Franka Kitchen)
     critic_lr: float = Field(3e-4, gt=0)            # Table 3
     alpha_lr: float = Field(3e-4, gt=0)
     batch_size: int = Field(512, ge=1)              # Table 3
     init_temperature: float = Field(0.1, gt=0)      # Table 3
-    tau: float = Field(0.005, gt=0, le=1)           # Table 3 (Meta-World)
+    tau: float = Field(0.005, gt=0, le=1)           # Table 3: 0.005 (Meta-World), 0.001 (Franka Kitchen)
     target_update_every: int = Field(2, ge=1)       # Table 3
     gamma: float = Field(0.99, gt=0, le=1)          # Table 3, γ
-    replay_capacity: int = Field(200_000, ge=1)     # Table 3 (VLM-PBRS)
+    replay_capacity: int = Field(200_000, ge=1)     # Table 3: 200k (RL-VLM-F, VLM-PBRS), 1M (sparse, dense)
     initial_exploration_steps: int = Field(10_000, ge=0)  # Table 3
     updates_per_step: float = Field(1.0, gt=0)      # replay ratio 𝒩_π / T
     policy_publish_every: int = Field(250, ge=1)    # gradient updates between policy broadcasts
@@ -132,12 +135,25 @@ class Config(_Section):
         from common.envs import UnknownTask, task_spec  # envs imports heavy modules lazily
 
         try:
-            task_spec(self.env.task)
+            spec = task_spec(self.env.task)
         except UnknownTask as e:
             raise ValueError(str(e)) from None
+        # The paper's per-family and per-method values, wherever the user did not set the field.
+        if spec.family == "kitchen":
+            _default(self.env, "image_size", 360)          # Table 2
+            _default(self.sac, "actor_lr", 1e-3)           # Table 3
+            _default(self.sac, "tau", 0.001)               # Table 3
+            _default(self.potential, "model", "resnet18")  # Table 2
+        if not self.uses_labels:
+            _default(self.sac, "replay_capacity", 1_000_000)   # Table 3: sparse, dense
         if self.labeler.order_bias + self.labeler.no_preference_rate > 1:
             raise ValueError("labeler.order_bias + labeler.no_preference_rate must be <= 1")
         return self
+
+    @property
+    def uses_labels(self) -> bool:
+        """Methods that learn r_ψ from preference labels need images, a labeler and a trainer."""
+        return self.run.method in ("rl-vlm-f", "vlm-pbrs")
 
     def resolved_device(self) -> str:
         if self.run.device != "auto":
@@ -148,6 +164,12 @@ class Config(_Section):
 
     def run_dir(self) -> Path:
         return Path(self.run.runs_dir) / self.run.name
+
+
+def _default(section: BaseModel, name: str, value: Any) -> None:
+    """Set a field to a derived default unless it was given explicitly."""
+    if name not in section.model_fields_set:
+        object.__setattr__(section, name, value)
 
 
 def _set_path(tree: dict[str, Any], dotted: str, value: Any) -> None:

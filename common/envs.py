@@ -1,0 +1,551 @@
+"""The seven tasks of the paper behind one small interface: ``TaskEnv``.
+
+Meta-World v3 (button-press, window-open, drawer-open, door-open) and Franka Kitchen
+(microwave, light-switch, top-burner = the top-left knob) with the paper's episode structure
+(Sec. Environments): a SPARSE reward of 1 for every step in the goal state, 0 otherwise,
+episodes that never end early (``terminated`` is always False) and are truncated at
+``episode_steps`` (500 Meta-World, 280 Kitchen), counted here, not by the wrapped env.
+
+Each step also returns
+  * ``dense_reward`` — the paper's dense baseline: Meta-World's own reward; Kitchen:
+    −(gripper-to-handle distance) − (object-to-goal distance);
+  * ``truth`` — the privileged state the oracle needs (``obj_to_goal``, ``grip_to_obj``);
+  * ``image`` — an RGB render of the NEW state, when ``render=True``.
+
+Rendering (one ``mujoco.Renderer`` per env, EGL headless by default):
+  * one fixed camera per family: Meta-World ``corner3`` turned 180° about its optical axis
+    (the v3 XML defines it upside down) — it shows the whole table, every object at every
+    randomised position and the gripper; Kitchen: the environment's default free camera
+    (distance 2.2, azimuth 70, elevation −35);
+  * ``hide_markers`` removes every visible site — the paper's "green and red orbs"
+    (Meta-World goal / end-effector / start sites; Kitchen's grey end-effector sphere);
+  * ``shadows=False`` (default) turns shadows and reflections off, ``antialias=False`` (default)
+    turns offscreen multisampling off: ~3–10× faster on a CPU renderer, picture still clear.
+
+Gotchas for callers:
+  * Import is cheap: MuJoCo, Gymnasium, Meta-World and Gymnasium-Robotics load on first use.
+  * ``MUJOCO_GL`` must be chosen before MuJoCo is first imported; this module defaults it to
+    ``egl`` when unset.
+  * EGL contexts left to the garbage collector at interpreter exit raise ``EGLError`` noise
+    (MuJoCo's own ``atexit`` terminates the display first). Renderers made here are closed by
+    ``TaskEnv.close()`` and, failing that, by an ``atexit`` hook registered after MuJoCo's (so
+    it runs before it).
+  * The Kitchen expert is stateful (a phase machine): call it once per step, in order.
+"""
+
+from __future__ import annotations
+
+import atexit
+import os
+import warnings
+import weakref
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+
+# ----------------------------------------------------------------------------- task table
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    name: str                 # e.g. "button-press"
+    family: str               # "metaworld" | "kitchen"
+    goal: str                 # the paper's goal description (appendix table), verbatim
+    episode_steps: int        # 500 Meta-World, 280 Kitchen (Sec. Environments)
+    default_image_size: int   # 300 Meta-World, 360 Kitchen (hyperparameter table, GPU default)
+
+
+TASKS: dict[str, TaskSpec] = {
+    "button-press": TaskSpec("button-press", "metaworld", "Press a button.", 500, 300),
+    "window-open": TaskSpec("window-open", "metaworld", "Push and open a window.", 500, 300),
+    "drawer-open": TaskSpec("drawer-open", "metaworld", "Open a drawer.", 500, 300),
+    "door-open": TaskSpec("door-open", "metaworld", "Open a door with a revolving joint.", 500, 300),
+    "microwave": TaskSpec("microwave", "kitchen", "Open the microwave door.", 280, 360),
+    "light-switch": TaskSpec("light-switch", "kitchen",
+                             "Flip the switch on the panel to turn on the stove light.", 280, 360),
+    "top-burner": TaskSpec("top-burner", "kitchen",
+                           "Turn the oven knob that activates the top left burner.", 280, 360),
+}
+
+
+class UnknownTask(ValueError):
+    """A task name that is not one of the paper's seven."""
+
+
+def task_spec(name: str) -> TaskSpec:
+    try:
+        return TASKS[name]
+    except (KeyError, TypeError):
+        raise UnknownTask(f"unknown task {name!r}; valid tasks: {', '.join(TASKS)}") from None
+
+
+# ----------------------------------------------------------------------------- step record
+
+
+@dataclass
+class Step:
+    obs: np.ndarray                  # float32 policy state: Meta-World 39-d, Kitchen 59-d
+    reward: float                    # sparse: 1.0 in the goal state, else 0.0
+    dense_reward: float              # Meta-World env reward; Kitchen −grip_to_obj − obj_to_goal
+    terminated: bool                 # always False: episodes never end early
+    truncated: bool                  # True at step episode_steps
+    success: bool                    # in the goal state this step
+    image: np.ndarray | None         # uint8 (H, W, 3) of the new state; None when render=False
+    truth: dict[str, float] = field(default_factory=dict)  # {"obj_to_goal", "grip_to_obj"}
+
+
+# ----------------------------------------------------------------------------- rendering
+
+_LIVE_RENDERERS: weakref.WeakSet = weakref.WeakSet()
+_EXIT_HOOK_REGISTERED = False
+
+
+def _close_live_renderers() -> None:
+    for r in list(_LIVE_RENDERERS):
+        try:
+            r.close()
+        except Exception:  # noqa: BLE001 — best effort at interpreter exit
+            pass
+
+
+def _make_renderer(model, size: int, antialias: bool):
+    """A mujoco.Renderer of size×size. Multisampling is a context property, so it is set on
+    the model before the context is made."""
+    import mujoco
+
+    global _EXIT_HOOK_REGISTERED
+    model.vis.global_.offwidth = max(int(model.vis.global_.offwidth), size)
+    model.vis.global_.offheight = max(int(model.vis.global_.offheight), size)
+    if not antialias:
+        model.vis.quality.offsamples = 0
+    renderer = mujoco.Renderer(model, height=size, width=size)
+    _LIVE_RENDERERS.add(renderer)
+    if not _EXIT_HOOK_REGISTERED:
+        # Registered after MuJoCo's EGL atexit (made with the first context) => runs before it.
+        atexit.register(_close_live_renderers)
+        _EXIT_HOOK_REGISTERED = True
+    return renderer
+
+
+def _hide_visible_sites(model) -> list[str]:
+    """Make every site that the default visual options draw (groups 0–2, alpha > 0) invisible."""
+    import mujoco
+
+    hidden = []
+    for i in range(model.nsite):
+        if model.site_rgba[i, 3] > 0 and model.site_group[i] <= 2:
+            model.site_rgba[i, 3] = 0.0
+            hidden.append(mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_SITE, i))
+    return hidden
+
+
+# ----------------------------------------------------------------------------- Meta-World
+
+_MW_CAMERA = "corner3"
+_MW_POLICIES = {
+    "button-press": "SawyerButtonPressV3Policy",
+    "window-open": "SawyerWindowOpenV3Policy",
+    "drawer-open": "SawyerDrawerOpenV3Policy",
+    "door-open": "SawyerDoorOpenV3Policy",
+}
+
+
+class _MetaWorld:
+    """Meta-World v3 through ``Meta-World/MT1``: each reset draws one of MT1's 50 seeded object
+    positions (its RandomTaskSelectWrapper), so positions change every episode, reproducibly."""
+
+    def __init__(self, spec: TaskSpec, seed: int):
+        import gymnasium as gym
+        import metaworld  # noqa: F401 — registers Meta-World/MT1
+        import metaworld.policies as policies
+        import mujoco
+
+        self.env = gym.make("Meta-World/MT1", env_name=f"{spec.name}-v3", seed=seed,
+                            disable_env_checker=True)
+        self.u = self.env.unwrapped
+        self.model, self.data = self.u.model, self.u.data
+        self.policy = getattr(policies, _MW_POLICIES[spec.name])()
+        # corner3 is defined upside down (for mujoco-py's flipped buffers): turn it 180° about
+        # its optical axis, q ← q ⊗ (0, 0, 0, 1).
+        cam = self.model.camera(_MW_CAMERA).id
+        q = np.empty(4)
+        mujoco.mju_mulQuat(q, self.model.cam_quat[cam].copy(), np.array([0.0, 0.0, 0.0, 1.0]))
+        self.model.cam_quat[cam] = q
+        self.camera: Any = _MW_CAMERA
+        self.name = spec.name
+        self.obs_dim, self.act_dim = 39, 4
+        self.action_low = np.asarray(self.env.action_space.low, np.float32)
+        self.action_high = np.asarray(self.env.action_space.high, np.float32)
+
+    def reset(self) -> np.ndarray:
+        obs, _ = self.env.reset()
+        return obs
+
+    def step(self, action: np.ndarray):
+        obs, reward, _terminated, _truncated, info = self.env.step(action)
+        return obs, float(reward), bool(info["success"])
+
+    def truth(self) -> dict[str, float]:
+        u = self.u
+        obj = np.asarray(u._get_pos_objects(), np.float64)
+        target = np.asarray(u._target_pos, np.float64)
+        if self.name == "button-press":        # the button's travel along y (env's obj_to_target)
+            obj_to_goal = abs(target[1] - obj[1])
+        elif self.name in ("window-open", "door-open"):  # along x, as the env's success test
+            obj_to_goal = abs(obj[0] - target[0])
+        else:                                   # drawer-open: handle to its open position
+            obj_to_goal = float(np.linalg.norm(obj - target))
+        grip_to_obj = float(np.linalg.norm(np.asarray(u.tcp_center) - obj))
+        return {"obj_to_goal": float(obj_to_goal), "grip_to_obj": grip_to_obj}
+
+    def expert_action(self, obs: np.ndarray) -> np.ndarray:
+        with warnings.catch_warnings():   # "Constant(s) may be too high": the env clips anyway
+            warnings.simplefilter("ignore", UserWarning)
+            action = self.policy.get_action(np.asarray(obs, np.float64))
+        return np.clip(np.asarray(action, np.float32), self.action_low, self.action_high)
+
+    def close(self) -> None:
+        self.env.close()
+
+
+# ----------------------------------------------------------------------------- Franka Kitchen
+
+# task -> (gymnasium_robotics task name, qpos indices, goal, handle/knob site, driven joint)
+_KITCHEN = {
+    "microwave": ("microwave", [22], [-0.75], "microhandle_site", "microwave"),
+    "light-switch": ("light switch", [17, 18], [-0.69, -0.05], "light_site", "light_switch"),
+    "top-burner": ("top burner", [15, 16], [-0.92, -0.01], "knob4_site", "knob_Joint_4"),
+}
+_KITCHEN_DONE_BELOW = 0.3   # gymnasium_robotics BONUS_THRESH: done when ||q − goal|| < 0.3
+
+
+def _rotz(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _roty(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+class _KitchenExpert:
+    """A scripted Cartesian controller for the three Kitchen tasks: damped-least-squares IK on
+    the ``end_effector`` site (position + orientation, joint-limit aware, posture in the null
+    space), turned into the env's joint-velocity action, driven by a small phase machine per
+    task. It reads the privileged simulator state (site and joint positions), not ``obs``.
+
+    microwave:    pre-grasp in front of the handle (along the door normal) → approach → close
+                  the fingers on the bar → pull the handle along the door's arc to ~−0.85 rad →
+                  hold; re-grasps if the handle slips out.
+    light-switch: fingers closed, to the right of the lever → push it along its arc to the left
+                  until −0.6 (goal −0.69) → hold.
+    top-burner:   pre-grasp in front of knob 4 → approach (fingertips just short of the knob
+                  disk) → grasp the bar → turn the wrist about the knob axis to ~−0.95 → hold.
+    """
+
+    # gripper pointing +y (into the kitchen), fingers opening along world x, palm "up" = +z
+    R0 = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
+    OPEN, CLOSE = 1.0, -1.0
+    Y = np.array([0.0, 1.0, 0.0])
+
+    def __init__(self, model, data, task: str):
+        self.m, self.d, self.task = model, data, task
+        self.ee = model.site("end_effector").id
+        self.lo, self.hi = model.jnt_range[:7, 0].copy(), model.jnt_range[:7, 1].copy()
+        self.qrest = np.array([0.15, -1.45, 1.85, -2.3, 0.3, 1.0, 1.6])
+        self.reset()
+
+    def reset(self) -> None:
+        self.phase, self.t, self.t_phase = "reach", 0, 0
+        self.integral = np.zeros(3)
+        self.s = 0.0
+        self.grasp_offset = np.zeros(3)
+        self.grasp_rot = self.R0
+        self.grasp_q = 0.0
+
+    def _goto(self, phase: str) -> None:
+        self.phase, self.t_phase = phase, self.t
+
+    def _cartesian(self, target: np.ndarray, rot: np.ndarray, grip: float, vmax: float = 0.6):
+        """Joint-velocity action moving the end effector towards (target, rot)."""
+        import mujoco
+
+        m, d = self.m, self.d
+        ee = d.site_xpos[self.ee]
+        R = d.site_xmat[self.ee].reshape(3, 3)
+        jp, jr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+        mujoco.mj_jacSite(m, d, jp, jr, self.ee)
+        J = np.vstack([jp[:, :7], jr[:, :7]])
+        err = target - ee
+        if np.linalg.norm(err) < 0.05:   # integral action against the position servo's sag
+            self.integral = np.clip(self.integral + 0.3 * err, -0.05, 0.05)
+        v = 10.0 * (err + self.integral)
+        speed = np.linalg.norm(v)
+        if speed > vmax:
+            v *= vmax / speed
+        w = 3.0 * 0.5 * sum(np.cross(R[:, i], rot[:, i]) for i in range(3))
+        x = np.concatenate([v, w])
+        q = d.qpos[:7]
+        weight = np.ones(7)
+        for _ in range(4):   # drop joints that sit on a limit and would be pushed past it
+            Jw = J * weight
+            Jp = Jw.T @ np.linalg.inv(Jw @ Jw.T + 0.05 ** 2 * np.eye(6))
+            qd = Jp @ x + (np.eye(7) - Jp @ Jw) @ (1.0 * (self.qrest - q)) * weight
+            blocked = ((q < self.lo + 0.03) & (qd < 0)) | ((q > self.hi - 0.03) & (qd > 0))
+            if not blocked.any() or not weight[blocked].any():
+                break
+            weight[blocked] = 0.0
+        qd = qd * weight
+        peak = np.abs(qd).max()
+        if peak > 1.0:
+            qd = qd / peak
+        action = np.empty(9)
+        action[:7], action[7:] = qd, grip
+        return np.clip(action, -1.0, 1.0), float(np.linalg.norm(err))
+
+    def action(self) -> np.ndarray:
+        self.t += 1
+        return {"microwave": self._microwave, "light-switch": self._light,
+                "top-burner": self._knob}[self.task]().astype(np.float32)
+
+    def _microwave(self) -> np.ndarray:
+        d = self.d
+        ee = d.site_xpos[self.ee].copy()
+        h = d.site("microhandle_site").xpos.copy()
+        hinge = d.joint("microwave").xanchor.copy()
+        q = float(d.qpos[22])
+        yaw = 0.3 + q                          # the door's yaw (it is mounted at 0.3 rad)
+        approach = _rotz(yaw) @ self.Y         # into the door, along its normal
+        rot = _rotz(yaw) @ self.R0
+        # The fingertips reach ~4 cm past the site: stopping 1 cm short of the bar's axis wraps
+        # them round it without pushing the door shut.
+        depth = -0.01
+        if self.phase == "reach":
+            a, err = self._cartesian(h - 0.12 * approach, rot, self.OPEN)
+            if err < 0.005 or self.t - self.t_phase > 80:
+                self._goto("approach")
+                self.s = -0.12
+        elif self.phase == "approach":
+            a, err = self._cartesian(h + self.s * approach, rot, self.OPEN)
+            lateral = (ee - h) - np.dot(ee - h, approach) * approach
+            if np.linalg.norm(lateral) < 0.006:
+                self.s = min(self.s + 0.01, depth)
+            if (self.s >= depth and err < 0.008) or self.t - self.t_phase > 40:
+                self._goto("grasp")
+        elif self.phase == "grasp":
+            a, _ = self._cartesian(h + depth * approach, rot, self.CLOSE)
+            if self.t - self.t_phase > 6:
+                self._goto("pull")
+                self.grasp_offset, self.grasp_q = ee - h, q
+                self.grasp_rot = d.site_xmat[self.ee].reshape(3, 3).copy()
+        else:  # pull along the arc, leading the handle by 0.1 rad; hold once past −0.85
+            turned = _rotz(q - self.grasp_q) @ self.grasp_offset
+            if np.linalg.norm(ee - h - turned) > 0.06:
+                self._goto("reach")
+            lead = 0.1 if q > -0.85 else 0.0
+            target = hinge + _rotz(-lead) @ (h - hinge) + _rotz(-lead) @ turned
+            a, _ = self._cartesian(target, self.grasp_rot, self.CLOSE, vmax=0.3)
+        return a
+
+    def _light(self) -> np.ndarray:
+        d = self.d
+        ee = d.site_xpos[self.ee].copy()
+        tip = d.site("light_site").xpos.copy()
+        pivot = d.joint("light_switch").xanchor.copy()
+        # beside the lever (works for 0.05–0.07 to the right) and 3 cm short of its tip, so the
+        # fingertips touch only its side: no nudge towards "off" before the push
+        side = np.array([0.06, -0.03, 0.0])
+        if self.phase == "reach":
+            a, err = self._cartesian(tip + side - 0.12 * self.Y, self.R0, self.CLOSE)
+            if err < 0.005 or self.t - self.t_phase > 80:
+                self._goto("approach")
+        elif self.phase == "approach":
+            a, err = self._cartesian(tip + side, self.R0, self.CLOSE)
+            if err < 0.01 or self.t - self.t_phase > 40:
+                self._goto("push")
+        elif self.phase == "push":
+            a, _ = self._cartesian(pivot + _rotz(-0.3) @ (ee - pivot), self.R0, self.CLOSE)
+            if d.qpos[17] < -0.6:
+                self._goto("hold")
+                self.hold = ee
+        else:
+            a, _ = self._cartesian(self.hold, self.R0, self.CLOSE)
+        return a
+
+    def _knob(self) -> np.ndarray:
+        d = self.d
+        ee = d.site_xpos[self.ee].copy()
+        knob = d.site("knob4_site").xpos.copy()
+        qk = float(d.qpos[15])
+        depth = -0.03        # the fingertips reach 4 cm past the site: stop short of the disk
+        if self.phase == "reach":
+            a, err = self._cartesian(knob - 0.1 * self.Y, self.R0, self.OPEN)
+            if err < 0.005 or self.t - self.t_phase > 80:
+                self._goto("approach")
+                self.s = -0.1
+        elif self.phase == "approach":
+            a, err = self._cartesian(knob + self.s * self.Y, self.R0, self.OPEN)
+            lateral = (ee - knob) - np.dot(ee - knob, self.Y) * self.Y
+            if np.linalg.norm(lateral) < 0.005:
+                self.s = min(self.s + 0.01, depth)
+            if (self.s >= depth and err < 0.008) or self.t - self.t_phase > 40:
+                self._goto("grasp")
+        elif self.phase == "grasp":
+            a, _ = self._cartesian(knob + depth * self.Y, self.R0, self.CLOSE)
+            if self.t - self.t_phase > 6:
+                self._goto("turn")
+        else:
+            # The knob turns negative about −y, i.e. positive about +y: lead it by 0.2 rad,
+            # never past 0.95 rad (goal 0.92).
+            angle = min(-qk + 0.2, 0.95)
+            a, _ = self._cartesian(knob + depth * self.Y, _roty(angle) @ self.R0, self.CLOSE)
+        return a
+
+
+class _Kitchen:
+    """FrankaKitchen-v1 with one task. Its own termination is switched off
+    (``terminate_on_tasks_completed=False``); the goal test is recomputed here from ``qpos``."""
+
+    def __init__(self, spec: TaskSpec, seed: int):
+        try:
+            import gymnasium as gym
+            import gymnasium_robotics
+            from gymnasium_robotics.envs.franka_kitchen import franka_env, kitchen_env
+        except ImportError as e:  # pragma: no cover — depends on the install
+            raise ImportError("Franka Kitchen tasks need gymnasium-robotics: "
+                              "pip install 'vlm-pbrs[kitchen]'") from e
+        import mujoco
+
+        gym.register_envs(gymnasium_robotics)
+        rk_name, idx, goal, site, _joint = _KITCHEN[spec.name]
+        # The paper's goal values must be the ones gymnasium_robotics tests against.
+        assert np.allclose(kitchen_env.OBS_ELEMENT_INDICES[rk_name], idx)
+        assert np.allclose(kitchen_env.OBS_ELEMENT_GOALS[rk_name], goal)
+        assert kitchen_env.BONUS_THRESH == _KITCHEN_DONE_BELOW
+        self.env = gym.make("FrankaKitchen-v1", tasks_to_complete=[rk_name],
+                            max_episode_steps=spec.episode_steps,
+                            terminate_on_tasks_completed=False, disable_env_checker=True)
+        self.u = self.env.unwrapped
+        self.model, self.data = self.u.model, self.u.data
+        self.idx, self.goal = np.asarray(idx), np.asarray(goal, np.float64)
+        self.site = self.model.site(site).id
+        self.ee = self.model.site("end_effector").id
+        self.expert = _KitchenExpert(self.model, self.data, spec.name)
+        cam = mujoco.MjvCamera()
+        mujoco.mjv_defaultFreeCamera(self.model, cam)
+        cfg = franka_env.DEFAULT_CAMERA_CONFIG
+        cam.distance, cam.azimuth, cam.elevation = cfg["distance"], cfg["azimuth"], cfg["elevation"]
+        cam.lookat[:] = cfg["lookat"]
+        self.camera: Any = cam
+        self.seed: int | None = seed
+        self.obs_dim, self.act_dim = 59, 9
+        self.action_low = np.asarray(self.env.action_space.low, np.float32)
+        self.action_high = np.asarray(self.env.action_space.high, np.float32)
+
+    def reset(self) -> np.ndarray:
+        obs, _ = self.env.reset(seed=self.seed)   # seeds the observation noise once
+        self.seed = None
+        self.expert.reset()
+        return obs["observation"]
+
+    def _obj_to_goal(self) -> float:
+        return float(np.linalg.norm(self.data.qpos[self.idx] - self.goal))
+
+    def step(self, action: np.ndarray):
+        obs, _reward, _terminated, _truncated, _info = self.env.step(np.asarray(action, np.float64))
+        t = self.truth()
+        dense = -t["grip_to_obj"] - t["obj_to_goal"]
+        return obs["observation"], dense, t["obj_to_goal"] < _KITCHEN_DONE_BELOW
+
+    def truth(self) -> dict[str, float]:
+        grip = float(np.linalg.norm(self.data.site_xpos[self.ee] - self.data.site_xpos[self.site]))
+        return {"obj_to_goal": self._obj_to_goal(), "grip_to_obj": grip}
+
+    def expert_action(self, obs: np.ndarray) -> np.ndarray:
+        del obs  # the scripted controller reads the simulator state
+        return self.expert.action()
+
+    def close(self) -> None:
+        self.env.close()
+
+
+# ----------------------------------------------------------------------------- TaskEnv
+
+
+class TaskEnv:
+    """One of the paper's seven tasks, stepped with the paper's episode structure."""
+
+    def __init__(self, task: str, *, image_size: int, seed: int, render: bool = True,
+                 hide_markers: bool = True, shadows: bool = False, antialias: bool = False):
+        self.spec = task_spec(task)
+        if render and (not isinstance(image_size, (int, np.integer)) or image_size < 1):
+            raise ValueError(f"image_size must be a positive int, got {image_size!r}")
+        backend = _MetaWorld if self.spec.family == "metaworld" else _Kitchen
+        self._env = backend(self.spec, int(seed))
+        self.obs_dim, self.act_dim = self._env.obs_dim, self._env.act_dim
+        self.action_low, self.action_high = self._env.action_low, self._env.action_high
+        self.image_size = int(image_size)
+        self.hidden_sites = _hide_visible_sites(self._env.model) if hide_markers else []
+        self._renderer = None
+        if render:
+            import mujoco
+
+            self._renderer = _make_renderer(self._env.model, self.image_size, antialias)
+            self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = bool(shadows)
+            self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = bool(shadows)
+        self._t: int | None = None   # steps taken this episode; None before the first reset
+
+    # The state the policy sees is float32 everywhere.
+    @staticmethod
+    def _obs(obs: np.ndarray) -> np.ndarray:
+        return np.asarray(obs, np.float32).copy()
+
+    def render(self) -> np.ndarray:
+        """RGB image of the current state, (image_size, image_size, 3) uint8."""
+        if self._renderer is None:
+            raise RuntimeError("this TaskEnv was made with render=False")
+        self._renderer.update_scene(self._env.data, camera=self._env.camera)
+        return self._renderer.render().copy()
+
+    def _image(self) -> np.ndarray | None:
+        return self.render() if self._renderer is not None else None
+
+    def reset(self) -> tuple[np.ndarray, np.ndarray | None, dict[str, float]]:
+        obs = self._env.reset()
+        self._t = 0
+        return self._obs(obs), self._image(), self._env.truth()
+
+    def step(self, action: np.ndarray) -> Step:
+        if self._t is None or self._t >= self.spec.episode_steps:
+            raise RuntimeError("the episode is over (or never started): call reset() first")
+        action = np.asarray(action, np.float32).reshape(-1)
+        if action.shape != (self.act_dim,):
+            raise ValueError(f"action must have shape ({self.act_dim},), got {action.shape}")
+        action = np.clip(action, self.action_low, self.action_high)
+        obs, dense, success = self._env.step(action)
+        self._t += 1
+        return Step(obs=self._obs(obs), reward=1.0 if success else 0.0, dense_reward=float(dense),
+                    terminated=False, truncated=self._t >= self.spec.episode_steps,
+                    success=bool(success), image=self._image(), truth=self._env.truth())
+
+    def expert_action(self, obs: np.ndarray) -> np.ndarray:
+        """Scripted expert: Meta-World's ``Sawyer…V3Policy`` (from ``obs``); Kitchen: the phase
+        machine in ``_KitchenExpert`` (from the simulator state; stateful — once per step)."""
+        return np.asarray(self._env.expert_action(obs), np.float32)
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+        self._env.close()
+
+    def __enter__(self) -> "TaskEnv":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
