@@ -7,9 +7,10 @@ PY     := $(VENV)/bin/python
 TORCH  ?= torch==2.13.0
 STAMP  := $(VENV)/.installed
 
-# make up overrides: STEPS, ACTORS, SEED, RUN, TASK, PROFILE, plus any ARGS="section.field=value ..."
+# make up overrides: STEPS, ACTORS, SEED, RUN, TASK, METHOD, PROFILE, plus any ARGS="section.field=value ..."
 OVERRIDES := $(if $(STEPS),run.steps=$(STEPS)) $(if $(ACTORS),actors.count=$(ACTORS)) \
-             $(if $(SEED),run.seed=$(SEED)) $(if $(RUN),run.name=$(RUN)) $(if $(TASK),env.task=$(TASK)) $(ARGS)
+             $(if $(SEED),run.seed=$(SEED)) $(if $(RUN),run.name=$(RUN)) $(if $(TASK),env.task=$(TASK)) \
+             $(if $(METHOD),run.method=$(METHOD)) $(ARGS)
 PROFILE_ARG := $(if $(PROFILE),--profile $(PROFILE))
 
 export MUJOCO_GL ?= egl

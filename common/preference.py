@@ -46,6 +46,50 @@ class PreferenceCNN(nn.Module):
         return self.head(self.conv(x)).squeeze(-1)
 
 
+class _BasicBlock(nn.Module):
+    def __init__(self, c_in: int, c_out: int, stride: int):
+        super().__init__()
+        self.conv1 = nn.Conv2d(c_in, c_out, 3, stride, 1, bias=False)
+        self.bn1 = nn.BatchNorm2d(c_out)
+        self.conv2 = nn.Conv2d(c_out, c_out, 3, 1, 1, bias=False)
+        self.bn2 = nn.BatchNorm2d(c_out)
+        self.down = None
+        if stride != 1 or c_in != c_out:
+            self.down = nn.Sequential(nn.Conv2d(c_in, c_out, 1, stride, bias=False), nn.BatchNorm2d(c_out))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        y = F.relu(self.bn1(self.conv1(x)))
+        y = self.bn2(self.conv2(y))
+        return F.relu(y + (x if self.down is None else self.down(x)))
+
+
+class PreferenceResNet18(nn.Module):
+    """r_ψ for Franka Kitchen (Table 2: ResNet-18), randomly initialised, one score per image.
+
+    The standard ResNet-18 layout (7×7/2 stem, max-pool, four stages of two basic blocks with
+    64, 128, 256, 512 channels, global average pooling), written here so that no torchvision
+    build has to match the installed torch."""
+
+    def __init__(self, image_size: int):
+        super().__init__()
+        if image_size < 32:
+            raise ValueError(f"image_size {image_size} is too small for ResNet-18 (needs >= 32)")
+        self.stem = nn.Sequential(nn.Conv2d(3, 64, 7, 2, 3, bias=False), nn.BatchNorm2d(64), nn.ReLU(),
+                                  nn.MaxPool2d(3, 2, 1))
+        blocks, c = [], 64
+        for c_out, stride in ((64, 1), (128, 2), (256, 2), (512, 2)):
+            blocks += [_BasicBlock(c, c_out, stride), _BasicBlock(c_out, c_out, 1)]
+            c = c_out
+        self.blocks = nn.Sequential(*blocks)
+        self.head = nn.Linear(512, 1)
+        self.image_size = image_size
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        x = images.permute(0, 3, 1, 2).float().div_(255.0).sub_(0.5)
+        x = self.blocks(self.stem(x))
+        return self.head(x.mean(dim=(2, 3))).squeeze(-1)
+
+
 def _valid(labels: torch.Tensor) -> torch.Tensor:
     return labels >= 0
 
@@ -87,16 +131,22 @@ def preference_accuracy(score0: torch.Tensor, score1: torch.Tensor, labels: torc
 
 
 def build_preference_model(image_size: int, kernels: Sequence[int], channels: Sequence[int],
-                           strides: Sequence[int]) -> PreferenceCNN:
-    return PreferenceCNN(image_size, kernels, channels, strides)
+                           strides: Sequence[int], model: str = "cnn") -> nn.Module:
+    """r_ψ as Table 2 specifies: the CNN (Meta-World) or ResNet-18 (Franka Kitchen)."""
+    if model == "resnet18":
+        return PreferenceResNet18(image_size)
+    if model == "cnn":
+        return PreferenceCNN(image_size, kernels, channels, strides)
+    raise ValueError(f"unknown preference model {model!r}; known: cnn, resnet18")
 
 
 class Potential:
     """Φ(s) = λσ(r_ψ(I(s))) over uint8 images, evaluated in batches without gradients (Eq. 6).
 
-    Terminal states are zeroed by the caller (the replay buffer knows which they are)."""
+    Terminal states are zeroed by the caller (the replay buffer knows which they are).
+    With lam = 1 it is RL-VLM-F's learned reward σ(r_ψ(I(s'))) instead."""
 
-    def __init__(self, model: PreferenceCNN, lam: float, device: str = "cpu", batch: int = 1024):
+    def __init__(self, model: nn.Module, lam: float, device: str = "cpu", batch: int = 1024):
         self.model = model.to(device).eval()
         self.lam, self.device, self.batch = lam, device, batch
 

@@ -27,10 +27,13 @@ import numpy as np
 PotentialFn = Callable[[np.ndarray], np.ndarray]   # uint8 images (n, H, W, 3) -> Φ (n,) float32
 
 
+REWARD_MODES = ("sparse", "dense", "pbrs", "learned")
+
+
 class Batch(NamedTuple):
     obs: np.ndarray
     action: np.ndarray
-    reward: np.ndarray         # shaped reward R' (Eq. 2)
+    reward: np.ndarray         # the reward SAC trains on (for "pbrs": the shaped reward R', Eq. 2)
     next_obs: np.ndarray
     terminated: np.ndarray     # float32 0/1
     sparse_reward: np.ndarray
@@ -46,17 +49,24 @@ class _Relabel:
 
 class ReplayBuffer:
     def __init__(self, capacity: int, obs_dim: int, act_dim: int, image_shape: tuple[int, int, int],
-                 gamma: float, seed: int = 0):
+                 gamma: float, seed: int = 0, reward_mode: str = "pbrs"):
+        """reward_mode — what ``sample`` returns as reward:
+        sparse: r; dense: the env's dense reward; pbrs: r + γΦ(s') − Φ(s) (VLM-PBRS);
+        learned: r + v(s') where v is the stored learned value (RL-VLM-F: σ(r_ψ(I(s'))))."""
         if capacity < 1:
             raise ValueError("capacity must be >= 1")
+        if reward_mode not in REWARD_MODES:
+            raise ValueError(f"reward_mode {reward_mode!r}; one of {', '.join(REWARD_MODES)}")
+        self.reward_mode = reward_mode
         if len(image_shape) != 3 or image_shape[-1] != 3:
-            raise ValueError(f"image_shape must be (H, W, 3), got {image_shape}")
+            raise ValueError(f"image_shape must be (H, W, 3) (0 × 0 × 3 when no images are kept), got {image_shape}")
         self.capacity, self.gamma = capacity, gamma
         self.image_shape = tuple(image_shape)
         self.obs = np.zeros((capacity, obs_dim), np.float32)
         self.next_obs = np.zeros((capacity, obs_dim), np.float32)
         self.action = np.zeros((capacity, act_dim), np.float32)
         self.reward = np.zeros(capacity, np.float32)
+        self.dense_reward = np.zeros(capacity, np.float32)
         self.terminated = np.zeros(capacity, bool)
         self.truncated = np.zeros(capacity, bool)
         self.next_image = np.zeros((capacity, *image_shape), np.uint8)
@@ -83,7 +93,7 @@ class ReplayBuffer:
     # ---------------------------------------------------------------- insertion
     def add(self, stream: str, obs: np.ndarray, action: np.ndarray, reward: np.ndarray, next_obs: np.ndarray,
             terminated: np.ndarray, truncated: np.ndarray, episode: np.ndarray, episode_start: np.ndarray,
-            next_image: np.ndarray, start_images: np.ndarray) -> None:
+            next_image: np.ndarray, start_images: np.ndarray, dense_reward: np.ndarray | None = None) -> None:
         """Append consecutive transitions of one stream (an actor incarnation)."""
         n = len(obs)
         phi_next = self._phi(self._fn, next_image, n)
@@ -118,6 +128,7 @@ class ReplayBuffer:
             self.episode_id[j] = eid
             self.obs[j], self.action[j], self.reward[j], self.next_obs[j] = obs[i], action[i], reward[i], next_obs[i]
             self.terminated[j], self.truncated[j] = terminated[i], truncated[i]
+            self.dense_reward[j] = dense_reward[i] if dense_reward is not None else 0.0
             self.next_image[j] = next_image[i]
             self.phi_raw[j] = phi_next[i]
             if job_next is not None:
@@ -207,13 +218,20 @@ class ReplayBuffer:
         if self.size == 0:
             raise ValueError("cannot sample from an empty buffer")
         idx = self._rng.integers(0, self.size, batch_size)
-        phi_s, phi_next = self.potentials(idx)
         r = self.reward[idx]
-        shaped = r + np.float32(self.gamma) * phi_next - phi_s          # R' = R + γΦ(s') − Φ(s)
-        return Batch(self.obs[idx], self.action[idx], shaped.astype(np.float32), self.next_obs[idx],
+        if self.reward_mode == "pbrs":
+            phi_s, phi_next = self.potentials(idx)
+            train = r + np.float32(self.gamma) * phi_next - phi_s         # R' = R + γΦ(s') − Φ(s)
+        elif self.reward_mode == "learned":
+            train = r + self.phi_raw[idx]                                 # RL-VLM-F: r + σ(r_ψ(s'))
+        elif self.reward_mode == "dense":
+            train = self.dense_reward[idx]
+        else:
+            train = r
+        return Batch(self.obs[idx], self.action[idx], train.astype(np.float32), self.next_obs[idx],
                      self.terminated[idx].astype(np.float32), r)
 
     def nbytes(self) -> int:
-        arrays = (self.obs, self.next_obs, self.action, self.reward, self.terminated, self.truncated, self.next_image,
+        arrays = (self.obs, self.next_obs, self.action, self.reward, self.dense_reward, self.terminated, self.truncated, self.next_image,
                   self.phi_raw, self.phi_first, self.prev, self.succ, self.episode_id)
         return sum(a.nbytes for a in arrays) + sum(v.nbytes for v in self._first_image.values())

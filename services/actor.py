@@ -84,8 +84,10 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
     index = args.index
     actor_id = args.id or f"actor-{index}"
     run = cfg.run.name
+    render = cfg.uses_labels             # sparse and dense need no images: no rendering cost
     env = TaskEnv(cfg.env.task, image_size=cfg.env.image_size, seed=cfg.run.seed * 1000 + index,
-                  render=True, shadows=cfg.env.shadows)
+                  render=render, shadows=cfg.env.shadows)
+    no_image = np.zeros((0, 0, 3), np.uint8)
     bus = Bus(cfg.zenoh, run, "actor", actor_id)
     stream = f"{actor_id}/{bus.incarnation}"
     policy_source = LatestWeights(bus, keys.policy(run))
@@ -108,7 +110,8 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
     obs, image, truth = env.reset()
     starting = True     # the next row opens an episode: its s-image is the reset image
     t_report, steps_report = time.monotonic(), 0
-    log.info("%s: stepping %s at %dpx, publishing to %s", actor_id, cfg.env.task, cfg.env.image_size, key)
+    log.info("%s: stepping %s (%s), images %s, publishing to %s", actor_id, cfg.env.task, cfg.run.method,
+             f"{cfg.env.image_size}px" if render else "off", key)
 
     def flush() -> None:
         nonlocal seq
@@ -171,9 +174,9 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
             rows.episode.append(episode)
             rows.start.append(starting)
             if starting:
-                rows.start_images.append(image)
+                rows.start_images.append(image if render else no_image)
                 rows.start_truth.append(_truth(truth))
-            rows.next_image.append(step.image)
+            rows.next_image.append(step.image if render else no_image)
             rows.next_truth.append(_truth(step.truth))
             starting = False
             steps += 1

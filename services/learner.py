@@ -42,11 +42,15 @@ def _env_dims(task: str) -> tuple[int, int, np.ndarray, np.ndarray]:
         env.close()
 
 
+REWARD_MODE = {"sparse": "sparse", "dense": "dense", "vlm-pbrs": "pbrs", "rl-vlm-f": "learned"}
+
+
 def potential_from_weights(w: Weights, cfg: Config, device: str) -> Potential:
+    """VLM-PBRS: Φ = λσ(r_ψ) (Eq. 6); RL-VLM-F: the learned reward σ(r_ψ) itself."""
     p = cfg.potential
-    model = build_preference_model(cfg.env.image_size, p.kernels, p.channels, p.strides)
+    model = build_preference_model(cfg.env.image_size, p.kernels, p.channels, p.strides, p.model)
     model.load_state_dict({k: torch.from_numpy(np.array(v)) for k, v in w.tensors.items()})
-    return Potential(model, p.lam, device)
+    return Potential(model, p.lam if cfg.run.method == "vlm-pbrs" else 1.0, device)
 
 
 class Learner:
@@ -55,8 +59,9 @@ class Learner:
         s = cfg.sac
         self.device = cfg.resolved_device()
         obs_dim, act_dim, low, high = _env_dims(cfg.env.task)
-        size = cfg.env.image_size
-        self.buffer = ReplayBuffer(s.replay_capacity, obs_dim, act_dim, (size, size, 3), s.gamma, cfg.run.seed)
+        size = cfg.env.image_size if cfg.uses_labels else 0      # sparse/dense keep no images
+        self.buffer = ReplayBuffer(s.replay_capacity, obs_dim, act_dim, (size, size, 3), s.gamma, cfg.run.seed,
+                                   reward_mode=REWARD_MODE[cfg.run.method])
         self.sac = SAC(obs_dim, act_dim, low, high, hidden=s.hidden, layers=s.layers, actor_lr=s.actor_lr,
                        critic_lr=s.critic_lr, alpha_lr=s.alpha_lr, init_temperature=s.init_temperature,
                        gamma=s.gamma, tau=s.tau, target_update_every=s.target_update_every,
@@ -107,7 +112,8 @@ class Learner:
             return
         self.last_seq[stream] = chunk.seq
         self.buffer.add(stream, chunk.obs, chunk.action, chunk.reward, chunk.next_obs, chunk.terminated,
-                        chunk.truncated, chunk.episode, chunk.episode_start, chunk.next_image, chunk.start_images)
+                        chunk.truncated, chunk.episode, chunk.episode_start, chunk.next_image, chunk.start_images,
+                        chunk.dense_reward)
         n = chunk.steps
         learning_from = self.cfg.sac.initial_exploration_steps
         learning_steps = max(0, self.env_steps + n - max(learning_from, self.env_steps))
@@ -152,6 +158,15 @@ class Learner:
             changed = True
         return changed
 
+    def report(self, info: dict[str, float], updates_per_s: float) -> None:
+        values = {"learner/updates": float(self.sac.updates), "learner/updates_per_s": updates_per_s,
+                  "learner/env_steps": float(self.env_steps), "replay/size": float(self.buffer.size),
+                  "potential/version": float(self.buffer.version), "learner/relabels": float(self.buffer.relabels),
+                  "learner/policy_version": float(self.policy_version),
+                  "learner/duplicate_chunks": float(self.duplicates)}
+        values.update({f"sac/{k}": float(v) for k, v in info.items()})
+        self.bus.metrics(self.env_steps, {k: v for k, v in values.items() if v == v})   # NaN: not measured
+
     def publish_credit(self) -> None:
         self.bus.publish(keys.credit(self.cfg.run.name),
                          Credit(acked=dict(self.acked), env_steps=self.env_steps, updates=self.sac.updates))
@@ -172,24 +187,25 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
     bus = Bus(cfg.zenoh, run, "learner")
     learner = Learner(cfg, bus)
     chunks = bus.subscribe_queue(keys.all_transitions(run), TransitionChunk)
-    potential = LatestWeights(bus, keys.potential(run))
+    potential = LatestWeights(bus, keys.potential(run)) if cfg.uses_labels else None
     bus.serve_latest(keys.policy(run), lambda: learner.policy_msg)
-    potential.fetch()
+    if potential is not None:
+        potential.fetch()
     t_report, updates_report = time.monotonic(), learner.sac.updates
     next_ckpt = learner.env_steps + cfg.run.checkpoint_every_steps
     info: dict[str, float] = {}
-    log.info("learner on %s: replay %d × %dpx, batch %d, %.2f updates per env step",
-             learner.device, cfg.sac.replay_capacity, cfg.env.image_size, cfg.sac.batch_size,
+    log.info("learner (%s) on %s: replay %d × %dpx, batch %d, %.2f updates per env step", cfg.run.method,
+             learner.device, cfg.sac.replay_capacity, learner.buffer.image_shape[0], cfg.sac.batch_size,
              cfg.sac.updates_per_step)
     try:
         while not (stop.is_set() or bus.stop_requested.is_set()):
-            w = potential.take_new()
+            w = potential.take_new() if potential is not None else None
             if w is not None:
                 learner.on_potential(w)
             # take every chunk that has arrived; wait briefly only when there is nothing to do
             idle = not learner.can_update() and not learner.buffer.relabel_pending
             try:
-                learner.ingest(chunks.get(timeout=0.05 if idle else 0.0) if idle else chunks.get_nowait())
+                learner.ingest(chunks.get(timeout=0.05) if idle else chunks.get_nowait())
                 while True:
                     learner.ingest(chunks.get_nowait())
             except queue.Empty:
@@ -202,21 +218,13 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
                 learner.publish_credit()
             now = time.monotonic()
             if now - t_report >= 5.0:
-                values = {"learner/updates": float(learner.sac.updates),
-                          "learner/updates_per_s": (learner.sac.updates - updates_report) / (now - t_report),
-                          "learner/env_steps": float(learner.env_steps),
-                          "replay/size": float(learner.buffer.size),
-                          "potential/version": float(learner.buffer.version),
-                          "learner/relabels": float(learner.buffer.relabels),
-                          "learner/policy_version": float(learner.policy_version),
-                          "learner/duplicate_chunks": float(learner.duplicates)}
-                values.update({f"sac/{k}": float(v) for k, v in info.items()})
-                bus.metrics(learner.env_steps, values)
+                learner.report(info, (learner.sac.updates - updates_report) / (now - t_report))
                 t_report, updates_report = now, learner.sac.updates
             if learner.env_steps >= next_ckpt:
                 learner.checkpoint()
                 next_ckpt += cfg.run.checkpoint_every_steps
     finally:
+        learner.report(info, float("nan"))   # final figures, so the summary sees the last updates
         if learner.env_steps:
             learner.checkpoint()
         log.info("stopping: %d env steps, %d updates, %d relabels", learner.env_steps,

@@ -109,7 +109,7 @@ class PotentialTrainer:
         p = cfg.potential
         size = cfg.env.image_size
         self.device = cfg.resolved_device()
-        self.model = build_preference_model(size, p.kernels, p.channels, p.strides).to(self.device)   # r_ψ
+        self.model = build_preference_model(size, p.kernels, p.channels, p.strides, p.model).to(self.device)   # r_ψ
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=p.lr)
         self.loss_fn = LOSSES[p.loss]
         self.reservoir = Reservoir(p.reservoir_size, (size, size, 3), cfg.run.seed + 17)
@@ -227,6 +227,14 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
     log.info("potential trainer: K=%d, M=%d, N=%d, reservoir %d, labeler %r",
              cfg.potential.label_every_steps, cfg.potential.queries_per_round, cfg.potential.query_budget,
              cfg.potential.reservoir_size, cfg.labeler.name)
+
+    def report() -> None:
+        bus.metrics(trainer.env_steps, {
+            "labels/count": float(trainer.dataset.count), "potential/version": float(trainer.version),
+            "labels/image1": float(label_counts[0]), "labels/image2": float(label_counts[1]),
+            "labels/no_preference": float(label_counts[-1]), "labels/no_label": float(label_counts["none"]),
+            "potential/reservoir": float(trainer.reservoir.size), **trainer.stats})
+
     try:
         while not (stop.is_set() or bus.stop_requested.is_set()):
             try:
@@ -253,13 +261,10 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
                 t_report = 0.0   # report now
             now = time.monotonic()
             if now - t_report >= 5.0:
-                bus.metrics(trainer.env_steps, {
-                    "labels/count": float(trainer.dataset.count), "potential/version": float(trainer.version),
-                    "labels/image1": float(label_counts[0]), "labels/image2": float(label_counts[1]),
-                    "labels/no_preference": float(label_counts[-1]), "labels/no_label": float(label_counts["none"]),
-                    "potential/reservoir": float(trainer.reservoir.size), **trainer.stats})
+                report()
                 t_report = now
     finally:
+        report()
         bus.close()
 
 

@@ -111,10 +111,12 @@ def _children(cfg: Config, cfg_path: Path, run_dir: Path) -> list[Child]:
     base = [sys.executable, "-m"]
     conf = ["--profile", "paper", "--config", str(cfg_path)]
     logs = run_dir / "logs"
-    kids = [Child("router", base + ["services.router", *conf], logs / "router.log"),
-            Child("labeler", base + ["services.labeler", *conf], logs / "labeler.log"),
-            Child("potential_trainer", base + ["services.potential_trainer", *conf], logs / "potential_trainer.log"),
-            Child("learner", base + ["services.learner", *conf], logs / "learner.log"),
+    kids = [Child("router", base + ["services.router", *conf], logs / "router.log")]
+    if cfg.uses_labels:   # sparse and dense learn no r_ψ: no labeler, no trainer
+        kids += [Child("labeler", base + ["services.labeler", *conf], logs / "labeler.log"),
+                 Child("potential_trainer", base + ["services.potential_trainer", *conf],
+                       logs / "potential_trainer.log")]
+    kids += [Child("learner", base + ["services.learner", *conf], logs / "learner.log"),
             Child("evaluator", base + ["services.evaluator", *conf], logs / "evaluator.log")]
     kids += [Child(f"actor-{i}", base + ["services.actor", *conf, "--index", str(i)], logs / f"actor-{i}.log")
              for i in range(cfg.actors.count)]
@@ -153,7 +155,7 @@ def main() -> int:
     stop = stop_event()
     kids = _children(cfg, cfg_path, run_dir)
     (run_dir / "pids").write_text("")
-    print(f"run {cfg.run.name}: {cfg.env.task}, {cfg.actors.count} actors, {cfg.run.steps} env steps, "
+    print(f"run {cfg.run.name}: {cfg.run.method} on {cfg.env.task}, {cfg.actors.count} actors, {cfg.run.steps} env steps, "
           f"{cfg.env.image_size}px, labeler {cfg.labeler.backend} (a={cfg.labeler.accuracy})\n"
           f"  folder {run_dir}   logs {run_dir / 'logs'}   router {', '.join(cfg.zenoh.router_listen)}", flush=True)
     router, kids = kids[0], kids[1:]

@@ -81,3 +81,17 @@ def test_cnn_learns_a_preference_from_labels():
     x0, x1, y = batch(200)
     with torch.no_grad():
         assert preference_accuracy(net(x0), net(x1), y) > 0.9
+
+
+def test_resnet18_scores_images_and_has_resnet18_depth():
+    from common.preference import PreferenceResNet18, build_preference_model
+
+    net = build_preference_model(64, (), (), (), "resnet18")
+    assert isinstance(net, PreferenceResNet18)
+    convs = [m for m in net.modules() if isinstance(m, torch.nn.Conv2d) and m.kernel_size != (1, 1)]
+    assert len(convs) == 17                      # 1 stem + 8 basic blocks × 2: the "18" with the head
+    net.eval()
+    x = torch.from_numpy(np.random.default_rng(0).integers(0, 256, (3, 64, 64, 3), dtype=np.uint8))
+    assert net(x).shape == (3,)
+    with pytest.raises(ValueError, match="unknown preference model"):
+        build_preference_model(64, (), (), (), "vit")

@@ -126,3 +126,40 @@ def test_rejects_bad_construction():
         ReplayBuffer(0, 3, 2, IMG, gamma=0.99)
     with pytest.raises(ValueError):
         ReplayBuffer(5, 3, 2, (4, 4), gamma=0.99)
+
+
+def _two_step_buffer(mode: str) -> ReplayBuffer:
+    buf = ReplayBuffer(4, 3, 2, IMG, gamma=0.5, reward_mode=mode)
+    n = 2
+    obs = np.zeros((n, 3), np.float32)
+    buf.add("a", obs, np.zeros((n, 2), np.float32), np.array([0.0, 1.0], np.float32), obs, np.zeros(n, bool),
+            np.zeros(n, bool), np.zeros(n), np.array([True, False]), np.stack([image_of(100), image_of(250)]),
+            np.stack([image_of(200)]), dense_reward=np.array([-0.7, -0.1], np.float32))
+    buf.begin_relabel(1, value_potential(0.0))
+    buf.relabel_step(10)
+    return buf
+
+
+def _rewards(buf: ReplayBuffer) -> dict[float, float]:
+    """sparse reward → training reward, over many samples (rows are told apart by their sparse reward)."""
+    b = buf.sample(100)
+    return {float(r): float(t) for r, t in zip(b.sparse_reward, b.reward)}
+
+
+def test_reward_modes_hand_computed():
+    # row 0: s = reset image (Φ 0.2), s' image 0.1, r = 0, dense −0.7
+    # row 1: s = row 0's s' (Φ 0.1), s' image 0.25, r = 1, dense −0.1 ; γ = 0.5
+    assert _rewards(_two_step_buffer("pbrs")) == pytest.approx({0.0: 0.5 * 0.1 - 0.2, 1.0: 1 + 0.5 * 0.25 - 0.1})
+    assert _rewards(_two_step_buffer("learned")) == pytest.approx({0.0: 0.1, 1.0: 1.25})   # r + v(s')
+    assert _rewards(_two_step_buffer("dense")) == pytest.approx({0.0: -0.7, 1.0: -0.1})
+    assert _rewards(_two_step_buffer("sparse")) == pytest.approx({0.0: 0.0, 1.0: 1.0})
+
+
+def test_unknown_reward_mode_rejected():
+    with pytest.raises(ValueError, match="reward_mode"):
+        ReplayBuffer(4, 3, 2, IMG, gamma=0.5, reward_mode="magic")
+
+
+def test_buffer_without_images_costs_no_image_memory():
+    buf = ReplayBuffer(1000, 39, 4, (0, 0, 3), gamma=0.99, reward_mode="sparse")
+    assert buf.next_image.nbytes == 0

@@ -80,3 +80,20 @@ def test_evaluator_rows_and_no_rejections(smoke_run):
     assert len(evals) >= 1 and all(0.0 <= v <= 100.0 for _, v in evals)
     assert rows[("evaluator", "eval/success_rate")]
     assert all(v == 0 for (s, m), vs in rows.items() if m == "messages/rejected" for _, v in vs)
+
+
+def test_dense_method_runs_without_labeler_trainer_or_images(tmp_path):
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    cmd = [sys.executable, "-m", "services.up", "--profile", "smoke", "run.name=dense", f"run.runs_dir={tmp_path}",
+           "run.method=dense", "run.steps=1000", f"zenoh.connect=[{endpoint}]", f"zenoh.router_listen=[{endpoint}]"]
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600,
+                          env=dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl")))
+    run_dir = tmp_path / "dense"
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    logs = {p.stem for p in (run_dir / "logs").glob("*.log")}
+    assert logs == {"router", "learner", "evaluator", "actor-0", "actor-1"}, logs
+    learner_log = (run_dir / "logs" / "learner.log").read_text()
+    assert "learner (dense)" in learner_log and "× 0px" in learner_log
+    assert "images off" in (run_dir / "logs" / "actor-0.log").read_text()
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["updates"] > 0 and summary["labels"] == 0
