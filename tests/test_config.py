@@ -43,3 +43,20 @@ def test_unknown_profile_lists_known_ones():
 def test_override_without_equals_sign():
     with pytest.raises(ConfigError, match="section.field=value"):
         load_config("paper", overrides=["run.steps"])
+
+
+def test_wrong_task_or_method_lists_the_valid_ones():
+    with pytest.raises(ConfigError) as e:
+        load_config("paper", overrides=["run.method=magic"])
+    assert all(m in str(e.value) for m in ("sparse", "dense", "rl-vlm-f", "vlm-pbrs"))
+    with pytest.raises(ConfigError) as e:
+        load_config("paper", overrides=["env.task=fly"])
+    assert all(t in str(e.value) for t in ("button-press", "door-open", "microwave", "top-burner"))
+
+
+def test_kitchen_and_method_defaults_follow_the_paper_unless_set():
+    k = load_config("paper", overrides=["env.task=microwave"])
+    assert (k.env.image_size, k.sac.actor_lr, k.sac.tau, k.potential.model) == (360, 1e-3, 0.001, "resnet18")
+    assert k.sac.replay_capacity == 200_000
+    s = load_config("paper", overrides=["run.method=sparse", "env.task=microwave", "sac.tau=0.01"])
+    assert s.sac.replay_capacity == 1_000_000 and s.sac.tau == 0.01 and not s.uses_labels
