@@ -15,7 +15,7 @@ PROFILE_ARG := $(if $(PROFILE),--profile $(PROFILE))
 
 export MUJOCO_GL ?= egl
 
-.PHONY: up down test smoke bench bench-system bench-learner bench-relabel labeler install clean
+.PHONY: up down test smoke bench bench-system bench-learner bench-relabel bench-labeler labeler install clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -38,7 +38,7 @@ down:
 test: $(STAMP)
 	$(PY) -m pytest -q
 
-bench: bench-system bench-learner bench-relabel
+bench: bench-system bench-learner bench-relabel bench-labeler
 
 bench-system: $(STAMP)
 	$(PY) bench/system_throughput.py
@@ -48,6 +48,19 @@ bench-learner: $(STAMP)
 
 bench-relabel: $(STAMP)
 	$(PY) bench/relabel.py
+
+# A standalone labeler that several runs share (deploy/labeler.md). It also runs the Zenoh router
+# unless one already listens on zenoh.router_listen. Runs point to it with
+#   make up RUN=a ARGS="zenoh.start_router=false labeler.external=true labeler.name=shared"
+# e.g.  make labeler BACKEND=vllm MODEL=/models/Qwen3-VL-8B-Instruct      (pip install -e '.[vllm]' first)
+#       make labeler BACKEND=openai ARGS="labeler.base_url=http://gpu-node:8000/v1 labeler.model=Qwen/Qwen3-VL-8B-Instruct"
+LABELER ?= shared
+labeler: $(STAMP)
+	$(PY) -m services.labeler --router --profile paper labeler.name=$(LABELER) \
+	  $(if $(BACKEND),labeler.backend=$(BACKEND)) $(if $(MODEL),labeler.model=$(MODEL)) $(ARGS)
+
+bench-labeler: $(STAMP)
+	$(PY) bench/labeler.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache

@@ -62,15 +62,62 @@ class ActorSettings(_Section):
 
 
 class LabelerSettings(_Section):
-    backend: Literal["oracle"] = "oracle"
+    # oracle: privileged state, accuracy a; vllm: in-process engine (GPU); openai: any OpenAI-compatible
+    # chat-completions server; transformers: a local model via transformers (CPU or GPU). See common/vlm/.
+    backend: Literal["oracle", "vllm", "openai", "transformers"] = "oracle"
     name: str = "default"                  # labeler namespace: runs naming the same labeler share it
+    external: bool = False                 # true: runs use a standalone labeler (`make labeler`); this run's stays idle
     accuracy: float = Field(1.0, ge=0.0, le=1.0)   # oracle ablation a: labels flipped with prob. 1-a
     order_bias: float = Field(0.0, ge=0.0, le=1.0)
     no_preference_rate: float = Field(0.0, ge=0.0, le=1.0)
     same_state_tol: float = Field(1e-3, ge=0.0)
-    seed: int = 0
-    timeout_s: float = Field(30.0, gt=0)
-    max_batch_pairs: int = Field(256, ge=1)
+    seed: int = 0                          # oracle noise; VLM sampling seed (vllm, transformers)
+    timeout_s: float = Field(30.0, gt=0)   # trainer's wait for one reply; 900 by default with a VLM / external labeler
+    max_batch_pairs: int = Field(256, ge=1)   # pairs (from all runs) per backend call
+    metrics_every_s: float = Field(5.0, gt=0)
+    # --- VLM backends (vllm, openai, transformers) ---
+    model: str = "Qwen/Qwen3-VL-8B-Instruct"   # hub id or local directory (openai: the served model name);
+    #                                            the paper: Qwen3-VL-8B-Instruct (Kitchen), AIDC-AI/Ovis2-16B (Meta-World)
+    prompt_template: str = "auto"          # auto (by task family) | metaworld | kitchen | path/to/template.yaml
+    cache_path: str = "runs/labeler-cache.sqlite"   # persistent label cache; "" = in memory only
+    temperature: float = Field(0.7, ge=0.0)          # Qwen3-VL generation table (appendix)
+    top_p: float = Field(0.8, gt=0.0, le=1.0)        # ditto
+    top_k: int = Field(20, ge=-1)                    # ditto (-1 / 0: off)
+    repetition_penalty: float = Field(1.0, gt=0.0)   # ditto
+    presence_penalty: float = Field(1.5, ge=-2.0, le=2.0)  # ditto
+    max_tokens: int = Field(16384, ge=1)             # ditto ("output sequence length")
+    # openai
+    base_url: str = "http://127.0.0.1:8000/v1"      # …/v1 of the server (…/chat/completions is appended)
+    api_key_env: str = "OPENAI_API_KEY"   # name of the environment variable holding the key (unset: no key sent)
+    concurrency: int = Field(8, ge=1, le=256)        # requests in flight at once
+    request_timeout_s: float = Field(600.0, gt=0)    # per HTTP request (socket connect/read)
+    retries: int = Field(3, ge=0, le=20)             # extra tries on timeouts, 408/409/429/5xx, bad bodies
+    retry_backoff_s: float = Field(1.0, ge=0.0)      # first back-off; doubles each try (with jitter), ≤ 30 s
+    extended_sampling: bool = True        # also send top_k, repetition_penalty (vLLM/SGLang/llama.cpp; hosted APIs may refuse)
+    # vllm / transformers
+    device: Literal["auto", "cpu", "cuda"] = "auto"  # transformers
+    dtype: Literal["auto", "float32", "bfloat16", "float16"] = "auto"
+    trust_remote_code: bool = False       # Ovis2 needs true
+    generate_batch: int = Field(8, ge=1)  # transformers: pairs per generate call
+    max_model_len: int = Field(32768, ge=256)        # vllm: prompt + answer tokens
+    gpu_memory_utilization: float = Field(0.9, gt=0.0, le=1.0)   # vllm
+    tensor_parallel_size: int = Field(1, ge=1)       # vllm
+    image_placeholder: str = "auto"       # vllm: the model's image token text; auto from its model type
+
+    @model_validator(mode="after")
+    def _vlm_settings(self) -> "LabelerSettings":
+        if (self.backend != "oracle" or self.external) and "timeout_s" not in self.model_fields_set:
+            object.__setattr__(self, "timeout_s", 900.0)    # a VLM batch takes minutes, not seconds
+        if self.backend == "openai" and not self.base_url.startswith(("http://", "https://")):
+            raise ValueError(f"labeler.base_url must start with http:// or https:// (got {self.base_url!r})")
+        if self.backend != "oracle" and not self.external:   # only a VLM labeler reads the template
+            from common.vlm.prompts import TemplateError, check_choice
+
+            try:
+                check_choice(self.prompt_template)
+            except TemplateError as e:
+                raise ValueError(f"labeler.prompt_template: {e}") from None
+        return self
 
 
 class PotentialSettings(_Section):

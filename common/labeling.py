@@ -25,16 +25,22 @@ class PairBatch:
     images1: np.ndarray          # (m, H, W, 3) uint8 — "Image 2"
     truth0: np.ndarray           # (m, 2) privileged [obj_to_goal, grip_to_obj]; oracle only
     truth1: np.ndarray
+    task: list[str] = field(default_factory=list)   # per pair: picks the prompt template (VLM backends)
+    run: list[str] = field(default_factory=list)    # per pair: the asking run (logs, metrics)
 
 
 @dataclass
 class Labels:
     labels: list[int]
-    answers: list[str] = field(default_factory=list)
+    answers: list[str] = field(default_factory=list)   # the full VLM answer per pair (VLM backends)
+    parsed: list[bool] = field(default_factory=list)   # False: the answer held no label (sent as −1); empty: all parsed
+    cached: list[bool] = field(default_factory=list)   # True: from the label cache, the backend was not asked
+    failed: list[bool] = field(default_factory=list)   # True: the backend could not answer this pair (also "no label")
 
 
 class LabelBackend(Protocol):
     name: str
+    uses_truth: bool       # False (every VLM backend): the labeler passes NaN for truth0/truth1
 
     def label(self, batch: PairBatch) -> Labels: ...
 
@@ -47,6 +53,7 @@ class OracleBackend:
     each label flipped with probability 1 − a (plus optional order bias / no-preference noise)."""
 
     name = "oracle"
+    uses_truth = True      # the only backend that is given the privileged state
 
     def __init__(self, settings: LabelerSettings):
         noise = OracleNoise(accuracy=settings.accuracy, order_bias=settings.order_bias,
@@ -60,6 +67,9 @@ class OracleBackend:
 
 
 def make_backend(settings: LabelerSettings) -> LabelBackend:
+    """The configured backend; VLM backends come behind the persistent label cache (common.vlm.cache)."""
     if settings.backend == "oracle":
         return OracleBackend(settings)
-    raise ValueError(f"unknown labeler backend {settings.backend!r}; known: oracle")
+    from common.vlm import make_vlm_backend   # heavy imports only for VLM backends
+
+    return make_vlm_backend(settings)

@@ -113,9 +113,10 @@ def _children(cfg: Config, cfg_path: Path, run_dir: Path) -> list[Child]:
     logs = run_dir / "logs"
     kids = [Child("router", base + ["services.router", *conf], logs / "router.log")]
     if cfg.uses_labels:   # sparse and dense learn no r_ψ: no labeler, no trainer
-        kids += [Child("labeler", base + ["services.labeler", *conf], logs / "labeler.log"),
-                 Child("potential_trainer", base + ["services.potential_trainer", *conf],
-                       logs / "potential_trainer.log")]
+        if not cfg.labeler.external:   # external: a shared labeler (`make labeler`) already answers
+            kids.append(Child("labeler", base + ["services.labeler", *conf], logs / "labeler.log"))
+        kids.append(Child("potential_trainer", base + ["services.potential_trainer", *conf],
+                          logs / "potential_trainer.log"))
     kids += [Child("learner", base + ["services.learner", *conf], logs / "learner.log"),
             Child("evaluator", base + ["services.evaluator", *conf], logs / "evaluator.log")]
     kids += [Child(f"actor-{i}", base + ["services.actor", *conf, "--index", str(i)], logs / f"actor-{i}.log")

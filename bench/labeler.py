@@ -1,0 +1,218 @@
+"""VLM labeler throughput and latency on this machine (no GPU, no model hub needed).
+
+    python bench/labeler.py [--pairs 64] [--size 84] [--max-tokens 32] [--skip-transformers]
+
+Measures, each printed as a figure:
+  1. ``openai`` backend against the local stub chat-completions server (its own process on
+     127.0.0.1, answers at once): labels/s and per-request latency at concurrency 1 and 4 — the overhead
+     (PNG encoding, JSON, HTTP) a real server's generation time adds to;
+  2. the same through the labeler service over Zenoh (M = 20 pairs per query, as the paper's
+     potential trainer asks): query round-trip latency and labels/s, cold and from the cache;
+  3. ``transformers`` backend on the tiny random Qwen3-VL (~0.2M parameters) on the CPU, with
+     ``max_tokens`` new tokens per answer: labels/s and per-batch latency (processor + generate).
+
+These are the system's own costs. A real VLM's figures (Qwen3-VL-8B, Ovis2-16B on a GPU) are
+dominated by generation and are NOT measured here.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import logging
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from common.config import LabelerSettings, load_config  # noqa: E402
+from common.labeling import PairBatch  # noqa: E402
+from common.vlm.openai_backend import OpenAIBackend  # noqa: E402
+
+
+
+@contextlib.contextmanager
+def stub_server_process():
+    """The stub chat-completions server in its own process (so its work does not share our GIL)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    proc = subprocess.Popen([sys.executable, "-m", "common.vlm.stub_server", "--port", str(port)],
+                            cwd=Path(__file__).resolve().parent.parent, stdout=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:
+            try:
+                socket.create_connection(("127.0.0.1", port), timeout=0.2).close()
+                break
+            except OSError:
+                time.sleep(0.05)
+        yield f"http://127.0.0.1:{port}/v1"
+    finally:
+        proc.terminate()
+        proc.wait(10)
+
+
+def pairs(n: int, size: int, seed: int = 0) -> PairBatch:
+    rng = np.random.default_rng(seed)
+    return PairBatch(goal=["Press a button."] * n, images0=rng.integers(0, 256, (n, size, size, 3), dtype=np.uint8),
+                     images1=rng.integers(0, 256, (n, size, size, 3), dtype=np.uint8),
+                     truth0=np.zeros((n, 2), np.float32), truth1=np.zeros((n, 2), np.float32),
+                     task=["button-press"] * n, run=["bench"] * n)
+
+
+def pct(xs: list[float], q: float) -> float:
+    xs = sorted(xs)
+    return xs[min(len(xs) - 1, max(0, int(round(q * (len(xs) - 1)))))]
+
+
+def line(name: str, n: int, wall: float, lat: list[float]) -> None:
+    print(f"  {name:<44} {n / wall:8.1f} labels/s   latency mean {1e3 * statistics.mean(lat):8.1f} ms"
+          f"  p50 {1e3 * pct(lat, 0.5):8.1f}  p95 {1e3 * pct(lat, 0.95):8.1f}  ({n} pairs)", flush=True)
+
+
+def bench_openai(n: int, size: int) -> None:
+    print(f"openai backend → stub server (own process, 127.0.0.1), {size}×{size} images:")
+    with stub_server_process() as url:
+        for conc in (1, 4):
+            be = OpenAIBackend(LabelerSettings(backend="openai", base_url=url, concurrency=conc, cache_path=""))
+            lat: list[float] = []
+            one = be._one
+
+            def timed(q, one=one, lat=lat):
+                t = time.perf_counter()
+                a = one(q)
+                lat.append(time.perf_counter() - t)
+                return a
+
+            be._one = timed
+            b = pairs(n, size)
+            be.label(pairs(4, size, seed=9))     # warm-up
+            lat.clear()
+            t0 = time.perf_counter()
+            out = be.label(b)
+            wall = time.perf_counter() - t0
+            assert len(out.labels) == n and all(out.parsed)
+            line(f"concurrency {conc}", n, wall, lat)
+            be.close()
+
+
+def bench_service(n_queries: int, size: int) -> None:
+    from common import keys
+    from common.config import ZenohSettings
+    from common.messages import LabelReply, LabelRequest
+    from common.transport import Bus, zenoh_config
+    from services import labeler
+
+    import zenoh
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    endpoint = f"tcp/127.0.0.1:{port}"
+    zs = ZenohSettings(connect=[endpoint], router_listen=[endpoint])
+    router = zenoh.open(zenoh_config(zs, mode="router", listen=[endpoint]))
+    print(f"labeler service over Zenoh, openai backend → stub server, {n_queries} queries × 20 pairs, {size} px:")
+    with stub_server_process() as url, tempfile.TemporaryDirectory() as tmp:
+        cfg = load_config("paper", overrides=[f"zenoh.connect=[{endpoint}]", "labeler.name=bench",
+                                              "labeler.backend=openai", f"labeler.base_url={url}",
+                                              f"labeler.cache_path={tmp}/cache.sqlite"])
+        stop = threading.Event()
+        th = threading.Thread(target=labeler.main, args=(cfg, argparse.Namespace(), stop), daemon=True)
+        th.start()
+        client = Bus(zs, "bench", "potential_trainer")
+        try:
+            reqs = []
+            for q in range(n_queries):
+                b = pairs(20, size, seed=100 + q)
+                reqs.append(LabelRequest(run="bench", request_id=f"q{q}", task="button-press", goal=b.goal[0],
+                                         images0=b.images0, images1=b.images1, truth0=b.truth0, truth1=b.truth1))
+            warm = LabelRequest(**{**reqs[0].__dict__, "request_id": "warm", "images0": reqs[0].images1,
+                                   "images1": reqs[0].images0})
+            for _ in range(100):
+                if client.request(keys.labeler_queries("bench"), warm, LabelReply, 5.0) is not None:
+                    break
+                time.sleep(0.1)
+            for label in ("cold (every pair to the server)", "repeat (every pair from the cache)"):
+                lat = []
+                t0 = time.perf_counter()
+                for r in reqs:
+                    t = time.perf_counter()
+                    reply = client.request(keys.labeler_queries("bench"), r, LabelReply, 60.0)
+                    lat.append(time.perf_counter() - t)
+                    assert reply is not None and len(reply.labels) == 20
+                wall = time.perf_counter() - t0
+                line(label, 20 * n_queries, wall, lat)
+                print(f"  {'':<44} {1e3 * statistics.mean(lat) / 20:8.2f} ms per pair (query latency / 20)")
+        finally:
+            stop.set()
+            th.join(10)
+            client.close()
+            router.close()
+
+
+def bench_transformers(n: int, size: int, max_tokens: int, batch: int) -> None:
+    try:
+        import torch
+
+        from common.vlm.tiny_model import build_tiny_qwen3_vl
+        from common.vlm.transformers_backend import TransformersBackend
+    except ImportError as e:
+        print(f"transformers backend: skipped ({e}); pip install 'vlm-pbrs[transformers]'")
+        return
+    torch.set_num_threads(2)
+    with tempfile.TemporaryDirectory() as tmp:
+        path, _ = build_tiny_qwen3_vl(Path(tmp))
+        be = TransformersBackend(LabelerSettings(backend="transformers", model=str(path), device="cpu",
+                                                 max_tokens=max_tokens, generate_batch=batch, cache_path=""))
+        print(f"transformers backend, tiny random Qwen3-VL on the CPU (2 threads), {size} px, "
+              f"{max_tokens} new tokens, generate batch {batch}:")
+        lat: list[float] = []
+        gen = be._generate
+
+        def timed(qs, gen=gen):
+            t = time.perf_counter()
+            a = gen(qs)
+            lat.append(time.perf_counter() - t)
+            return a
+
+        be._generate = timed
+        be.label(pairs(batch, size, seed=9))   # warm-up
+        lat.clear()
+        t0 = time.perf_counter()
+        out = be.label(pairs(n, size))
+        wall = time.perf_counter() - t0
+        print(f"  {'processor + generate':<44} {n / wall:8.1f} labels/s   latency per batch of {batch}: mean "
+              f"{1e3 * statistics.mean(lat):8.1f} ms  p95 {1e3 * pct(lat, 0.95):8.1f}  ({n} pairs, "
+              f"{sum(not p for p in out.parsed)} no label)", flush=True)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--pairs", type=int, default=64)
+    ap.add_argument("--size", type=int, default=84)
+    ap.add_argument("--queries", type=int, default=5)
+    ap.add_argument("--max-tokens", type=int, default=32)
+    ap.add_argument("--batch", type=int, default=8)
+    ap.add_argument("--skip-transformers", action="store_true")
+    args = ap.parse_args()
+    logging.basicConfig(level=logging.WARNING)
+    logging.getLogger("labeler.vlm").setLevel(logging.ERROR)    # the tiny model's "no label" warnings
+    bench_openai(args.pairs, args.size)
+    bench_openai(args.pairs // 2, 300)
+    bench_service(args.queries, args.size)
+    if not args.skip_transformers:
+        bench_transformers(args.pairs // 2, args.size, args.max_tokens, args.batch)
+    print("not measured here: a real VLM's labels/s and accuracy (Qwen3-VL-8B, Ovis2-16B need a GPU)")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,225 @@
+"""`openai` backend against a real HTTP server on 127.0.0.1 (started here): requests, errors, garbage."""
+
+import argparse
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from common import keys
+from common.config import LabelerSettings, load_config
+from common.labeling import PairBatch, make_backend
+from common.messages import LabelReply, LabelRequest, Metrics
+from common.transport import Bus
+from common.vlm import BackendUnavailable
+from common.vlm.openai_backend import OpenAIBackend
+from common.vlm.stub_server import Reply, StubChatServer, completion, images_in
+
+
+def settings(url, **kw) -> LabelerSettings:
+    base = dict(backend="openai", base_url=url, model="Qwen/Qwen3-VL-8B-Instruct", request_timeout_s=5.0,
+                retries=2, retry_backoff_s=0.01, concurrency=4, cache_path="", max_tokens=512,
+                api_key_env="PBRS_TEST_VLM_KEY")
+    base.update(kw)
+    return LabelerSettings(**base)
+
+
+def batch(n=2, size=12, task="button-press", goal="Press a button.", seed=0) -> PairBatch:
+    rng = np.random.default_rng(seed)
+    return PairBatch(goal=[goal] * n, images0=rng.integers(0, 255, (n, size, size, 3), dtype=np.uint8),
+                     images1=rng.integers(0, 255, (n, size, size, 3), dtype=np.uint8),
+                     truth0=np.full((n, 2), 0.123, np.float32), truth1=np.full((n, 2), 0.456, np.float32),
+                     task=[task] * n, run=["r"] * n)
+
+
+def test_requests_carry_both_images_the_prompt_and_the_sampling_settings(monkeypatch):
+    monkeypatch.setenv("PBRS_TEST_VLM_KEY", "sk-test-123")
+    with StubChatServer() as srv:
+        b = batch(2, task="microwave", goal="Open the microwave door.")
+        be = OpenAIBackend(settings(srv.url))
+        out = be.label(b)
+        assert len(srv.requests) == 2
+        for body, hdr in zip(srv.requests, srv.headers):
+            assert set(body) == {"model", "messages", "temperature", "top_p", "presence_penalty", "max_tokens",
+                                 "n", "stream", "top_k", "repetition_penalty"}
+            assert body["model"] == "Qwen/Qwen3-VL-8B-Instruct"
+            assert (body["temperature"], body["top_p"], body["top_k"]) == (0.7, 0.8, 20)
+            assert (body["repetition_penalty"], body["presence_penalty"], body["max_tokens"]) == (1.0, 1.5, 512)
+            assert hdr.get("Authorization") == "Bearer sk-test-123"
+            system, user = body["messages"]
+            assert system["role"] == "system" and system["content"].startswith("You are an intelligent")
+            types = [p["type"] for p in user["content"]]
+            assert types == ["text", "image_url", "text", "image_url", "text"]
+            assert user["content"][0]["text"].startswith("Goal description: Open the microwave door.")
+            assert user["content"][1]["image_url"]["url"].startswith("data:image/png;base64,")
+            assert "0.123" not in str(body) and "0.456" not in str(body)      # never the privileged state
+        got = {images_in(body)[0].tobytes(): images_in(body) for body in srv.requests}
+        for i in range(2):                            # the exact pixels, Image 1 then Image 2
+            im1, im2 = got[b.images0[i].tobytes()]
+            assert np.array_equal(im1, b.images0[i]) and np.array_equal(im2, b.images1[i])
+        expected = [0 if b.images0[i].mean() > b.images1[i].mean() else 1 for i in range(2)]
+        assert out.labels == expected and out.parsed == [True, True] and out.failed == [False, False]
+        assert all("the answer is" in a for a in out.answers)
+
+
+def test_no_key_no_authorization_header_and_hosted_api_mode(monkeypatch):
+    monkeypatch.delenv("PBRS_TEST_VLM_KEY", raising=False)
+    with StubChatServer() as srv:
+        OpenAIBackend(settings(srv.url, extended_sampling=False)).label(batch(1))
+        assert "Authorization" not in srv.headers[0]
+        assert "top_k" not in srv.requests[0] and "repetition_penalty" not in srv.requests[0]
+        system_less = srv.requests[0]["messages"]
+        assert [m["role"] for m in system_less] == ["user"]        # Meta-World: no system prompt
+
+
+def test_timeout_is_retried_then_answered():
+    calls = []
+
+    def respond(body):
+        calls.append(1)
+        return Reply(text="the answer is 0", delay_s=1.0 if len(calls) == 1 else 0.0)
+
+    with StubChatServer(respond) as srv:
+        out = OpenAIBackend(settings(srv.url, request_timeout_s=0.3)).label(batch(1))
+        assert out.labels == [0] and out.parsed == [True]
+        assert len(calls) == 2
+
+
+def test_every_pair_timing_out_is_backend_unavailable_not_a_crash():
+    with StubChatServer(lambda body: Reply(delay_s=1.0)) as srv:
+        be = OpenAIBackend(settings(srv.url, request_timeout_s=0.2, retries=1))
+        with pytest.raises(BackendUnavailable, match="no pair of 1"):
+            be.label(batch(1))
+        assert be.stats["errors"] == 1 and be.stats["requests"] == 2
+
+
+def test_http_errors_retryable_and_not():
+    state = {"n": 0}
+
+    def respond(body):
+        goal = body["messages"][0]["content"][-1]["text"]
+        if "fail-400" in goal:
+            return Reply(400, {"error": {"message": "bad image"}})
+        state["n"] += 1
+        if state["n"] == 1:
+            return Reply(503, {"error": {"message": "loading"}}, headers={"Retry-After": "0"})
+        return Reply(text="So the answer is -1.")
+
+    with StubChatServer(respond) as srv:
+        be = OpenAIBackend(settings(srv.url, concurrency=1))
+        b = batch(2)
+        b.goal = ["fail-400", "Press a button."]
+        out = be.label(b)
+        assert out.labels == [-1, -1]
+        assert out.failed == [True, False] and out.parsed == [False, True]   # a failure is not "no difference"
+        assert "HTTP 400" in out.answers[0]
+        bodies = [r["messages"][0]["content"][-1]["text"] for r in srv.requests]
+        assert sum("fail-400" in t for t in bodies) == 1                 # 400: not retried
+        assert sum("fail-400" not in t for t in bodies) == 2             # 503: retried once
+
+
+def test_unauthorized_names_the_key_variable():
+    with StubChatServer(lambda body: Reply(401, {"error": {"message": "invalid key"}})) as srv:
+        be = OpenAIBackend(settings(srv.url))
+        with pytest.raises(BackendUnavailable, match=r"HTTP 401.*PBRS_TEST_VLM_KEY"):
+            be.label(batch(1))
+        assert len(srv.requests) == 1
+
+
+@pytest.mark.parametrize("reply,label,parsed,failed", [
+    (Reply(body=b"<html>502 Bad Gateway</html>"), -1, False, True),          # not JSON: retried, then failed
+    (Reply(body={"object": "chat.completion"}), -1, False, True),            # no choices
+    (Reply(body={"choices": [{"message": "x"}]}), -1, False, True),           # message not an object
+    (Reply(body=completion(None)), -1, False, False),                          # no content: an answer w/o label
+    (Reply(text="I cannot tell which image is better."), -1, False, False),   # garbage text
+    (Reply(text="The answer is 7."), -1, False, False),
+    (Reply(body={"choices": [{"message": {"content": [{"type": "text", "text": "the answer is 1"}]}}]}),
+     1, True, False),                                                          # content parts
+])
+def test_garbage_answers_are_no_label_never_a_crash(reply, label, parsed, failed):
+    with StubChatServer(lambda body: reply) as srv:
+        be = OpenAIBackend(settings(srv.url, retries=1))
+        b = batch(2)
+        b.goal = ["Press a button.", "Press a button."]
+        try:
+            out = be.label(b)
+        except BackendUnavailable:
+            assert failed                        # every pair failed: the labeler answers an error
+            assert len(srv.requests) == 4        # each pair tried 1 + 1 times
+            return
+        assert out.labels == [label] * 2 and out.parsed == [parsed] * 2 and out.failed == [failed] * 2
+
+
+def test_concurrency_is_bounded():
+    with StubChatServer(lambda body: Reply(text="the answer is 1", delay_s=0.15)) as srv:
+        OpenAIBackend(settings(srv.url, concurrency=2)).label(batch(6))
+        assert len(srv.requests) == 6
+        assert srv.max_inflight <= 2
+
+
+def test_cached_pairs_never_reach_the_server_even_after_a_restart(tmp_path):
+    path = tmp_path / "cache.sqlite"
+    with StubChatServer() as srv:
+        s = settings(srv.url, cache_path=str(path))
+        b = batch(3)
+        first = make_backend(s).label(b)
+        assert len(srv.requests) == 3 and first.cached == [False] * 3
+        again = make_backend(s).label(b)              # a new backend: the labeler restarted
+        assert len(srv.requests) == 3
+        assert again.labels == first.labels and again.answers == first.answers and again.cached == [True] * 3
+        swapped = PairBatch(goal=b.goal, images0=b.images1, images1=b.images0, truth0=b.truth1, truth1=b.truth0,
+                            task=b.task, run=b.run)
+        make_backend(s).label(swapped)                # the other order is another query
+        assert len(srv.requests) == 6
+
+
+def test_labeler_service_over_zenoh_with_the_openai_backend(zenoh_router):
+    from services import labeler
+
+    with StubChatServer() as srv:
+        cfg = load_config("paper", overrides=[
+            f"zenoh.connect={zenoh_router.connect}", "labeler.name=vlm-t", "labeler.backend=openai",
+            f"labeler.base_url={srv.url}", "labeler.cache_path=", "labeler.metrics_every_s=0.2",
+            "labeler.retry_backoff_s=0.01"])
+        stop = threading.Event()
+        thread = threading.Thread(target=labeler.main, args=(cfg, argparse.Namespace(), stop), daemon=True)
+        thread.start()
+        client = Bus(zenoh_router, "run-a", "potential_trainer")
+        metrics = []
+        client.subscribe(keys.metrics("run-a", "labeler"), Metrics, metrics.append)
+        try:
+            rng = np.random.default_rng(3)
+            imgs0 = rng.integers(0, 255, (4, 10, 10, 3), dtype=np.uint8)
+            imgs1 = imgs0 // 2                       # darker: image 1 wins with the stub's rule
+            truth0 = np.tile([[0.3141, 0.2718]], (4, 1)).astype(np.float32)   # image 1 truly better
+            truth1 = np.tile([[0.9271, 0.2718]], (4, 1)).astype(np.float32)
+            req = LabelRequest(run="run-a", request_id="q1", task="button-press", goal="Press a button.",
+                               images0=imgs0, images1=imgs1, truth0=truth0, truth1=truth1)
+            reply = None
+            for _ in range(50):
+                reply = client.request(keys.labeler_queries("vlm-t"), req, LabelReply, timeout_s=5.0)
+                if reply is not None:
+                    break
+                time.sleep(0.1)
+            assert reply is not None and reply.backend == "openai"
+            assert reply.labels == [0] * 4 and reply.parsed == [True] * 4 and len(reply.answers) == 4
+            # an empty goal is a counted rejection, and the labeler keeps serving
+            bad = LabelRequest(run="run-a", request_id="q2", task="button-press", goal=" ",
+                               images0=imgs0, images1=imgs1, truth0=truth0, truth1=truth1)
+            assert client.request(keys.labeler_queries("vlm-t"), bad, LabelReply, timeout_s=2.0) is None
+            slash = LabelRequest(**{**req.__dict__, "run": "a/b"})          # not a valid run namespace
+            assert client.request(keys.labeler_queries("vlm-t"), slash, LabelReply, timeout_s=2.0) is None
+            deadline = time.monotonic() + 10
+            while time.monotonic() < deadline and not any(m.values.get("messages/rejected", 0) >= 2 for m in metrics):
+                time.sleep(0.05)
+            last = metrics[-1].values
+            assert last["labeler/served"] == 4 and last["labeler/image1_fraction"] == 1.0
+            assert last["labeler/truth_agreement"] == 1.0 and last["labeler/order_bias"] == -1.0
+            assert last["labeler/parse_failures"] == 0 and last["messages/rejected"] >= 2
+            assert thread.is_alive()
+            assert "0.314" not in str(srv.requests) and "0.927" not in str(srv.requests)
+        finally:
+            stop.set()
+            thread.join(5)
+            client.close()
