@@ -66,7 +66,7 @@ class LabelerSettings(_Section):
     # chat-completions server; transformers: a local model via transformers (CPU or GPU). See common/vlm/.
     backend: Literal["oracle", "vllm", "openai", "transformers"] = "oracle"
     name: str = "default"                  # labeler namespace: runs naming the same labeler share it
-    external: bool = False                 # true: runs use a standalone labeler (`make labeler`); this run's stays idle
+    external: bool = False                 # true: runs use a standalone labeler (`make labeler`); none is started
     accuracy: float = Field(1.0, ge=0.0, le=1.0)   # oracle ablation a: labels flipped with prob. 1-a
     order_bias: float = Field(0.0, ge=0.0, le=1.0)
     no_preference_rate: float = Field(0.0, ge=0.0, le=1.0)

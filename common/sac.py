@@ -245,9 +245,51 @@ def _adam(params, lr: float) -> torch.optim.Adam:
         return torch.optim.Adam(params, lr=lr, betas=(0.9, 0.999), foreach=True)
 
 
+def _adam_step(opt: torch.optim.Adam, cache: dict) -> None:
+    """``opt.step()``, calling the fused kernel directly once the state exists.
+
+    Optimizer.step's python (hooks, grouping by device, state look-ups) costs ~70 us a call on CPU,
+    several % of a gradient step here; the kernel and its arguments are exactly Adam's own
+    (``torch.optim.adam._fused_adam``).  ``cache`` holds the state lists; clear it when the
+    optimiser's state is replaced (load_state_dict).
+    """
+    lists = cache.get("lists")
+    if lists is None:
+        group = opt.param_groups[0]
+        direct = (len(opt.param_groups) == 1 and group.get("fused") and not group["amsgrad"]
+                  and not group["maximize"] and not group.get("decoupled_weight_decay")
+                  and not isinstance(group["lr"], torch.Tensor)
+                  and all("exp_avg" in opt.state.get(p, {}) for p in group["params"]))
+        if not direct:  # the first step creates the state; unusual settings keep the slow path
+            opt.step()
+            return
+        st = [opt.state[p] for p in group["params"]]
+        lists = cache["lists"] = (group, group["params"], [s["exp_avg"] for s in st],
+                                  [s["exp_avg_sq"] for s in st], [s["step"] for s in st])
+    group, params, exp_avgs, exp_avg_sqs, steps = lists
+    torch._foreach_add_(steps, 1)
+    torch._fused_adam_(params, [p.grad for p in params], exp_avgs, exp_avg_sqs, [], steps,
+                       amsgrad=False, lr=group["lr"], beta1=group["betas"][0], beta2=group["betas"][1],
+                       weight_decay=group["weight_decay"], eps=group["eps"], maximize=False,
+                       grad_scale=None, found_inf=None)
+
+
 def _relu_backward_(grad: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
     """grad *= (out > 0), in place (out = relu(x), so out > 0 <=> x > 0)."""
     return torch.ops.aten.threshold_backward.grad_input(grad, out, 0.0, grad_input=grad)
+
+
+class _CriticViews:
+    """Views of a TwinQ's parameters used by the manual path, made once (python attribute and
+    ParameterList look-ups cost ~1.5 us each).  Views stay valid: every update (Adam, Polyak,
+    load_state_dict) writes the parameters in place."""
+
+    def __init__(self, qf: TwinQ):
+        self.W, self.b = list(qf.weights), list(qf.biases)
+        self.W0 = [self.W[0][i] for i in range(qf.n)]              # (in, H) per critic
+        self.b0 = [self.b[0][i] for i in range(qf.n)]              # (1, H) per critic
+        self.WT = [w.transpose(1, 2) for w in self.W]              # (n, out, in)
+        self.WaT = [self.W[0][i, qf.obs_dim:, :].t() for i in range(qf.n)]  # (H, act_dim): reads the action
 
 
 class _Workspace:
@@ -317,12 +359,17 @@ class SAC:
         self._q_params = list(self.qf.parameters())
         self._q_target_params = list(self.qf_target.parameters())
         self._actor_linears = [m for m in self.actor.net if isinstance(m, nn.Linear)]
+        self._aW = [m.weight for m in self._actor_linears]
+        self._ab = [m.bias for m in self._actor_linears]
+        self._aWT = [w.t() for w in self._aW]
+        self._qv, self._qv_target = _CriticViews(self.qf), _CriticViews(self.qf_target)
         # gradient buffers of the manual path, written in place with out= and attached as .grad
         self._qW_grad = [torch.zeros_like(w) for w in self.qf.weights]
         self._qb_grad = [torch.zeros_like(b) for b in self.qf.biases]
         self._aW_grad = [torch.zeros_like(m.weight) for m in self._actor_linears]
         self._ab_grad = [torch.zeros_like(m.bias) for m in self._actor_linears]
         self._workspaces: dict[int, _Workspace] = {}
+        self._adam_cache: dict[str, dict] = {"critic": {}, "actor": {}, "alpha": {}}
         self.updates = 0
 
     @property
@@ -407,14 +454,13 @@ class SAC:
         and a~ ~ pi(.|s) for the actor loss come from ONE forward pass over cat(s', s).
         """
         x = ws.ax[:rows]
-        for lin, h in zip(self._actor_linears[:-1], ws.ah):
+        for b, wT, h in zip(self._ab[:-1], self._aWT[:-1], ws.ah):
             h = h[:rows]
-            torch.addmm(lin.bias, x, lin.weight.t(), out=h)
+            torch.addmm(b, x, wT, out=h)
             h.relu_()
             x = h
-        last = self._actor_linears[-1]
         out = ws.aout[:rows]
-        torch.addmm(last.bias, x, last.weight.t(), out=out)
+        torch.addmm(self._ab[-1], x, self._aWT[-1], out=out)
         A = self.act_dim
         # contiguous halves: transcendental ops on strided views are ~8x slower on CPU
         mean, raw = out[:, :A].contiguous(), out[:, A:].contiguous()
@@ -439,28 +485,25 @@ class SAC:
         torch.mul(du * std * eps - dlp, _LOG_STD_K * (1.0 - t.square()), out=ws.dout[:, A:])
         ws.dout[:, :A].copy_(du)
         g = ws.dout
-        L = len(self._actor_linears) - 1
-        for k in range(L, -1, -1):
-            lin = self._actor_linears[k]
+        for k in range(len(self._aW) - 1, -1, -1):
             x = ws.ax[B:2 * B] if k == 0 else ws.ah[k - 1][B:2 * B]
             torch.mm(g.t(), x, out=self._aW_grad[k])
             torch.sum(g, dim=0, out=self._ab_grad[k])
             if k > 0:
                 dh = ws.adh[k % 2]
-                torch.mm(g, lin.weight, out=dh)
+                torch.mm(g, self._aW[k], out=dh)
                 g = _relu_backward_(dh, x)
 
-    def _critic_forward(self, ws: _Workspace, qf: TwinQ, z: torch.Tensor) -> torch.Tensor:
+    def _critic_forward(self, ws: _Workspace, qv: _CriticViews, z: torch.Tensor) -> torch.Tensor:
         """Both critics on z = cat(s, a) into ws.ch / ws.q; returns ws.q (n, B, 1)."""
-        W, b = qf.weights, qf.biases
         h0 = ws.ch[0]
-        for i in range(qf.n):
-            torch.addmm(b[0][i], z, W[0][i], out=h0[i])
+        for i, (w0, b0) in enumerate(zip(qv.W0, qv.b0)):  # shared input: one matmul per critic
+            torch.addmm(b0, z, w0, out=h0[i])
         h0.relu_()
-        for k in range(1, len(W) - 1):
-            torch.baddbmm(b[k], ws.ch[k - 1], W[k], out=ws.ch[k])
+        for k in range(1, len(qv.W) - 1):
+            torch.baddbmm(qv.b[k], ws.ch[k - 1], qv.W[k], out=ws.ch[k])  # both critics at once
             ws.ch[k].relu_()
-        torch.baddbmm(b[-1], ws.ch[-1], W[-1], out=ws.q)
+        torch.baddbmm(qv.b[-1], ws.ch[-1], qv.W[-1], out=ws.q)
         return ws.q
 
     def _critic_backward(self, ws: _Workspace, z: torch.Tensor, dq: torch.Tensor, weight_grads: bool):
@@ -469,30 +512,31 @@ class SAC:
         weight_grads=True: critic weight/bias gradients into their buffers (critic step).
         weight_grads=False: only dL/d(action), returned as ws.da (actor step; critic frozen).
         """
-        W = self.qf.weights
-        L = len(W) - 1
+        WT = self._qv.WT
+        L = len(WT) - 1
         if weight_grads:
             torch.bmm(ws.ch[L - 1].transpose(1, 2), dq, out=self._qW_grad[L])
             torch.sum(dq, dim=1, keepdim=True, out=self._qb_grad[L])
         g = ws.cdh[L % 2]
-        torch.mul(dq, W[L].transpose(1, 2), out=g)  # (n,B,1) x (n,1,H): the last layer's outer product
+        torch.mul(dq, WT[L], out=g)  # (n,B,1) x (n,1,H): the last layer's outer product
         _relu_backward_(g, ws.ch[L - 1])
         for k in range(L - 1, 0, -1):
             if weight_grads:
                 torch.bmm(ws.ch[k - 1].transpose(1, 2), g, out=self._qW_grad[k])
                 torch.sum(g, dim=1, keepdim=True, out=self._qb_grad[k])
             g2 = ws.cdh[k % 2]
-            torch.bmm(g, W[k].transpose(1, 2), out=g2)
+            torch.bmm(g, WT[k], out=g2)
             g = _relu_backward_(g2, ws.ch[k - 1])
         if weight_grads:
+            zT = z.t()
             for i in range(self.qf.n):
-                torch.mm(z.t(), g[i], out=self._qW_grad[0][i])
+                torch.mm(zT, g[i], out=self._qW_grad[0][i])
             torch.sum(g, dim=1, keepdim=True, out=self._qb_grad[0])
             return None
-        Wa = W[0][:, self.obs_dim:, :]  # (n, act_dim, H): the rows of W_0 that read the action
-        torch.mm(g[0], Wa[0].t(), out=ws.da)
+        WaT = self._qv.WaT  # only the rows of W_0 that read the action: d/d(action), not d/d(obs)
+        torch.mm(g[0], WaT[0], out=ws.da)
         for i in range(1, self.qf.n):
-            ws.da.addmm_(g[i], Wa[i].t())
+            ws.da.addmm_(g[i], WaT[i])
         return ws.da
 
     @torch.no_grad()
@@ -512,23 +556,23 @@ class SAC:
         # ---- critic target (no gradients)
         ws.z[:, :O].copy_(next_obs)
         ws.z[:, O:].copy_(acts[:B])
-        next_q = self._critic_forward(ws, self.qf_target, ws.z).amin(dim=0).squeeze(-1)
+        next_q = self._critic_forward(ws, self._qv_target, ws.z).amin(dim=0).squeeze(-1)
         y = critic_target(reward, terminated, next_q, log_probs[:B], alpha, self.gamma)
 
         # ---- critic step: L = sum_i mean_b (q_ib - y_b)^2, dL/dq_ib = 2 (q_ib - y_b) / B
         ws.z[:, :O].copy_(obs)
         ws.z[:, O:].copy_(action)
-        q = self._critic_forward(ws, self.qf, ws.z)
+        q = self._critic_forward(ws, self._qv, ws.z)
         diff = q.squeeze(-1) - y
         critic_loss = diff.square().sum() / B
         torch.mul(diff.unsqueeze(-1), 2.0 / B, out=ws.dq)
         q1, q2 = q[0].mean(), q[1].mean()  # before q's buffer is reused
         self._critic_backward(ws, ws.z, ws.dq, weight_grads=True)
-        for p, g in zip(self.qf.weights, self._qW_grad):
+        for p, g in zip(self._qv.W, self._qW_grad):
             p.grad = g
-        for p, g in zip(self.qf.biases, self._qb_grad):
+        for p, g in zip(self._qv.b, self._qb_grad):
             p.grad = g
-        self.critic_optimizer.step()
+        _adam_step(self.critic_optimizer, self._adam_cache["critic"])
         keys = ["critic_loss", "q1", "q2", "target_q", "alpha"]
         vals = [critic_loss, q1, q2, y.mean(), alpha]
 
@@ -536,23 +580,22 @@ class SAC:
             # ---- actor step: L = mean_b (alpha * logp_b - min_i Q_i(s_b, a_b)), critic frozen
             pi_action, log_prob = acts[B:], log_probs[B:]
             ws.z[:, O:].copy_(pi_action)  # ws.z[:, :O] still holds obs
-            q_pi = self._critic_forward(ws, self.qf, ws.z)  # the critic as just updated
+            q_pi = self._critic_forward(ws, self._qv, ws.z)  # the critic as just updated
             q_min, argmin = q_pi.min(dim=0, keepdim=True)  # (1, B, 1): gradient goes to the argmin
             actor_loss = (alpha * log_prob - q_min.view(-1)).mean()
             ws.dq.zero_().scatter_(0, argmin, -1.0 / B)
             d_action = self._critic_backward(ws, ws.z, ws.dq, weight_grads=False)
             d_log_prob = (alpha / B).expand(B)
             self._actor_backward(ws, B, d_action, d_log_prob, [x[B:] for x in saved])
-            for lin, gw, gb in zip(self._actor_linears, self._aW_grad, self._ab_grad):
-                lin.weight.grad = gw
-                lin.bias.grad = gb
-            self.actor_optimizer.step()
+            for p, g in zip(self._aW + self._ab, self._aW_grad + self._ab_grad):
+                p.grad = g
+            _adam_step(self.actor_optimizer, self._adam_cache["actor"])
 
             # ---- temperature: L = -log_alpha * mean(logp + target_entropy)
             m = (log_prob + self.target_entropy).mean()
             alpha_loss = -self.log_alpha.detach() * m
             self.log_alpha.grad = -m
-            self.alpha_optimizer.step()
+            _adam_step(self.alpha_optimizer, self._adam_cache["alpha"])
             keys += ["actor_loss", "alpha_loss", "log_prob"]
             vals += [actor_loss, alpha_loss, log_prob.mean()]
         return LazyMetrics(keys, vals)
@@ -585,5 +628,7 @@ class SAC:
         self.actor_optimizer.load_state_dict(d["actor_optimizer"])
         self.critic_optimizer.load_state_dict(d["critic_optimizer"])
         self.alpha_optimizer.load_state_dict(d["alpha_optimizer"])
+        for cache in self._adam_cache.values():
+            cache.clear()  # the optimisers' state tensors were replaced
         self.updates = int(d["updates"])
         self.generator.set_state(d["generator"])

@@ -209,24 +209,27 @@ def test_polyak_every_target_update_every_steps(impl):
 
 # --------------------------------------------------------------------------------- frozen critic
 @pytest.mark.parametrize("impl", IMPLS)
-def test_actor_step_leaves_critic_weights_and_grads_unchanged(impl):
+def test_actor_step_leaves_critic_weights_and_grads_unchanged(impl, monkeypatch):
     sac = make_sac(impl, target_update_every=1000)
-    sac.update(*batch(seed=0))  # the second update's critic grads are non-zero and attached
+    sac.update(*batch(seed=0))
+    critic_params = list(sac.qf.parameters())
     after_critic = {}
-    step = sac.critic_optimizer.step
+    fused_adam = torch._fused_adam_
 
-    def step_and_snapshot(*a, **k):
-        out = step(*a, **k)
-        after_critic["params"] = snapshot(sac.qf.parameters())
-        after_critic["grads"] = [p.grad.detach().clone() for p in sac.qf.parameters()]
+    def adam_and_snapshot(params, *a, **k):  # both impls step Adam through this kernel
+        out = fused_adam(params, *a, **k)
+        if params[0] is critic_params[0]:  # the critic's step has just been applied
+            after_critic["params"] = snapshot(critic_params)
+            after_critic["grads"] = [p.grad.detach().clone() for p in critic_params]
         return out
 
-    sac.critic_optimizer.step = step_and_snapshot
+    monkeypatch.setattr(torch, "_fused_adam_", adam_and_snapshot)
     actor_before = snapshot(sac.actor.parameters())
     m = sac.update(*batch(seed=1))
+    assert "params" in after_critic
     assert "actor_loss" in m  # the actor step did run ...
     assert any(not torch.equal(a, b) for a, b in zip(sac.actor.parameters(), actor_before))  # ... and moved
-    for p, s, g in zip(sac.qf.parameters(), after_critic["params"], after_critic["grads"]):
+    for p, s, g in zip(critic_params, after_critic["params"], after_critic["grads"]):
         assert torch.equal(p.detach(), s)
         assert p.grad is not None and torch.equal(p.grad, g)
     assert any(g.abs().sum() > 0 for g in after_critic["grads"])
