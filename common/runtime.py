@@ -9,8 +9,19 @@ import signal
 import sys
 import threading
 from collections.abc import Callable
+from pathlib import Path
 
 from common.config import Config, ConfigError, load_config
+
+
+def save_atomic(obj: object, path: Path) -> None:
+    """torch.save through a temporary file, so a crash never leaves a half-written checkpoint."""
+    import torch
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    torch.save(obj, tmp)
+    tmp.replace(path)
 
 
 def add_config_args(parser: argparse.ArgumentParser) -> None:

@@ -22,7 +22,6 @@ from __future__ import annotations
 import argparse
 import logging
 import queue
-import socket
 import threading
 import time
 
@@ -35,7 +34,7 @@ from common.labeling import PairBatch, make_backend
 from common.messages import LabelReply, LabelRequest, MessageRejected, Metrics, decode, encode
 from common.oracle import preference
 from common.runtime import service_main
-from common.transport import Bus, zenoh_config
+from common.transport import Bus, endpoint_free, zenoh_config
 from common.vlm.base import BackendUnavailable
 from common.vlm.prompts import TemplateError
 from common.vlm.stats import LabelerStats
@@ -180,27 +179,13 @@ def _answer(backend, batch, stats: LabelerStats, bus, same_state_tol: float = 1e
 
 def _maybe_router(cfg: Config):
     """A Zenoh router in this process on zenoh.router_listen, unless something listens there already."""
-    busy = [e for e in cfg.zenoh.router_listen if not _port_free(e)]
+    busy = [e for e in cfg.zenoh.router_listen if not endpoint_free(e)]
     if busy:
         log.info("a router already listens on %s: connecting to it", ", ".join(busy))
         return None
     session = zenoh.open(zenoh_config(cfg.zenoh, mode="router", listen=cfg.zenoh.router_listen))
     log.info("zenoh router listening on %s", ", ".join(cfg.zenoh.router_listen))
     return session
-
-
-def _port_free(endpoint: str) -> bool:
-    proto, _, addr = endpoint.partition("/")
-    host, _, port = addr.rpartition(":")
-    if proto not in ("tcp", "udp") or not port.isdigit():
-        return True
-    with socket.socket() as s:
-        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        try:
-            s.bind((host.strip("[]") or "127.0.0.1", int(port)))
-            return True
-        except OSError:
-            return False
 
 
 def _args(parser: argparse.ArgumentParser) -> None:

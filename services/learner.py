@@ -27,7 +27,7 @@ from common.envs import TaskEnv
 from common.messages import Credit, TransitionChunk, Weights
 from common.preference import Potential, build_preference_model
 from common.replay import ReplayBuffer
-from common.runtime import service_main
+from common.runtime import save_atomic, service_main
 from common.sac import SAC
 from common.transport import Bus, LatestWeights
 
@@ -90,11 +90,8 @@ class Learner:
         self.publish_policy()
 
     def checkpoint(self) -> None:
-        self.ckpt.parent.mkdir(parents=True, exist_ok=True)
-        tmp = self.ckpt.with_suffix(".tmp")
-        torch.save({"sac": self.sac.state_dict(), "env_steps": self.env_steps,
-                    "policy_version": self.policy_version}, tmp)
-        tmp.replace(self.ckpt)
+        save_atomic({"sac": self.sac.state_dict(), "env_steps": self.env_steps,
+                     "policy_version": self.policy_version}, self.ckpt)
 
     # ------------------------------------------------------------------ inputs
     def ingest(self, chunk: TransitionChunk) -> None:

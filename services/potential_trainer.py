@@ -26,7 +26,7 @@ from common.config import Config
 from common.envs import task_spec
 from common.messages import LabelReply, LabelRequest, TransitionChunk, Weights
 from common.preference import LOSSES, build_preference_model, preference_accuracy
-from common.runtime import service_main
+from common.runtime import save_atomic, service_main
 from common.transport import Bus
 
 log = logging.getLogger("potential_trainer")
@@ -207,11 +207,8 @@ class PotentialTrainer:
     def publish(self) -> None:
         self.version += 1
         self._make_weights()
-        self.ckpt.parent.mkdir(parents=True, exist_ok=True)
-        tmp = self.ckpt.with_suffix(".tmp")
-        torch.save({"model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
-                    "version": self.version, "next_round_at": self.next_round_at}, tmp)
-        tmp.replace(self.ckpt)
+        save_atomic({"model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
+                     "version": self.version, "next_round_at": self.next_round_at}, self.ckpt)
         self.bus.publish(keys.potential(self.cfg.run.name), self.weights)
 
 

@@ -14,7 +14,6 @@ import json
 import logging
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -28,7 +27,7 @@ from common import keys
 from common.config import Config, dump_config
 from common.messages import Control, Credit, Metrics, RunInfo
 from common.runtime import add_config_args, config_from_args, setup_logging, stop_event
-from common.transport import Bus
+from common.transport import Bus, endpoint_free
 
 log = logging.getLogger("up")
 MAX_RESTARTS = 3
@@ -93,20 +92,6 @@ class Recorder:
         self._file.close()
 
 
-def _port_free(endpoint: str) -> bool:
-    proto, _, addr = endpoint.partition("/")
-    host, _, port = addr.rpartition(":")
-    if proto not in ("tcp", "udp") or not port.isdigit():
-        return True
-    with socket.socket() as s:
-        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        try:
-            s.bind((host.strip("[]") or "127.0.0.1", int(port)))
-            return True
-        except OSError:
-            return False
-
-
 def _children(cfg: Config, cfg_path: Path, run_dir: Path) -> list[Child]:
     base = [sys.executable, "-m"]
     conf = ["--profile", "paper", "--config", str(cfg_path)]
@@ -147,7 +132,7 @@ def main() -> int:
     run_dir.mkdir(parents=True, exist_ok=True)
     cfg_path = run_dir / "config.yaml"
     dump_config(cfg, cfg_path)
-    busy = [e for e in cfg.zenoh.router_listen if not _port_free(e)] if cfg.zenoh.start_router else []
+    busy = [e for e in cfg.zenoh.router_listen if not endpoint_free(e)] if cfg.zenoh.start_router else []
     if busy:
         print(f"error: router endpoint {', '.join(busy)} is in use (a run still going? `make down` stops it)",
               file=sys.stderr)
