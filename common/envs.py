@@ -418,7 +418,7 @@ class _Kitchen:
             from gymnasium_robotics.envs.franka_kitchen import franka_env, kitchen_env
         except ImportError as e:  # pragma: no cover — depends on the install
             raise ImportError("Franka Kitchen tasks need gymnasium-robotics: "
-                              "pip install 'vlm-pbrs[kitchen]'") from e
+                              "reinstall the project (make install)") from e
         import mujoco
 
         gym.register_envs(gymnasium_robotics)
