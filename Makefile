@@ -44,6 +44,7 @@ bench-system: $(STAMP)
 	$(PY) bench/system_throughput.py
 
 bench-learner: $(STAMP)
+	$(PY) -m pip install --quiet -e ".[bench]"
 	$(PY) bench/sac_updates.py --threads 2 --batch 512
 
 bench-relabel: $(STAMP)

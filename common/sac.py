@@ -379,12 +379,15 @@ class SAC:
     # ---------------------------------------------------------------------------------- update
     def update(self, obs: torch.Tensor, action: torch.Tensor, reward: torch.Tensor,
                next_obs: torch.Tensor, terminated: torch.Tensor) -> LazyMetrics:
-        """One SAC gradient step on a batch (float tensors on ``self.device``; reward, terminated (B,)).
+        """One SAC gradient step on a batch (float32 tensors on ``self.device``; reward and
+        terminated (B,), terminated may also be bool).
 
         Returns a :class:`LazyMetrics` with critic_loss, q1, q2 (batch means of Q_i(s, a)),
         target_q (mean y), alpha (used in this step) and, on steps that update the actor,
         actor_loss, alpha_loss and log_prob (batch mean).  Nothing syncs unless it is read.
         """
+        if terminated.dtype != reward.dtype:  # a bool/uint8 done flag from a replay buffer
+            terminated = terminated.to(reward.dtype)
         do_actor = self.updates % self.actor_update_every == 0
         if self.impl == "manual":
             metrics = self._update_manual(obs, action, reward, next_obs, terminated, do_actor)

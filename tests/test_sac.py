@@ -181,6 +181,8 @@ def test_update_bootstraps_only_through_non_terminated(impl):
     assert m["target_q"] == pytest.approx(float(r.mean()), abs=1e-6)
     m = sac.update(obs, act, r, nobs, torch.zeros_like(r))
     assert abs(m["target_q"] - float(r.mean())) > 1e-4  # bootstrapped now
+    m = sac.update(obs, act, r, nobs, torch.ones_like(r, dtype=torch.bool))  # a bool done flag works too
+    assert m["target_q"] == pytest.approx(float(r.mean()), abs=1e-6)
 
 
 # ---------------------------------------------------------------------------------------- Polyak
