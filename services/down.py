@@ -35,6 +35,7 @@ def _ours(root: Path) -> set[int]:
 def main() -> int:
     root = Path.cwd().resolve()
     pids = _ours(root)
+    found = len(pids)
     for sig in (signal.SIGTERM, signal.SIGKILL):
         live = []
         for pid in pids:
@@ -49,7 +50,7 @@ def main() -> int:
         while time.monotonic() < deadline and any(_alive(p) for p in live):
             time.sleep(0.2)
         pids = {p for p in live if _alive(p)}
-    print("nothing left running")
+    print(f"stopped {found} leftover service process(es)" if found else "nothing left running")
     return 0
 
 
