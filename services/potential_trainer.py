@@ -100,6 +100,8 @@ class PreferenceDataset:
     def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         if self._cat is None:
             self._cat = (np.concatenate(self.images0), np.concatenate(self.images1), np.concatenate(self.labels))
+            # keep one copy: the rounds now live in the concatenated arrays
+            self.images0, self.images1, self.labels = [self._cat[0]], [self._cat[1]], [self._cat[2]]
         return self._cat
 
 
