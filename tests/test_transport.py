@@ -120,3 +120,45 @@ def test_labeler_service_answers_oracle_labels_and_rejects_garbage(zenoh_router)
         stop.set()
         thread.join(5)
         client.close()
+
+
+def test_one_labeler_serves_several_runs_at_once(zenoh_router):
+    from services import labeler
+
+    cfg = load_config("paper", overrides=[f"zenoh.connect={zenoh_router.connect}", "labeler.name=shared",
+                                          "labeler.metrics_every_s=0.2"])
+    stop = threading.Event()
+    thread = threading.Thread(target=labeler.main, args=(cfg, argparse.Namespace(), stop), daemon=True)
+    thread.start()
+    runs = ("seed-0", "seed-1", "window-open")
+    clients = {run: Bus(zenoh_router, run, "potential_trainer") for run in runs}
+    metrics = {run: [] for run in runs}
+    for run, c in clients.items():
+        c.subscribe(keys.metrics(run, "labeler"), Metrics, metrics[run].append)
+    try:
+        key = keys.labeler_queries("shared")
+        assert wait_for(lambda: clients["seed-0"].request(key, _label_request(2), LabelReply, 1.0) is not None, 10)
+        replies: dict[str, list] = {run: [] for run in runs}
+
+        def ask(run: str, n: int) -> None:
+            req = LabelRequest(**{**_label_request(n).__dict__, "run": run, "request_id": run})
+            for _ in range(5):
+                replies[run].append(clients[run].request(key, req, LabelReply, 5.0))
+
+        threads = [threading.Thread(target=ask, args=(run, 10 + 5 * i)) for i, run in enumerate(runs)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(30)
+        for i, run in enumerate(runs):
+            assert all(r is not None and r.request_id == run and len(r.labels) == 10 + 5 * i for r in replies[run])
+        # each run's own metrics namespace counts only its own pairs
+        assert wait_for(lambda: all(m and m[-1].values.get("labeler/served", 0) >= 5 * (10 + 5 * i)
+                                    for i, m in enumerate(metrics.values())), 10)
+        served = {run: metrics[run][-1].values["labeler/served"] for run in runs}
+        assert served["seed-1"] == 5 * 15 and served["window-open"] == 5 * 20, served
+    finally:
+        stop.set()
+        thread.join(5)
+        for c in clients.values():
+            c.close()
