@@ -120,6 +120,11 @@ class TransitionChunk(Message):
     def steps(self) -> int:
         return int(self.obs.shape[0])
 
+    @property
+    def stream(self) -> str:
+        """One actor process's sequence of chunks: ``<actor>/<incarnation>``."""
+        return f"{self.actor}/{self.incarnation}"
+
 
 class Credit(Message):
     """Learner → actors: which chunks have been trained on (bounded lag, replay ratio)."""

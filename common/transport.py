@@ -21,7 +21,7 @@ import zenoh
 
 from common import keys
 from common.config import ZenohSettings
-from common.messages import Control, Message, MessageRejected, Metrics, Weights, decode, encode
+from common.messages import Control, Message, MessageRejected, Metrics, TransitionChunk, Weights, decode, encode
 
 log = logging.getLogger(__name__)
 M = TypeVar("M", bound=Message)
@@ -180,6 +180,21 @@ class Bus:
             self.session.close()
         except Exception:  # closing a session whose router is gone
             pass
+
+
+class FirstDelivery:
+    """Chunks arrive at least once (actors re-send what was not acknowledged): keep only the first."""
+
+    def __init__(self) -> None:
+        self._last: dict[str, int] = {}   # stream -> highest chunk seq taken
+        self.duplicates = 0
+
+    def is_new(self, chunk: TransitionChunk) -> bool:
+        if chunk.seq <= self._last.get(chunk.stream, -1):
+            self.duplicates += 1
+            return False
+        self._last[chunk.stream] = chunk.seq
+        return True
 
 
 class LatestWeights:

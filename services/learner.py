@@ -29,7 +29,7 @@ from common.preference import Potential, build_preference_model
 from common.replay import ReplayBuffer
 from common.runtime import save_atomic, service_main
 from common.sac import SAC
-from common.transport import Bus, LatestWeights
+from common.transport import Bus, FirstDelivery, LatestWeights
 
 log = logging.getLogger("learner")
 
@@ -70,10 +70,9 @@ class Learner:
         self.updates_owed = 0.0                       # 𝒩_π accrued by env steps, not yet done
         self.policy_version = 0
         self.policy_msg: Weights | None = None
-        self.last_seq: dict[str, int] = {}            # stream -> highest chunk seq ingested
+        self.delivery = FirstDelivery()
         self.acked: dict[str, int] = {}
         self.pending: deque[tuple[str, int, int]] = deque()  # (stream, seq, updates needed before ack)
-        self.duplicates = 0
         self.relabel_started = 0.0
         self.ckpt = cfg.run_dir() / "checkpoints" / "learner.pt"
         self._restore()
@@ -95,7 +94,7 @@ class Learner:
 
     # ------------------------------------------------------------------ inputs
     def ingest(self, chunk: TransitionChunk) -> None:
-        stream = f"{chunk.actor}/{chunk.incarnation}"
+        stream = chunk.stream
         b = self.buffer
         if (chunk.next_image.shape[1:] != b.image_shape or chunk.obs.shape[1] != b.obs.shape[1]
                 or chunk.action.shape[1] != b.action.shape[1]):
@@ -103,11 +102,8 @@ class Learner:
                                     f"image {chunk.next_image.shape[1:]} do not match this run's "
                                     f"{b.obs.shape[1:]}, {b.action.shape[1:]}, {b.image_shape}")
             return
-        last = self.last_seq.get(stream, -1)
-        if chunk.seq <= last:
-            self.duplicates += 1        # a re-send we already have: acknowledge it again
-            return
-        self.last_seq[stream] = chunk.seq
+        if not self.delivery.is_new(chunk):
+            return                      # a re-send we already have: the next Credit acknowledges it again
         self.buffer.add(stream, chunk.obs, chunk.action, chunk.reward, chunk.next_obs, chunk.terminated,
                         chunk.truncated, chunk.episode, chunk.episode_start, chunk.next_image, chunk.start_images,
                         chunk.dense_reward)
@@ -160,7 +156,7 @@ class Learner:
                   "learner/env_steps": float(self.env_steps), "replay/size": float(self.buffer.size),
                   "potential/version": float(self.buffer.version), "learner/relabels": float(self.buffer.relabels),
                   "learner/policy_version": float(self.policy_version),
-                  "learner/duplicate_chunks": float(self.duplicates)}
+                  "learner/duplicate_chunks": float(self.delivery.duplicates)}
         values.update({f"sac/{k}": float(v) for k, v in info.items()})
         self.bus.metrics(self.env_steps, {k: v for k, v in values.items() if v == v})   # NaN: not measured
 

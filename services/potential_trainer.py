@@ -27,7 +27,7 @@ from common.envs import task_spec
 from common.messages import LabelReply, LabelRequest, TransitionChunk, Weights
 from common.preference import LOSSES, build_preference_model, preference_accuracy
 from common.runtime import save_atomic, service_main
-from common.transport import Bus
+from common.transport import Bus, FirstDelivery
 
 log = logging.getLogger("potential_trainer")
 
@@ -122,7 +122,7 @@ class PotentialTrainer:
         self.version = 0
         self.weights: Weights | None = None
         self.env_steps = 0
-        self.last_seq: dict[str, int] = {}
+        self.delivery = FirstDelivery()
         self.next_round_at = max(cfg.sac.initial_exploration_steps, 1)
         self.goal = task_spec(cfg.env.task).goal
         self.stats: dict[str, float] = {}
@@ -135,14 +135,12 @@ class PotentialTrainer:
             log.info("resumed r_ψ v%d with %d labelled pairs", self.version, self.dataset.count)
 
     def ingest(self, chunk: TransitionChunk) -> None:
-        stream = f"{chunk.actor}/{chunk.incarnation}"
-        if chunk.seq <= self.last_seq.get(stream, -1):
-            return
         if chunk.next_image.shape[1:] != self.reservoir.images.shape[1:]:
-            self.bus.reject(stream, f"image shape {chunk.next_image.shape[1:]}, this run uses "
+            self.bus.reject(chunk.stream, f"image shape {chunk.next_image.shape[1:]}, this run uses "
                                     f"{self.reservoir.images.shape[1:]}")
             return
-        self.last_seq[stream] = chunk.seq
+        if not self.delivery.is_new(chunk):
+            return
         self.env_steps += chunk.steps
         self.reservoir.offer(chunk.start_images, chunk.start_truth)     # 𝓘 ← 𝓘 ∪ {I}
         self.reservoir.offer(chunk.next_image, chunk.next_truth)
