@@ -1,5 +1,5 @@
 """Faults: a service killed mid-run is restarted and the run goes on; no label is lost;
-garbage on the run's keys is counted, never fatal."""
+garbage on the run's keys is counted, never fatal; an extra actor joins a running run by name."""
 
 import csv
 import json
@@ -55,7 +55,7 @@ def test_killed_services_are_restarted_and_no_label_is_lost(tmp_path):
     proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     run_dir = tmp_path / run
     metrics = run_dir / "metrics.csv"
-    garbage = None
+    garbage = joiner = None
     try:
         assert _wait(lambda: any(v >= 1 for v in _metric(metrics, "potential_trainer", "potential/version")), 300), \
             "no potential version before the faults"
@@ -67,12 +67,19 @@ def test_killed_services_are_restarted_and_no_label_is_lost(tmp_path):
         os.kill(pids["labeler"], signal.SIGKILL)
         os.kill(pids["learner"], signal.SIGKILL)
         os.kill(pids["actor-1"], signal.SIGKILL)
+        # one more actor joins the running run by name, as on another machine (deploy/join-actor.sh)
+        joiner = subprocess.Popen([sys.executable, "-m", "services.actor", "--join", run, "--router", endpoint,
+                                   "--index", "7", "--id", "actor-joined"], cwd=ROOT, env=env,
+                                  stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         out, _ = proc.communicate(timeout=480)
     finally:
         if garbage is not None:
             garbage.close()
         if proc.poll() is None:
             proc.kill()
+        if joiner is not None and proc.returncode != 0:
+            joiner.kill()
+    joined_out, _ = joiner.communicate(timeout=60)     # the run's stop reaches the joined actor too
     assert proc.returncode == 0, out[-4000:]
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["reason"] == "budget reached", summary
@@ -88,3 +95,6 @@ def test_killed_services_are_restarted_and_no_label_is_lost(tmp_path):
     versions = _metric(metrics, "potential_trainer", "potential/version")
     assert max(versions) >= 3
     assert max(_metric(metrics, "learner", "potential/relabelled_version")) >= 2
+    # the joined actor took the run's config, stepped, and received policies
+    assert joiner.returncode == 0, joined_out[-3000:]
+    assert max(_metric(metrics, "actor-joined", "actors/policy_version")) >= 1, joined_out[-3000:]
