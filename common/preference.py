@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -151,9 +152,7 @@ class Potential:
         self.lam, self.device, self.batch = lam, device, batch
 
     @torch.no_grad()
-    def __call__(self, images) -> "np.ndarray":
-        import numpy as np
-
+    def __call__(self, images: np.ndarray) -> np.ndarray:
         out = np.empty(len(images), np.float32)
         for i in range(0, len(images), self.batch):
             x = torch.from_numpy(np.ascontiguousarray(images[i:i + self.batch])).to(self.device)

@@ -16,7 +16,6 @@ import queue
 import threading
 import time
 from collections import deque
-from pathlib import Path
 
 import numpy as np
 import torch

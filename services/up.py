@@ -21,7 +21,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import yaml
+import zenoh
 
 from common import keys
 from common.config import Config, dump_config
@@ -30,6 +30,7 @@ from common.runtime import add_config_args, config_from_args, setup_logging, sto
 from common.transport import Bus, endpoint_free
 
 log = logging.getLogger("up")
+_PUT = zenoh.SampleKind.PUT
 MAX_RESTARTS = 3
 
 
@@ -204,11 +205,6 @@ def main() -> int:
         (run_dir / "pids").unlink(missing_ok=True)
         print(_format_summary(summary), flush=True)
     return 0 if reason in ("budget reached", "interrupted") else 1
-
-
-import zenoh  # noqa: E402
-
-_PUT = zenoh.SampleKind.PUT
 
 
 def _write_pids(run_dir: Path, kids: list[Child]) -> None:
