@@ -14,6 +14,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from common.pbrs import potential
+
 
 class PreferenceCNN(nn.Module):
     """r_ψ: the paper's CNN (Table 2: kernels [5,3,3,3], channels [16,32,64,128], strides [3,2,2,2]).
@@ -156,5 +158,5 @@ class Potential:
         out = np.empty(len(images), np.float32)
         for i in range(0, len(images), self.batch):
             x = torch.from_numpy(np.ascontiguousarray(images[i:i + self.batch])).to(self.device)
-            out[i:i + len(x)] = (self.lam * torch.sigmoid(self.model(x))).float().cpu().numpy()  # λσ(r_ψ)
+            out[i:i + len(x)] = potential(self.model(x).float().cpu().numpy(), self.lam)  # Φ = λσ(r_ψ), Eq. 6
         return out

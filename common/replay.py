@@ -24,6 +24,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from common.pbrs import shaped_reward
+
 PotentialFn = Callable[[np.ndarray], np.ndarray]   # uint8 images (n, H, W, 3) -> Φ (n,) float32
 
 
@@ -221,7 +223,7 @@ class ReplayBuffer:
         r = self.reward[idx]
         if self.reward_mode == "pbrs":
             phi_s, phi_next = self.potentials(idx)
-            train = r + np.float32(self.gamma) * phi_next - phi_s         # R' = R + γΦ(s') − Φ(s)
+            train = shaped_reward(r, phi_s, phi_next, self.gamma)           # R' = R + γΦ(s') − Φ(s)
         elif self.reward_mode == "learned":
             train = r + self.phi_raw[idx]                                 # RL-VLM-F: r + σ(r_ψ(s'))
         elif self.reward_mode == "dense":

@@ -18,7 +18,7 @@ import subprocess
 import sys
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import zenoh
@@ -41,7 +41,6 @@ class Child:
     log_path: Path
     proc: subprocess.Popen | None = None
     restarts: int = 0
-    history: list[int] = field(default_factory=list)
 
     def start(self, env: dict[str, str]) -> None:
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
@@ -175,7 +174,6 @@ def main() -> int:
             for k in kids:
                 if not k.alive():
                     code = k.proc.returncode
-                    k.history.append(code)
                     if k.restarts >= MAX_RESTARTS:
                         reason = f"{k.name} died {k.restarts + 1} times (last exit code {code}); see {k.log_path}"
                         raise RuntimeError(reason)
