@@ -124,7 +124,8 @@ def bench_service(n_queries: int, size: int) -> None:
     with stub_server_process() as url, tempfile.TemporaryDirectory() as tmp:
         cfg = load_config("paper", overrides=[f"zenoh.connect=[{endpoint}]", "labeler.name=bench",
                                               "labeler.backend=openai", f"labeler.base_url={url}",
-                                              f"labeler.cache_path={tmp}/cache.sqlite"])
+                                              f"labeler.cache_path={tmp}/cache.sqlite",
+                                              "run.follow_launcher=false"])
         stop = threading.Event()
         th = threading.Thread(target=labeler.main, args=(cfg, argparse.Namespace(), stop), daemon=True)
         th.start()

@@ -39,7 +39,7 @@ def main() -> None:
     ap.add_argument("--port", type=int, default=17631)
     a = ap.parse_args()
     endpoint = f"tcp/127.0.0.1:{a.port}"
-    cfg = load_config("cpu", overrides=[f"zenoh.connect=[{endpoint}]", "labeler.name=bench"])
+    cfg = load_config("cpu", overrides=[f"zenoh.connect=[{endpoint}]", "labeler.name=bench", "run.follow_launcher=false"])
     router = zenoh.open(zenoh_config(cfg.zenoh, mode="router", listen=[endpoint]))
     rng = np.random.default_rng(0)
     m, s = a.pairs, a.size

@@ -60,7 +60,7 @@ def system(task: str, size: int, steps: int, port: int) -> float:
     endpoint = f"tcp/127.0.0.1:{port}"
     run = "bench"
     cfg = load_config("cpu", overrides=[f"env.task={task}", f"env.image_size={size}", f"run.name={run}",
-                                        f"zenoh.connect=[{endpoint}]"])
+                                        f"zenoh.connect=[{endpoint}]", "run.follow_launcher=false"])
     settings = ZenohSettings(connect=[endpoint])
     router = zenoh.open(zenoh_config(settings, mode="router", listen=[endpoint]))
     session = zenoh.open(zenoh_config(settings))

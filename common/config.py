@@ -33,6 +33,7 @@ class ZenohSettings(_Section):
     router_listen: list[str] = ["tcp/127.0.0.1:7447"]  # where `services.router` listens
     start_router: bool = True                        # false: use a router already running (e.g. zenohd)
     multicast_scouting: bool = False                 # off: only explicit endpoints, nothing leaves loopback
+    router_timeout_s: float = Field(30.0, ge=0)      # a service without its router this long exits (0: waits forever)
 
 
 class RunSettings(_Section):
@@ -45,6 +46,8 @@ class RunSettings(_Section):
     runs_dir: str = "runs"
     device: Literal["auto", "cpu", "cuda"] = "auto"
     checkpoint_every_steps: int = Field(20_000, gt=0)
+    follow_launcher: bool = True       # services stop when the run's launcher is gone (no orphans)
+    launcher_grace_s: float = Field(5.0, gt=0)   # ... once it has been gone (router still there) this long
 
 
 class EnvSettings(_Section):
@@ -195,12 +198,39 @@ class Config(_Section):
             _default(self.sac, "replay_capacity", 1_000_000)   # Table 3: sparse, dense
         if self.labeler.order_bias + self.labeler.no_preference_rate > 1:
             raise ValueError("labeler.order_bias + labeler.no_preference_rate must be <= 1")
+        if self.sac.batch_size > self.sac.replay_capacity:
+            raise ValueError(f"sac.batch_size {self.sac.batch_size} > sac.replay_capacity {self.sac.replay_capacity}: "
+                             "the learner could never sample a batch")
+        if self.uses_labels:
+            problem = preference_model_problem(self.env.image_size, self.potential)
+            if problem:
+                raise ValueError(problem)
         return self
+
+    def warnings(self) -> list[str]:
+        """Combinations that run but are probably not what the user meant (the launcher prints them)."""
+        out = []
+        from common.envs import task_spec
+
+        if not self.uses_labels and (self.labeler.backend != "oracle" or self.labeler.external):
+            out.append(f"run.method={self.run.method} learns no r_ψ: labeler.backend={self.labeler.backend} "
+                       f"{'(external) ' if self.labeler.external else ''}is not used")
+        if self.uses_labels and task_spec(self.env.task).family == "kitchen" and self.potential.model == "cnn":
+            out.append("potential.model=cnn on a Franka Kitchen task: the paper uses resnet18 there (Table 2)")
+        if self.run.steps <= self.sac.initial_exploration_steps:
+            out.append(f"run.steps {self.run.steps} <= sac.initial_exploration_steps "
+                       f"{self.sac.initial_exploration_steps}: the run ends before SAC's first update")
+        return out
 
     @property
     def uses_labels(self) -> bool:
         """Methods that learn r_ψ from preference labels need images, a labeler and a trainer."""
         return self.run.method in ("rl-vlm-f", "vlm-pbrs")
+
+    def bus_options(self) -> dict[str, Any]:
+        """How a service of this run connects: follow the run's launcher unless told not to."""
+        return {"follow_launcher": self.run.name if self.run.follow_launcher else None,
+                "launcher_grace_s": self.run.launcher_grace_s}
 
     def resolved_device(self) -> str:
         if self.run.device != "auto":
@@ -211,6 +241,20 @@ class Config(_Section):
 
     def run_dir(self) -> Path:
         return Path(self.run.runs_dir) / self.run.name
+
+
+def preference_model_problem(image_size: int, p: "PotentialSettings") -> str | None:
+    """Why r_ψ cannot be built for this image size, found by arithmetic (no torch), or None."""
+    if p.model == "resnet18":
+        return None if image_size >= 32 else (f"env.image_size {image_size} is too small for ResNet-18 "
+                                              "(potential.model=resnet18 needs >= 32)")
+    n = image_size
+    for k, s in zip(p.kernels, p.strides):
+        n = (n - k) // s + 1      # an unpadded convolution's output size
+        if n < 1:
+            return (f"env.image_size {image_size} is too small for the preference CNN (potential.kernels "
+                    f"{p.kernels}, strides {p.strides}): raise env.image_size or change the kernels/strides")
+    return None
 
 
 def _default(section: BaseModel, name: str, value: Any) -> None:
@@ -288,9 +332,26 @@ def load_config(profile: str | None = None, files: list[str | Path] = (), overri
         lines = []
         for err in e.errors():
             where = ".".join(str(p) for p in err["loc"]) or "config"
+            if err["type"] == "extra_forbidden":
+                lines.append(f"  {where}: {_unknown_field(err['loc'])}")
+                continue
             got = f" (got {err['input']!r})" if "input" in err and not isinstance(err["input"], dict) else ""
-            lines.append(f"  {where}: {err['msg']}{got}")
+            lines.append(f"  {where}: {err['msg'].removeprefix('Value error, ')}{got}")
         raise ConfigError("invalid config:\n" + "\n".join(lines)) from None
+
+
+def _unknown_field(loc: tuple) -> str:
+    """'unknown field' with the valid names of its section and the nearest one, if any is close."""
+    import difflib
+
+    model: type[BaseModel] = Config
+    for part in loc[:-1]:
+        model = model.model_fields[part].annotation
+    valid = list(model.model_fields)
+    what = "section" if model is Config else f"field of {loc[-2]}"
+    close = difflib.get_close_matches(str(loc[-1]), valid, n=1, cutoff=0.6)
+    hint = f"did you mean {close[0]!r}? " if close else ""
+    return f"unknown {what} {loc[-1]!r}; {hint}valid: {', '.join(valid)}"
 
 
 def dump_config(cfg: Config, path: Path) -> None:

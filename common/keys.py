@@ -59,6 +59,20 @@ def alive(run: str, service: str, instance: str) -> str:
     return f"{_ns(run)}/alive/{service}/{instance}"
 
 
+def launcher_alive(run: str) -> str:
+    """The run's launcher token: every service of the run follows it and stops when it is gone."""
+    return f"{_ns(run)}/alive/launcher/*"
+
+
+def router_owner(owner: str, zid: str) -> str:
+    """A router's liveliness token, naming the run that owns it (``standalone``: no run)."""
+    return f"{ROOT}/router/{owner}/{zid}"
+
+
+def all_routers() -> str:
+    return f"{ROOT}/router/**"
+
+
 def all_alive(run: str) -> str:
     return f"{_ns(run)}/alive/**"
 
@@ -95,6 +109,10 @@ TOPOLOGY: tuple[Link, ...] = (
     Link("pbrs/<run>/control", "Control", "pub/sub", "launcher", "every service of the run"),
     Link("pbrs/<run>/alive/<service>/<id>", "liveliness token", "liveliness", "every service", "launcher, anyone"),
     Link("pbrs/labeler/<name>/alive/<id>", "liveliness token", "liveliness", "labeler", "potential trainers"),
+    Link("pbrs/<run>/alive/launcher/launcher", "liveliness token", "liveliness", "launcher",
+         "every service of the run (gone → the service stops: no orphans)"),
+    Link("pbrs/router/<owner>/<zid>", "liveliness token", "liveliness", "router (owner: a run or standalone)",
+         "launchers (a run on another run's router is warned)"),
 )
 
 

@@ -5,7 +5,9 @@ Messages are pydantic models. On the wire a message is a msgpack map
 ``{"dtype": str, "shape": [..], "data": bytes}`` (raw bytes, no copy through lists).
 
 ``decode`` is the only way in: a payload that is not msgpack, carries another type
-tag or schema version, or fails validation raises ``MessageRejected`` with a reason.
+tag or schema version, fails validation — or makes validation fail in any other way (an
+unhashable dtype, a nested map where a number belongs) — raises ``MessageRejected`` with a
+reason, and nothing else.
 Services count and log those rejections (see ``common.transport``); they never crash.
 """
 
@@ -48,8 +50,8 @@ def _array_in(value: Any) -> np.ndarray:
 
 
 def _array_out(a: np.ndarray) -> dict[str, Any]:
-    a = np.ascontiguousarray(a)
-    return {"dtype": a.dtype.name, "shape": list(a.shape), "data": a.tobytes()}
+    a = np.asarray(a)      # (np.ascontiguousarray would turn a 0-d array into shape (1,))
+    return {"dtype": a.dtype.name, "shape": list(a.shape), "data": a.tobytes(order="C")}
 
 
 Array = Annotated[np.ndarray, PlainValidator(_array_in), PlainSerializer(_array_out)]
@@ -120,6 +122,16 @@ class TransitionChunk(Message):
     def steps(self) -> int:
         return int(self.obs.shape[0])
 
+    def head(self, n: int) -> "TransitionChunk":
+        """The first ``n`` rows (and the start images of the episodes that open among them)."""
+        if n >= self.steps:
+            return self
+        k = int(self.episode_start[:n].sum())
+        rows = ("obs", "action", "reward", "dense_reward", "next_obs", "terminated", "truncated", "success",
+                "episode", "episode_start", "next_image", "next_truth")
+        return self.model_copy(update={**{r: getattr(self, r)[:n] for r in rows},
+                                       "start_images": self.start_images[:k], "start_truth": self.start_truth[:k]})
+
     @property
     def stream(self) -> str:
         """One actor process's sequence of chunks: ``<actor>/<incarnation>``."""
@@ -141,6 +153,7 @@ class Weights(Message):
     TAG: ClassVar[str] = "weights"
     kind: Literal["policy", "potential"]
     version: int = Field(ge=1)
+    incarnation: str = ""       # the publishing process's start id: versions compare within one incarnation
     env_steps: int = 0
     tensors: dict[str, Array]
     meta: dict[str, Any] = {}   # e.g. network shape, labels used
@@ -243,5 +256,5 @@ def decode(payload: bytes | bytearray | memoryview, expected: type[M]) -> M:
         first = e.errors()[0]
         where = ".".join(str(p) for p in first["loc"]) or "message"
         raise MessageRejected(f"{expected.TAG}: {where}: {first['msg']} ({e.error_count()} errors)") from None
-    except ValueError as e:
-        raise MessageRejected(f"{expected.TAG}: {e}") from None
+    except Exception as e:  # noqa: BLE001 — any other failure of a hostile payload is a rejection too
+        raise MessageRejected(f"{expected.TAG}: {type(e).__name__}: {e}") from None

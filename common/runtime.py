@@ -1,4 +1,11 @@
-"""What every service entry point shares: command line, config, logging, signals."""
+"""What every service entry point shares: command line, config, logging, signals, exit codes.
+
+A service never outlives its failure: ``service_main`` turns any uncaught exception into a
+non-zero exit with the traceback in the log and one ``FATAL`` line the launcher quotes, and
+leaves by ``os._exit`` so that Zenoh's threads cannot keep a broken process alive. The exit
+code says whether a restart can help (``EXIT_CRASH``, ``EXIT_ROUTER_LOST``) or not
+(``EXIT_CONFIG``: the same config fails the same way; ``EXIT_ORPHANED``: the run is over).
+"""
 
 from __future__ import annotations
 
@@ -8,10 +15,93 @@ import os
 import signal
 import sys
 import threading
+import traceback
 from collections.abc import Callable
 from pathlib import Path
 
 from common.config import Config, ConfigError, load_config
+
+log = logging.getLogger("runtime")
+
+EXIT_OK = 0
+EXIT_CRASH = 1          # an uncaught exception: a restart may help
+EXIT_CONFIG = 2         # the config (or the install) cannot run: a restart cannot help
+EXIT_ROUTER_LOST = 3    # no Zenoh router for longer than zenoh.router_timeout_s
+EXIT_ORPHANED = 4       # the run's launcher is gone: the run is over
+EXIT_NAMES = {EXIT_OK: "ok", EXIT_CRASH: "crashed", EXIT_CONFIG: "config error",
+              EXIT_ROUTER_LOST: "router lost", EXIT_ORPHANED: "launcher gone"}
+FATAL_MARK = "FATAL"    # the one log line that names a service's failure (the launcher quotes it)
+
+
+class ServiceFailure(Exception):
+    """A failure that ends the service with a given exit code (router lost, launcher gone, …)."""
+
+    def __init__(self, message: str, code: int = EXIT_CRASH):
+        super().__init__(message)
+        self.code = code
+
+
+class InjectedFault(RuntimeError):
+    """Raised by ``fault_point`` when PBRS_FAULT names this service and place (tests only)."""
+
+
+def fault_point(service: str, where: str) -> None:
+    """Test hook: ``PBRS_FAULT=<service>:<where>`` makes that service raise there.
+
+    ``where`` is ``start`` (before the service's main) or ``loop`` (inside its loop); a third
+    part ``config`` raises a ConfigError instead of a crash, e.g. ``learner:start:config``."""
+    spec = os.environ.get("PBRS_FAULT", "")
+    for item in filter(None, spec.split(",")):
+        parts = item.split(":")
+        if parts[:2] == [service, where]:
+            if parts[2:] == ["config"]:
+                raise ConfigError(f"injected config error in {service} at {where} (PBRS_FAULT)")
+            raise InjectedFault(f"injected fault in {service} at {where} (PBRS_FAULT)")
+
+
+def exit_code_for(exc: BaseException) -> int:
+    if isinstance(exc, ServiceFailure):
+        return exc.code
+    if isinstance(exc, ConfigError):
+        return EXIT_CONFIG
+    if isinstance(exc, SystemExit):
+        return exc.code if isinstance(exc.code, int) else (EXIT_OK if exc.code is None else EXIT_CONFIG)
+    return EXIT_CRASH
+
+
+def hard_exit(code: int) -> None:
+    """Leave now, whatever threads are still running (Zenoh's are not daemons)."""
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
+
+
+_failsafe_armed = False
+
+
+def arm_failsafe() -> None:
+    """From now on, a failure reported by ``fail_process`` ends the process even if its main
+    thread is stuck (a blocking get, a full queue): service processes call this, tests do not."""
+    global _failsafe_armed
+    _failsafe_armed = True
+
+
+def fail_process(exc: ServiceFailure, grace_s: float = 5.0) -> None:
+    """Called from a background thread that found a fatal condition (router lost, launcher gone,
+    a handler that broke). The main loop sees it through ``Bus.should_stop`` and exits cleanly; if
+    it has not within ``grace_s``, the process is ended here."""
+    if not _failsafe_armed:
+        return
+
+    def last_resort() -> None:
+        log.error("%s %s: %s (main loop did not stop within %.0fs)", FATAL_MARK, EXIT_NAMES.get(exc.code, "failed"),
+                  exc, grace_s)
+        hard_exit(exc.code)
+
+    t = threading.Timer(grace_s, last_resort)
+    t.daemon = True
+    t.start()
 
 
 def save_atomic(obj: object, path: Path) -> None:
@@ -35,7 +125,7 @@ def config_from_args(args: argparse.Namespace) -> Config:
         return load_config(args.profile, args.config, args.overrides)
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
-        raise SystemExit(2) from None
+        raise SystemExit(EXIT_CONFIG) from None
 
 
 def setup_logging(name: str) -> None:
@@ -57,6 +147,7 @@ def stop_event() -> threading.Event:
 
 def service_main(name: str, main: Callable[[Config, argparse.Namespace, threading.Event], None],
                  extra: Callable[[argparse.ArgumentParser], None] | None = None) -> None:
+    """Parse, configure, run ``main`` — and always leave with an exit code that tells the truth."""
     parser = argparse.ArgumentParser(prog=f"python -m services.{name}")
     add_config_args(parser)
     if extra:
@@ -64,5 +155,16 @@ def service_main(name: str, main: Callable[[Config, argparse.Namespace, threadin
     args = parser.parse_args()
     setup_logging(args.__dict__.get("id") or name)
     os.environ.setdefault("MUJOCO_GL", "egl")
-    cfg = config_from_args(args)
-    main(cfg, args, stop_event())
+    arm_failsafe()
+    code = EXIT_OK
+    try:
+        cfg = config_from_args(args)
+        fault_point(name, "start")
+        main(cfg, args, stop_event())
+    except BaseException as e:  # noqa: BLE001 — every way out is reported, then the process ends
+        code = exit_code_for(e)
+        if code != EXIT_OK:
+            if not isinstance(e, (SystemExit, ServiceFailure)):
+                log.error("uncaught exception in %s:\n%s", name, "".join(traceback.format_exception(e)).rstrip())
+            log.error("%s %s: %s: %s", FATAL_MARK, EXIT_NAMES.get(code, "failed"), type(e).__name__, e)
+    hard_exit(code)

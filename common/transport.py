@@ -17,11 +17,13 @@ import uuid
 from collections.abc import Callable
 from typing import TypeVar
 
+import numpy as np
 import zenoh
 
 from common import keys
 from common.config import ZenohSettings
 from common.messages import Control, Message, MessageRejected, Metrics, TransitionChunk, Weights, decode, encode
+from common.runtime import EXIT_ORPHANED, EXIT_ROUTER_LOST, ServiceFailure, fail_process
 
 log = logging.getLogger(__name__)
 M = TypeVar("M", bound=Message)
@@ -58,22 +60,98 @@ def endpoint_free(endpoint: str) -> bool:
 
 
 class Bus:
-    """One service's view of Zenoh: typed publish/subscribe/query plus rejection counting."""
+    """One service's view of Zenoh: typed publish/subscribe/query plus rejection counting.
 
-    def __init__(self, settings: ZenohSettings, run: str, service: str, instance: str | None = None):
+    It also watches what the service depends on (a thread, every ``WATCH_S``):
+      - the router (client mode): lost → a warning at once, then reconnect attempts for
+        ``zenoh.router_timeout_s``; still lost → the service fails with EXIT_ROUTER_LOST;
+      - with ``follow_launcher``, the run's launcher token: gone (while the router is there) for
+        ``launcher_grace_s`` → the service fails with EXIT_ORPHANED, so nothing outlives its run.
+    A failure is raised by ``should_stop`` in the service loop; a process that armed the
+    failsafe (``common.runtime``) is ended even if its loop is stuck.
+    """
+
+    WATCH_S = 0.25
+
+    def __init__(self, settings: ZenohSettings, run: str, service: str, instance: str | None = None, *,
+                 follow_launcher: str | None = None, launcher_grace_s: float = 5.0):
         self.run, self.service = run, service
         self.instance = instance or service
         self.incarnation = uuid.uuid4().hex[:12]
+        self.settings = settings
         self.session = zenoh.open(zenoh_config(settings))
         self.rejected = 0
         self._rejected_lock = threading.Lock()
         self._last_reject_log = 0.0
+        self._last_env_step = 0
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._keep: list[object] = []   # declared entities live as long as the bus
         self.stop_requested = threading.Event()
+        self.failure: ServiceFailure | None = None
+        self.router_lost_since: float | None = None   # monotonic time the router went away, None: connected
+        self._closed = threading.Event()
         if run:
             self._keep.append(self.session.liveliness().declare_token(keys.alive(run, service, self.instance)))
             self.subscribe(keys.control(run), Control, self._on_control)
+        self._follow, self._grace_s = follow_launcher, launcher_grace_s
+        self._launchers: set[str] = set()
+        if follow_launcher:
+            self._keep.append(self.session.liveliness().declare_subscriber(
+                keys.launcher_alive(follow_launcher), self._on_launcher, history=True))
+        if settings.mode == "client" or follow_launcher:
+            threading.Thread(target=self._watch, name=f"{service}-watch", daemon=True).start()
+
+    # ------------------------------------------------------------- failure
+    def fail(self, exc: ServiceFailure) -> None:
+        """A fatal condition found off the main loop: remembered, logged, raised by should_stop."""
+        if self.failure is not None:
+            return
+        self.failure = exc
+        log.error("%s: %s", self.service, exc)
+        fail_process(exc)
+
+    def should_stop(self, stop: threading.Event | None = None) -> bool:
+        """True when the service should end cleanly; raises the failure that ends it otherwise."""
+        if self.failure is not None:
+            raise self.failure
+        return self.stop_requested.is_set() or (stop is not None and stop.is_set())
+
+    def connected(self) -> bool:
+        return self.settings.mode != "client" or bool(list(self.session.info.routers_zid()))
+
+    def _on_launcher(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        if sample.kind == zenoh.SampleKind.PUT:
+            self._launchers.add(key)
+        else:
+            self._launchers.discard(key)
+
+    def _watch(self) -> None:
+        absent_since = time.monotonic()
+        while not self._closed.wait(self.WATCH_S):
+            now = time.monotonic()
+            try:
+                up = self.connected()
+            except Exception:  # the session is closing
+                return
+            if not up:
+                if self.router_lost_since is None:
+                    self.router_lost_since = now
+                    log.warning("%s: lost the Zenoh router %s; trying to reconnect for up to %.0fs",
+                                self.service, ", ".join(self.settings.connect), self.settings.router_timeout_s)
+                elif self.settings.router_timeout_s and now - self.router_lost_since > self.settings.router_timeout_s:
+                    self.fail(ServiceFailure(f"router lost: no Zenoh router at {', '.join(self.settings.connect)} "
+                                             f"for {now - self.router_lost_since:.0f}s", EXIT_ROUTER_LOST))
+                absent_since = now       # a launcher cannot be seen without a router: not its absence
+                continue
+            if self.router_lost_since is not None:
+                log.warning("%s: Zenoh router back after %.1fs", self.service, now - self.router_lost_since)
+                self.router_lost_since = None
+            if self._follow is None or self._launchers:
+                absent_since = now
+            elif now - absent_since > self._grace_s:
+                self.fail(ServiceFailure(f"launcher gone: run {self._follow!r} has had no launcher for "
+                                         f"{now - absent_since:.0f}s; stopping", EXIT_ORPHANED))
 
     # ------------------------------------------------------------- rejections
     def reject(self, where: str, reason: str) -> None:
@@ -89,14 +167,12 @@ class Bus:
         def on_sample(sample: zenoh.Sample) -> None:
             key = str(sample.key_expr)
             try:
-                msg = decode(sample.payload.to_bytes(), expected)
-            except MessageRejected as e:
+                deliver(decode(sample.payload.to_bytes(), expected))
+            except MessageRejected as e:     # malformed, or refused by the handler's own checks
                 self.reject(key, str(e))
-                return
-            try:
-                deliver(msg)
-            except Exception:  # a bug in a handler must not kill Zenoh's thread
+            except Exception as e:  # noqa: BLE001 — a broken handler breaks the service: fail loudly
                 log.exception("%s: handler for %s failed", self.service, key)
+                self.fail(ServiceFailure(f"handler for {key} failed: {type(e).__name__}: {e}"))
         return on_sample
 
     # ------------------------------------------------------------- pub/sub
@@ -164,6 +240,7 @@ class Bus:
         self._keep.append(self.session.declare_queryable(key, on_query))
 
     def metrics(self, env_step: int, values: dict[str, float]) -> None:
+        self._last_env_step = int(env_step)
         values = {**values, "messages/rejected": float(self.rejected)}
         self.publish(keys.metrics(self.run, self.instance),
                      Metrics(source=self.instance, env_step=int(env_step), wall_time=time.time(), values=values))
@@ -174,6 +251,16 @@ class Bus:
             self.stop_requested.set()
 
     def close(self) -> None:
+        """Last word (the final rejection count, so the run's summary has every service's), then close."""
+        self._closed.set()
+        if self.run:
+            try:
+                final = Metrics(source=self.instance, env_step=self._last_env_step, wall_time=time.time(),
+                                values={"messages/rejected": float(self.rejected)})
+                self.session.put(keys.metrics(self.run, self.instance), encode(final),
+                                 congestion_control=zenoh.CongestionControl.BLOCK)
+            except Exception:  # the router is gone: nobody to tell
+                pass
         self._keep.clear()
         self._publishers.clear()
         try:
@@ -197,32 +284,74 @@ class FirstDelivery:
         return True
 
 
-class LatestWeights:
-    """Keeps only the newest version of a weights stream: subscription + a query for late joiners."""
+WeightsTemplate = dict[str, tuple[tuple[int, ...], str]]   # tensor name -> (shape, dtype name)
 
-    def __init__(self, bus: Bus, key: str):
-        self._bus, self._key = bus, key
+
+def weights_template(state_dict: dict) -> WeightsTemplate:
+    """What a receiver's model expects: names, shapes and dtypes of its state dict."""
+    return {k: (tuple(v.shape), str(v.dtype).removeprefix("torch.")) for k, v in state_dict.items()}
+
+
+def check_weights(msg: Weights, kind: str, template: WeightsTemplate | None) -> str | None:
+    """Why ``msg`` cannot be loaded into the receiver's model, or None if it can."""
+    if msg.kind != kind:
+        return f"weights of kind {msg.kind!r} on the {kind} key"
+    if template is None:
+        return None
+    if set(msg.tensors) != set(template):
+        missing, extra = sorted(set(template) - set(msg.tensors)), sorted(set(msg.tensors) - set(template))
+        return f"{kind} weights: tensor names differ (missing {missing[:3]}, unexpected {extra[:3]})"
+    for name, (shape, dtype) in template.items():
+        a = msg.tensors[name]
+        if tuple(a.shape) != shape or a.dtype.name != dtype:
+            return f"{kind} weights: {name} is {a.dtype.name}{list(a.shape)}, the model needs {dtype}{list(shape)}"
+        if a.dtype.kind == "f" and not np.isfinite(a).all():
+            return f"{kind} weights: {name} has non-finite values"
+    return None
+
+
+class LatestWeights:
+    """Keeps only the newest version of a weights stream: subscription + a query for late joiners.
+
+    Every message is checked against the receiver's model (kind, tensor names, shapes, dtypes,
+    finite values) before it is adopted; a mismatch is a counted rejection, never a crash.
+    Versions compare within one publisher incarnation: a message from another incarnation (a
+    restarted learner or trainer) is adopted as the newest, so a bogus huge version holds a
+    receiver only until the genuine publisher's next message.
+    """
+
+    def __init__(self, bus: Bus, key: str, kind: str, template: WeightsTemplate | None = None):
+        self._bus, self._key, self._kind, self._template = bus, key, kind, template
         self._lock = threading.Lock()
         self._latest: Weights | None = None
+        self._fresh = False
         self._taken = 0
         bus.subscribe(key, Weights, self._offer)
 
     def _offer(self, msg: Weights) -> None:
+        problem = check_weights(msg, self._kind, self._template)
+        if problem is not None:
+            raise MessageRejected(problem)
         with self._lock:
-            if self._latest is None or msg.version > self._latest.version:
-                self._latest = msg
+            cur = self._latest
+            if cur is None or msg.incarnation != cur.incarnation or msg.version > cur.version:
+                self._latest, self._fresh = msg, True
 
     def fetch(self, timeout_s: float = 2.0) -> None:
         """Ask whoever serves the key for its newest value (once at start, or after a gap)."""
         msg = self._bus.request(self._key, None, Weights, timeout_s)
         if msg is not None:
-            self._offer(msg)
+            try:
+                self._offer(msg)
+            except MessageRejected as e:
+                self._bus.reject(self._key, str(e))
 
     def take_new(self) -> Weights | None:
-        """The newest weights if newer than the last taken, else None."""
+        """The newest weights if not taken yet, else None."""
         with self._lock:
-            if self._latest is None or self._latest.version <= self._taken:
+            if not self._fresh:
                 return None
+            self._fresh = False
             self._taken = self._latest.version
             return self._latest
 

@@ -25,9 +25,9 @@ from common import keys
 from common.config import Config
 from common.envs import TaskEnv
 from common.messages import Credit, TransitionChunk, encode
-from common.runtime import service_main
+from common.runtime import fault_point, service_main
 from common.sac import Actor
-from common.transport import Bus, LatestWeights
+from common.transport import Bus, LatestWeights, weights_template
 
 _BLOCK = zenoh.CongestionControl.BLOCK
 
@@ -88,11 +88,11 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
     env = TaskEnv(cfg.env.task, image_size=cfg.env.image_size, seed=cfg.run.seed * 1000 + index,
                   render=render, shadows=cfg.env.shadows)
     no_image = np.zeros((0, 0, 3), np.uint8)
-    bus = Bus(cfg.zenoh, run, "actor", actor_id)
+    bus = Bus(cfg.zenoh, run, "actor", actor_id, **cfg.bus_options())
     stream = f"{actor_id}/{bus.incarnation}"
-    policy_source = LatestWeights(bus, keys.policy(run))
-    policy_source.fetch()
     pi = Actor(env.obs_dim, env.act_dim, env.action_low, env.action_high, cfg.sac.hidden, cfg.sac.layers)
+    policy_source = LatestWeights(bus, keys.policy(run), "policy", weights_template(pi.state_dict()))
+    policy_source.fetch()
     policy_version = 0
     credit = {"acked": -1}
     credit_lock = threading.Lock()
@@ -136,7 +136,7 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
     def wait_for_credit() -> float:
         """Block while too many chunks are unacked; re-send stale ones. Returns seconds waited."""
         t0 = time.monotonic()
-        while not (stop.is_set() or bus.stop_requested.is_set()):
+        while not bus.should_stop(stop):
             with credit_lock:
                 acked = credit["acked"]
             for s in [s for s in outbox if s <= acked]:
@@ -153,7 +153,8 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
         return time.monotonic() - t0
 
     try:
-        while not (stop.is_set() or bus.stop_requested.is_set()):
+        while not bus.should_stop(stop):
+            fault_point("actor", "loop")
             weights = policy_source.take_new()
             if weights is not None:
                 pi.load_state_dict({k: torch.from_numpy(np.array(v)) for k, v in weights.tensors.items()})

@@ -17,9 +17,9 @@ import torch
 from common import keys
 from common.config import Config
 from common.envs import TaskEnv
-from common.runtime import service_main
+from common.runtime import fault_point, service_main
 from common.sac import Actor
-from common.transport import Bus, LatestWeights
+from common.transport import Bus, LatestWeights, weights_template
 
 log = logging.getLogger("evaluator")
 
@@ -50,20 +50,24 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
     torch.set_num_threads(1)
     run = cfg.run.name
     env = TaskEnv(cfg.env.task, image_size=16, seed=cfg.run.seed + 10_007, render=False)
-    bus = Bus(cfg.zenoh, run, "evaluator")
-    source = LatestWeights(bus, keys.policy(run))
-    source.fetch()
+    bus = Bus(cfg.zenoh, run, "evaluator", **cfg.bus_options())
     pi = Actor(env.obs_dim, env.act_dim, env.action_low, env.action_high, cfg.sac.hidden, cfg.sac.layers)
+    source = LatestWeights(bus, keys.policy(run), "policy", weights_template(pi.state_dict()))
+    source.fetch()
     next_at = cfg.eval.every_steps
+    count = 0
     try:
-        while not (stop.is_set() or bus.stop_requested.is_set()):
+        while not bus.should_stop(stop):
+            fault_point("evaluator", "loop")
             w = source.take_new()
             if w is None or w.env_steps < next_at:
                 stop.wait(0.2)
                 continue
             pi.load_state_dict({k: torch.from_numpy(np.array(v)) for k, v in w.tensors.items()})
             result = evaluate(env, pi, cfg.eval.episodes, cfg.sac.gamma)
+            count += 1
             result["eval/policy_version"] = float(w.version)
+            result["eval/count"] = float(count)
             bus.metrics(w.env_steps, result)
             log.info("eval at %d env steps (policy v%d): discounted return %.3f, success %.2f",
                      w.env_steps, w.version, result["eval/return_discounted"], result["eval/success_rate"])

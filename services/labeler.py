@@ -33,7 +33,7 @@ from common.config import Config
 from common.labeling import PairBatch, make_backend
 from common.messages import LabelReply, LabelRequest, MessageRejected, Metrics, decode, encode
 from common.oracle import preference
-from common.runtime import service_main
+from common.runtime import EXIT_CONFIG, fault_point, service_main
 from common.transport import Bus, endpoint_free, zenoh_config
 from common.vlm.base import BackendUnavailable
 from common.vlm.prompts import TemplateError
@@ -43,19 +43,21 @@ log = logging.getLogger("labeler")
 
 
 def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
+    standalone = getattr(args, "router", False)
     if cfg.labeler.external:
         log.info("labeler.external=true: this run uses the standalone labeler %r; idle", cfg.labeler.name)
-        stop.wait()
+        stop.wait()      # (the launcher starts no labeler for such a run)
         return
-    router = _maybe_router(cfg) if getattr(args, "router", False) else None
+    router = _maybe_router(cfg) if standalone else None
     try:
         backend = make_backend(cfg.labeler)
     except (BackendUnavailable, TemplateError) as e:   # e.g. vllm not installed: say what to do, no traceback
         log.error("labeler backend %r cannot start: %s", cfg.labeler.backend, e)
         if router is not None:
             router.close()
-        raise SystemExit(2) from None
-    bus = Bus(cfg.zenoh, "", "labeler")
+        raise SystemExit(EXIT_CONFIG) from None
+    # a labeler started by a run's launcher ends with that run; a standalone one serves any run
+    bus = Bus(cfg.zenoh, "", "labeler", **({} if standalone else cfg.bus_options()))
     token = bus.session.liveliness().declare_token(keys.labeler_alive(cfg.labeler.name, bus.incarnation))
     pending: queue.Queue[tuple[zenoh.Query, LabelRequest, float]] = queue.Queue()
     vlm = not getattr(backend, "uses_truth", False)
@@ -81,10 +83,19 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
     queryable = bus.session.declare_queryable(key, on_query)
     stats = LabelerStats()
     t_report = time.monotonic()
+
+    def report(now: float) -> None:
+        runs = set(stats.runs) | ({cfg.run.name} if not standalone else set())
+        for run in runs:
+            values = {**stats.snapshot(run, now), "messages/rejected": float(bus.rejected)}
+            bus.publish(keys.metrics(run, "labeler"),
+                        Metrics(source="labeler", env_step=0, wall_time=time.time(), values=values), block=True)
+
     log.info("labeler %r (%s backend%s) answering on %s", cfg.labeler.name, backend.name,
              f", model {cfg.labeler.model}" if vlm else "", key)
     try:
-        while not stop.is_set():
+        while not bus.should_stop(stop):
+            fault_point("labeler", "loop")
             try:
                 batch = [pending.get(timeout=0.1)]
             except queue.Empty:
@@ -103,12 +114,10 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
                 batch.clear()
             now = time.monotonic()
             if now - t_report >= cfg.labeler.metrics_every_s:
-                for run in list(stats.runs):
-                    values = {**stats.snapshot(run, now), "messages/rejected": float(bus.rejected)}
-                    bus.publish(keys.metrics(run, "labeler"),
-                                Metrics(source="labeler", env_step=0, wall_time=time.time(), values=values))
+                report(now)
                 t_report = now
     finally:
+        report(time.monotonic())      # last word: the final counts reach every run's summary
         del queryable, token
         bus.close()
         close = getattr(backend, "close", None)

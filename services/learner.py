@@ -26,9 +26,9 @@ from common.envs import TaskEnv
 from common.messages import Credit, TransitionChunk, Weights
 from common.preference import Potential, build_preference_model
 from common.replay import ReplayBuffer
-from common.runtime import save_atomic, service_main
+from common.runtime import fault_point, save_atomic, service_main
 from common.sac import SAC
-from common.transport import Bus, FirstDelivery, LatestWeights
+from common.transport import Bus, FirstDelivery, LatestWeights, weights_template
 
 log = logging.getLogger("learner")
 
@@ -44,12 +44,17 @@ def _env_dims(task: str) -> tuple[int, int, np.ndarray, np.ndarray]:
 REWARD_MODE = {"sparse": "sparse", "dense": "dense", "vlm-pbrs": "pbrs", "rl-vlm-f": "learned"}
 
 
+def preference_model(cfg: Config) -> torch.nn.Module:
+    """r_ψ as this run's config builds it (untrained)."""
+    p = cfg.potential
+    return build_preference_model(cfg.env.image_size, p.kernels, p.channels, p.strides, p.model)
+
+
 def potential_from_weights(w: Weights, cfg: Config, device: str) -> Potential:
     """VLM-PBRS: Φ = λσ(r_ψ) (Eq. 6); RL-VLM-F: the learned reward σ(r_ψ) itself."""
-    p = cfg.potential
-    model = build_preference_model(cfg.env.image_size, p.kernels, p.channels, p.strides, p.model)
+    model = preference_model(cfg)
     model.load_state_dict({k: torch.from_numpy(np.array(v)) for k, v in w.tensors.items()})
-    return Potential(model, p.lam if cfg.run.method == "vlm-pbrs" else 1.0, device)
+    return Potential(model, cfg.potential.lam if cfg.run.method == "vlm-pbrs" else 1.0, device)
 
 
 class Learner:
@@ -70,6 +75,7 @@ class Learner:
         self.policy_version = 0
         self.policy_msg: Weights | None = None
         self.delivery = FirstDelivery()
+        self.over_budget = 0                          # env steps that arrived after run.steps: dropped
         self.acked: dict[str, int] = {}
         self.pending: deque[tuple[str, int, int]] = deque()  # (stream, seq, updates needed before ack)
         self.relabel_started = 0.0
@@ -103,6 +109,11 @@ class Learner:
             return
         if not self.delivery.is_new(chunk):
             return                      # a re-send we already have: the next Credit acknowledges it again
+        room = self.cfg.run.steps - self.env_steps
+        if room <= 0:                   # past the budget: never trained on, never acknowledged (actors wait)
+            self.over_budget += chunk.steps
+            return
+        chunk = chunk.head(room)        # the budget holds even with no launcher to stop the run
         self.buffer.add(stream, chunk.obs, chunk.action, chunk.reward, chunk.next_obs, chunk.terminated,
                         chunk.truncated, chunk.episode, chunk.episode_start, chunk.next_image, chunk.start_images,
                         chunk.dense_reward)
@@ -155,7 +166,8 @@ class Learner:
                   "learner/env_steps": float(self.env_steps), "replay/size": float(self.buffer.size),
                   "potential/version": float(self.buffer.version), "learner/relabels": float(self.buffer.relabels),
                   "learner/policy_version": float(self.policy_version),
-                  "learner/duplicate_chunks": float(self.delivery.duplicates)}
+                  "learner/duplicate_chunks": float(self.delivery.duplicates),
+                  "learner/steps_over_budget": float(self.over_budget)}
         values.update({f"sac/{k}": float(v) for k, v in info.items()})
         self.bus.metrics(self.env_steps, {k: v for k, v in values.items() if v == v})   # NaN: not measured
 
@@ -166,6 +178,7 @@ class Learner:
     def publish_policy(self) -> None:
         self.policy_version += 1
         self.policy_msg = Weights(kind="policy", version=self.policy_version, env_steps=self.env_steps,
+                                  incarnation=self.bus.incarnation,
                                   tensors={k: v.numpy() for k, v in self.sac.policy_state_dict().items()},
                                   meta={"updates": self.sac.updates})
         self.bus.publish(keys.policy(self.cfg.run.name), self.policy_msg)
@@ -176,10 +189,11 @@ class Learner:
 def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
     torch.set_num_threads(cfg.sac.torch_threads)
     run = cfg.run.name
-    bus = Bus(cfg.zenoh, run, "learner")
+    bus = Bus(cfg.zenoh, run, "learner", **cfg.bus_options())
     learner = Learner(cfg, bus)
     chunks = bus.subscribe_queue(keys.all_transitions(run), TransitionChunk)
-    potential = LatestWeights(bus, keys.potential(run)) if cfg.uses_labels else None
+    potential = (LatestWeights(bus, keys.potential(run), "potential", weights_template(preference_model(cfg).state_dict()))
+                 if cfg.uses_labels else None)
     bus.serve_latest(keys.policy(run), lambda: learner.policy_msg)
     if potential is not None:
         potential.fetch()
@@ -190,7 +204,8 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
              learner.device, cfg.sac.replay_capacity, learner.buffer.image_shape[0], cfg.sac.batch_size,
              cfg.sac.updates_per_step)
     try:
-        while not (stop.is_set() or bus.stop_requested.is_set()):
+        while not bus.should_stop(stop):
+            fault_point("learner", "loop")
             w = potential.take_new() if potential is not None else None
             if w is not None:
                 learner.on_potential(w)

@@ -26,7 +26,7 @@ from common.config import Config
 from common.envs import task_spec
 from common.messages import LabelReply, LabelRequest, TransitionChunk, Weights
 from common.preference import LOSSES, build_preference_model, preference_accuracy
-from common.runtime import save_atomic, service_main
+from common.runtime import fault_point, save_atomic, service_main
 from common.transport import Bus, FirstDelivery
 
 log = logging.getLogger("potential_trainer")
@@ -160,7 +160,7 @@ class PotentialTrainer:
                                truth0=r.truth[i], truth1=r.truth[j])
         key = keys.labeler_queries(self.cfg.labeler.name)
         delay = 0.5
-        while not (stop.is_set() or self.bus.stop_requested.is_set()):
+        while not self.bus.should_stop(stop):
             reply = self.bus.request(key, request, LabelReply, self.cfg.labeler.timeout_s)
             if reply is not None and reply.request_id == request.request_id and len(reply.labels) == m:
                 self.dataset.add(request.images0, request.images1, np.asarray(reply.labels, np.int8),
@@ -201,6 +201,7 @@ class PotentialTrainer:
 
     def _make_weights(self) -> None:
         self.weights = Weights(kind="potential", version=self.version, env_steps=self.env_steps,
+                               incarnation=self.bus.incarnation,
                                tensors={k: v.detach().cpu().numpy() for k, v in self.model.state_dict().items()},
                                meta={"labels": self.dataset.count, "image_size": self.cfg.env.image_size})
 
@@ -215,7 +216,7 @@ class PotentialTrainer:
 def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
     torch.set_num_threads(cfg.potential.torch_threads)
     run = cfg.run.name
-    bus = Bus(cfg.zenoh, run, "potential_trainer")
+    bus = Bus(cfg.zenoh, run, "potential_trainer", **cfg.bus_options())
     trainer = PotentialTrainer(cfg, bus)
     chunks = bus.subscribe_queue(keys.all_transitions(run), TransitionChunk)
     bus.serve_latest(keys.potential(run), lambda: trainer.weights)
@@ -233,7 +234,8 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
             "potential/reservoir": float(trainer.reservoir.size), **trainer.stats})
 
     try:
-        while not (stop.is_set() or bus.stop_requested.is_set()):
+        while not bus.should_stop(stop):
+            fault_point("potential_trainer", "loop")
             try:
                 trainer.ingest(chunks.get(timeout=0.1))
                 while True:

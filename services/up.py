@@ -1,15 +1,20 @@
 """Launcher (`make up`): one run of VLM-PBRS, every service its own process over Zenoh.
 
-Starts the router, the labeler, the potential trainer, the learner, the evaluator and the
-actors; records every service's metrics into ``runs/<run>/metrics.csv`` (long format) and a
-TensorBoard event file; shows progress; restarts a service that dies; stops everything at the
-env-step budget, on Ctrl-C or on SIGTERM, and prints a summary.
+Checks the config and what it needs before anything starts; starts the router, the labeler, the
+potential trainer, the learner, the evaluator and the actors; records every service's metrics
+into ``runs/<run>/metrics.csv`` (long format) and a TensorBoard event file; shows progress;
+restarts a service that crashed (not one whose config cannot work); stops everything at the
+env-step budget, on Ctrl-C or SIGTERM, or when a part failed for good — and then checks what
+the method implies before it calls the run ``ok`` in ``summary.json``.
+
+Exit code: 0 ok, 1 failed, 2 config error (nothing started), 130 interrupted.
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import importlib.util
 import json
 import logging
 import os
@@ -21,17 +26,22 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import yaml
 import zenoh
 
 from common import keys
 from common.config import Config, dump_config
 from common.messages import Control, Credit, Metrics, RunInfo
-from common.runtime import add_config_args, config_from_args, setup_logging, stop_event
+from common.runtime import (EXIT_CONFIG, EXIT_CRASH, EXIT_NAMES, EXIT_OK, EXIT_ROUTER_LOST, FATAL_MARK,
+                            add_config_args, config_from_args, setup_logging, stop_event)
 from common.transport import Bus, endpoint_free
 
 log = logging.getLogger("up")
 _PUT = zenoh.SampleKind.PUT
-MAX_RESTARTS = 3
+MAX_RESTARTS = 3          # crashes of one service before the run fails
+MAX_CLEAN_EXITS = 10      # exits with code 0 that nobody asked for (restarted, not counted as crashes)
+EXIT_INTERRUPTED = 130
+LOG_TAIL = 15             # lines of a failed service's log printed with the failure
 
 
 @dataclass
@@ -40,7 +50,9 @@ class Child:
     argv: list[str]
     log_path: Path
     proc: subprocess.Popen | None = None
-    restarts: int = 0
+    restarts: int = 0         # crashes restarted
+    clean_exits: int = 0      # exits with code 0 while the run went on
+    killed: bool = False      # did not stop when asked and was killed
 
     def start(self, env: dict[str, str]) -> None:
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
@@ -51,6 +63,20 @@ class Child:
 
     def alive(self) -> bool:
         return self.proc is not None and self.proc.poll() is None
+
+    def failure_line(self) -> str:
+        """The service's own account of why it ended (its FATAL line), else its last log line."""
+        lines = self.tail(400)
+        fatal = [ln for ln in lines if f" {FATAL_MARK} " in ln]
+        if fatal:
+            return fatal[-1].split(f" {FATAL_MARK} ", 1)[1].strip()
+        return lines[-1].strip() if lines else "(empty log)"
+
+    def tail(self, n: int = LOG_TAIL) -> list[str]:
+        try:
+            return self.log_path.read_text(errors="replace").splitlines()[-n:]
+        except OSError:
+            return []
 
 
 class Recorder:
@@ -96,118 +122,269 @@ def _children(cfg: Config, cfg_path: Path, run_dir: Path) -> list[Child]:
     base = [sys.executable, "-m"]
     conf = ["--profile", "paper", "--config", str(cfg_path)]
     logs = run_dir / "logs"
-    kids = [Child("router", base + ["services.router", *conf], logs / "router.log")]
+    kids = [Child("router", base + ["services.router", *conf, "--owner", cfg.run.name], logs / "router.log")]
     if cfg.uses_labels:   # sparse and dense learn no r_ψ: no labeler, no trainer
         if not cfg.labeler.external:   # external: a shared labeler (`make labeler`) already answers
             kids.append(Child("labeler", base + ["services.labeler", *conf], logs / "labeler.log"))
         kids.append(Child("potential_trainer", base + ["services.potential_trainer", *conf],
                           logs / "potential_trainer.log"))
     kids += [Child("learner", base + ["services.learner", *conf], logs / "learner.log"),
-            Child("evaluator", base + ["services.evaluator", *conf], logs / "evaluator.log")]
+             Child("evaluator", base + ["services.evaluator", *conf], logs / "evaluator.log")]
     kids += [Child(f"actor-{i}", base + ["services.actor", *conf, "--index", str(i)], logs / f"actor-{i}.log")
              for i in range(cfg.actors.count)]
     return kids
 
 
-def _progress(rec: Recorder, env_steps: int, budget: int, t0: float) -> str:
+def preflight(cfg: Config) -> list[str]:
+    """What would make the run fail at once, found before any service starts."""
+    problems = []
+    if cfg.zenoh.start_router:
+        busy = [e for e in cfg.zenoh.router_listen if not endpoint_free(e)]
+        if busy:
+            problems.append(f"router endpoint {', '.join(busy)} is in use (another run? `make down RUN=<name>` "
+                            "stops one; or share a standalone router: `make router` and zenoh.start_router=false)")
+    if cfg.uses_labels and not cfg.labeler.external and cfg.labeler.backend in ("vllm", "transformers"):
+        needs = {"vllm": ["vllm", "PIL"], "transformers": ["transformers", "PIL"]}[cfg.labeler.backend]
+        missing = [m for m in needs if importlib.util.find_spec(m) is None]
+        if missing:
+            problems.append(f"labeler.backend={cfg.labeler.backend} needs {', '.join(missing)}: "
+                            f"pip install -e '.[{cfg.labeler.backend}]' (or labeler.backend=openai against a server)")
+    return problems
+
+
+def check_outcome(cfg: Config, s: dict) -> list[str]:
+    """What the method implies a run of this length must have produced; each miss is a failure."""
+    problems = []
+    steps, initial = s["env_steps"], cfg.sac.initial_exploration_steps
+    learning = steps - max(initial, cfg.sac.batch_size)
+    if learning * cfg.sac.updates_per_step >= 10 and not s["updates"] > 0:
+        problems.append(f"the learner made no gradient update in {steps} env steps")
+    if s["updates"] > 0 and not s["policy_version"] >= 1:
+        problems.append("the learner published no policy")
+    if cfg.uses_labels and steps >= max(initial, 1) + cfg.potential.label_every_steps:
+        if not s["labels"] > 0:
+            problems.append(f"{cfg.run.method} got no labels by env step {steps} (first round due at {max(initial, 1)})")
+        if not s["potential_version"] >= 1:
+            problems.append(f"{cfg.run.method} trained no potential r_ψ (version 0 at env step {steps})")
+        elif not s["relabelled_version"] >= 1:
+            problems.append("the learner never adopted a potential: its rewards were never shaped")
+    if steps >= 2 * cfg.eval.every_steps and not s["evaluations"] > 0:
+        problems.append(f"no evaluation in {steps} env steps (every {cfg.eval.every_steps})")
+    return problems
+
+
+def _progress(rec: Recorder, env_steps: int, budget: int, t0: float, bus: Bus) -> str:
     el = time.monotonic() - t0
     ev_ret, ev_succ = rec.get("eval/return_discounted", "evaluator"), rec.get("eval/success_rate", "evaluator")
+    lost = bus.router_lost_since
+    router = f" | ROUTER LOST {time.monotonic() - lost:.0f}s, reconnecting" if lost is not None else ""
     return (f"[{el:6.0f}s] env steps {env_steps:>7}/{budget} ({env_steps / max(el, 1e-9):5.1f}/s, actors "
             f"{rec.total('actors/env_steps_per_s'):5.1f}/s) | updates {rec.get('learner/updates', 'learner', 0):.0f} "
             f"| labels {rec.get('labels/count', 'potential_trainer', 0):.0f} "
             f"| Φ v{rec.get('potential/version', 'learner', 0):.0f} "
             f"| eval return {ev_ret:.3f} success {ev_succ:.2f} "
-            f"| rejected {rec.total('messages/rejected'):.0f}")
+            f"| rejected {rec.total('messages/rejected') + bus.rejected:.0f}{router}")
+
+
+class RunFailed(Exception):
+    """A part of the run failed for good: the run stops, status ``failed``."""
+
+    def __init__(self, reason: str, child: Child | None = None):
+        super().__init__(reason)
+        self.child = child
+
+
+def _supervise(kid: Child, env: dict[str, str], own_router: bool) -> bool:
+    """Deal with a child that exited; True if it was restarted. Raises RunFailed when it cannot be."""
+    code = kid.proc.returncode
+    what = EXIT_NAMES.get(code, f"exit code {code}")
+    if code == EXIT_OK:      # it stopped though nobody asked (a stray stop message?): restart, not a crash
+        kid.clean_exits += 1
+        if kid.clean_exits > MAX_CLEAN_EXITS:
+            raise RunFailed(f"{kid.name} exited {kid.clean_exits} times without being asked to", kid)
+        log.warning("%s exited with code 0 while the run goes on; restarting", kid.name)
+    elif code == EXIT_CONFIG:
+        raise RunFailed(f"{kid.name} cannot run with this config or install: {kid.failure_line()}", kid)
+    elif code == EXIT_ROUTER_LOST and not own_router:
+        raise RunFailed(f"router lost: {kid.name}: {kid.failure_line()}", kid)
+    elif kid.restarts >= MAX_RESTARTS:
+        raise RunFailed(f"{kid.name} failed {kid.restarts + 1} times ({what}), last: {kid.failure_line()}", kid)
+    else:
+        kid.restarts += 1
+        log.warning("%s ended (%s: %s); restarting (%d/%d), log %s", kid.name, what, kid.failure_line(),
+                    kid.restarts, MAX_RESTARTS, kid.log_path)
+    kid.start(env)
+    return True
+
+
+def _dependent_router_warning(bus: Bus, run: str) -> str | None:
+    """A warning if the router this run connects to belongs to another run (it ends with that run)."""
+    owners = set()
+    for reply in bus.session.liveliness().get(keys.all_routers(), timeout=2.0):
+        if reply.ok is not None:
+            owners.add(str(reply.ok.key_expr).split("/")[2])
+    others = sorted(o for o in owners if o not in ("standalone", run))
+    if not others:
+        return None
+    return (f"this run uses the router of run {', '.join(others)}: when that run ends, this run loses its router "
+            f"and fails. For routers shared by several runs, start a standalone one: `make router`.")
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser(prog="python -m services.up", description=__doc__)
+    parser = argparse.ArgumentParser(prog="python -m services.up", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     add_config_args(parser)
+    parser.add_argument("--dry-run", "--print-config", dest="dry_run", action="store_true",
+                        help="print the resolved config and the services that would start, then exit")
     args = parser.parse_args()
     setup_logging("up")
-    cfg = config_from_args(args)
+    cfg = config_from_args(args)            # an invalid config exits 2 here, before anything starts
     if cfg.run.name == "default":
         cfg.run.name = f"{cfg.env.task}-s{cfg.run.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
     run_dir = cfg.run_dir()
-    run_dir.mkdir(parents=True, exist_ok=True)
-    cfg_path = run_dir / "config.yaml"
-    dump_config(cfg, cfg_path)
-    busy = [e for e in cfg.zenoh.router_listen if not endpoint_free(e)] if cfg.zenoh.start_router else []
-    if busy:
-        print(f"error: router endpoint {', '.join(busy)} is in use (a run still going? `make down` stops it)",
-              file=sys.stderr)
-        return 2
-    env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"), PYTHONUNBUFFERED="1")
-    stop = stop_event()
-    kids = _children(cfg, cfg_path, run_dir)
-    (run_dir / "pids").write_text("")
-    print(f"run {cfg.run.name}: {cfg.run.method} on {cfg.env.task}, {cfg.actors.count} actors, {cfg.run.steps} env steps, "
-          f"{cfg.env.image_size}px, labeler {cfg.labeler.backend} (a={cfg.labeler.accuracy})\n"
-          f"  folder {run_dir}   logs {run_dir / 'logs'}   router {', '.join(cfg.zenoh.router_listen)}", flush=True)
-    router, kids = kids[0], kids[1:]
-    if cfg.zenoh.start_router:
-        router.start(env)
-        time.sleep(0.5)
-        kids.insert(0, router)
-    bus = Bus(cfg.zenoh, cfg.run.name, "launcher")
-    rec = Recorder(run_dir)
-    bus.subscribe(keys.all_metrics(cfg.run.name), Metrics, rec.record)
-    progress = {"env_steps": 0}
-    bus.subscribe(keys.credit(cfg.run.name), Credit,
-                  lambda c: progress.__setitem__("env_steps", max(progress["env_steps"], c.env_steps)))
-    info = RunInfo(run=cfg.run.name, config_yaml=cfg_path.read_text())
-    bus.serve_latest(keys.run_info(cfg.run.name), lambda: info)
-    presence = bus.session.liveliness().declare_subscriber(
-        keys.all_alive(cfg.run.name),
-        lambda s: log.info("%s %s", str(s.key_expr).split("/alive/", 1)[-1],
-                           "joined" if s.kind == _PUT else "left"))
-    for k in kids:
-        if k is not router:
-            k.start(env)
-    _write_pids(run_dir, kids)
-    t0, t_print, reason = time.monotonic(), 0.0, "budget reached"
-    try:
-        while progress["env_steps"] < cfg.run.steps:
-            if stop.wait(0.5):
-                reason = "interrupted"
-                break
-            for k in kids:
-                if not k.alive():
-                    code = k.proc.returncode
-                    if k.restarts >= MAX_RESTARTS:
-                        reason = f"{k.name} died {k.restarts + 1} times (last exit code {code}); see {k.log_path}"
-                        raise RuntimeError(reason)
-                    k.restarts += 1
-                    log.warning("%s exited with code %s; restarting (%d/%d), log %s",
-                                k.name, code, k.restarts, MAX_RESTARTS, k.log_path)
-                    k.start(env)
-                    _write_pids(run_dir, kids)
-            now = time.monotonic()
-            if now - t_print >= 5.0:
-                print(_progress(rec, progress["env_steps"], cfg.run.steps, t0), flush=True)
-                t_print = now
-    except RuntimeError:
-        pass
-    finally:
-        wall = time.monotonic() - t0
-        print(f"stopping ({reason})...", flush=True)
-        bus.publish(keys.control(cfg.run.name), Control(command="stop", reason=reason))
-        _shutdown([k for k in kids if k is not router], grace_s=20.0)
-        time.sleep(1.0)   # last metrics
-        summary = _summary(cfg, rec, progress["env_steps"], wall, reason, kids)
+    for w in cfg.warnings():
+        print(f"warning: {w}", file=sys.stderr)
+    if args.dry_run:
+        print(yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False), end="")
+        kids = _children(cfg, run_dir / "config.yaml", run_dir)
+        if not cfg.zenoh.start_router:
+            kids = kids[1:]
+        print("# services that would start:")
+        for k in kids:
+            print(f"#   {k.name:<18} {' '.join(k.argv[1:])}")
+        problems = preflight(cfg)
+        for p in problems:
+            print(f"error: {p}", file=sys.stderr)
+        return EXIT_CONFIG if problems else EXIT_OK
+    problems = preflight(cfg)
+    if problems:
+        for p in problems:
+            print(f"error: {p}", file=sys.stderr)
+        return EXIT_CONFIG
+    return Launcher(cfg, run_dir).run()
+
+
+class Launcher:
+    def __init__(self, cfg: Config, run_dir: Path):
+        self.cfg, self.run_dir = cfg, run_dir
+        run_dir.mkdir(parents=True, exist_ok=True)
+        self.cfg_path = run_dir / "config.yaml"
+        dump_config(cfg, self.cfg_path)
+        self.env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"), PYTHONUNBUFFERED="1")
+        self.kids = _children(cfg, self.cfg_path, run_dir)
+        self.router: Child | None = self.kids[0] if cfg.zenoh.start_router else None
+        self.kids = self.kids if cfg.zenoh.start_router else self.kids[1:]
+        self.env_steps = 0
+
+    def run(self) -> int:
+        cfg, run_dir = self.cfg, self.run_dir
+        stop = stop_event()
+        self._write_pids()
+        print(f"run {cfg.run.name}: {cfg.run.method} on {cfg.env.task}, {cfg.actors.count} actors, {cfg.run.steps} env "
+              f"steps, {cfg.env.image_size}px, labeler {cfg.labeler.backend} (a={cfg.labeler.accuracy})\n"
+              f"  folder {run_dir}   logs {run_dir / 'logs'}   router {', '.join(cfg.zenoh.router_listen)}", flush=True)
+        if self.router is not None:
+            self.router.start(self.env)
+            time.sleep(0.5)
+        bus = Bus(cfg.zenoh, cfg.run.name, "launcher")
+        rec = Recorder(run_dir)
+        bus.subscribe(keys.all_metrics(cfg.run.name), Metrics, rec.record)
+        bus.subscribe(keys.credit(cfg.run.name), Credit, self._on_credit)
+        info = RunInfo(run=cfg.run.name, config_yaml=self.cfg_path.read_text())
+        bus.serve_latest(keys.run_info(cfg.run.name), lambda: info)
+        presence = bus.session.liveliness().declare_subscriber(
+            keys.all_alive(cfg.run.name),
+            lambda s: log.info("%s %s", str(s.key_expr).split("/alive/", 1)[-1],
+                               "joined" if s.kind == _PUT else "left"))
+        if self.router is None:
+            warning = _dependent_router_warning(bus, cfg.run.name)
+            if warning:
+                print(f"warning: {warning}", file=sys.stderr, flush=True)
+        for k in self.kids:
+            if k is not self.router:
+                k.start(self.env)
+        self._write_pids()
+        t0, t_print = time.monotonic(), 0.0
+        status, reason, failed = "ok", "budget reached", None
+        try:
+            while self.env_steps < cfg.run.steps:
+                if stop.wait(0.5):
+                    status, reason = "interrupted", "interrupted"
+                    break
+                if bus.failure is not None:
+                    raise RunFailed(f"launcher: {bus.failure}")
+                for k in self.kids:
+                    if not k.alive() and _supervise(k, self.env, own_router=self.router is not None):
+                        self._write_pids()
+                now = time.monotonic()
+                if now - t_print >= 5.0:
+                    print(_progress(rec, self.env_steps, cfg.run.steps, t0, bus), flush=True)
+                    t_print = now
+        except RunFailed as e:
+            status, reason, failed = "failed", str(e), e.child
+        finally:
+            wall = time.monotonic() - t0
+            print(f"stopping ({reason})...", flush=True)
+            try:
+                bus.publish(keys.control(cfg.run.name), Control(command="stop", reason=reason))
+            except Exception:  # the router is gone
+                pass
+            services = [k for k in self.kids if k is not self.router]
+            _shutdown(services, grace_s=20.0)
+            time.sleep(1.0)   # last metrics
+            summary = self._summary(rec, bus, wall, status, reason)
+            del presence
+            bus.close()
+            if self.router is not None:
+                _shutdown([self.router], grace_s=5.0)
+            rec.close()
+            (run_dir / "pids").unlink(missing_ok=True)
+        if summary["status"] == "failed" and failed is not None:
+            print(f"\n--- last lines of {failed.log_path}:\n" + "\n".join(failed.tail()), flush=True)
         (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
-        del presence
-        bus.close()
-        _shutdown([k for k in kids if k is router], grace_s=5.0)
-        rec.close()
-        (run_dir / "pids").unlink(missing_ok=True)
         print(_format_summary(summary), flush=True)
-    return 0 if reason in ("budget reached", "interrupted") else 1
+        return {"ok": EXIT_OK, "interrupted": EXIT_INTERRUPTED}.get(summary["status"], EXIT_CRASH)
 
+    def _on_credit(self, c: Credit) -> None:
+        # the budget counts acknowledged transitions only; the learner never counts past it
+        self.env_steps = max(self.env_steps, min(c.env_steps, self.cfg.run.steps))
 
-def _write_pids(run_dir: Path, kids: list[Child]) -> None:
-    """`<service> <pid>` per line: for `make down`, and for anyone who wants to kill one service."""
-    (run_dir / "pids").write_text("".join(f"{k.name} {k.proc.pid}\n" for k in kids if k.proc))
+    def _write_pids(self) -> None:
+        """`<service> <pid>` per line (the launcher first): for `make down`, and for anyone who
+        wants to stop one service by hand."""
+        lines = [f"launcher {os.getpid()}\n"] + [f"{k.name} {k.proc.pid}\n" for k in self.kids if k.proc]
+        (self.run_dir / "pids").write_text("".join(lines))
+
+    def _summary(self, rec: Recorder, bus: Bus, wall: float, status: str, reason: str) -> dict:
+        cfg, env_steps = self.cfg, self.env_steps
+        s = {"run": cfg.run.name, "task": cfg.env.task, "method": cfg.run.method, "status": status, "reason": reason,
+             "env_steps": env_steps, "budget": cfg.run.steps,
+             "wall_s": round(wall, 1), "env_steps_per_s": round(env_steps / max(wall, 1e-9), 2),
+             "updates": rec.get("learner/updates", "learner", 0), "labels": rec.get("labels/count", "potential_trainer", 0),
+             "potential_version": rec.get("potential/version", "potential_trainer", 0),
+             "relabelled_version": rec.get("potential/version", "learner", 0),
+             "policy_version": rec.get("learner/policy_version", "learner", 0),
+             "evaluations": int(rec.get("eval/count", "evaluator", 0)),
+             "eval_return_discounted": rec.get("eval/return_discounted", "evaluator"),
+             "eval_success_rate": rec.get("eval/success_rate", "evaluator"),
+             "messages_rejected": rec.total("messages/rejected") + bus.rejected,
+             "restarts": {k.name: k.restarts for k in self.kids if k.restarts},
+             "clean_exits": {k.name: k.clean_exits for k in self.kids if k.clean_exits},
+             "exit_codes": {k.name: k.proc.returncode for k in self.kids if k.proc and k is not self.router},
+             "problems": [],
+             "folder": str(cfg.run_dir())}
+        if status == "ok":
+            s["problems"] = check_outcome(cfg, s)
+            s["problems"] += [f"{k.name} did not stop when asked and was killed" for k in self.kids if k.killed]
+            s["problems"] += [f"{name} exited with code {code} ({EXIT_NAMES.get(code, '?')}) at shutdown: "
+                              f"{self._kid(name).failure_line()}"
+                              for name, code in s["exit_codes"].items() if code not in (EXIT_OK, None, -9)]
+            if s["problems"]:
+                s["status"], s["reason"] = "failed", "; ".join(s["problems"])
+        return s
+
+    def _kid(self, name: str) -> Child:
+        return next(k for k in self.kids if k.name == name)
 
 
 def _shutdown(kids: list[Child], grace_s: float) -> None:
@@ -224,24 +401,13 @@ def _shutdown(kids: list[Child], grace_s: float) -> None:
             log.warning("%s did not stop in %.0fs; killing it", k.name, grace_s)
             k.proc.kill()
             k.proc.wait()
-
-
-def _summary(cfg: Config, rec: Recorder, env_steps: int, wall: float, reason: str, kids: list[Child]) -> dict:
-    return {"run": cfg.run.name, "task": cfg.env.task, "reason": reason, "env_steps": env_steps,
-            "wall_s": round(wall, 1), "env_steps_per_s": round(env_steps / max(wall, 1e-9), 2),
-            "updates": rec.get("learner/updates", "learner", 0), "labels": rec.get("labels/count", "potential_trainer", 0),
-            "potential_version": rec.get("potential/version", "potential_trainer", 0),
-            "policy_version": rec.get("learner/policy_version", "learner", 0),
-            "eval_return_discounted": rec.get("eval/return_discounted", "evaluator"),
-            "eval_success_rate": rec.get("eval/success_rate", "evaluator"),
-            "messages_rejected": rec.total("messages/rejected"),
-            "restarts": {k.name: k.restarts for k in kids if k.restarts},
-            "folder": str(cfg.run_dir())}
+            k.killed = True
 
 
 def _format_summary(s: dict) -> str:
-    lines = ["", f"== run {s['run']} ({s['reason']}) =="]
-    lines += [f"  {k:<24} {v}" for k, v in s.items() if k not in ("run", "reason")]
+    lines = ["", f"== run {s['run']}: {s['status'].upper()} ({s['reason']}) =="]
+    lines += [f"  {k:<24} {v}" for k, v in s.items() if k not in ("run", "reason", "status", "problems")]
+    lines += [f"  problem: {p}" for p in s["problems"]]
     return "\n".join(lines)
 
 

@@ -51,7 +51,7 @@ def test_latest_weights_keeps_newest_and_serves_late_joiners(zenoh_router):
             if newest["msg"] is None or v > newest["msg"].version:
                 newest["msg"] = w
         late = Bus(zenoh_router, "t", "actor")
-        source = LatestWeights(late, keys.policy("t"))
+        source = LatestWeights(late, keys.policy("t"), "policy")
         source.fetch()
         w = source.take_new()
         assert w is not None and w.version == 3 and float(w.tensors["w"][0]) == 3.0
@@ -93,7 +93,8 @@ def _label_request(n: int, size: int = 8) -> LabelRequest:
 def test_labeler_service_answers_oracle_labels_and_rejects_garbage(zenoh_router):
     from services import labeler
 
-    cfg = load_config("paper", overrides=[f"zenoh.connect={zenoh_router.connect}", "labeler.name=t"])
+    cfg = load_config("paper", overrides=[f"zenoh.connect={zenoh_router.connect}", "labeler.name=t",
+                                          "run.follow_launcher=false"])
     stop = threading.Event()
     thread = threading.Thread(target=labeler.main, args=(cfg, argparse.Namespace(), stop), daemon=True)
     thread.start()
@@ -125,7 +126,7 @@ def test_one_labeler_serves_several_runs_at_once(zenoh_router):
     from services import labeler
 
     cfg = load_config("paper", overrides=[f"zenoh.connect={zenoh_router.connect}", "labeler.name=shared",
-                                          "labeler.metrics_every_s=0.2"])
+                                          "labeler.metrics_every_s=0.2", "run.follow_launcher=false"])
     stop = threading.Event()
     thread = threading.Thread(target=labeler.main, args=(cfg, argparse.Namespace(), stop), daemon=True)
     thread.start()

@@ -181,7 +181,7 @@ def test_labeler_service_over_zenoh_with_the_openai_backend(zenoh_router):
         cfg = load_config("paper", overrides=[
             f"zenoh.connect={zenoh_router.connect}", "labeler.name=vlm-t", "labeler.backend=openai",
             f"labeler.base_url={srv.url}", "labeler.cache_path=", "labeler.metrics_every_s=0.2",
-            "labeler.retry_backoff_s=0.01"])
+            "labeler.retry_backoff_s=0.01", "run.follow_launcher=false"])
         stop = threading.Event()
         thread = threading.Thread(target=labeler.main, args=(cfg, argparse.Namespace(), stop), daemon=True)
         thread.start()
