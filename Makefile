@@ -8,14 +8,15 @@ TORCH  ?= torch==2.13.0
 STAMP  := $(VENV)/.installed
 
 # make up overrides: STEPS, ACTORS, SEED, RUN, TASK, METHOD, PROFILE, plus any ARGS="section.field=value ..."
+# DRY_RUN=1 prints the resolved config and the services that would start, and exits.
 OVERRIDES := $(if $(STEPS),run.steps=$(STEPS)) $(if $(ACTORS),actors.count=$(ACTORS)) \
              $(if $(SEED),run.seed=$(SEED)) $(if $(RUN),run.name=$(RUN)) $(if $(TASK),env.task=$(TASK)) \
              $(if $(METHOD),run.method=$(METHOD)) $(ARGS)
-PROFILE_ARG := $(if $(PROFILE),--profile $(PROFILE))
+PROFILE_ARG := $(if $(PROFILE),--profile $(PROFILE)) $(if $(DRY_RUN),--dry-run)
 
 export MUJOCO_GL ?= egl
 
-.PHONY: up down test smoke bench bench-system bench-learner bench-relabel bench-labeler labeler install clean
+.PHONY: up down router test test-fast smoke bench bench-system bench-learner bench-relabel bench-labeler labeler install clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -32,11 +33,21 @@ up: $(STAMP)
 smoke: $(STAMP)
 	$(PY) -m services.up --profile smoke $(OVERRIDES)
 
+# make down RUN=<name>: stop that run; make down: every run of this checkout (never another checkout's)
 down:
-	@$(PY) -m services.down 2>/dev/null || $(PYTHON) -m services.down
+	@if [ -x $(PY) ]; then $(PY) -m services.down $(if $(RUN),--run $(RUN)); else $(PYTHON) -m services.down $(if $(RUN),--run $(RUN)); fi
+
+# A standalone Zenoh router that several runs share and that outlives each of them; runs use it with
+#   make up ARGS="zenoh.start_router=false"      (zenohd -c deploy/router.json5 does the same job)
+router: $(STAMP)
+	$(PY) -m services.router --profile paper $(ARGS)
 
 test: $(STAMP)
 	$(PY) -m pytest -q
+
+# the inner loop: everything but the whole-system runs (about a minute)
+test-fast: $(STAMP)
+	$(PY) -m pytest -q -m "not system"
 
 bench: bench-system bench-learner bench-relabel bench-labeler
 
