@@ -239,10 +239,13 @@ def encode(msg: Message) -> bytes:
 
 def decode(payload: bytes | bytearray | memoryview, expected: type[M]) -> M:
     """Parse and validate a payload as ``expected``; raise MessageRejected saying why not."""
+    reason = None
     try:
         body = msgpack.unpackb(payload, raw=False, strict_map_key=True)
     except Exception as e:  # msgpack raises several unrelated exception types
-        raise MessageRejected(f"not msgpack: {e}") from None
+        reason = f"not msgpack: {e}"
+    if reason is not None:
+        raise MessageRejected(reason)
     if not isinstance(body, dict):
         raise MessageRejected(f"not a map but {type(body).__name__}")
     tag, version = body.pop("t", None), body.pop("v", None)
@@ -250,11 +253,17 @@ def decode(payload: bytes | bytearray | memoryview, expected: type[M]) -> M:
         raise MessageRejected(f"type {tag!r}, expected {expected.TAG!r}")
     if version != SCHEMA_VERSION:
         raise MessageRejected(f"schema version {version!r}, this build speaks {SCHEMA_VERSION}")
+    # The reason is a plain string, raised after the except blocks: nothing of the validation error
+    # (whose context holds the validator's frame, and so every caller's frame back to the Zenoh
+    # callback) survives in a reference cycle — that kept rejected Zenoh queries alive until the
+    # garbage collector ran, and their askers waiting for the final reply until their timeout.
     try:
         return expected.model_validate(body)
     except ValidationError as e:
-        first = e.errors()[0]
+        first = e.errors(include_context=False, include_input=False)[0]   # (its context holds the error's frames)
         where = ".".join(str(p) for p in first["loc"]) or "message"
-        raise MessageRejected(f"{expected.TAG}: {where}: {first['msg']} ({e.error_count()} errors)") from None
+        reason = f"{expected.TAG}: {where}: {first['msg']} ({e.error_count()} errors)"
+        del first
     except Exception as e:  # noqa: BLE001 — any other failure of a hostile payload is a rejection too
-        raise MessageRejected(f"{expected.TAG}: {type(e).__name__}: {e}") from None
+        reason = f"{expected.TAG}: {type(e).__name__}: {e}"
+    raise MessageRejected(reason)

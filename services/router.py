@@ -4,7 +4,8 @@
 
 Started by a run's launcher (``--owner RUN``) it belongs to that run: it announces its owner
 (so a second run that connects to it is warned that it depends on it) and ends when the run's
-launcher has been gone for ``run.launcher_grace_s``. ``make router`` starts a standalone one
+launcher has been gone for ``2 × run.launcher_grace_s + 2`` s — after the run's services,
+which need the router to learn that their launcher is gone. ``make router`` starts a standalone one
 (owner ``standalone``) that several runs share and that outlives each of them.
 """
 
@@ -43,7 +44,8 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
         while not stop.wait(0.25):
             if watch is None or launchers:
                 absent_since = time.monotonic()
-            elif time.monotonic() - absent_since > cfg.run.launcher_grace_s:
+            elif time.monotonic() - absent_since > 2 * cfg.run.launcher_grace_s + 2:
+                # (later than the services, so they learn of it through this router, not by losing it)
                 raise ServiceFailure(f"launcher gone: run {args.owner!r} has had no launcher for "
                                      f"{time.monotonic() - absent_since:.0f}s; stopping", EXIT_ORPHANED)
     finally:

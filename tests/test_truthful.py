@@ -43,6 +43,36 @@ def test_unhashable_dtype_is_a_rejection_not_a_type_error():
         decode(msgpack.packb(body, use_bin_type=True), Weights)
 
 
+def test_a_rejection_keeps_no_caller_frame_alive():
+    """A rejected payload must not leave a reference cycle through the caller's frame: it kept
+    rejected Zenoh queries (held by the labeler's callback frame) unanswered until a GC pass."""
+    import gc
+    import weakref
+
+    from common.messages import LabelRequest
+
+    class Query:
+        pass
+
+    def on_query(query, payload):
+        try:
+            decode(payload, LabelRequest)
+        except MessageRejected:
+            pass
+
+    body = msgpack.unpackb(encode(fuzz.valid_examples()[LabelRequest]), raw=False)
+    body["truth0"] = [1, 2]                            # a validator's ValueError: the case that leaked
+    gc.disable()
+    try:
+        q = Query()
+        ref = weakref.ref(q)
+        on_query(q, msgpack.packb(body, use_bin_type=True))
+        del q
+        assert ref() is None
+    finally:
+        gc.enable()
+
+
 wire_values = st.recursive(
     st.none() | st.booleans() | st.integers(-2**63, 2**64 - 1) | st.floats() | st.text(max_size=20)
     | st.binary(max_size=32),

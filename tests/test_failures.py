@@ -1,0 +1,267 @@
+"""A run never lies, whole-system: a failing service fails the run, a killed launcher leaves
+nothing behind, a lost router is reported, every malformed message is counted, and `make down`
+stops exactly what it is asked to."""
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from common import keys
+from common.config import ZenohSettings
+from common.messages import (Control, Credit, LabelRequest, MessageRejected, Metrics, TransitionChunk, Weights,
+                             decode, encode)
+from common.transport import zenoh_config
+from tests import fuzz
+from tests.conftest import free_port
+
+ROOT = Path(__file__).resolve().parent.parent
+pytestmark = pytest.mark.system
+ENV = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
+
+
+def _up(tmp_path, run, *overrides, env=None, profile="smoke", endpoint=None, own_router=True):
+    endpoint = endpoint or f"tcp/127.0.0.1:{free_port()}"
+    cmd = [sys.executable, "-m", "services.up", "--profile", profile, f"run.name={run}", f"run.runs_dir={tmp_path}",
+           f"zenoh.connect=[{endpoint}]", f"zenoh.router_listen=[{endpoint}]", f"labeler.name={run}",
+           f"zenoh.start_router={str(own_router).lower()}", *overrides]
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=env or ENV, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    return proc, endpoint
+
+
+def _metric(path: Path, source: str, metric: str) -> list[float]:
+    if not path.exists():
+        return []
+    with open(path) as f:
+        return [float(r["value"]) for r in csv.DictReader(f) if r["source"] == source and r["metric"] == metric]
+
+
+def _wait(pred, timeout):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if pred():
+            return True
+        time.sleep(0.25)
+    return False
+
+
+def _pids(run_dir: Path) -> dict[str, int]:
+    text = (run_dir / "pids").read_text() if (run_dir / "pids").exists() else ""
+    return {w[0]: int(w[1]) for w in (ln.split() for ln in text.splitlines()) if len(w) == 2}
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+        return Path(f"/proc/{pid}/stat").read_text().split()[2] != "Z"
+    except (OSError, IndexError):
+        return False
+
+
+def _finish(proc, timeout):
+    try:
+        out, _ = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, _ = proc.communicate()
+        pytest.fail(f"launcher still running after {timeout}s:\n{out[-3000:]}")
+    return out
+
+
+# ----------------------------------------------------------------------------- fail fast
+@pytest.mark.parametrize("fault,method,service", [
+    ("potential_trainer:start", "vlm-pbrs", "potential_trainer"),     # at start-up, restarts exhausted
+    ("learner:loop", "dense", "learner"),                             # inside its loop
+    ("evaluator:start:config", "dense", "evaluator"),                 # a config error: no restart at all
+])
+def test_a_failing_service_fails_the_run_within_seconds(tmp_path, fault, method, service):
+    t0 = time.monotonic()
+    proc, _ = _up(tmp_path, "fail", f"run.method={method}", "run.steps=100000", env=dict(ENV, PBRS_FAULT=fault))
+    out = _finish(proc, 240)
+    took = time.monotonic() - t0
+    assert proc.returncode == 1, out[-3000:]
+    s = json.loads((tmp_path / "fail" / "summary.json").read_text())
+    assert s["status"] == "failed" and service in s["reason"] and "injected" in s["reason"], s
+    assert "last lines of" in out and "FATAL" in out               # the service's log tail was printed
+    if fault.endswith(":config"):
+        assert s["restarts"] == {} and "cannot run with this config" in s["reason"]
+    else:
+        assert s["restarts"] == {service: 3}
+    print(f"{fault}: launcher exit {proc.returncode} after {took:.1f}s; reason: {s['reason']}")
+
+
+# ----------------------------------------------------------------------------- no orphans
+def test_launcher_killed_leaves_no_service_and_no_step_past_the_budget(tmp_path):
+    budget = 1500
+    proc, _ = _up(tmp_path, "orphans", "run.method=dense", f"run.steps={budget}", "run.launcher_grace_s=3")
+    run_dir = tmp_path / "orphans"
+    try:
+        assert _wait(lambda: any(v >= budget * 0.6 for v in _metric(run_dir / "metrics.csv", "learner",
+                                                                      "learner/env_steps")), 240)
+        pids = {k: v for k, v in _pids(run_dir).items() if k != "launcher"}
+        assert len(pids) == 5, pids                     # router, learner, evaluator, 2 actors
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+        t_kill = time.monotonic()
+        assert _wait(lambda: not any(_alive(p) for p in pids.values()), 30), \
+            {k: p for k, p in pids.items() if _alive(p)}
+        print(f"all {len(pids)} services gone {time.monotonic() - t_kill:.1f}s after SIGKILL of the launcher")
+    finally:
+        for p in _pids(run_dir).values():
+            if _alive(p):
+                os.kill(p, signal.SIGKILL)
+    logs = {p.stem: p.read_text() for p in (run_dir / "logs").glob("*.log")}
+    for name in ("learner", "evaluator", "actor-0", "actor-1"):
+        assert "launcher gone" in logs[name], logs[name][-1500:]
+    learner_steps = int(logs["learner"].rsplit("stopping: ", 1)[1].split(" env steps")[0])
+    assert learner_steps <= budget                       # trained on nothing past the budget
+    actor_steps = [int(logs[a].rsplit("stopping after ", 1)[1].split()[0]) for a in ("actor-0", "actor-1")]
+    slack = 2 * 2 * 25                                   # actors × max_unacked_chunks × chunk_steps
+    assert sum(actor_steps) <= budget + slack, actor_steps
+    assert max(_metric(run_dir / "metrics.csv", "learner", "learner/env_steps")) <= budget
+
+
+# ----------------------------------------------------------------------------- router loss
+def test_a_run_that_loses_its_router_says_so_and_exits(tmp_path):
+    """Run B on run A's router (warned at start); A ends, B's services and launcher fail 'router lost'."""
+    a, endpoint = _up(tmp_path, "owner", "run.method=dense", "run.steps=700")
+    assert _wait(lambda: (tmp_path / "owner" / "metrics.csv").exists(), 120)
+    b, _ = _up(tmp_path, "dependent", "run.method=dense", "run.steps=100000", "zenoh.router_timeout_s=4",
+               endpoint=endpoint, own_router=False)
+    out_a = _finish(a, 240)
+    assert a.returncode == 0, out_a[-3000:]
+    t_end = time.monotonic()
+    out_b = _finish(b, 120)
+    took = time.monotonic() - t_end
+    assert b.returncode == 1, out_b[-3000:]
+    assert "uses the router of run owner" in out_b
+    assert "ROUTER LOST" in out_b                        # the progress line showed it
+    s = json.loads((tmp_path / "dependent" / "summary.json").read_text())
+    assert s["status"] == "failed" and "router lost" in s["reason"], s
+    logs = {p.stem: p.read_text() for p in (tmp_path / "dependent" / "logs").glob("*.log")}
+    for name in ("learner", "evaluator", "actor-0", "actor-1"):
+        assert "lost the Zenoh router" in logs[name], logs[name][-1500:]
+    assert took < 60
+    print(f"run B stopped {took:.1f}s after run A ended; reason: {s['reason']}; exit codes {s['exit_codes']}")
+
+
+# ----------------------------------------------------------------------------- fuzz
+# Who takes what on each key in a smoke vlm-pbrs run with two actors: each invalid payload is
+# rejected (and counted) once by every receiver.
+RECEIVERS = {"transitions": 2, "credit": 3, "policy": 3, "potential": 1, "metrics": 1, "control": 6}
+
+
+def test_fuzzed_messages_on_every_key_are_all_counted_and_the_run_finishes_ok(tmp_path):
+    run, budget = "fuzz", 6000
+    proc, endpoint = _up(tmp_path, run, f"run.steps={budget}")
+    run_dir = tmp_path / run
+    session = zenoh.open(zenoh_config(ZenohSettings(connect=[endpoint])))
+    block = zenoh.CongestionControl.BLOCK
+    targets = [("transitions", keys.transitions(run, "fuzzer"), TransitionChunk),
+               ("credit", keys.credit(run), Credit), ("policy", keys.policy(run), Weights),
+               ("potential", keys.potential(run), Weights), ("metrics", keys.metrics(run, "fuzzer"), Metrics),
+               ("control", keys.control(run), Control)]
+    expected, sent, skipped = 0, 0, 0
+    try:
+        assert _wait(lambda: any(v >= 1 for v in _metric(run_dir / "metrics.csv", "learner", "potential/version")),
+                     240), "the run made no progress before the fuzz"
+        # well-formed weights with wrong shapes and a huge version: decoded, then refused by the receiver
+        for name, key, kind in (("policy", keys.policy(run), "policy"), ("potential", keys.potential(run), "potential")):
+            w = Weights(kind=kind, version=2**62, incarnation="intruder", tensors={"x": np.zeros(3, np.float32)})
+            session.put(key, encode(w), congestion_control=block)
+            expected += RECEIVERS[name]
+            sent += 1
+        # malformed label queries: the labeler answers each with an error reply
+        errors = queries = 0
+        for payload in fuzz.payloads(LabelRequest, 300, seed=99, run=run):
+            try:
+                decode(payload, LabelRequest)
+                continue
+            except MessageRejected:
+                pass
+            replies = list(session.get(keys.labeler_queries(run), payload=payload, timeout=5.0))
+            errors += sum(r.ok is None for r in replies)
+            expected += 1
+            sent += 1
+            queries += 1
+        for i, (name, key, kind) in enumerate(targets):
+            for payload in fuzz.payloads(kind, 1800, seed=100 + i, run=run):
+                try:
+                    decode(payload, kind)
+                    skipped += 1                       # valid after all: not sent (a valid stop would stop the run)
+                    continue
+                except MessageRejected:
+                    pass
+                session.put(key, payload, congestion_control=block)
+                expected += RECEIVERS[name]
+                sent += 1
+        steps = max(_metric(run_dir / "metrics.csv", "learner", "learner/env_steps"))
+        assert proc.poll() is None and steps < budget, "the run ended before the fuzz was done: counts would be partial"
+    finally:
+        session.close()
+    out = _finish(proc, 400)
+    assert proc.returncode == 0, out[-3000:]
+    s = json.loads((run_dir / "summary.json").read_text())
+    assert sent >= 10_000, sent
+    assert errors == queries, (errors, queries)
+    logs = {p.stem: p.read_text() for p in (run_dir / "logs").glob("*.log")}
+    tracebacks = {k: v.count("Traceback") for k, v in logs.items() if "Traceback" in v}
+    assert tracebacks == {}, tracebacks
+    assert s["status"] == "ok" and s["restarts"] == {}, s
+    assert s["messages_rejected"] == expected, (s["messages_rejected"], expected)
+    # the genuine policy is followed again after the intruder's huge version
+    assert max(_metric(run_dir / "metrics.csv", "actor-0", "actors/policy_version")[-1:]) < 2**62
+    print(f"fuzz: {sent} invalid payloads sent ({skipped} generated ones were valid and not sent), "
+          f"{expected} rejections expected, {s['messages_rejected']:.0f} counted, {errors} error replies")
+
+
+# ----------------------------------------------------------------------------- make down
+def _fake_service(cwd: Path, port: int) -> subprocess.Popen:
+    """A real service process (a standalone router) with the given working directory."""
+    return subprocess.Popen([sys.executable, "-m", "services.router", "--profile", "smoke",
+                             "--listen", f"tcp/127.0.0.1:{port}"], cwd=cwd, env=dict(ENV, PYTHONPATH=str(ROOT)),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+
+def test_make_down_stops_one_run_and_never_another_checkout(tmp_path):
+    """Two "checkouts" (working directories): `down` in one never touches the other's processes."""
+    here, other = tmp_path / "here", tmp_path / "other"
+    runs = here / "runs"
+    for d in (here, other):
+        d.mkdir()
+    procs = {"a": _fake_service(here, free_port()), "b": _fake_service(here, free_port()),
+             "other": _fake_service(other, free_port())}
+
+    def down(*args):
+        return subprocess.run([sys.executable, "-m", "services.down", *args], cwd=here, capture_output=True,
+                              text=True, timeout=60, env=dict(ENV, PYTHONPATH=str(ROOT)))
+    try:
+        time.sleep(1.0)
+        for run in ("a", "b"):
+            (runs / run).mkdir(parents=True)
+            # run b's file also lists the other checkout's process: it must be left alone
+            extra = f"router-x {procs['other'].pid}\n" if run == "b" else ""
+            (runs / run / "pids").write_text(f"router {procs[run].pid}\n{extra}")
+        res = down("--run", "a")
+        assert res.returncode == 0, res.stdout + res.stderr
+        assert f"pid {procs['a'].pid}" in res.stdout and "stopped 1 of 1" in res.stdout, res.stdout
+        assert procs["a"].wait(10) is not None
+        assert procs["b"].poll() is None and procs["other"].poll() is None
+        res = down()                                   # every run of this checkout
+        assert f"pid {procs['b'].pid}" in res.stdout and str(procs["other"].pid) not in res.stdout, res.stdout
+        assert procs["b"].wait(10) is not None and procs["other"].poll() is None
+        res = down("--run", "nope")
+        assert res.returncode == 1 and "no run 'nope'" in res.stdout
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                p.kill()
+            p.wait()
