@@ -100,12 +100,17 @@ def test_a_failing_service_fails_the_run_within_seconds(tmp_path, fault, method,
 
 # ----------------------------------------------------------------------------- no orphans
 def test_launcher_killed_leaves_no_service_and_no_step_past_the_budget(tmp_path):
+    # Killed when the learner's own credit (watched live here) says 200 steps are left: its
+    # services step on for the seconds until they notice, past the budget if nothing held it.
     budget = 1500
-    proc, _ = _up(tmp_path, "orphans", "run.method=dense", f"run.steps={budget}", "run.launcher_grace_s=3")
+    proc, endpoint = _up(tmp_path, "orphans", "run.method=dense", f"run.steps={budget}", "run.launcher_grace_s=3")
     run_dir = tmp_path / "orphans"
+    session = zenoh.open(zenoh_config(ZenohSettings(connect=[endpoint])))
+    credited = []
+    sub = session.declare_subscriber(keys.credit("orphans"),
+                                     lambda s: credited.append(decode(s.payload.to_bytes(), Credit).env_steps))
     try:
-        assert _wait(lambda: any(v >= budget * 0.6 for v in _metric(run_dir / "metrics.csv", "learner",
-                                                                      "learner/env_steps")), 240)
+        assert _wait(lambda: credited and credited[-1] >= budget - 200, 240), credited[-3:]
         pids = {k: v for k, v in _pids(run_dir).items() if k != "launcher"}
         assert len(pids) == 5, pids                     # router, learner, evaluator, 2 actors
         proc.send_signal(signal.SIGKILL)
@@ -113,8 +118,10 @@ def test_launcher_killed_leaves_no_service_and_no_step_past_the_budget(tmp_path)
         t_kill = time.monotonic()
         assert _wait(lambda: not any(_alive(p) for p in pids.values()), 30), \
             {k: p for k, p in pids.items() if _alive(p)}
-        print(f"all {len(pids)} services gone {time.monotonic() - t_kill:.1f}s after SIGKILL of the launcher")
+        gone_after = time.monotonic() - t_kill
     finally:
+        del sub
+        session.close()
         for p in _pids(run_dir).values():
             if _alive(p):
                 os.kill(p, signal.SIGKILL)
@@ -124,9 +131,13 @@ def test_launcher_killed_leaves_no_service_and_no_step_past_the_budget(tmp_path)
     learner_steps = int(logs["learner"].rsplit("stopping: ", 1)[1].split(" env steps")[0])
     assert learner_steps <= budget                       # trained on nothing past the budget
     actor_steps = [int(logs[a].rsplit("stopping after ", 1)[1].split()[0]) for a in ("actor-0", "actor-1")]
-    slack = 2 * 2 * 25                                   # actors × max_unacked_chunks × chunk_steps
+    # what actors may step beyond the budget before they block: each its unacknowledged chunks
+    # (actors × max_unacked_chunks × chunk_steps), plus the rest of the chunk that crossed it
+    slack = 2 * 2 * 25 + 25
     assert sum(actor_steps) <= budget + slack, actor_steps
     assert max(_metric(run_dir / "metrics.csv", "learner", "learner/env_steps")) <= budget
+    print(f"all {len(pids)} services gone {gone_after:.1f}s after SIGKILL of the launcher; learner stopped at "
+          f"{learner_steps}/{budget} env steps, actors took {actor_steps}")
 
 
 # ----------------------------------------------------------------------------- router loss
