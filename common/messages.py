@@ -81,6 +81,7 @@ class TransitionChunk(Message):
     actor: str                  # stable actor id, e.g. "actor-0"
     incarnation: str            # random per process start: a restarted actor is a new stream
     seq: int = Field(ge=0)      # chunk number within this incarnation, from 0
+    first_unacked: int = Field(0, ge=0)   # the sender's oldest chunk not yet acknowledged (all below it were)
     policy_version: int = Field(ge=0)
     obs: Array                  # (n, obs_dim) float32
     action: Array               # (n, act_dim) float32

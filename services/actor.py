@@ -116,7 +116,8 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
     def flush() -> None:
         nonlocal seq
         chunk = TransitionChunk(
-            run=run, actor=actor_id, incarnation=bus.incarnation, seq=seq, policy_version=policy_version,
+            run=run, actor=actor_id, incarnation=bus.incarnation, seq=seq, first_unacked=min(outbox, default=seq),
+            policy_version=policy_version,
             obs=np.asarray(rows.obs, np.float32), action=np.asarray(rows.action, np.float32),
             reward=np.asarray(rows.reward, np.float32), dense_reward=np.asarray(rows.dense, np.float32),
             next_obs=np.asarray(rows.next_obs, np.float32), terminated=np.asarray(rows.terminated, bool),

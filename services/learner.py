@@ -28,7 +28,7 @@ from common.preference import Potential, build_preference_model
 from common.replay import ReplayBuffer
 from common.runtime import fault_point, save_atomic, service_main
 from common.sac import SAC
-from common.transport import Bus, FirstDelivery, LatestWeights, weights_template
+from common.transport import Bus, FirstDelivery, LatestWeights, SeqSet, weights_template
 
 log = logging.getLogger("learner")
 
@@ -77,7 +77,9 @@ class Learner:
         self.delivery = FirstDelivery()
         self.over_budget = 0                          # env steps that arrived after run.steps: dropped
         self.acked: dict[str, int] = {}
-        self.pending: deque[tuple[str, int, int]] = deque()  # (stream, seq, updates needed before ack)
+        # (stream, seq, sender's first unacked, updates needed before ack)
+        self.pending: deque[tuple[str, int, int, int]] = deque()
+        self.trained: dict[str, SeqSet] = {}          # per stream: chunks trained on; acks are its contiguous prefix
         self.relabel_started = 0.0
         self.ckpt = cfg.run_dir() / "checkpoints" / "learner.pt"
         self._restore()
@@ -122,7 +124,7 @@ class Learner:
         learning_steps = max(0, self.env_steps + n - max(learning_from, self.env_steps))
         self.env_steps += n
         self.updates_owed += learning_steps * self.cfg.sac.updates_per_step
-        self.pending.append((stream, chunk.seq, self.sac.updates + int(self.updates_owed)))
+        self.pending.append((stream, chunk.seq, chunk.first_unacked, self.sac.updates + int(self.updates_owed)))
 
     def on_potential(self, w: Weights) -> None:
         fn = potential_from_weights(w, self.cfg, self.device)
@@ -155,9 +157,11 @@ class Learner:
 
     def acknowledge(self) -> bool:
         changed = False
-        while self.pending and (self.pending[0][2] <= self.sac.updates or not self.can_update()):
-            stream, seq, _ = self.pending.popleft()
-            self.acked[stream] = max(seq, self.acked.get(stream, -1))
+        while self.pending and (self.pending[0][3] <= self.sac.updates or not self.can_update()):
+            stream, seq, floor, _ = self.pending.popleft()
+            trained = self.trained.setdefault(stream, SeqSet())
+            trained.add(seq, floor)
+            self.acked[stream] = trained.low      # cumulative: every chunk up to it is trained on
             changed = True
         return changed
 

@@ -317,7 +317,8 @@ class Launcher:
                     if not k.alive() and _supervise(k, self.env, own_router=self.router is not None):
                         self._write_pids()
                 now = time.monotonic()
-                if now - t_print >= 5.0:
+                lost_news = bus.router_lost_since is not None and t_print < bus.router_lost_since
+                if now - t_print >= 5.0 or lost_news:     # a lost router is shown at once
                     print(_progress(rec, self.env_steps, cfg.run.steps, t0, bus), flush=True)
                     t_print = now
         except RunFailed as e:

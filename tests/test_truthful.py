@@ -296,3 +296,23 @@ def test_dry_run_prints_config_and_services_and_starts_nothing(tmp_path):
     for service in ("router", "labeler", "potential_trainer", "learner", "evaluator", "actor-0", "actor-1"):
         assert f"#   {service} " in proc.stdout
     assert not (tmp_path / "dry").exists()
+
+
+# ----------------------------------------------------------------------------- at-least-once chunks
+def test_a_chunk_arriving_after_a_later_one_is_taken_not_dropped():
+    """Chunk 0 sent before the learner subscribed arrives again after chunk 1: it was once dropped
+    as a duplicate (and acknowledged with chunk 1), so 25 acknowledged steps were lost."""
+    from common.transport import FirstDelivery, SeqSet
+    from tests.test_messages import chunk
+
+    d = FirstDelivery()
+    c0, c1 = chunk(), chunk().model_copy(update={"seq": 5})
+    c0 = c0.model_copy(update={"seq": 4, "first_unacked": 4})
+    c1 = c1.model_copy(update={"first_unacked": 4})
+    assert d.is_new(c1) and d.is_new(c0) and not d.is_new(c0) and d.duplicates == 1
+    acked = SeqSet()
+    assert acked.add(1) and acked.low == -1          # 0 not trained yet: nothing acknowledged
+    assert acked.add(0) and acked.low == 1
+    restarted = SeqSet()                               # a receiver that starts mid-stream
+    assert restarted.add(7, floor=7) and restarted.low == 7
+    assert not restarted.add(3, floor=7)               # below the sender's floor: taken long ago
