@@ -62,7 +62,7 @@ def targets(root: Path, runs_dir: Path, run: str | None) -> list[tuple[str, str,
     return sorted(found.values(), key=lambda t: (t[1] != "launcher", t[0], t[1]))
 
 
-def _alive(pid: int) -> bool:
+def alive(pid: int) -> bool:
     try:
         os.kill(pid, 0)
         return Path(f"/proc/{pid}/stat").read_text().split()[2] != "Z"
@@ -72,9 +72,9 @@ def _alive(pid: int) -> bool:
 
 def _wait_gone(pids: list[int], timeout_s: float) -> list[int]:
     deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline and any(_alive(p) for p in pids):
+    while time.monotonic() < deadline and any(alive(p) for p in pids):
         time.sleep(0.2)
-    return [p for p in pids if _alive(p)]
+    return [p for p in pids if alive(p)]
 
 
 def main() -> int:
@@ -98,7 +98,7 @@ def main() -> int:
     for pid in launchers:                        # a launcher stops its own services cleanly
         os.kill(pid, signal.SIGTERM)
     _wait_gone(launchers, 30)
-    rest = [pid for _, _, pid in todo if _alive(pid)]
+    rest = [pid for _, _, pid in todo if alive(pid)]
     for sig in (signal.SIGTERM, signal.SIGKILL):
         for pid in rest:
             try:
@@ -108,7 +108,7 @@ def main() -> int:
         rest = _wait_gone(rest, 10)
         if not rest:
             break
-    gone = sum(not _alive(pid) for _, _, pid in todo)
+    gone = sum(not alive(pid) for _, _, pid in todo)
     print(f"stopped {gone} of {len(todo)} process(es)")
     return 0 if gone == len(todo) else 1
 

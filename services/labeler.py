@@ -33,7 +33,7 @@ from common.config import Config
 from common.labeling import PairBatch, make_backend
 from common.messages import LabelReply, LabelRequest, MessageRejected, Metrics, decode, encode
 from common.oracle import preference
-from common.runtime import EXIT_CONFIG, fault_point, service_main
+from common.runtime import EXIT_CONFIG, ServiceFailure, fault_point, service_main
 from common.transport import Bus, endpoint_free, zenoh_config
 from common.vlm.base import BackendUnavailable
 from common.vlm.prompts import TemplateError
@@ -78,6 +78,10 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
         except MessageRejected as e:
             bus.reject(str(query.key_expr), str(e))
             query.reply_err(str(e).encode())
+        except Exception as e:  # noqa: BLE001 — a bug here breaks the labeler: answer, then fail loudly
+            log.exception("labeler: handling a query failed")
+            query.reply_err(f"labeler failed: {type(e).__name__}: {e}".encode())
+            bus.fail(ServiceFailure(f"query handler failed: {type(e).__name__}: {e}"))
 
     key = keys.labeler_queries(cfg.labeler.name)
     queryable = bus.session.declare_queryable(key, on_query)

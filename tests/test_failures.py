@@ -21,7 +21,13 @@ from common.messages import (Control, Credit, LabelRequest, MessageRejected, Met
                              decode, encode)
 from common.transport import zenoh_config
 from tests import fuzz
+from services.down import alive as _alive
 from tests.conftest import free_port
+from tests.conftest import wait_for as _wait_for
+
+
+def _wait(pred, timeout):
+    return _wait_for(pred, timeout, every=0.25)
 
 ROOT = Path(__file__).resolve().parent.parent
 pytestmark = pytest.mark.system
@@ -44,26 +50,9 @@ def _metric(path: Path, source: str, metric: str) -> list[float]:
         return [float(r["value"]) for r in csv.DictReader(f) if r["source"] == source and r["metric"] == metric]
 
 
-def _wait(pred, timeout):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(0.25)
-    return False
-
-
 def _pids(run_dir: Path) -> dict[str, int]:
     text = (run_dir / "pids").read_text() if (run_dir / "pids").exists() else ""
     return {w[0]: int(w[1]) for w in (ln.split() for ln in text.splitlines()) if len(w) == 2}
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-        return Path(f"/proc/{pid}/stat").read_text().split()[2] != "Z"
-    except (OSError, IndexError):
-        return False
 
 
 def _finish(proc, timeout):

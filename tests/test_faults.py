@@ -7,7 +7,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -17,7 +16,7 @@ import zenoh
 from common import keys
 from common.config import ZenohSettings
 from common.transport import zenoh_config
-from tests.conftest import free_port
+from tests.conftest import free_port, wait_for
 
 ROOT = Path(__file__).resolve().parent.parent
 pytestmark = pytest.mark.system
@@ -36,12 +35,7 @@ def _pids(run_dir: Path) -> dict[str, int]:
 
 
 def _wait(pred, timeout):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(0.5)
-    return False
+    return wait_for(pred, timeout, every=0.5)
 
 
 def test_killed_services_are_restarted_and_no_label_is_lost(tmp_path):

@@ -10,15 +10,7 @@ from common import keys
 from common.config import load_config
 from common.messages import LabelReply, LabelRequest, Metrics, Weights, encode
 from common.transport import Bus, LatestWeights
-
-
-def wait_for(pred, timeout=5.0):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(0.02)
-    return False
+from tests.conftest import wait_for
 
 
 def test_malformed_messages_are_counted_not_fatal(zenoh_router):

@@ -22,17 +22,9 @@ from common.preference import build_preference_model
 from common.runtime import EXIT_CONFIG, EXIT_CRASH, EXIT_OK, EXIT_ORPHANED, EXIT_ROUTER_LOST
 from common.transport import Bus, LatestWeights, weights_template
 from tests import fuzz
+from tests.conftest import wait_for
 
 ROOT = Path(__file__).resolve().parent.parent
-
-
-def wait_for(pred, timeout=5.0):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(0.02)
-    return False
 
 
 # ----------------------------------------------------------------------------- decode
