@@ -74,7 +74,7 @@ class LabelerSettings(_Section):
     order_bias: float = Field(0.0, ge=0.0, le=1.0)
     no_preference_rate: float = Field(0.0, ge=0.0, le=1.0)
     same_state_tol: float = Field(1e-3, ge=0.0)
-    seed: int = 0                          # oracle noise; VLM sampling seed (vllm, transformers)
+    seed: int = 0                          # oracle noise; VLM sampling seed (vllm, transformers); run.seed unless set
     timeout_s: float = Field(30.0, gt=0)   # trainer's wait for one reply; 900 by default with a VLM / external labeler
     max_batch_pairs: int = Field(256, ge=1)   # pairs (from all runs) per backend call
     metrics_every_s: float = Field(5.0, gt=0)
@@ -132,7 +132,7 @@ class PotentialSettings(_Section):
     kernels: list[int] = [5, 3, 3, 3]             # Table 2
     channels: list[int] = [16, 32, 64, 128]       # Table 2
     strides: list[int] = [3, 2, 2, 2]             # Table 2
-    loss: Literal["ce", "mae"] = "ce"             # Eq. 4 / Eq. 5
+    loss: Literal["ce", "mae"] = "ce"             # Eq. 3 / Eq. 4
     model: Literal["cnn", "resnet18"] = "cnn"     # Table 2: CNN (Meta-World), ResNet-18 (Franka Kitchen)
     updates_per_round: int = Field(100, ge=1)     # 𝒩_r (not given in the paper)
     batch_size: int = Field(128, ge=1)            # D (not given in the paper)
@@ -196,6 +196,7 @@ class Config(_Section):
             _default(self.potential, "model", "resnet18")  # Table 2
         if not self.uses_labels:
             _default(self.sac, "replay_capacity", 1_000_000)   # Table 3: sparse, dense
+        _default(self.labeler, "seed", self.run.seed)   # each seed its own label noise, not one shared sequence
         if self.labeler.order_bias + self.labeler.no_preference_rate > 1:
             raise ValueError("labeler.order_bias + labeler.no_preference_rate must be <= 1")
         if self.sac.batch_size > self.sac.replay_capacity:

@@ -123,15 +123,17 @@ class TransitionChunk(Message):
     def steps(self) -> int:
         return int(self.obs.shape[0])
 
-    def head(self, n: int) -> "TransitionChunk":
-        """The first ``n`` rows (and the start images of the episodes that open among them)."""
-        if n >= self.steps:
+    def rows(self, start: int, stop: int | None = None) -> "TransitionChunk":
+        """Rows ``start:stop`` (and the start images of the episodes that open among them)."""
+        stop = self.steps if stop is None else min(stop, self.steps)
+        if start <= 0 and stop >= self.steps:
             return self
-        k = int(self.episode_start[:n].sum())
-        rows = ("obs", "action", "reward", "dense_reward", "next_obs", "terminated", "truncated", "success",
-                "episode", "episode_start", "next_image", "next_truth")
-        return self.model_copy(update={**{r: getattr(self, r)[:n] for r in rows},
-                                       "start_images": self.start_images[:k], "start_truth": self.start_truth[:k]})
+        k0, k1 = int(self.episode_start[:start].sum()), int(self.episode_start[:stop].sum())
+        names = ("obs", "action", "reward", "dense_reward", "next_obs", "terminated", "truncated", "success",
+                 "episode", "episode_start", "next_image", "next_truth")
+        return self.model_copy(update={**{r: getattr(self, r)[start:stop] for r in names},
+                                       "start_images": self.start_images[k0:k1],
+                                       "start_truth": self.start_truth[k0:k1]})
 
     @property
     def stream(self) -> str:

@@ -1,7 +1,7 @@
-"""Potential-based reward shaping (paper Eq. 1, 2 and 6).
+"""Potential-based reward shaping (paper Eq. 1, 2 and 5).
 
     Φ(s)  = 0                    if s is terminal
-          = λ σ(r_ψ(s))          otherwise                         (Eq. 6)
+          = λ σ(r_ψ(s))          otherwise                         (Eq. 5)
     F     = γ Φ(s') − Φ(s)                                          (Eq. 1)
     R'    = R + F                                                   (Eq. 2)
 
@@ -19,7 +19,7 @@ def sigmoid(x: np.ndarray) -> np.ndarray:
 
 
 def potential(preference_logit: np.ndarray, lam: float, terminal: np.ndarray | bool = False) -> np.ndarray:
-    """Φ = λσ(r_ψ), and 0 at terminal states (Eq. 6)."""
+    """Φ = λσ(r_ψ), and 0 at terminal states (Eq. 5)."""
     phi = lam * sigmoid(preference_logit)
     return np.where(np.asarray(terminal, dtype=bool), 0.0, phi).astype(np.float32)
 

@@ -1,4 +1,4 @@
-"""The preference model r_ψ over single images and its losses (paper Sec. 3.3, Eq. 4, 5).
+"""The preference model r_ψ over single images and its losses (paper Sec. 3.3, Eq. 3, 4).
 
 Labels follow the paper: y = 0 if image 1 (σ⁰) is better, y = 1 if image 2 (σ¹) is, y = −1
 for no preference; pairs with y = −1 are excluded from both losses.
@@ -98,7 +98,7 @@ def _valid(labels: torch.Tensor) -> torch.Tensor:
 
 
 def bradley_terry_ce(score0: torch.Tensor, score1: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
-    """Eq. 4: −E[𝕀(σ⁰≻σ¹) log P[σ⁰≻σ¹] + 𝕀(σ¹≻σ⁰) log P[σ¹≻σ⁰]], −1 labels excluded."""
+    """Eq. 3: −E[𝕀(σ⁰≻σ¹) log P[σ⁰≻σ¹] + 𝕀(σ¹≻σ⁰) log P[σ¹≻σ⁰]], −1 labels excluded."""
     keep = _valid(labels)
     if not keep.any():
         return score0.sum() * 0.0
@@ -108,7 +108,7 @@ def bradley_terry_ce(score0: torch.Tensor, score1: torch.Tensor, labels: torch.T
 
 
 def preference_mae(score0: torch.Tensor, score1: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
-    """Eq. 5: E ½[ | |y−1| − P[σ⁰≻σ¹] | + | y − P[σ¹≻σ⁰] | ], −1 labels excluded.
+    """Eq. 4: E ½[ | |y−1| − P[σ⁰≻σ¹] | + | y − P[σ¹≻σ⁰] | ], −1 labels excluded.
 
     (The paper writes a leading minus; minimising the absolute error is what it means.)
     """
@@ -144,7 +144,7 @@ def build_preference_model(image_size: int, kernels: Sequence[int], channels: Se
 
 
 class Potential:
-    """Φ(s) = λσ(r_ψ(I(s))) over uint8 images, evaluated in batches without gradients (Eq. 6).
+    """Φ(s) = λσ(r_ψ(I(s))) over uint8 images, evaluated in batches without gradients (Eq. 5).
 
     Terminal states are zeroed by the caller (the replay buffer knows which they are).
     With lam = 1 it is RL-VLM-F's learned reward σ(r_ψ(I(s'))) instead."""
@@ -158,5 +158,5 @@ class Potential:
         out = np.empty(len(images), np.float32)
         for i in range(0, len(images), self.batch):
             x = torch.from_numpy(np.ascontiguousarray(images[i:i + self.batch])).to(self.device)
-            out[i:i + len(x)] = potential(self.model(x).float().cpu().numpy(), self.lam)  # Φ = λσ(r_ψ), Eq. 6
+            out[i:i + len(x)] = potential(self.model(x).float().cpu().numpy(), self.lam)  # Φ = λσ(r_ψ), Eq. 5
         return out

@@ -9,7 +9,7 @@ write index).
 
 Potentials are stored as ``phi_raw[j] = λσ(r_ψ(image of s'_j))`` (not yet zeroed at terminal
 states); the shaped reward r + γΦ(s') − Φ(s) (Eq. 1, 2) is formed at sample time with
-Φ(s') = 0 where s' is terminal (Eq. 6). ``terminated`` and ``truncated`` are kept apart:
+Φ(s') = 0 where s' is terminal (Eq. 5). ``terminated`` and ``truncated`` are kept apart:
 only termination stops bootstrapping.
 
 A relabel runs in slices (``relabel_step``) between gradient updates, so training never
@@ -210,7 +210,7 @@ class ReplayBuffer:
 
     # ---------------------------------------------------------------- sampling
     def potentials(self, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(Φ(s), Φ(s')) for slots ``idx``; Φ(s') = 0 at terminal states (Eq. 6)."""
+        """(Φ(s), Φ(s')) for slots ``idx``; Φ(s') = 0 at terminal states (Eq. 5)."""
         prev = self.prev[idx]
         phi_s = np.where(prev >= 0, self.phi_raw[np.maximum(prev, 0)], self.phi_first[idx])
         phi_next = np.where(self.terminated[idx], 0.0, self.phi_raw[idx]).astype(np.float32)

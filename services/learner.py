@@ -3,7 +3,7 @@
 Algorithm 2, lines 7–10, with Algorithm 1's relabel step:
   - every transition chunk goes into 𝓑 with Φ(s), Φ(s') under the newest potential;
   - 𝒩_π = updates_per_step gradient updates per env step, on R' = r + γΦ(s') − Φ(s) (Eq. 1, 2),
-    Φ = λσ(r_ψ), Φ = 0 at terminal states (Eq. 6);
+    Φ = λσ(r_ψ), Φ = 0 at terminal states (Eq. 5);
   - a new potential version → Φ recomputed for every stored transition, in slices between updates;
   - a chunk is acknowledged (Credit) once its updates are done, which holds the actors back.
 """
@@ -51,7 +51,7 @@ def preference_model(cfg: Config) -> torch.nn.Module:
 
 
 def potential_from_weights(w: Weights, cfg: Config, device: str) -> Potential:
-    """VLM-PBRS: Φ = λσ(r_ψ) (Eq. 6); RL-VLM-F: the learned reward σ(r_ψ) itself."""
+    """VLM-PBRS: Φ = λσ(r_ψ) (Eq. 5); RL-VLM-F: the learned reward σ(r_ψ) itself."""
     model = preference_model(cfg)
     model.load_state_dict({k: torch.from_numpy(np.array(v)) for k, v in w.tensors.items()})
     return Potential(model, cfg.potential.lam if cfg.run.method == "vlm-pbrs" else 1.0, device)
@@ -115,7 +115,7 @@ class Learner:
         if room <= 0:                   # past the budget: never trained on, never acknowledged (actors wait)
             self.over_budget += chunk.steps
             return
-        chunk = chunk.head(room)        # the budget holds even with no launcher to stop the run
+        chunk = chunk.rows(0, room)     # the budget holds even with no launcher to stop the run
         self.buffer.add(stream, chunk.obs, chunk.action, chunk.reward, chunk.next_obs, chunk.terminated,
                         chunk.truncated, chunk.episode, chunk.episode_start, chunk.next_image, chunk.start_images,
                         chunk.dense_reward)

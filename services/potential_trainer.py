@@ -3,7 +3,7 @@
 Algorithm 1, lines 9–17: after the initial exploration and then every K env steps, sample M
 image pairs (σ⁰, σ¹) uniformly from 𝓘, ask the labeler for y, store (σ⁰, σ¹, y) in 𝓓
 (persisted in the run folder before anything else happens), train r_ψ for 𝒩_r minibatches
-with the Bradley–Terry cross-entropy (Eq. 4; or MAE, Eq. 5), and publish the new weights.
+with the Bradley–Terry cross-entropy (Eq. 3; or MAE, Eq. 4), and publish the new weights.
 Querying stops at the budget N. A label round is retried until answered: no label is lost.
 A restarted trainer reloads 𝓓 and r_ψ from the run folder.
 """
@@ -175,7 +175,7 @@ class PotentialTrainer:
         return None
 
     def train(self) -> None:
-        """𝒩_r minibatch steps on 𝓓 (Eq. 4 or 5); −1 labels are excluded by the loss."""
+        """𝒩_r minibatch steps on 𝓓 (Eq. 3 or 4); −1 labels are excluded by the loss."""
         i0, i1, y = self.dataset.arrays()
         valid = np.flatnonzero(y >= 0)
         if len(valid) == 0:

@@ -1,4 +1,4 @@
-"""PBRS (Eq. 1, 2, 6) on hand-computed numbers."""
+"""PBRS (Eq. 1, 2, 5) on hand-computed numbers."""
 
 import math
 

@@ -1,4 +1,4 @@
-"""Bradley–Terry cross-entropy (Eq. 4) and MAE (Eq. 5) on hand-computed values; the CNN shape."""
+"""Bradley–Terry cross-entropy (Eq. 3) and MAE (Eq. 4) on hand-computed values; the CNN shape."""
 
 import math
 
@@ -64,7 +64,7 @@ def test_cnn_rejects_too_small_images():
 
 
 def test_cnn_learns_a_preference_from_labels():
-    """r_ψ trained with Eq. 4 ranks brighter images higher when labels say so."""
+    """r_ψ trained with Eq. 3 ranks brighter images higher when labels say so."""
     torch.manual_seed(0)
     rng = np.random.default_rng(0)
     net = PreferenceCNN(48, channels=(8, 8, 16, 16))

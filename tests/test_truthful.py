@@ -308,3 +308,22 @@ def test_a_chunk_arriving_after_a_later_one_is_taken_not_dropped():
     restarted = SeqSet()                               # a receiver that starts mid-stream
     assert restarted.add(7, floor=7) and restarted.low == 7
     assert not restarted.add(3, floor=7)               # below the sender's floor: taken long ago
+
+
+def test_chunk_rows_split_keeps_each_episode_start_image_with_its_row():
+    from tests.test_messages import chunk
+
+    c = chunk(n=6, k=1, size=8)
+    c = c.model_copy(update={"episode_start": np.array([1, 0, 0, 1, 0, 0], bool),
+                             "start_images": np.stack([np.zeros((8, 8, 3), np.uint8), np.ones((8, 8, 3), np.uint8)]),
+                             "start_truth": np.array([[0, 0], [1, 1]], np.float32)})
+    head, tail = c.rows(0, 3), c.rows(3)
+    assert head.steps == 3 and tail.steps == 3 and c.rows(0, 99) is c
+    assert head.start_images.shape[0] == 1 and head.start_images.max() == 0
+    assert tail.start_images.shape[0] == 1 and tail.start_images.min() == 1 and tail.start_truth[0, 0] == 1
+    assert decode(encode(tail), type(c)).steps == 3          # still a valid message
+
+
+def test_label_noise_follows_the_run_seed_unless_set():
+    assert load_config("smoke", overrides=["run.seed=3"]).labeler.seed == 3
+    assert load_config("smoke", overrides=["run.seed=3", "labeler.seed=9"]).labeler.seed == 9
