@@ -96,6 +96,8 @@ def system(task: str, size: int, steps: int, port: int) -> float:
                     break
                 if proc.poll() is not None:
                     raise RuntimeError("actor exited")
+                if not total:       # the actor waits for a first Credit (the learner's "I listen")
+                    session.put(keys.credit(run), encode(Credit(acked={}, env_steps=0, updates=0)))
                 time.sleep(0.05)
         finally:
             proc.terminate()

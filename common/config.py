@@ -78,6 +78,7 @@ class LabelerSettings(_Section):
     timeout_s: float = Field(30.0, gt=0)   # trainer's wait for one reply; 900 by default with a VLM / external labeler
     max_batch_pairs: int = Field(256, ge=1)   # pairs (from all runs) per backend call
     metrics_every_s: float = Field(5.0, gt=0)
+    delay_s: float = Field(0.0, ge=0)      # added to every backend call: simulates a slow VLM (tests, studies)
     # --- VLM backends (vllm, openai, transformers) ---
     model: str = "Qwen/Qwen3-VL-8B-Instruct"   # hub id or local directory (openai: the served model name);
     #                                            the paper: Qwen3-VL-8B-Instruct (Kitchen), AIDC-AI/Ovis2-16B (Meta-World)
@@ -133,6 +134,10 @@ class PotentialSettings(_Section):
     channels: list[int] = [16, 32, 64, 128]       # Table 2
     strides: list[int] = [3, 2, 2, 2]             # Table 2
     loss: Literal["ce", "mae"] = "ce"             # Eq. 3 / Eq. 4
+    # sync: Algorithm 1 — collection pauses at each round's env step until r_ψ is trained and the whole
+    # buffer relabelled; async: the actors never wait (throughput; falls behind with a slow VLM).
+    # common/schedule.py says when rounds happen.
+    schedule: Literal["sync", "async"] = "sync"
     model: Literal["cnn", "resnet18"] = "cnn"     # Table 2: CNN (Meta-World), ResNet-18 (Franka Kitchen)
     updates_per_round: int = Field(100, ge=1)     # 𝒩_r (not given in the paper)
     batch_size: int = Field(128, ge=1)            # D (not given in the paper)

@@ -81,6 +81,7 @@ class Bus:
         self.settings = settings
         self.session = zenoh.open(zenoh_config(settings))
         self.rejected = 0
+        self.dropped = 0          # messages a full queue had no room for (subscribe_queue)
         self._rejected_lock = threading.Lock()
         self._last_reject_log = 0.0
         self._last_env_step = 0
@@ -186,9 +187,19 @@ class Bus:
     def subscribe(self, key: str, expected: type[M], deliver: Callable[[M], None]) -> None:
         self._keep.append(self.session.declare_subscriber(key, self._decoder(expected, deliver)))
 
-    def subscribe_queue(self, key: str, expected: type[M], maxsize: int = 0) -> "queue.Queue[M]":
+    def subscribe_queue(self, key: str, expected: type[M], maxsize: int) -> "queue.Queue[M]":
+        """Messages into a bounded queue the service loop drains. When it is full the message is
+        dropped and counted in ``dropped`` (Zenoh's thread never blocks); callers choose keys
+        where that is safe — e.g. unacknowledged chunks come again."""
         q: queue.Queue[M] = queue.Queue(maxsize)
-        self.subscribe(key, expected, q.put)
+
+        def put(msg: M) -> None:
+            try:
+                q.put_nowait(msg)
+            except queue.Full:
+                with self._rejected_lock:
+                    self.dropped += 1
+        self.subscribe(key, expected, put)
         return q
 
     # ------------------------------------------------------------- request/reply

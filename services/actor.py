@@ -97,11 +97,18 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
     credit = {"acked": -1}
     credit_lock = threading.Lock()
 
+    learner_up = threading.Event()
+
     def on_credit(msg: Credit) -> None:
         with credit_lock:
             credit["acked"] = max(credit["acked"], msg.acked.get(stream, -1))
+        learner_up.set()
 
     bus.subscribe(keys.credit(run), Credit, on_credit)
+    # Zenoh keeps nothing for late subscribers: a chunk put before the learner listens is lost until
+    # its re-send (resend_after_s). The learner's first Credit says it listens.
+    while not learner_up.wait(0.1) and not bus.should_stop(stop):
+        pass
     rng = np.random.default_rng(cfg.run.seed * 1000 + index)
     key = keys.transitions(run, actor_id)
     outbox: dict[int, tuple[bytes, float]] = {}    # seq -> (payload, last sent)

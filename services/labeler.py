@@ -112,6 +112,8 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
                     break
                 pairs += len(batch[-1][1].images0)
             if batch:
+                if cfg.labeler.delay_s:          # a slow VLM, simulated
+                    stop.wait(cfg.labeler.delay_s)
                 _answer(backend, batch, stats, bus, same_state_tol=cfg.labeler.same_state_tol)
                 # Drop the answered queries now: Zenoh sends a query's final response when its Query
                 # object goes away, and the asker's get() (default consolidation) returns only then.

@@ -28,6 +28,7 @@ from common.preference import Potential, build_preference_model
 from common.replay import ReplayBuffer
 from common.runtime import fault_point, save_atomic, service_main
 from common.sac import SAC
+from common.schedule import max_rounds, round_step
 from common.transport import Bus, FirstDelivery, LatestWeights, SeqSet, weights_template
 
 log = logging.getLogger("learner")
@@ -76,6 +77,11 @@ class Learner:
         self.policy_msg: Weights | None = None
         self.delivery = FirstDelivery()
         self.over_budget = 0                          # env steps that arrived after run.steps: dropped
+        self.sync = cfg.uses_labels and cfg.potential.schedule == "sync"
+        self.max_rounds = max_rounds(cfg.potential.query_budget, cfg.potential.queries_per_round)
+        self.held: deque[TransitionChunk] = deque()   # chunks past the gate, in arrival order (sync)
+        self.held_since = 0.0
+        self.gate_wait_s = 0.0                        # time collection stood at a gate, waiting for Φ
         self.acked: dict[str, int] = {}
         # (stream, seq, sender's first unacked, updates needed before ack)
         self.pending: deque[tuple[str, int, int, int]] = deque()
@@ -111,20 +117,59 @@ class Learner:
             return
         if not self.delivery.is_new(chunk):
             return                      # a re-send we already have: the next Credit acknowledges it again
-        room = self.cfg.run.steps - self.env_steps
-        if room <= 0:                   # past the budget: never trained on, never acknowledged (actors wait)
-            self.over_budget += chunk.steps
+        if self.held:                   # behind a gate: keep the arrival order
+            self._hold(chunk)
             return
-        chunk = chunk.rows(0, room)     # the budget holds even with no launcher to stop the run
-        self.buffer.add(stream, chunk.obs, chunk.action, chunk.reward, chunk.next_obs, chunk.terminated,
-                        chunk.truncated, chunk.episode, chunk.episode_start, chunk.next_image, chunk.start_images,
-                        chunk.dense_reward)
-        n = chunk.steps
+        rest = self._take(chunk)
+        if rest is not None:
+            self._hold(rest)
+
+    def gate(self) -> int | None:
+        """Sync schedule (Algorithm 1): the env step b_v that collection may not pass until potential
+        version v + 1 is relabelled over the whole buffer (v = the version relabelled so far)."""
+        if not self.sync or self.buffer.version >= self.max_rounds:
+            return None
+        return round_step(self.buffer.version, self.cfg.sac.initial_exploration_steps,
+                          self.cfg.potential.label_every_steps)
+
+    def _take(self, chunk: TransitionChunk) -> TransitionChunk | None:
+        """Put as much of ``chunk`` into 𝓑 as the budget and the gate allow; return the rest to hold."""
+        budget, gate = self.cfg.run.steps, self.gate()
+        room = min(budget, gate if gate is not None else budget) - self.env_steps
+        if self.env_steps >= budget:    # past the budget: never trained on, never acknowledged (actors wait)
+            self.over_budget += chunk.steps
+            return None
+        if room <= 0:
+            return chunk
+        head = chunk.rows(0, room)      # the budget holds even with no launcher to stop the run
+        self.buffer.add(chunk.stream, head.obs, head.action, head.reward, head.next_obs, head.terminated,
+                        head.truncated, head.episode, head.episode_start, head.next_image, head.start_images,
+                        head.dense_reward)
+        n = head.steps
         learning_from = self.cfg.sac.initial_exploration_steps
         learning_steps = max(0, self.env_steps + n - max(learning_from, self.env_steps))
         self.env_steps += n
         self.updates_owed += learning_steps * self.cfg.sac.updates_per_step
-        self.pending.append((stream, chunk.seq, chunk.first_unacked, self.sac.updates + int(self.updates_owed)))
+        if head is not chunk and self.env_steps < budget:
+            return chunk.rows(room)     # the rest waits at the gate; the chunk is acknowledged once it is in
+        if head is not chunk:
+            self.over_budget += chunk.steps - n
+        self.pending.append((chunk.stream, chunk.seq, chunk.first_unacked, self.sac.updates + int(self.updates_owed)))
+        return None
+
+    def _hold(self, chunk: TransitionChunk) -> None:
+        if not self.held:
+            self.held_since = time.monotonic()
+        self.held.append(chunk)
+
+    def release(self) -> None:
+        """Take held chunks, in arrival order, as far as the (new) gate allows."""
+        while self.held:
+            rest = self._take(self.held.popleft())
+            if rest is not None:
+                self.held.appendleft(rest)
+                return
+        self.gate_wait_s += time.monotonic() - self.held_since
 
     def on_potential(self, w: Weights) -> None:
         fn = potential_from_weights(w, self.cfg, self.device)
@@ -154,6 +199,8 @@ class Learner:
                                               "potential/relabelled": float(self.buffer.size)})
             log.info("relabelled %d transitions with potential v%d in %.2fs",
                      self.buffer.size, self.buffer.version, took)
+            if self.held:
+                self.release()        # Algorithm 1: collection goes on once the buffer is relabelled
 
     def acknowledge(self) -> bool:
         changed = False
@@ -171,7 +218,9 @@ class Learner:
                   "potential/version": float(self.buffer.version), "learner/relabels": float(self.buffer.relabels),
                   "learner/policy_version": float(self.policy_version),
                   "learner/duplicate_chunks": float(self.delivery.duplicates),
-                  "learner/steps_over_budget": float(self.over_budget)}
+                  "learner/steps_over_budget": float(self.over_budget),
+                  "learner/gate_wait_s": self.gate_wait_s + (time.monotonic() - self.held_since if self.held else 0.0),
+                  "learner/held_chunks": float(len(self.held)), "learner/dropped_chunks": float(self.bus.dropped)}
         values.update({f"sac/{k}": float(v) for k, v in info.items()})
         self.bus.metrics(self.env_steps, {k: v for k, v in values.items() if v == v})   # NaN: not measured
 
@@ -195,7 +244,10 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
     run = cfg.run.name
     bus = Bus(cfg.zenoh, run, "learner", **cfg.bus_options())
     learner = Learner(cfg, bus)
-    chunks = bus.subscribe_queue(keys.all_transitions(run), TransitionChunk)
+    # bounded: actors have at most max_unacked_chunks in flight each (a chunk dropped here is not
+    # acknowledged, so it comes again)
+    chunks = bus.subscribe_queue(keys.all_transitions(run), TransitionChunk,
+                                 maxsize=4 * cfg.actors.count * cfg.actors.max_unacked_chunks + 16)
     potential = (LatestWeights(bus, keys.potential(run), "potential", weights_template(preference_model(cfg).state_dict()))
                  if cfg.uses_labels else None)
     bus.serve_latest(keys.policy(run), lambda: learner.policy_msg)

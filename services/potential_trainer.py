@@ -1,11 +1,14 @@
 """Potential trainer: image reservoir 𝓘, preference queries, r_ψ training, versioned weights.
 
-Algorithm 1, lines 9–17: after the initial exploration and then every K env steps, sample M
+Algorithm 1, lines 9–17: at the end of the initial exploration and then every K env steps
+(common/schedule.py; the clock is the learner's Credit, so a restarted trainer keeps it), sample M
 image pairs (σ⁰, σ¹) uniformly from 𝓘, ask the labeler for y, store (σ⁰, σ¹, y) in 𝓓
 (persisted in the run folder before anything else happens), train r_ψ for 𝒩_r minibatches
 with the Bradley–Terry cross-entropy (Eq. 3; or MAE, Eq. 4), and publish the new weights.
 Querying stops at the budget N. A label round is retried until answered: no label is lost.
-A restarted trainer reloads 𝓓 and r_ψ from the run folder.
+A restarted trainer reloads 𝓓 and r_ψ from the run folder. The label request waits on a worker
+thread, so the loop keeps filling 𝓘 while a slow VLM answers; under ``sync`` the learner holds
+collection at the round's env step meanwhile (services/learner.py).
 """
 
 from __future__ import annotations
@@ -16,6 +19,7 @@ import queue
 import threading
 import time
 import uuid
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -24,9 +28,10 @@ import torch
 from common import keys
 from common.config import Config
 from common.envs import task_spec
-from common.messages import LabelReply, LabelRequest, TransitionChunk, Weights
+from common.messages import Credit, LabelReply, LabelRequest, TransitionChunk, Weights
 from common.preference import LOSSES, build_preference_model, preference_accuracy
 from common.runtime import fault_point, save_atomic, service_main
+from common.schedule import first_round, round_step
 from common.transport import Bus, FirstDelivery
 
 log = logging.getLogger("potential_trainer")
@@ -121,9 +126,10 @@ class PotentialTrainer:
         self.ckpt = run_dir / "checkpoints" / "potential.pt"
         self.version = 0
         self.weights: Weights | None = None
-        self.env_steps = 0
+        self.env_steps = 0              # the run's clock: env steps the learner has taken (its Credit)
         self.delivery = FirstDelivery()
-        self.next_round_at = max(cfg.sac.initial_exploration_steps, 1)
+        self.sync = p.schedule == "sync"
+        self.next_round_at = first_round(cfg.sac.initial_exploration_steps, p.label_every_steps)   # async only
         self.goal = task_spec(cfg.env.task).goal
         self.stats: dict[str, float] = {}
         if self.ckpt.exists():
@@ -141,30 +147,42 @@ class PotentialTrainer:
             return
         if not self.delivery.is_new(chunk):
             return
-        self.env_steps += chunk.steps
         self.reservoir.offer(chunk.start_images, chunk.start_truth)     # 𝓘 ← 𝓘 ∪ {I}
         self.reservoir.offer(chunk.next_image, chunk.next_truth)
 
-    def due(self) -> bool:
-        return (self.env_steps >= self.next_round_at and self.reservoir.size >= 2
-                and self.dataset.count < self.cfg.potential.query_budget)
+    def on_credit(self, credit: Credit) -> None:
+        self.env_steps = max(self.env_steps, credit.env_steps)
 
-    def query_labels(self, stop: threading.Event) -> LabelReply | None:
-        """Ask the labeler for M labels; retry (same pairs) until answered or stopping."""
+    def round_at(self) -> int:
+        """The env step the next label round is due at (sync: b_n of Algorithm 1; async: K after the last)."""
+        p = self.cfg.potential
+        if self.sync:
+            return round_step(self.version, self.cfg.sac.initial_exploration_steps, p.label_every_steps)
+        return self.next_round_at
+
+    def due(self) -> bool:
+        return (self.round_at() <= self.env_steps < self.cfg.run.steps     # a round at b_n < T only
+                and self.reservoir.size >= 2 and self.dataset.count < self.cfg.potential.query_budget)
+
+    def make_request(self) -> LabelRequest:
+        """M pairs (σ⁰, σ¹) sampled uniformly from 𝓘, copied out of the reservoir (which goes on filling)."""
         p = self.cfg.potential
         m = min(p.queries_per_round, p.query_budget - self.dataset.count)
         i, j = self.reservoir.sample_pairs(m)
         r = self.reservoir
-        request = LabelRequest(run=self.cfg.run.name, request_id=uuid.uuid4().hex, task=self.cfg.env.task,
-                               goal=self.goal, images0=r.images[i], images1=r.images[j],
-                               truth0=r.truth[i], truth1=r.truth[j])
+        return LabelRequest(run=self.cfg.run.name, request_id=uuid.uuid4().hex, task=self.cfg.env.task,
+                            goal=self.goal, images0=r.images[i], images1=r.images[j],
+                            truth0=r.truth[i], truth1=r.truth[j])
+
+    def query_labels(self, request: LabelRequest, stop: threading.Event) -> LabelReply | None:
+        """Ask the labeler for the request's labels; retry (same pairs) until answered or stopping.
+        Runs on a worker thread: the service loop keeps taking chunks meanwhile."""
+        m = len(request.images0)
         key = keys.labeler_queries(self.cfg.labeler.name)
         delay = 0.5
         while not self.bus.should_stop(stop):
             reply = self.bus.request(key, request, LabelReply, self.cfg.labeler.timeout_s)
             if reply is not None and reply.request_id == request.request_id and len(reply.labels) == m:
-                self.dataset.add(request.images0, request.images1, np.asarray(reply.labels, np.int8),
-                                 request.truth0, request.truth1, reply.answers, reply.parsed)
                 return reply
             if reply is not None:
                 self.bus.reject(key, f"label reply for {reply.request_id} with {len(reply.labels)} labels, "
@@ -218,51 +236,68 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
     run = cfg.run.name
     bus = Bus(cfg.zenoh, run, "potential_trainer", **cfg.bus_options())
     trainer = PotentialTrainer(cfg, bus)
-    chunks = bus.subscribe_queue(keys.all_transitions(run), TransitionChunk)
+    # bounded: a full queue drops the chunk, counted (𝓘 is a uniform sample anyway; the clock is the learner's)
+    chunks = bus.subscribe_queue(keys.all_transitions(run), TransitionChunk, maxsize=64)
+    bus.subscribe(keys.credit(run), Credit, trainer.on_credit)
     bus.serve_latest(keys.potential(run), lambda: trainer.weights)
     label_counts = {0: 0, 1: 0, -1: 0, "none": 0}   # "none": the answer held no label
     t_report = time.monotonic()
-    log.info("potential trainer: K=%d, M=%d, N=%d, reservoir %d, labeler %r",
+    log.info("potential trainer: K=%d, M=%d, N=%d, reservoir %d, labeler %r, %s schedule",
              cfg.potential.label_every_steps, cfg.potential.queries_per_round, cfg.potential.query_budget,
-             cfg.potential.reservoir_size, cfg.labeler.name)
+             cfg.potential.reservoir_size, cfg.labeler.name, cfg.potential.schedule)
+    asking = ThreadPoolExecutor(1, thread_name_prefix="label-round")
+    pending: tuple[Future, LabelRequest, float, int] | None = None    # the round waiting for its labels
 
     def report() -> None:
         bus.metrics(trainer.env_steps, {
             "labels/count": float(trainer.dataset.count), "potential/version": float(trainer.version),
             "labels/image1": float(label_counts[0]), "labels/image2": float(label_counts[1]),
             "labels/no_preference": float(label_counts[-1]), "labels/no_label": float(label_counts["none"]),
-            "potential/reservoir": float(trainer.reservoir.size), **trainer.stats})
+            "potential/reservoir": float(trainer.reservoir.size), "potential/images_seen": float(trainer.reservoir.seen),
+            "potential/dropped_chunks": float(bus.dropped), "labels/round_pending": float(pending is not None),
+            **trainer.stats})
 
     try:
         while not bus.should_stop(stop):
             fault_point("potential_trainer", "loop")
             try:
-                trainer.ingest(chunks.get(timeout=0.1))
+                trainer.ingest(chunks.get(timeout=0.1))       # 𝓘 keeps filling while a round waits
                 while True:
                     trainer.ingest(chunks.get_nowait())
             except queue.Empty:
                 pass
-            if trainer.due():
-                t0 = time.monotonic()
-                reply = trainer.query_labels(stop)
+            if pending is None and trainer.due():
+                request = trainer.make_request()
+                pending = (asking.submit(trainer.query_labels, request, stop), request, time.monotonic(),
+                           trainer.env_steps)
+                bus.metrics(trainer.env_steps, {"labels/round_started": float(trainer.version)})
+            if pending is not None and pending[0].done():
+                future, request, t0, at = pending
+                pending = None
+                reply = future.result()          # a failure in the round is the service's failure
                 if reply is None:
                     break
+                trainer.dataset.add(request.images0, request.images1, np.asarray(reply.labels, np.int8),
+                                    request.truth0, request.truth1, reply.answers, reply.parsed)
                 for y, ok in zip(reply.labels, reply.parsed or [True] * len(reply.labels)):
                     label_counts[y if ok else "none"] += 1
                 t1 = time.monotonic()
                 trainer.train()
                 trainer.next_round_at = trainer.env_steps + cfg.potential.label_every_steps
                 trainer.publish()
-                log.info("potential v%d: %d labels, loss %.3f, train acc %.2f (label %.2fs, train %.2fs)",
-                         trainer.version, trainer.dataset.count, trainer.stats.get("potential/loss", float("nan")),
-                         trainer.stats.get("potential/train_accuracy", float("nan")), t1 - t0,
-                         time.monotonic() - t1)
+                bus.metrics(at, {"labels/round_env_step": float(at), "labels/round_wait_s": t1 - t0,
+                                 "potential/train_s": time.monotonic() - t1})
+                log.info("potential v%d at env step %d: %d labels, loss %.3f, train acc %.2f (label %.2fs, "
+                         "train %.2fs)", trainer.version, at, trainer.dataset.count,
+                         trainer.stats.get("potential/loss", float("nan")),
+                         trainer.stats.get("potential/train_accuracy", float("nan")), t1 - t0, time.monotonic() - t1)
                 t_report = 0.0   # report now
             now = time.monotonic()
             if now - t_report >= 5.0:
                 report()
                 t_report = now
     finally:
+        asking.shutdown(wait=False, cancel_futures=True)
         report()
         bus.close()
 

@@ -155,8 +155,8 @@ def test_a_run_that_loses_its_router_says_so_and_exits(tmp_path):
 
 # ----------------------------------------------------------------------------- fuzz
 # Who takes what on each key in a smoke vlm-pbrs run with two actors: each invalid payload is
-# rejected (and counted) once by every receiver.
-RECEIVERS = {"transitions": 2, "credit": 3, "policy": 3, "potential": 1, "metrics": 1, "control": 6}
+# rejected (and counted) once by every receiver (credit: both actors, the trainer, the launcher).
+RECEIVERS = {"transitions": 2, "credit": 4, "policy": 3, "potential": 1, "metrics": 1, "control": 6}
 
 
 def test_fuzzed_messages_on_every_key_are_all_counted_and_the_run_finishes_ok(tmp_path):
