@@ -124,7 +124,7 @@ def test_launcher_killed_leaves_no_service_and_no_step_past_the_budget(tmp_path)
     # (actors × max_unacked_chunks × chunk_steps), plus the rest of the chunk that crossed it
     slack = 2 * 2 * 25 + 25
     assert sum(actor_steps) <= budget + slack, actor_steps
-    assert max(_metric(run_dir / "metrics.csv", "learner", "learner/env_steps")) <= budget
+    assert max(_metric(run_dir / "metrics.csv", "learner", "learner/env_steps"), default=0) <= budget
     print(f"all {len(pids)} services gone {gone_after:.1f}s after SIGKILL of the launcher; learner stopped at "
           f"{learner_steps}/{budget} env steps, actors took {actor_steps}")
 

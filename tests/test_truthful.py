@@ -182,8 +182,8 @@ def test_learner_never_takes_a_step_past_the_budget(tmp_path):
                                  "start_images": np.zeros((1, 0, 0, 3), np.uint8)})
         learner.ingest(c)
     assert learner.env_steps == 70 and learner.buffer.size == 70
-    assert learner.over_budget == 25                        # the 4th chunk, dropped
-    assert [p[1] for p in learner.pending] == [0, 1, 2]     # and never acknowledged: actors wait
+    assert learner.over_budget == 30                        # the 3rd chunk's last 5 rows and the 4th chunk
+    assert [p[1] for p in learner.pending] == [0, 1, 2]     # the 4th never acknowledged: actors wait
 
 
 # ----------------------------------------------------------------------------- launcher supervision
