@@ -72,6 +72,27 @@ TASKS: dict[str, TaskSpec] = {
 }
 
 
+OBSERVATIONS = ("paper", "full")
+_MW_FRAME = 18    # Meta-World v3's 39-d obs: [current frame (18): hand xyz, gripper, object 1 xyz + quat,
+#                   object 2 xyz + quat] + [previous frame (18)] + [goal xyz (3)]
+
+
+def observation_dim(task: str, observation: str = "paper") -> int:
+    """The state the policy sees, from the task alone (no env is built). ``paper``: Meta-World's
+    current 18-d frame ("Each observation is 18-dimensional"); ``full``: its 39-d vector, with the
+    previous frame and the goal. Franka Kitchen: its 59-d observation either way."""
+    if observation not in OBSERVATIONS:
+        raise ValueError(f"observation {observation!r}; one of {', '.join(OBSERVATIONS)}")
+    if task_spec(task).family == "kitchen":
+        return 59
+    return _MW_FRAME if observation == "paper" else 39
+
+
+def action_dim(task: str) -> int:
+    """Meta-World: 4 (end-effector xyz, gripper); Franka Kitchen: 9 (joint velocities); all in [-1, 1]."""
+    return 9 if task_spec(task).family == "kitchen" else 4
+
+
 class UnknownTask(ValueError):
     """A task name that is not one of the paper's seven."""
 
@@ -481,13 +502,16 @@ class TaskEnv:
     """One of the paper's seven tasks, stepped with the paper's episode structure."""
 
     def __init__(self, task: str, *, image_size: int, seed: int, render: bool = True,
-                 hide_markers: bool = True, shadows: bool = False, antialias: bool = False):
+                 hide_markers: bool = True, shadows: bool = False, antialias: bool = False,
+                 observation: str = "paper"):
         self.spec = task_spec(task)
+        self.obs_dim = observation_dim(task, observation)
         if render and (not isinstance(image_size, (int, np.integer)) or image_size < 1):
             raise ValueError(f"image_size must be a positive int, got {image_size!r}")
         backend = _MetaWorld if self.spec.family == "metaworld" else _Kitchen
         self._env = backend(self.spec, int(seed))
-        self.obs_dim, self.act_dim = self._env.obs_dim, self._env.act_dim
+        self.act_dim = self._env.act_dim
+        self._raw: np.ndarray | None = None      # the environment's own last observation (the expert reads it)
         self.action_low, self.action_high = self._env.action_low, self._env.action_high
         self.image_size = int(image_size)
         self.hidden_sites = _hide_visible_sites(self._env.model) if hide_markers else []
@@ -500,10 +524,10 @@ class TaskEnv:
             self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = bool(shadows)
         self._t: int | None = None   # steps taken this episode; None before the first reset
 
-    # The state the policy sees is float32 everywhere.
-    @staticmethod
-    def _obs(obs: np.ndarray) -> np.ndarray:
-        return np.asarray(obs, np.float32).copy()
+    def _obs(self, obs: np.ndarray) -> np.ndarray:
+        """The state the policy sees (float32 everywhere): the first obs_dim entries."""
+        self._raw = np.asarray(obs)
+        return np.asarray(obs[: self.obs_dim], np.float32).copy()
 
     def render(self) -> np.ndarray:
         """RGB image of the current state, (image_size, image_size, 3) uint8."""
@@ -534,9 +558,11 @@ class TaskEnv:
                     success=bool(success), image=self._image(), truth=self._env.truth())
 
     def expert_action(self, obs: np.ndarray) -> np.ndarray:
-        """Scripted expert: Meta-World's ``Sawyer…V3Policy`` (from ``obs``); Kitchen: the phase
-        machine in ``_KitchenExpert`` (from the simulator state; stateful — once per step)."""
-        return np.asarray(self._env.expert_action(obs), np.float32)
+        """Scripted expert: Meta-World's ``Sawyer…V3Policy`` (from the env's full 39-d observation of
+        the current state, whatever ``obs`` the policy sees); Kitchen: the phase machine in
+        ``_KitchenExpert`` (from the simulator state; stateful — once per step)."""
+        del obs
+        return np.asarray(self._env.expert_action(self._raw), np.float32)
 
     def close(self) -> None:
         if self._renderer is not None:

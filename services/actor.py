@@ -86,7 +86,7 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
     run = cfg.run.name
     render = cfg.uses_labels             # sparse and dense need no images: no rendering cost
     env = TaskEnv(cfg.env.task, image_size=cfg.env.image_size, seed=cfg.run.seed * 1000 + index,
-                  render=render, shadows=cfg.env.shadows)
+                  render=render, shadows=cfg.env.shadows, observation=cfg.env.observation)
     no_image = np.zeros((0, 0, 3), np.uint8)
     bus = Bus(cfg.zenoh, run, "actor", actor_id, **cfg.bus_options())
     stream = f"{actor_id}/{bus.incarnation}"

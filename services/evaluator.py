@@ -49,7 +49,8 @@ def evaluate(env: TaskEnv, pi: Actor, episodes: int, gamma: float) -> dict[str, 
 def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
     torch.set_num_threads(1)
     run = cfg.run.name
-    env = TaskEnv(cfg.env.task, image_size=16, seed=cfg.run.seed + 10_007, render=False)
+    env = TaskEnv(cfg.env.task, image_size=16, seed=cfg.run.seed + 10_007, render=False,
+                  observation=cfg.env.observation)
     bus = Bus(cfg.zenoh, run, "evaluator", **cfg.bus_options())
     pi = Actor(env.obs_dim, env.act_dim, env.action_low, env.action_high, cfg.sac.hidden, cfg.sac.layers)
     source = LatestWeights(bus, keys.policy(run), "policy", weights_template(pi.state_dict()))

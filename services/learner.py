@@ -22,7 +22,7 @@ import torch
 
 from common import keys
 from common.config import Config
-from common.envs import TaskEnv
+from common.envs import action_dim, observation_dim
 from common.messages import Credit, TransitionChunk, Weights
 from common.preference import Potential, build_preference_model
 from common.replay import ReplayBuffer
@@ -34,12 +34,10 @@ from common.transport import Bus, FirstDelivery, LatestWeights, SeqSet, weights_
 log = logging.getLogger("learner")
 
 
-def _env_dims(task: str) -> tuple[int, int, np.ndarray, np.ndarray]:
-    env = TaskEnv(task, image_size=16, seed=0, render=False)
-    try:
-        return env.obs_dim, env.act_dim, env.action_low, env.action_high
-    finally:
-        env.close()
+def _env_dims(cfg: Config) -> tuple[int, int, np.ndarray, np.ndarray]:
+    """State and action dimensions from the task alone (actions are in [-1, 1] for every task)."""
+    act = action_dim(cfg.env.task)
+    return observation_dim(cfg.env.task, cfg.env.observation), act, -np.ones(act, np.float32), np.ones(act, np.float32)
 
 
 REWARD_MODE = {"sparse": "sparse", "dense": "dense", "vlm-pbrs": "pbrs", "rl-vlm-f": "learned"}
@@ -63,7 +61,7 @@ class Learner:
         self.cfg, self.bus = cfg, bus
         s = cfg.sac
         self.device = cfg.resolved_device()
-        obs_dim, act_dim, low, high = _env_dims(cfg.env.task)
+        obs_dim, act_dim, low, high = _env_dims(cfg)
         size = cfg.env.image_size if cfg.uses_labels else 0      # sparse/dense keep no images
         self.buffer = ReplayBuffer(s.replay_capacity, obs_dim, act_dim, (size, size, 3), s.gamma, cfg.run.seed,
                                    reward_mode=REWARD_MODE[cfg.run.method])

@@ -94,7 +94,7 @@ def _finite_truth(truth):
 @pytest.mark.parametrize("task", ALL)
 def test_constructs_resets_steps_and_renders(rendering_envs, task):
     env = _rendering_env(rendering_envs, task)
-    assert (env.obs_dim, env.act_dim) == ((39, 4) if task in METAWORLD else (59, 9))
+    assert (env.obs_dim, env.act_dim) == ((18, 4) if task in METAWORLD else (59, 9))   # the paper's 18-d state
     assert env.action_low.shape == env.action_high.shape == (env.act_dim,)
     obs, image, truth = env.reset()
     assert obs.shape == (env.obs_dim,) and obs.dtype == np.float32
@@ -283,3 +283,33 @@ def test_metaworld_dense_reward_is_the_env_reward_and_truth_its_state(state_envs
         else:
             assert step.truth["obj_to_goal"] == pytest.approx(abs(obj[0] - u._target_pos[0]))
     assert 0 <= min(rewards) and max(rewards) <= 10 and max(rewards) > min(rewards)
+
+
+@pytest.mark.parametrize("task", METAWORLD)
+def test_paper_observation_is_the_current_18d_frame_of_metaworlds_39d_vector(task):
+    """"Each observation is 18-dimensional": hand xyz, gripper opening, object poses of this step —
+    not the previous frame or the goal that Meta-World's 39-d vector adds."""
+    from common.envs import observation_dim
+
+    paper = TaskEnv(task, image_size=SIZE, seed=4, render=False)
+    full = TaskEnv(task, image_size=SIZE, seed=4, render=False, observation="full")
+    try:
+        assert observation_dim(task, "paper") == paper.obs_dim == 18 and observation_dim(task) == 18
+        assert observation_dim(task, "full") == full.obs_dim == 39
+        obs, _, _ = paper.reset()
+        obs_full, _, _ = full.reset()
+        rng = np.random.default_rng(1)
+        for _ in range(5):
+            a = rng.uniform(-1, 1, 4)
+            obs, obs_full = paper.step(a).obs, full.step(a).obs
+        u = paper._env.u
+        assert np.allclose(obs, obs_full[:18])
+        assert np.allclose(obs[0:3], u.get_endeff_pos(), atol=1e-6)            # the hand, now
+        assert np.allclose(obs[4:7], np.asarray(u._get_pos_objects())[:3], atol=1e-6)   # the object, now
+        assert np.allclose(obs_full[36:39], u._target_pos, atol=1e-6)          # what paper leaves out: the goal
+        assert not np.allclose(obs_full[18:36], obs_full[:18])                  # ... and the previous frame
+        # the scripted expert still reads the full state, whatever the policy sees
+        assert np.allclose(paper.expert_action(obs), full.expert_action(obs_full), atol=1e-5)
+    finally:
+        paper.close()
+        full.close()
