@@ -83,8 +83,10 @@ class LabelerSettings(_Section):
     metrics_every_s: float = Field(5.0, gt=0)
     delay_s: float = Field(0.0, ge=0)      # added to every backend call: simulates a slow VLM (tests, studies)
     # --- VLM backends (vllm, openai, transformers) ---
-    model: str = "Qwen/Qwen3-VL-8B-Instruct"   # hub id or local directory (openai: the served model name);
-    #                                            the paper: Qwen3-VL-8B-Instruct (Kitchen), AIDC-AI/Ovis2-16B (Meta-World)
+    # hub id or local directory (openai: the served model name). Unset, with a VLM backend: the paper's
+    # per family — AIDC-AI/Ovis2-16B (Meta-World), Qwen/Qwen3-VL-8B-Instruct (Franka Kitchen) — and the
+    # sampling fields below (unless set) come from the model family's file in configs/vlm/.
+    model: str = "Qwen/Qwen3-VL-8B-Instruct"
     prompt_template: str = "auto"          # auto (by task family) | metaworld | kitchen | path/to/template.yaml
     cache_path: str = "runs/labeler-cache.sqlite"   # persistent label cache; "" = in memory only
     temperature: float = Field(0.7, ge=0.0)          # Qwen3-VL generation table (appendix)
@@ -207,6 +209,11 @@ class Config(_Section):
         _default(self.labeler, "seed", self.run.seed)   # each seed its own label noise, not one shared sequence
         if self.labeler.order_bias + self.labeler.no_preference_rate > 1:
             raise ValueError("labeler.order_bias + labeler.no_preference_rate must be <= 1")
+        if self.labeler.backend != "oracle":
+            _default(self.labeler, "model", VLM_BY_FAMILY[spec.family])     # the paper's labeler per family
+            family = vlm_family(self.labeler.model)
+            for name, value in (family or {}).get("sampling", {}).items():
+                _default(self.labeler, name, value)
         if self.sac.batch_size > self.sac.replay_capacity:
             raise ValueError(f"sac.batch_size {self.sac.batch_size} > sac.replay_capacity {self.sac.replay_capacity}: "
                              "the learner could never sample a batch")
@@ -226,6 +233,9 @@ class Config(_Section):
                        f"{'(external) ' if self.labeler.external else ''}is not used")
         if self.uses_labels and task_spec(self.env.task).family == "kitchen" and self.potential.model == "cnn":
             out.append("potential.model=cnn on a Franka Kitchen task: the paper uses resnet18 there (Table 2)")
+        if self.labeler.backend != "oracle" and vlm_family(self.labeler.model) is None:
+            out.append(f"labeler.model={self.labeler.model}: no sampling defaults known for this model "
+                       "(configs/vlm/); using the paper's Qwen3-VL table")
         if self.run.steps <= self.sac.initial_exploration_steps:
             out.append(f"run.steps {self.run.steps} <= sac.initial_exploration_steps "
                        f"{self.sac.initial_exploration_steps}: the run ends before SAC's first update")
@@ -250,6 +260,19 @@ class Config(_Section):
 
     def run_dir(self) -> Path:
         return Path(self.run.runs_dir) / self.run.name
+
+
+VLM_BY_FAMILY = {"metaworld": "AIDC-AI/Ovis2-16B", "kitchen": "Qwen/Qwen3-VL-8B-Instruct"}   # the paper's
+
+
+def vlm_family(model: str) -> dict[str, Any] | None:
+    """The configs/vlm/<family>.yaml whose ``match`` substrings occur in the model name, or None."""
+    name = model.lower()
+    for path in sorted((CONFIG_DIR / "vlm").glob("*.yaml")):
+        family = yaml.safe_load(path.read_text()) or {}
+        if any(m in name for m in family.get("match", [])):
+            return family
+    return None
 
 
 def preference_model_problem(image_size: int, p: "PotentialSettings") -> str | None:

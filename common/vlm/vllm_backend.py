@@ -12,7 +12,8 @@ them, for Qwen-VL models (``<|vision_start|><|image_pad|><|vision_end|>``) and O
 as PIL images in ``multi_modal_data``.
 
 Sampling: the paper's Qwen3-VL table (temperature 0.7, top_p 0.8, top_k 20, repetition penalty
-1.0, presence penalty 1.5, max tokens ``labeler.max_tokens``), used for Ovis2 as well.
+1.0, presence penalty 1.5, max tokens ``labeler.max_tokens``) for Qwen3-VL; per model family from
+configs/vlm/ (Ovis2: its model card's greedy settings), each field overridable.
 
 Everything up to the engine call (engine arguments, sampling arguments, prompt building) is
 plain Python, tested without vLLM.
