@@ -144,6 +144,9 @@ class PotentialSettings(_Section):
     # common/schedule.py says when rounds happen.
     schedule: Literal["sync", "async"] = "sync"
     model: Literal["cnn", "resnet18"] = "cnn"     # Table 2: CNN (Meta-World), ResNet-18 (Franka Kitchen)
+    # reference: RL-VLM-F's image CNN exactly (ReLU convs, one Linear; common/preference.py says which
+    # reading of Table 2's "output activation: sigmoid" it follows); mlp: the earlier Linear(·→256) head
+    head: Literal["reference", "mlp"] = "reference"
     updates_per_round: int = Field(100, ge=1)     # 𝒩_r (not given in the paper)
     batch_size: int = Field(128, ge=1)            # D (not given in the paper)
     reservoir_size: int = Field(20_000, ge=2)     # image buffer 𝓘, uniform over all seen images

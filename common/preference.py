@@ -7,6 +7,7 @@ Bradley–Terry: P[σ⁰ ≻ σ¹] = exp r_ψ(σ⁰) / (exp r_ψ(σ⁰) + exp r_
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import numpy as np
@@ -17,20 +18,42 @@ from torch import nn
 from common.pbrs import potential
 
 
+HEADS = ("reference", "mlp")
+
+
 class PreferenceCNN(nn.Module):
     """r_ψ: the paper's CNN (Table 2: kernels [5,3,3,3], channels [16,32,64,128], strides [3,2,2,2]).
 
-    Input uint8 images (B, H, W, 3); output one unbounded score per image. The potential is
-    λσ(score) (common.pbrs); the sigmoid is not part of the module so the BT loss stays exact.
+    Input uint8 images (B, H, W, 3); output one score f per image. ``head``:
+
+    * ``reference`` (default) — exactly RL-VLM-F's image reward network, which the paper takes its
+      values from (github yufeiwang63/RL-VLM-F, ``conv_net.CNN`` via ``reward_model.gen_image_net``):
+      unpadded convolutions each followed by ReLU, flatten, one Linear to a scalar; pixels / 255; conv
+      weights uniform ±1/√fan-in with zero bias, the last layer uniform ±1e-3. At 300 px: 113,697
+      parameters (the reference also builds 480 BatchNorm parameters it never uses; not copied).
+    * ``mlp`` — this project's earlier head: LeakyReLU convolutions, Linear(·→256), LeakyReLU,
+      Linear(256→1), pixels / 255 − 0.5 (≈4M parameters at 300 px).
+
+    "Output activation: sigmoid" (Table 2). The reference ends in an output activation (tanh)
+    applied inside the network, and trains the Bradley–Terry loss on those bounded outputs. The
+    paper lists sigmoid in its place and says the sigmoid is what "transform[s] the preference
+    model into the potential function". Read together: one sigmoid, σ(f), is both the bounded
+    output that the loss sees (``bounded_scores``: the trainer applies σ before Eq. 3/4) and what λ
+    scales into the potential, Φ = λσ(f) (Eq. 5 with r_ψ = f) — not a sigmoid on top of another.
+    The module returns f itself, so Φ is computed in one place (common.pbrs) for every head.
     """
 
     def __init__(self, image_size: int, kernels: Sequence[int] = (5, 3, 3, 3),
-                 channels: Sequence[int] = (16, 32, 64, 128), strides: Sequence[int] = (3, 2, 2, 2)):
+                 channels: Sequence[int] = (16, 32, 64, 128), strides: Sequence[int] = (3, 2, 2, 2),
+                 head: str = "reference"):
         super().__init__()
+        if head not in HEADS:
+            raise ValueError(f"unknown preference head {head!r}; known: {', '.join(HEADS)}")
+        act = nn.ReLU if head == "reference" else (lambda: nn.LeakyReLU(0.01))
         layers: list[nn.Module] = []
         c_in = 3
         for k, c, s in zip(kernels, channels, strides, strict=True):
-            layers += [nn.Conv2d(c_in, c, kernel_size=k, stride=s), nn.LeakyReLU(0.01)]
+            layers += [nn.Conv2d(c_in, c, kernel_size=k, stride=s), act()]
             c_in = c
         self.conv = nn.Sequential(*layers)
         try:
@@ -41,11 +64,27 @@ class PreferenceCNN(nn.Module):
         if n_flat == 0:
             raise ValueError(f"image_size {image_size} is too small for this CNN (kernels {list(kernels)}, "
                              f"strides {list(strides)})")
-        self.head = nn.Sequential(nn.Flatten(), nn.Linear(n_flat, 256), nn.LeakyReLU(0.01), nn.Linear(256, 1))
+        if head == "reference":
+            self.head = nn.Sequential(nn.Flatten(), nn.Linear(n_flat, 1))
+            with torch.no_grad():
+                for m in self.conv:
+                    if isinstance(m, nn.Conv2d):
+                        bound = 1.0 / math.sqrt(m.in_channels * m.kernel_size[0] * m.kernel_size[1])
+                        m.weight.uniform_(-bound, bound)
+                        m.bias.zero_()
+                self.head[1].weight.uniform_(-1e-3, 1e-3)
+                self.head[1].bias.uniform_(-1e-3, 1e-3)
+            self.shift = 0.0
+        else:
+            self.head = nn.Sequential(nn.Flatten(), nn.Linear(n_flat, 256), nn.LeakyReLU(0.01), nn.Linear(256, 1))
+            self.shift = 0.5
+        self.bounded_scores = head == "reference"
         self.image_size = image_size
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
-        x = images.permute(0, 3, 1, 2).float().div_(255.0).sub_(0.5)
+        x = images.permute(0, 3, 1, 2).float().div_(255.0)
+        if self.shift:
+            x = x.sub_(self.shift)
         return self.head(self.conv(x)).squeeze(-1)
 
 
@@ -67,11 +106,14 @@ class _BasicBlock(nn.Module):
 
 
 class PreferenceResNet18(nn.Module):
-    """r_ψ for Franka Kitchen (Table 2: ResNet-18), randomly initialised, one score per image.
+    """r_ψ for Franka Kitchen (Table 2: ResNet-18), one score per image.
 
-    The standard ResNet-18 layout (7×7/2 stem, max-pool, four stages of two basic blocks with
-    64, 128, 256, 512 channels, global average pooling), written here so that no torchvision
-    build has to match the installed torch."""
+    As the reference (RL-VLM-F's ``gen_image_net2``: torchvision ``ResNet(BasicBlock, [2, 2, 2, 2],
+    num_classes=1)``): randomly initialised — no pretrained weights — pixels / 255, global average
+    pooling, Linear(512 → 1); 11,177,025 parameters, torchvision's resnet18(num_classes=1) layout.
+    Written here rather than imported because torchvision's wheels pin one torch build each and
+    the CPU torch this project pins has no matching torchvision (it fails to import beside it).
+    Output: as ``PreferenceCNN`` (``bounded_scores``: σ before the loss, Φ = λσ(f))."""
 
     def __init__(self, image_size: int):
         super().__init__()
@@ -85,10 +127,11 @@ class PreferenceResNet18(nn.Module):
             c = c_out
         self.blocks = nn.Sequential(*blocks)
         self.head = nn.Linear(512, 1)
+        self.bounded_scores = True
         self.image_size = image_size
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
-        x = images.permute(0, 3, 1, 2).float().div_(255.0).sub_(0.5)
+        x = images.permute(0, 3, 1, 2).float().div_(255.0)
         x = self.blocks(self.stem(x))
         return self.head(x.mean(dim=(2, 3))).squeeze(-1)
 
@@ -124,6 +167,12 @@ def preference_mae(score0: torch.Tensor, score1: torch.Tensor, labels: torch.Ten
 LOSSES = {"ce": bradley_terry_ce, "mae": preference_mae}
 
 
+def loss_scores(model: nn.Module, scores: torch.Tensor) -> torch.Tensor:
+    """What Eq. 3/4 see of the model's scores f: σ(f) for a model with the paper's bounded output
+    (Table 2, "output activation: sigmoid"; see PreferenceCNN), f itself otherwise."""
+    return torch.sigmoid(scores) if getattr(model, "bounded_scores", False) else scores
+
+
 @torch.no_grad()
 def preference_accuracy(score0: torch.Tensor, score1: torch.Tensor, labels: torch.Tensor) -> float:
     keep = _valid(labels)
@@ -134,12 +183,12 @@ def preference_accuracy(score0: torch.Tensor, score1: torch.Tensor, labels: torc
 
 
 def build_preference_model(image_size: int, kernels: Sequence[int], channels: Sequence[int],
-                           strides: Sequence[int], model: str = "cnn") -> nn.Module:
+                           strides: Sequence[int], model: str = "cnn", head: str = "reference") -> nn.Module:
     """r_ψ as Table 2 specifies: the CNN (Meta-World) or ResNet-18 (Franka Kitchen)."""
     if model == "resnet18":
         return PreferenceResNet18(image_size)
     if model == "cnn":
-        return PreferenceCNN(image_size, kernels, channels, strides)
+        return PreferenceCNN(image_size, kernels, channels, strides, head)
     raise ValueError(f"unknown preference model {model!r}; known: cnn, resnet18")
 
 

@@ -46,7 +46,7 @@ REWARD_MODE = {"sparse": "sparse", "dense": "dense", "vlm-pbrs": "pbrs", "rl-vlm
 def preference_model(cfg: Config) -> torch.nn.Module:
     """r_ψ as this run's config builds it (untrained)."""
     p = cfg.potential
-    return build_preference_model(cfg.env.image_size, p.kernels, p.channels, p.strides, p.model)
+    return build_preference_model(cfg.env.image_size, p.kernels, p.channels, p.strides, p.model, p.head)
 
 
 def potential_from_weights(w: Weights, cfg: Config, device: str) -> Potential:

@@ -29,7 +29,7 @@ from common import keys
 from common.config import Config
 from common.envs import task_spec
 from common.messages import Credit, LabelReply, LabelRequest, TransitionChunk, Weights
-from common.preference import LOSSES, build_preference_model, preference_accuracy
+from common.preference import LOSSES, build_preference_model, loss_scores, preference_accuracy
 from common.runtime import fault_point, save_atomic, service_main
 from common.schedule import first_round, round_step
 from common.transport import Bus, FirstDelivery
@@ -116,7 +116,7 @@ class PotentialTrainer:
         p = cfg.potential
         size = cfg.env.image_size
         self.device = cfg.resolved_device()
-        self.model = build_preference_model(size, p.kernels, p.channels, p.strides, p.model).to(self.device)   # r_ψ
+        self.model = build_preference_model(size, p.kernels, p.channels, p.strides, p.model, p.head).to(self.device)   # r_ψ
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=p.lr)
         self.loss_fn = LOSSES[p.loss]
         self.reservoir = Reservoir(p.reservoir_size, (size, size, 3), cfg.run.seed + 17)
@@ -207,7 +207,7 @@ class PotentialTrainer:
             x1 = torch.from_numpy(i1[idx]).to(self.device)
             labels = torch.from_numpy(y[idx].astype(np.int64)).to(self.device)
             s0, s1 = self.model(x0), self.model(x1)     # r_ψ(σ⁰), r_ψ(σ¹)
-            loss = self.loss_fn(s0, s1, labels)
+            loss = self.loss_fn(loss_scores(self.model, s0), loss_scores(self.model, s1), labels)
             self.optimizer.zero_grad(set_to_none=True)
             loss.backward()
             self.optimizer.step()

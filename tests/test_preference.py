@@ -95,3 +95,41 @@ def test_resnet18_scores_images_and_has_resnet18_depth():
     assert net(x).shape == (3,)
     with pytest.raises(ValueError, match="unknown preference model"):
         build_preference_model(64, (), (), (), "vit")
+
+
+def test_reference_cnn_matches_rl_vlm_f_layer_for_layer():
+    """RL-VLM-F's image reward CNN at 300 px (its conv_net.CNN via gen_image_net): Conv(3→16, 5, s3),
+    ReLU, Conv(16→32, 3, s2), ReLU, Conv(32→64, 3, s2), ReLU, Conv(64→128, 3, s2), ReLU, flatten
+    (128·11·11 = 15,488), Linear(15,488→1): 1,216 + 4,640 + 18,496 + 73,856 + 15,489 = 113,697
+    parameters (without the 480 BatchNorm parameters the reference builds and never uses)."""
+    net = PreferenceCNN(300)
+    layers = [type(m).__name__ for m in list(net.conv) + list(net.head)]
+    assert layers == ["Conv2d", "ReLU"] * 4 + ["Flatten", "Linear"]
+    assert [p.numel() for p in net.parameters()] == [1200, 16, 4608, 32, 18432, 64, 73728, 128, 15488, 1]
+    assert sum(p.numel() for p in net.parameters()) == 113_697
+    assert all(float(c.bias.detach().abs().max()) == 0.0 for c in net.conv if isinstance(c, torch.nn.Conv2d))
+    assert float(net.head[1].weight.detach().abs().max()) <= 1e-3
+    assert net.bounded_scores
+    old = PreferenceCNN(300, head="mlp")
+    assert sum(p.numel() for p in old.parameters()) == 113_697 - 15_489 + 15_488 * 256 + 256 + 257
+    assert not old.bounded_scores
+
+
+def test_resnet18_has_torchvisions_resnet18_layout():
+    from common.preference import PreferenceResNet18
+
+    net = PreferenceResNet18(64)
+    assert sum(p.numel() for p in net.parameters()) == 11_177_025   # torchvision resnet18(num_classes=1)
+
+
+def test_the_loss_sees_the_sigmoid_output_and_phi_is_lambda_sigma():
+    from common.preference import loss_scores
+
+    net = PreferenceCNN(48, channels=(8, 8, 16, 16))
+    f = torch.tensor([-2.0, 0.0, 3.0])
+    assert torch.allclose(loss_scores(net, f), torch.sigmoid(f))
+    assert torch.equal(loss_scores(PreferenceCNN(48, channels=(8, 8, 16, 16), head="mlp"), f), f)
+    images = np.random.default_rng(0).integers(0, 256, (4, 48, 48, 3), dtype=np.uint8)
+    with torch.no_grad():
+        raw = net(torch.from_numpy(images)).numpy()
+    assert np.allclose(Potential(net, lam=0.9)(images), 0.9 / (1 + np.exp(-raw)), atol=1e-6)   # Eq. 5
