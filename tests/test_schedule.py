@@ -78,7 +78,7 @@ def test_sync_rounds_at_exactly_the_boundaries_with_a_slow_labeler_and_async_dri
 
     rows, s = _run(tmp_path, "async", "labeler.delay_s=2", "potential.schedule=async")
     drifted = [int(v) for _, v in rows[("potential_trainer", "labels/round_env_step")]]
-    assert drifted[0] == initial
+    assert drifted and drifted[0] >= initial         # (async: whenever the trainer sees the clock pass it)
     assert len(drifted) < len(expected) or any(a > b for a, b in zip(drifted, expected)), drifted
     print(f"sync rounds at {rounds} (collection held {waited:.1f}s); async rounds at {drifted}")
 
