@@ -1,6 +1,8 @@
+import csv
 import os
 import socket
 import time
+from pathlib import Path
 
 import pytest
 
@@ -21,6 +23,20 @@ def wait_for(pred, timeout: float = 5.0, every: float = 0.02) -> bool:
             return True
         time.sleep(every)
     return False
+
+
+def metric_values(path: Path, source: str, metric: str) -> list[float]:
+    """Every value a run's metrics.csv holds for one source and metric, in order."""
+    if not path.exists():
+        return []
+    with open(path) as f:
+        return [float(r["value"]) for r in csv.DictReader(f) if r["source"] == source and r["metric"] == metric]
+
+
+def run_pids(run_dir: Path) -> dict[str, int]:
+    """The launcher's ``<service> <pid>`` file of a run, as a map."""
+    text = (run_dir / "pids").read_text() if (run_dir / "pids").exists() else ""
+    return {w[0]: int(w[1]) for w in (ln.split() for ln in text.splitlines()) if len(w) == 2}
 
 
 @pytest.fixture()

@@ -2,7 +2,6 @@
 nothing behind, a lost router is reported, every malformed message is counted, and `make down`
 stops exactly what it is asked to."""
 
-import csv
 import json
 import os
 import signal
@@ -23,6 +22,8 @@ from common.transport import zenoh_config
 from tests import fuzz
 from services.down import alive as _alive
 from tests.conftest import free_port
+from tests.conftest import metric_values as _metric
+from tests.conftest import run_pids as _pids
 from tests.conftest import wait_for as _wait_for
 
 
@@ -41,18 +42,6 @@ def _up(tmp_path, run, *overrides, env=None, profile="smoke", endpoint=None, own
            f"zenoh.start_router={str(own_router).lower()}", *overrides]
     proc = subprocess.Popen(cmd, cwd=ROOT, env=env or ENV, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     return proc, endpoint
-
-
-def _metric(path: Path, source: str, metric: str) -> list[float]:
-    if not path.exists():
-        return []
-    with open(path) as f:
-        return [float(r["value"]) for r in csv.DictReader(f) if r["source"] == source and r["metric"] == metric]
-
-
-def _pids(run_dir: Path) -> dict[str, int]:
-    text = (run_dir / "pids").read_text() if (run_dir / "pids").exists() else ""
-    return {w[0]: int(w[1]) for w in (ln.split() for ln in text.splitlines()) if len(w) == 2}
 
 
 def _finish(proc, timeout):

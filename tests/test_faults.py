@@ -1,7 +1,6 @@
 """Faults: a service killed mid-run is restarted and the run goes on; no label is lost;
 garbage on the run's keys is counted, never fatal; an extra actor joins a running run by name."""
 
-import csv
 import json
 import os
 import signal
@@ -17,21 +16,13 @@ from common import keys
 from common.config import ZenohSettings
 from common.transport import zenoh_config
 from tests.conftest import free_port, wait_for
+from tests.conftest import metric_values as _metric
+from tests.conftest import run_pids as _pids
 
 ROOT = Path(__file__).resolve().parent.parent
 pytestmark = pytest.mark.system
 
 
-def _metric(path: Path, source: str, metric: str) -> list[float]:
-    if not path.exists():
-        return []
-    with open(path) as f:
-        return [float(r["value"]) for r in csv.DictReader(f) if r["source"] == source and r["metric"] == metric]
-
-
-def _pids(run_dir: Path) -> dict[str, int]:
-    text = (run_dir / "pids").read_text() if (run_dir / "pids").exists() else ""
-    return {name: int(pid) for name, pid in (line.split() for line in text.splitlines() if line.strip())}
 
 
 def _wait(pred, timeout):
