@@ -40,6 +40,7 @@ from common.vlm.prompts import TemplateError
 from common.vlm.stats import LabelerStats
 
 log = logging.getLogger("labeler")
+MAX_PENDING = 1024     # label queries waiting for the backend (each up to M image pairs)
 
 
 def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
@@ -59,7 +60,9 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
     # a labeler started by a run's launcher ends with that run; a standalone one serves any run
     bus = Bus(cfg.zenoh, "", "labeler", **({} if standalone else cfg.bus_options()))
     token = bus.session.liveliness().declare_token(keys.labeler_alive(cfg.labeler.name, bus.incarnation))
-    pending: queue.Queue[tuple[zenoh.Query, LabelRequest, float]] = queue.Queue()
+    # bounded: past MAX_PENDING queries a new one is answered "busy" at once (its trainer retries)
+    pending: queue.Queue[tuple[zenoh.Query, LabelRequest, float]] = queue.Queue(MAX_PENDING)
+    busy = {"count": 0}
     vlm = not getattr(backend, "uses_truth", False)
 
     def on_query(query: zenoh.Query) -> None:
@@ -74,7 +77,11 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
                 raise MessageRejected(f"label_request: run: {e}") from None
             if vlm:
                 _check_for_vlm(request)
-            pending.put((query, request, arrived))
+            try:
+                pending.put_nowait((query, request, arrived))
+            except queue.Full:
+                busy["count"] += 1
+                query.reply_err(f"labeler busy: {MAX_PENDING} queries already waiting; ask again".encode())
         except MessageRejected as e:
             bus.reject(str(query.key_expr), str(e))
             query.reply_err(str(e).encode())
@@ -91,7 +98,8 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
     def report(now: float) -> None:
         runs = set(stats.runs) | ({cfg.run.name} if not standalone else set())
         for run in runs:
-            values = {**stats.snapshot(run, now), "messages/rejected": float(bus.rejected)}
+            values = {**stats.snapshot(run, now), "messages/rejected": float(bus.rejected),
+                      "labeler/busy_replies": float(busy["count"])}
             bus.publish(keys.metrics(run, "labeler"),
                         Metrics(source="labeler", env_step=0, wall_time=time.time(), values=values), block=True)
 

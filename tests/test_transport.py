@@ -154,3 +154,35 @@ def test_one_labeler_serves_several_runs_at_once(zenoh_router):
         thread.join(5)
         for c in clients.values():
             c.close()
+
+
+def test_a_full_labeler_answers_busy_at_once_instead_of_queueing_without_bound(zenoh_router, monkeypatch):
+    from services import labeler
+
+    monkeypatch.setattr(labeler, "MAX_PENDING", 1)
+    cfg = load_config("paper", overrides=[f"zenoh.connect={zenoh_router.connect}", "labeler.name=busy",
+                                          "run.follow_launcher=false", "labeler.delay_s=1.5"])
+    stop = threading.Event()
+    thread = threading.Thread(target=labeler.main, args=(cfg, argparse.Namespace(), stop), daemon=True)
+    thread.start()
+    client = Bus(zenoh_router, "t", "potential_trainer")
+    try:
+        key = keys.labeler_queries("busy")
+        assert wait_for(lambda: client.request(key, _label_request(1), LabelReply, 5.0) is not None, 15)
+        answers = []
+
+        def ask():
+            answers.append([r.ok is None and b"busy" in r.err.payload.to_bytes()
+                            for r in client.session.get(key, payload=encode(_label_request(2)), timeout=10.0)])
+
+        threads = [threading.Thread(target=ask) for _ in range(4)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(20)
+        assert any(any(a) for a in answers), answers     # at least one was told "busy" ...
+        assert any(a and not any(a) for a in answers), answers   # ... and the others were answered
+    finally:
+        stop.set()
+        thread.join(5)
+        client.close()
