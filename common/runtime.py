@@ -10,6 +10,7 @@ code says whether a restart can help (``EXIT_CRASH``, ``EXIT_ROUTER_LOST``) or n
 from __future__ import annotations
 
 import argparse
+import functools
 import logging
 import os
 import signal
@@ -45,14 +46,18 @@ class InjectedFault(RuntimeError):
     """Raised by ``fault_point`` when PBRS_FAULT names this service and place (tests only)."""
 
 
+@functools.cache
+def _faults() -> tuple[list[str], ...]:
+    """PBRS_FAULT parsed once (fault_point runs in every service loop, the actor's once per env step)."""
+    return tuple(item.split(":") for item in os.environ.get("PBRS_FAULT", "").split(",") if item)
+
+
 def fault_point(service: str, where: str) -> None:
     """Test hook: ``PBRS_FAULT=<service>:<where>`` makes that service raise there.
 
     ``where`` is ``start`` (before the service's main) or ``loop`` (inside its loop); a third
     part ``config`` raises a ConfigError instead of a crash, e.g. ``learner:start:config``."""
-    spec = os.environ.get("PBRS_FAULT", "")
-    for item in filter(None, spec.split(",")):
-        parts = item.split(":")
+    for parts in _faults():
         if parts[:2] == [service, where]:
             if parts[2:] == ["config"]:
                 raise ConfigError(f"injected config error in {service} at {where} (PBRS_FAULT)")
