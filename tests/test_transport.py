@@ -73,6 +73,14 @@ def test_liveliness_shows_services_come_and_go(zenoh_router):
         watcher.close()
 
 
+def _start_labeler(labeler, cfg):
+    """The labeler service in a thread of this process; set the returned event to stop it."""
+    stop = threading.Event()
+    thread = threading.Thread(target=labeler.main, args=(cfg, argparse.Namespace(), stop), daemon=True)
+    thread.start()
+    return stop, thread
+
+
 def _label_request(n: int, size: int = 8) -> LabelRequest:
     rng = np.random.default_rng(1)
     t0 = rng.random((n, 2)).astype(np.float32)
@@ -87,9 +95,7 @@ def test_labeler_service_answers_oracle_labels_and_rejects_garbage(zenoh_router)
 
     cfg = load_config("paper", overrides=[f"zenoh.connect={zenoh_router.connect}", "labeler.name=t",
                                           "run.follow_launcher=false"])
-    stop = threading.Event()
-    thread = threading.Thread(target=labeler.main, args=(cfg, argparse.Namespace(), stop), daemon=True)
-    thread.start()
+    stop, thread = _start_labeler(labeler, cfg)
     client = Bus(zenoh_router, "t", "potential_trainer")
     try:
         key = keys.labeler_queries("t")
@@ -119,9 +125,7 @@ def test_one_labeler_serves_several_runs_at_once(zenoh_router):
 
     cfg = load_config("paper", overrides=[f"zenoh.connect={zenoh_router.connect}", "labeler.name=shared",
                                           "labeler.metrics_every_s=0.2", "run.follow_launcher=false"])
-    stop = threading.Event()
-    thread = threading.Thread(target=labeler.main, args=(cfg, argparse.Namespace(), stop), daemon=True)
-    thread.start()
+    stop, thread = _start_labeler(labeler, cfg)
     runs = ("seed-0", "seed-1", "window-open")
     clients = {run: Bus(zenoh_router, run, "potential_trainer") for run in runs}
     metrics = {run: [] for run in runs}
@@ -162,9 +166,7 @@ def test_a_full_labeler_answers_busy_at_once_instead_of_queueing_without_bound(z
     monkeypatch.setattr(labeler, "MAX_PENDING", 1)
     cfg = load_config("paper", overrides=[f"zenoh.connect={zenoh_router.connect}", "labeler.name=busy",
                                           "run.follow_launcher=false", "labeler.delay_s=1.5"])
-    stop = threading.Event()
-    thread = threading.Thread(target=labeler.main, args=(cfg, argparse.Namespace(), stop), daemon=True)
-    thread.start()
+    stop, thread = _start_labeler(labeler, cfg)
     client = Bus(zenoh_router, "t", "potential_trainer")
     try:
         key = keys.labeler_queries("busy")
