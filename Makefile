@@ -3,7 +3,9 @@ PYTHON ?= python3
 VENV   ?= .venv
 PY     := $(VENV)/bin/python
 # torch is pinned: on a CPU-only machine this pin picks the CPU wheel where one is provided;
-# on a GPU machine the same pin installs the CUDA build from PyPI.
+# on a GPU machine the same pin installs the CUDA build from PyPI.  It must lie inside
+# pyproject.toml's torch range (>=2.4,<2.14; the upper bound is this pin's minor release, the
+# newest that common/sac_fast.py's private torch calls are tested on): move both together.
 TORCH  ?= torch==2.13.0
 STAMP  := $(VENV)/.installed
 

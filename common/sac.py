@@ -20,15 +20,13 @@ Semantics (CleanRL / Stable-Baselines3):
 
 Two implementations of the same step, chosen by ``SAC(impl=...)``:
 
-* ``"autograd"``: the readable reference — plain torch autograd, ~40 lines in ``_update_autograd``.
-* ``"manual"`` (default): the same maths with the backward pass written out by hand
-  (``_update_manual``): every activation and gradient lives in a buffer allocated once per batch
-  size and every matmul writes with ``out=``, so a step allocates (almost) nothing and runs no
-  autograd graph.  It computes exactly the gradients SAC needs: critic weight gradients in the
-  critic step, only d/d(action) through the critic in the actor step (the critic is frozen), no
-  input gradient of any first layer.  The actor's weights do not change before the actor step,
-  so a' ~ pi(.|s') (target) and a~ ~ pi(.|s) (actor loss) come from one forward pass over the
-  2B rows cat(s', s).  ``tests/test_sac.py`` checks it against ``"autograd"``.
+* ``"autograd"``: the readable reference in this module — plain torch autograd, ~40 lines in
+  ``SAC._update_autograd``.
+* ``"manual"`` (default): the same maths with the backward pass written out by hand, in
+  ``common/sac_fast.py`` (buffers allocated once per batch size, no autograd graph, only the
+  gradients SAC needs).  It calls private torch APIs, probed once per device when a SAC is built;
+  where the probe fails SAC logs a warning and uses the reference.  ``tests/test_sac.py`` checks
+  the two against each other.
 
 Both use the twin critics as ONE module (:class:`TwinQ`, weights with a leading critic axis of
 size 2, one ``baddbmm`` per layer for both Q-nets), fused Adam (one kernel per optimiser; foreach
@@ -245,78 +243,14 @@ def _adam(params, lr: float) -> torch.optim.Adam:
         return torch.optim.Adam(params, lr=lr, betas=(0.9, 0.999), foreach=True)
 
 
-def _adam_step(opt: torch.optim.Adam, cache: dict) -> None:
-    """``opt.step()``, calling the fused kernel directly once the state exists.
-
-    Optimizer.step's python (hooks, grouping by device, state look-ups) costs ~70 us a call on CPU,
-    several % of a gradient step here; the kernel and its arguments are exactly Adam's own
-    (``torch.optim.adam._fused_adam``).  ``cache`` holds the state lists; clear it when the
-    optimiser's state is replaced (load_state_dict).
-    """
-    lists = cache.get("lists")
-    if lists is None:
-        group = opt.param_groups[0]
-        direct = (len(opt.param_groups) == 1 and group.get("fused") and not group["amsgrad"]
-                  and not group["maximize"] and not group.get("decoupled_weight_decay")
-                  and not isinstance(group["lr"], torch.Tensor)
-                  and all("exp_avg" in opt.state.get(p, {}) for p in group["params"]))
-        if not direct:  # the first step creates the state; unusual settings keep the slow path
-            opt.step()
-            return
-        st = [opt.state[p] for p in group["params"]]
-        lists = cache["lists"] = (group, group["params"], [s["exp_avg"] for s in st],
-                                  [s["exp_avg_sq"] for s in st], [s["step"] for s in st])
-    group, params, exp_avgs, exp_avg_sqs, steps = lists
-    torch._foreach_add_(steps, 1)
-    torch._fused_adam_(params, [p.grad for p in params], exp_avgs, exp_avg_sqs, [], steps,
-                       amsgrad=False, lr=group["lr"], beta1=group["betas"][0], beta2=group["betas"][1],
-                       weight_decay=group["weight_decay"], eps=group["eps"], maximize=False,
-                       grad_scale=None, found_inf=None)
-
-
-def _relu_backward_(grad: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
-    """grad *= (out > 0), in place (out = relu(x), so out > 0 <=> x > 0)."""
-    return torch.ops.aten.threshold_backward.grad_input(grad, out, 0.0, grad_input=grad)
-
-
-class _CriticViews:
-    """Views of a TwinQ's parameters used by the manual path, made once (python attribute and
-    ParameterList look-ups cost ~1.5 us each).  Views stay valid: every update (Adam, Polyak,
-    load_state_dict) writes the parameters in place."""
-
-    def __init__(self, qf: TwinQ):
-        self.W, self.b = list(qf.weights), list(qf.biases)
-        self.W0 = [self.W[0][i] for i in range(qf.n)]              # (in, H) per critic
-        self.b0 = [self.b[0][i] for i in range(qf.n)]              # (1, H) per critic
-        self.WT = [w.transpose(1, 2) for w in self.W]              # (n, out, in)
-        self.WaT = [self.W[0][i, qf.obs_dim:, :].t() for i in range(qf.n)]  # (H, act_dim): reads the action
-
-
-class _Workspace:
-    """Activation/gradient buffers of the manual update for one batch size."""
-
-    def __init__(self, B: int, obs_dim: int, act_dim: int, hidden: int, layers: int, n: int,
-                 device: torch.device, dtype: torch.dtype):
-        def e(*shape):
-            return torch.empty(*shape, device=device, dtype=dtype)
-        self.z = e(B, obs_dim + act_dim)                        # critic input cat(s, a)
-        self.ch = [e(n, B, hidden) for _ in range(layers)]      # critic hidden activations
-        self.q = e(n, B, 1)
-        self.cdh = [e(n, B, hidden) for _ in range(2)]          # critic gradient ping-pong
-        self.dq = e(n, B, 1)
-        self.ax = e(2 * B, obs_dim)                             # actor input cat(s', s) along rows
-        self.ah = [e(2 * B, hidden) for _ in range(layers)]     # actor hidden activations
-        self.aout = e(2 * B, 2 * act_dim)                       # actor output (mean, raw log-std)
-        self.adh = [e(B, hidden) for _ in range(2)]             # actor gradient ping-pong
-        self.dout = e(B, 2 * act_dim)
-        self.da = e(B, act_dim)
-
-
 class SAC:
     """SAC learner: twin critics (one batched module), tanh-Gaussian actor, learned temperature.
 
-    ``impl="manual"`` (default) runs the hand-written backward pass, ``impl="autograd"`` the
-    reference autograd one; both compute the same update (up to float rounding).
+    ``impl="manual"`` (default) runs the hand-written backward pass of ``common/sac_fast.py``,
+    ``impl="autograd"`` the reference autograd one below; both compute the same update (up to
+    float rounding).  Where the fast path's private torch calls fail their start-up probe
+    (:func:`common.sac_fast.probe`, one warning per device), ``impl="manual"`` falls back to the
+    reference: ``self.impl`` then reads ``"autograd"``.
     """
 
     def __init__(self, obs_dim: int, act_dim: int, action_low, action_high, *, hidden: int = 256,
@@ -358,19 +292,15 @@ class SAC:
         self.alpha_optimizer = _adam([self.log_alpha], alpha_lr)
         self._q_params = list(self.qf.parameters())
         self._q_target_params = list(self.qf_target.parameters())
-        self._actor_linears = [m for m in self.actor.net if isinstance(m, nn.Linear)]
-        self._aW = [m.weight for m in self._actor_linears]
-        self._ab = [m.bias for m in self._actor_linears]
-        self._aWT = [w.t() for w in self._aW]
-        self._qv, self._qv_target = _CriticViews(self.qf), _CriticViews(self.qf_target)
-        # gradient buffers of the manual path, written in place with out= and attached as .grad
-        self._qW_grad = [torch.zeros_like(w) for w in self.qf.weights]
-        self._qb_grad = [torch.zeros_like(b) for b in self.qf.biases]
-        self._aW_grad = [torch.zeros_like(m.weight) for m in self._actor_linears]
-        self._ab_grad = [torch.zeros_like(m.bias) for m in self._actor_linears]
-        self._workspaces: dict[int, _Workspace] = {}
-        self._adam_cache: dict[str, dict] = {"critic": {}, "actor": {}, "alpha": {}}
         self.updates = 0
+        self._manual = None  # the fast path's state (a common.sac_fast.ManualUpdate), if it runs
+        if impl == "manual":
+            from common import sac_fast  # it imports this module, so not at the top
+
+            if sac_fast.probe(self.device) is None:
+                self._manual = sac_fast.ManualUpdate(self)
+            else:
+                self.impl = "autograd"
 
     @property
     def alpha(self) -> float:
@@ -389,8 +319,8 @@ class SAC:
         if terminated.dtype != reward.dtype:  # a bool/uint8 done flag from a replay buffer
             terminated = terminated.to(reward.dtype)
         do_actor = self.updates % self.actor_update_every == 0
-        if self.impl == "manual":
-            metrics = self._update_manual(obs, action, reward, next_obs, terminated, do_actor)
+        if self._manual is not None:
+            metrics = self._manual.update(obs, action, reward, next_obs, terminated, do_actor)
         else:
             metrics = self._update_autograd(obs, action, reward, next_obs, terminated, do_actor)
         self.updates += 1
@@ -408,7 +338,7 @@ class SAC:
         return torch.randn((rows, self.act_dim), generator=self.generator, device=like.device, dtype=like.dtype)
 
     def _update_autograd(self, obs, action, reward, next_obs, terminated, do_actor):
-        """Reference implementation: the step in plain autograd."""
+        """Reference implementation: the step in plain autograd (the semantics in the module doc)."""
         B = obs.shape[0]
         eps = self._noise(2 * B if do_actor else B, obs)
         alpha = self.log_alpha.detach().exp()
@@ -441,168 +371,6 @@ class SAC:
             vals += [actor_loss.detach(), alpha_loss.detach(), log_prob.mean()]
         return LazyMetrics(keys, vals)
 
-    # ---------------------------------------------------------------------- manual update
-    def _workspace(self, B: int, like: torch.Tensor) -> _Workspace:
-        ws = self._workspaces.get(B)
-        if ws is None:
-            ws = _Workspace(B, self.obs_dim, self.act_dim, self.hidden, self.layers, self.qf.n,
-                            self.device, like.dtype)
-            self._workspaces = {B: ws}  # keep one: a learner uses one batch size
-        return ws
-
-    def _actor_forward(self, ws: _Workspace, rows: int, eps: torch.Tensor):
-        """Actor MLP on ws.ax[:rows] into ws.ah / ws.aout, then the squashed sample (as Actor.sample).
-
-        The actor's weights do not change before the actor step, so a' ~ pi(.|s') for the target
-        and a~ ~ pi(.|s) for the actor loss come from ONE forward pass over cat(s', s).
-        """
-        x = ws.ax[:rows]
-        for b, wT, h in zip(self._ab[:-1], self._aWT[:-1], ws.ah):
-            h = h[:rows]
-            torch.addmm(b, x, wT, out=h)
-            h.relu_()
-            x = h
-        out = ws.aout[:rows]
-        torch.addmm(self._ab[-1], x, self._aWT[-1], out=out)
-        A = self.act_dim
-        # contiguous halves: transcendental ops on strided views are ~8x slower on CPU
-        mean, raw = out[:, :A].contiguous(), out[:, A:].contiguous()
-        t = torch.tanh(raw)
-        log_std = _LOG_STD_K * t + _LOG_STD_C
-        a = self.actor
-        action, log_prob, eps, y, std = squash_sample(
-            mean, log_std, a.action_scale, a.action_bias, a.log_scale_sum, eps=eps)
-        return action, log_prob, (t, eps, y, std)
-
-    def _actor_backward(self, ws: _Workspace, B: int, d_action: torch.Tensor, d_log_prob: torch.Tensor,
-                        saved) -> None:
-        """Actor weight gradients into their buffers, given dL/da and dL/dlog_prob of rows ws.ax[B:2B].
-
-        With u = mean + std*eps, a = tanh(u)*scale + bias, log_std = K*tanh(raw) + C:
-        dlogp/du = 2 tanh(u), dlogp/dlog_std = -1 (per dimension), da/du = scale * (1 - tanh(u)^2).
-        """
-        t, eps, y, std = saved
-        A = self.act_dim
-        dlp = d_log_prob.unsqueeze(-1)  # (B, 1)
-        du = d_action * self.actor.action_scale * (1.0 - y.square()) + dlp * 2.0 * y
-        torch.mul(du * std * eps - dlp, _LOG_STD_K * (1.0 - t.square()), out=ws.dout[:, A:])
-        ws.dout[:, :A].copy_(du)
-        g = ws.dout
-        for k in range(len(self._aW) - 1, -1, -1):
-            x = ws.ax[B:2 * B] if k == 0 else ws.ah[k - 1][B:2 * B]
-            torch.mm(g.t(), x, out=self._aW_grad[k])
-            torch.sum(g, dim=0, out=self._ab_grad[k])
-            if k > 0:
-                dh = ws.adh[k % 2]
-                torch.mm(g, self._aW[k], out=dh)
-                g = _relu_backward_(dh, x)
-
-    def _critic_forward(self, ws: _Workspace, qv: _CriticViews, z: torch.Tensor) -> torch.Tensor:
-        """Both critics on z = cat(s, a) into ws.ch / ws.q; returns ws.q (n, B, 1)."""
-        h0 = ws.ch[0]
-        for i, (w0, b0) in enumerate(zip(qv.W0, qv.b0)):  # shared input: one matmul per critic
-            torch.addmm(b0, z, w0, out=h0[i])
-        h0.relu_()
-        for k in range(1, len(qv.W) - 1):
-            torch.baddbmm(qv.b[k], ws.ch[k - 1], qv.W[k], out=ws.ch[k])  # both critics at once
-            ws.ch[k].relu_()
-        torch.baddbmm(qv.b[-1], ws.ch[-1], qv.W[-1], out=ws.q)
-        return ws.q
-
-    def _critic_backward(self, ws: _Workspace, z: torch.Tensor, dq: torch.Tensor, weight_grads: bool):
-        """Backprop dq (n, B, 1) through the last _critic_forward.
-
-        weight_grads=True: critic weight/bias gradients into their buffers (critic step).
-        weight_grads=False: only dL/d(action), returned as ws.da (actor step; critic frozen).
-        """
-        WT = self._qv.WT
-        L = len(WT) - 1
-        if weight_grads:
-            torch.bmm(ws.ch[L - 1].transpose(1, 2), dq, out=self._qW_grad[L])
-            torch.sum(dq, dim=1, keepdim=True, out=self._qb_grad[L])
-        g = ws.cdh[L % 2]
-        torch.mul(dq, WT[L], out=g)  # (n,B,1) x (n,1,H): the last layer's outer product
-        _relu_backward_(g, ws.ch[L - 1])
-        for k in range(L - 1, 0, -1):
-            if weight_grads:
-                torch.bmm(ws.ch[k - 1].transpose(1, 2), g, out=self._qW_grad[k])
-                torch.sum(g, dim=1, keepdim=True, out=self._qb_grad[k])
-            g2 = ws.cdh[k % 2]
-            torch.bmm(g, WT[k], out=g2)
-            g = _relu_backward_(g2, ws.ch[k - 1])
-        if weight_grads:
-            zT = z.t()
-            for i in range(self.qf.n):
-                torch.mm(zT, g[i], out=self._qW_grad[0][i])
-            torch.sum(g, dim=1, keepdim=True, out=self._qb_grad[0])
-            return None
-        WaT = self._qv.WaT  # only the rows of W_0 that read the action: d/d(action), not d/d(obs)
-        torch.mm(g[0], WaT[0], out=ws.da)
-        for i in range(1, self.qf.n):
-            ws.da.addmm_(g[i], WaT[i])
-        return ws.da
-
-    @torch.no_grad()
-    def _update_manual(self, obs, action, reward, next_obs, terminated, do_actor):
-        """The step of _update_autograd with the backward pass written out (see module doc)."""
-        B, O = obs.shape[0], self.obs_dim
-        ws = self._workspace(B, obs)
-        alpha = self.log_alpha.detach().exp()
-
-        # ---- the actor on s' (target) and, if the actor is updated this step, on s (actor loss)
-        rows = 2 * B if do_actor else B
-        ws.ax[:B].copy_(next_obs)
-        if do_actor:
-            ws.ax[B:].copy_(obs)
-        acts, log_probs, saved = self._actor_forward(ws, rows, self._noise(rows, obs))
-
-        # ---- critic target (no gradients)
-        ws.z[:, :O].copy_(next_obs)
-        ws.z[:, O:].copy_(acts[:B])
-        next_q = self._critic_forward(ws, self._qv_target, ws.z).amin(dim=0).squeeze(-1)
-        y = critic_target(reward, terminated, next_q, log_probs[:B], alpha, self.gamma)
-
-        # ---- critic step: L = sum_i mean_b (q_ib - y_b)^2, dL/dq_ib = 2 (q_ib - y_b) / B
-        ws.z[:, :O].copy_(obs)
-        ws.z[:, O:].copy_(action)
-        q = self._critic_forward(ws, self._qv, ws.z)
-        diff = q.squeeze(-1) - y
-        critic_loss = diff.square().sum() / B
-        torch.mul(diff.unsqueeze(-1), 2.0 / B, out=ws.dq)
-        q1, q2 = q[0].mean(), q[1].mean()  # before q's buffer is reused
-        self._critic_backward(ws, ws.z, ws.dq, weight_grads=True)
-        for p, g in zip(self._qv.W, self._qW_grad):
-            p.grad = g
-        for p, g in zip(self._qv.b, self._qb_grad):
-            p.grad = g
-        _adam_step(self.critic_optimizer, self._adam_cache["critic"])
-        keys = ["critic_loss", "q1", "q2", "target_q", "alpha"]
-        vals = [critic_loss, q1, q2, y.mean(), alpha]
-
-        if do_actor:
-            # ---- actor step: L = mean_b (alpha * logp_b - min_i Q_i(s_b, a_b)), critic frozen
-            pi_action, log_prob = acts[B:], log_probs[B:]
-            ws.z[:, O:].copy_(pi_action)  # ws.z[:, :O] still holds obs
-            q_pi = self._critic_forward(ws, self._qv, ws.z)  # the critic as just updated
-            q_min, argmin = q_pi.min(dim=0, keepdim=True)  # (1, B, 1): gradient goes to the argmin
-            actor_loss = (alpha * log_prob - q_min.view(-1)).mean()
-            ws.dq.zero_().scatter_(0, argmin, -1.0 / B)
-            d_action = self._critic_backward(ws, ws.z, ws.dq, weight_grads=False)
-            d_log_prob = (alpha / B).expand(B)
-            self._actor_backward(ws, B, d_action, d_log_prob, [x[B:] for x in saved])
-            for p, g in zip(self._aW + self._ab, self._aW_grad + self._ab_grad):
-                p.grad = g
-            _adam_step(self.actor_optimizer, self._adam_cache["actor"])
-
-            # ---- temperature: L = -log_alpha * mean(logp + target_entropy)
-            m = (log_prob + self.target_entropy).mean()
-            alpha_loss = -self.log_alpha.detach() * m
-            self.log_alpha.grad = -m
-            _adam_step(self.alpha_optimizer, self._adam_cache["alpha"])
-            keys += ["actor_loss", "alpha_loss", "log_prob"]
-            vals += [actor_loss, alpha_loss, log_prob.mean()]
-        return LazyMetrics(keys, vals)
-
     # ------------------------------------------------------------------------------ checkpoints
     def policy_state_dict(self) -> dict[str, torch.Tensor]:
         """What an :class:`Actor` of the same shapes loads (``Actor.load_state_dict``), on CPU."""
@@ -631,7 +399,7 @@ class SAC:
         self.actor_optimizer.load_state_dict(d["actor_optimizer"])
         self.critic_optimizer.load_state_dict(d["critic_optimizer"])
         self.alpha_optimizer.load_state_dict(d["alpha_optimizer"])
-        for cache in self._adam_cache.values():
-            cache.clear()  # the optimisers' state tensors were replaced
+        if self._manual is not None:
+            self._manual.optimizer_state_replaced()  # the optimisers' state tensors were replaced
         self.updates = int(d["updates"])
         self.generator.set_state(d["generator"])

@@ -6,6 +6,7 @@ Small networks throughout (the maths does not depend on the width); no timing as
 from __future__ import annotations
 
 import io
+import logging
 import math
 
 import numpy as np
@@ -13,6 +14,7 @@ import pytest
 import torch
 import torch.nn as nn
 
+from common import sac_fast
 from common.sac import (
     LOG_STD_MAX,
     LOG_STD_MIN,
@@ -268,6 +270,10 @@ def test_actor_update_every(impl):
 # -------------------------------------------------------------------------------------- learning
 @pytest.mark.parametrize("impl", IMPLS)
 def test_learns_one_step_bandit(impl):
+    assert_learns_one_step_bandit(impl)
+
+
+def assert_learns_one_step_bandit(impl):
     """reward = -(a - 0.5)^2, every transition terminal, actions from a uniform 'replay buffer'.
 
     The optimum is a = 0.5.  An untrained policy's deterministic action is tanh(~0) ~ 0, 0.5 away.
@@ -287,6 +293,52 @@ def test_learns_one_step_bandit(impl):
         sac.update(obs, a, -(a[:, 0] - 0.5) ** 2, obs, term)
     final = float(sac.actor.act(np.zeros(1, np.float32), deterministic=True)[0])
     assert abs(final - 0.5) < 0.05
+    return sac
+
+
+# ----------------------------------------------------------------------- fast path and fallback
+@pytest.fixture
+def fresh_probe():
+    """probe() caches its answer per device: start from none and leave none behind."""
+    sac_fast.probe.cache_clear()
+    yield
+    sac_fast.probe.cache_clear()
+
+
+def test_fast_path_runs_on_this_torch(fresh_probe):
+    """The installed torch passes the probe, so the manual-vs-autograd tests compare two paths."""
+    assert sac_fast.probe(torch.device("cpu")) is None
+    sac = make_sac("manual")
+    assert sac.impl == "manual" and isinstance(sac._manual, sac_fast.ManualUpdate)
+    assert make_sac("autograd")._manual is None
+
+
+def _missing_private_api(monkeypatch):  # as on a torch that renamed or dropped a private call
+    monkeypatch.setattr(sac_fast, "PRIVATE_API", sac_fast.PRIVATE_API + ("torch._no_such_kernel_",))
+
+
+def _wrong_relu_backward(monkeypatch):  # as on a torch where the call runs but means something else
+    monkeypatch.setattr(sac_fast, "_relu_backward_", lambda grad, out: grad)
+
+
+@pytest.mark.parametrize("break_fast_path", [_missing_private_api, _wrong_relu_backward])
+def test_failed_probe_falls_back_to_reference_update(break_fast_path, monkeypatch, caplog, fresh_probe):
+    break_fast_path(monkeypatch)
+    with caplog.at_level(logging.WARNING, logger=sac_fast.__name__):
+        a, b = make_sac("manual", seed=3), make_sac("manual", seed=4)
+    assert a.impl == b.impl == "autograd" and a._manual is None and b._manual is None
+    warnings = [r for r in caplog.records if r.name == sac_fast.__name__]
+    assert len(warnings) == 1 and warnings[0].levelno == logging.WARNING  # once, not per SAC
+    assert "reference autograd update" in warnings[0].getMessage()
+    ref = make_sac("autograd", seed=3)  # the fallback IS the reference: bit for bit the same steps
+    for s in range(3):
+        assert dict(a.update(*batch(seed=s))) == dict(ref.update(*batch(seed=s)))
+    for pa, pr in zip(list(a.actor.parameters()) + list(a.qf.parameters()),
+                      list(ref.actor.parameters()) + list(ref.qf.parameters())):
+        assert torch.equal(pa, pr)
+    sd = a.state_dict()  # checkpoints work without the fast path's caches
+    a.load_state_dict(sd)
+    assert assert_learns_one_step_bandit("manual").impl == "autograd"  # and it still trains
 
 
 # ----------------------------------------------------------------------------------- checkpoints
