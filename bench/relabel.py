@@ -19,7 +19,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from common.preference import Potential, PreferenceCNN  # noqa: E402
-from common.replay import ReplayBuffer  # noqa: E402
+from common.replay import ReplayBuffer, Transitions  # noqa: E402
 
 
 def fill(buf: ReplayBuffer, n: int, size: int, chunk: int = 50, episode_steps: int = 500) -> None:
@@ -35,8 +35,8 @@ def fill(buf: ReplayBuffer, n: int, size: int, chunk: int = 50, episode_steps: i
         start[0] = t % episode_steps == 0
         trunc = np.zeros(chunk, bool)
         trunc[-1] = (t + chunk) % episode_steps == 0
-        buf.add(f"actor-{c % 2}", obs, act, z, obs, np.zeros(chunk, bool), trunc, np.full(chunk, ep), start, img,
-                img[:1] if start[0] else img[:0])
+        buf.add(f"actor-{c % 2}", Transitions(obs, act, z, obs, np.zeros(chunk, bool), trunc, np.full(chunk, ep),
+                                              start, img, img[:1] if start[0] else img[:0]))
 
 
 def main() -> None:

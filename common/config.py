@@ -16,6 +16,8 @@ from typing import Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from common.methods import METHODS, Method, MethodName
+
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
 
 
@@ -38,9 +40,7 @@ class ZenohSettings(_Section):
 
 class RunSettings(_Section):
     name: str = "default"
-    # sparse: the goal reward only; dense: the environment's hand-designed reward; rl-vlm-f: sparse
-    # + σ(r_ψ(s')) used directly as reward; vlm-pbrs: sparse + γΦ(s') − Φ(s) (the paper's method)
-    method: Literal["sparse", "dense", "rl-vlm-f", "vlm-pbrs"] = "vlm-pbrs"
+    method: MethodName = "vlm-pbrs"      # common/methods.py: what each method means
     steps: int = Field(1_000_000, gt=0)   # env-step budget (paper: 1M training steps)
     seed: int = 0
     runs_dir: str = "runs"
@@ -48,6 +48,7 @@ class RunSettings(_Section):
     checkpoint_every_steps: int = Field(20_000, gt=0)
     follow_launcher: bool = True       # services stop when the run's launcher is gone (no orphans)
     launcher_grace_s: float = Field(5.0, gt=0)   # ... once it has been gone (router still there) this long
+    report_every_s: float = Field(5.0, gt=0)     # every service's metrics, and the launcher's progress line
 
 
 class EnvSettings(_Section):
@@ -80,7 +81,6 @@ class LabelerSettings(_Section):
     seed: int = 0                          # oracle noise; VLM sampling seed (vllm, transformers); run.seed unless set
     timeout_s: float = Field(30.0, gt=0)   # trainer's wait for one reply; 900 by default with a VLM / external labeler
     max_batch_pairs: int = Field(256, ge=1)   # pairs (from all runs) per backend call
-    metrics_every_s: float = Field(5.0, gt=0)
     delay_s: float = Field(0.0, ge=0)      # added to every backend call: simulates a slow VLM (tests, studies)
     # --- VLM backends (vllm, openai, transformers) ---
     # hub id or local directory (openai: the served model name). Unset, with a VLM backend: the paper's
@@ -207,8 +207,7 @@ class Config(_Section):
             _default(self.sac, "actor_lr", 1e-3)           # Table 3
             _default(self.sac, "tau", 0.001)               # Table 3
             _default(self.potential, "model", "resnet18")  # Table 2
-        if not self.uses_labels:
-            _default(self.sac, "replay_capacity", 1_000_000)   # Table 3: sparse, dense
+        _default(self.sac, "replay_capacity", self.method.replay_capacity)   # Table 3, per method
         _default(self.labeler, "seed", self.run.seed)   # each seed its own label noise, not one shared sequence
         if self.labeler.order_bias + self.labeler.no_preference_rate > 1:
             raise ValueError("labeler.order_bias + labeler.no_preference_rate must be <= 1")
@@ -247,7 +246,11 @@ class Config(_Section):
     @property
     def uses_labels(self) -> bool:
         """Methods that learn r_ψ from preference labels need images, a labeler and a trainer."""
-        return self.run.method in ("rl-vlm-f", "vlm-pbrs")
+        return self.method.uses_labels
+
+    @property
+    def method(self) -> Method:
+        return METHODS[self.run.method]
 
     def bus_options(self) -> dict[str, Any]:
         """How a service of this run connects: follow the run's launcher unless told not to."""

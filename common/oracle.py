@@ -36,6 +36,16 @@ NO_PREFERENCE = -1
 TRUTH_KEYS = ("obj_to_goal", "grip_to_obj")
 
 
+def truth_vector(truth: Mapping[str, float]) -> list[float]:
+    """The privileged state as the 2-vector messages carry (TRUTH_KEYS order)."""
+    return [float(truth[k]) for k in TRUTH_KEYS]
+
+
+def truth_mapping(vector: Sequence[float]) -> dict[str, float]:
+    """The inverse of ``truth_vector``."""
+    return dict(zip(TRUTH_KEYS, map(float, vector)))
+
+
 def _check_truth(truth: Mapping[str, float], which: str) -> tuple[float, float]:
     if not isinstance(truth, Mapping):
         raise ValueError(f"{which} must be a mapping with keys {TRUTH_KEYS}, "

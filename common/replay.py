@@ -1,4 +1,6 @@
-"""Ring replay buffer with next-state images and a full-buffer Φ relabel.
+"""The learner's replay buffer 𝓑 and the potential trainer's image reservoir 𝓘 and preference set 𝓓.
+
+Ring replay buffer with next-state images and a full-buffer Φ relabel.
 
 Each transition stores the image of s' once. The image of s is the image of s' of the
 episode's previous transition (``prev`` link), or — for the first live transition of an
@@ -20,6 +22,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
@@ -30,6 +33,21 @@ PotentialFn = Callable[[np.ndarray], np.ndarray]   # uint8 images (n, H, W, 3) -
 
 
 REWARD_MODES = ("sparse", "dense", "pbrs", "learned")
+
+
+class Transitions(NamedTuple):
+    """Consecutive rows of one stream, as ``ReplayBuffer.add`` takes them (a TransitionChunk has the same fields)."""
+    obs: np.ndarray
+    action: np.ndarray
+    reward: np.ndarray         # the sparse reward r
+    next_obs: np.ndarray
+    terminated: np.ndarray
+    truncated: np.ndarray
+    episode: np.ndarray        # the stream's episode number of each row
+    episode_start: np.ndarray  # True where a row opens an episode (its s-image is in start_images)
+    next_image: np.ndarray     # I(s') per row
+    start_images: np.ndarray   # I(s) of each row that opens an episode, in order
+    dense_reward: np.ndarray | None = None
 
 
 class Batch(NamedTuple):
@@ -93,10 +111,12 @@ class ReplayBuffer:
         self._rng = np.random.default_rng(seed)
 
     # ---------------------------------------------------------------- insertion
-    def add(self, stream: str, obs: np.ndarray, action: np.ndarray, reward: np.ndarray, next_obs: np.ndarray,
-            terminated: np.ndarray, truncated: np.ndarray, episode: np.ndarray, episode_start: np.ndarray,
-            next_image: np.ndarray, start_images: np.ndarray, dense_reward: np.ndarray | None = None) -> None:
-        """Append consecutive transitions of one stream (an actor incarnation)."""
+    def add(self, stream: str, rows: Transitions) -> None:
+        """Append consecutive transitions of one stream (an actor incarnation); ``rows`` is a
+        :class:`Transitions` or anything with its fields (a ``TransitionChunk``)."""
+        obs, action, reward, next_obs = rows.obs, rows.action, rows.reward, rows.next_obs
+        terminated, truncated, episode, episode_start = rows.terminated, rows.truncated, rows.episode, rows.episode_start
+        next_image, start_images, dense_reward = rows.next_image, rows.start_images, rows.dense_reward
         n = len(obs)
         phi_next = self._phi(self._fn, next_image, n)
         phi_start = self._phi(self._fn, start_images, len(start_images))
@@ -237,3 +257,76 @@ class ReplayBuffer:
         arrays = (self.obs, self.next_obs, self.action, self.reward, self.dense_reward, self.terminated, self.truncated, self.next_image,
                   self.phi_raw, self.phi_first, self.prev, self.succ, self.episode_id)
         return sum(a.nbytes for a in arrays) + sum(v.nbytes for v in self._first_image.values())
+
+
+class Reservoir:
+    """Uniform sample over every image ever offered (Vitter's Algorithm R), with its ground truth."""
+
+    def __init__(self, capacity: int, image_shape: tuple[int, ...], seed: int):
+        self.images = np.zeros((capacity, *image_shape), np.uint8)
+        self.truth = np.zeros((capacity, 2), np.float32)
+        self.capacity, self.seen = capacity, 0
+        self.rng = np.random.default_rng(seed)
+
+    def offer(self, images: np.ndarray, truth: np.ndarray) -> None:
+        for img, tr in zip(images, truth):
+            if self.seen < self.capacity:
+                j = self.seen
+            else:
+                j = int(self.rng.integers(0, self.seen + 1))
+                if j >= self.capacity:
+                    self.seen += 1
+                    continue
+            self.images[j], self.truth[j] = img, tr
+            self.seen += 1
+
+    @property
+    def size(self) -> int:
+        return min(self.seen, self.capacity)
+
+    def sample_pairs(self, m: int) -> tuple[np.ndarray, np.ndarray]:
+        """M pairs of distinct slots, uniform at random."""
+        i = self.rng.integers(0, self.size, m)
+        j = (i + self.rng.integers(1, self.size, m)) % self.size
+        return i, j
+
+
+class PreferenceDataset:
+    """𝓓: labelled pairs, one .npz file per round in ``runs/<run>/preferences/``."""
+
+    def __init__(self, folder: Path):
+        self.folder = folder
+        folder.mkdir(parents=True, exist_ok=True)
+        self.images0: list[np.ndarray] = []
+        self.images1: list[np.ndarray] = []
+        self.labels: list[np.ndarray] = []
+        for f in sorted(folder.glob("round-*.npz")):
+            with np.load(f) as d:
+                self._append(d["images0"], d["images1"], d["labels"])
+        self.rounds = len(self.labels)
+
+    def _append(self, i0: np.ndarray, i1: np.ndarray, y: np.ndarray) -> None:
+        self.images0.append(i0)
+        self.images1.append(i1)
+        self.labels.append(y)
+        self._cat = None
+
+    def add(self, i0: np.ndarray, i1: np.ndarray, y: np.ndarray, t0: np.ndarray, t1: np.ndarray,
+            answers: list[str], parsed: list[bool]) -> None:
+        tmp = self.folder / f".round-{self.rounds:06d}.tmp.npz"
+        np.savez(tmp, images0=i0, images1=i1, labels=y, truth0=t0, truth1=t1, answers=np.asarray(answers, dtype=str),
+                 parsed=np.asarray(parsed or [True] * len(y), bool))
+        tmp.replace(self.folder / f"round-{self.rounds:06d}.npz")
+        self._append(i0, i1, y)
+        self.rounds += 1
+
+    @property
+    def count(self) -> int:
+        return int(sum(len(y) for y in self.labels))
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        if self._cat is None:
+            self._cat = (np.concatenate(self.images0), np.concatenate(self.images1), np.concatenate(self.labels))
+            # keep one copy: the rounds now live in the concatenated arrays
+            self.images0, self.images1, self.labels = [self._cat[0]], [self._cat[1]], [self._cat[2]]
+        return self._cat

@@ -13,16 +13,20 @@ import argparse
 import functools
 import logging
 import os
+import queue
 import signal
 import sys
 import threading
+import time
 import traceback
 from collections.abc import Callable
 from pathlib import Path
+from typing import TypeVar
 
 from common.config import Config, ConfigError, load_config
 
 log = logging.getLogger("runtime")
+T = TypeVar("T")
 
 EXIT_OK = 0
 EXIT_CRASH = 1          # an uncaught exception: a restart may help
@@ -107,6 +111,41 @@ def fail_process(exc: ServiceFailure, grace_s: float = 5.0) -> None:
     t = threading.Timer(grace_s, last_resort)
     t.daemon = True
     t.start()
+
+
+class Every:
+    """A periodic timer for a service loop: ``due()`` is True once per ``interval_s`` (and after
+    ``now()``); ``elapsed_s`` is then the time since the previous time it was due (for rates)."""
+
+    def __init__(self, interval_s: float, clock: Callable[[], float] = time.monotonic):
+        self.interval_s, self._clock = interval_s, clock
+        self._last = clock()
+        self.elapsed_s = 0.0
+
+    def due(self) -> bool:
+        t = self._clock()
+        if t - self._last < self.interval_s:
+            return False
+        self.elapsed_s, self._last = t - self._last, t
+        return True
+
+    def now(self) -> None:
+        """Make the next ``due()`` True (report at once, e.g. after a new potential version)."""
+        self._last = -float("inf")
+
+
+def drain(q: "queue.Queue[T]", handle: Callable[[T], object], timeout_s: float = 0.0) -> int:
+    """Hand every item waiting in ``q`` to ``handle``; wait up to ``timeout_s`` for the first one.
+    Returns how many were handled."""
+    n = 0
+    try:
+        item = q.get(timeout=timeout_s) if timeout_s > 0 else q.get_nowait()
+        while True:
+            handle(item)
+            n += 1
+            item = q.get_nowait()
+    except queue.Empty:
+        return n
 
 
 def save_atomic(obj: object, path: Path) -> None:

@@ -9,20 +9,22 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import queue
 import socket
 import threading
 import time
 import uuid
 from collections.abc import Callable
+from pathlib import Path
 from typing import TypeVar
 
-import numpy as np
 import zenoh
 
 from common import keys
 from common.config import ZenohSettings
-from common.messages import Control, Message, MessageRejected, Metrics, TransitionChunk, Weights, decode, encode
+from common.messages import Control, Message, MessageRejected, Metrics, Weights, decode, encode
+from common.weights import WeightsTemplate, check_weights
 from common.runtime import EXIT_ORPHANED, EXIT_ROUTER_LOST, ServiceFailure, fail_process
 
 log = logging.getLogger(__name__)
@@ -74,12 +76,14 @@ class Bus:
     WATCH_S = 0.25
 
     def __init__(self, settings: ZenohSettings, run: str, service: str, instance: str | None = None, *,
-                 follow_launcher: str | None = None, launcher_grace_s: float = 5.0):
+                 stop: threading.Event | None = None, follow_launcher: str | None = None,
+                 launcher_grace_s: float = 5.0, mode: str | None = None, listen: list[str] | None = None):
         self.run, self.service = run, service
         self.instance = instance or service
         self.incarnation = uuid.uuid4().hex[:12]
         self.settings = settings
-        self.session = zenoh.open(zenoh_config(settings))
+        self.mode = mode or settings.mode      # "router": this process is the run's Zenoh router
+        self.session = zenoh.open(zenoh_config(settings, mode=self.mode, listen=listen))
         self.rejected = 0
         self.dropped = 0          # messages a full queue had no room for (subscribe_queue)
         self._rejected_lock = threading.Lock()
@@ -87,19 +91,20 @@ class Bus:
         self._last_env_step = 0
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._keep: list[object] = []   # declared entities live as long as the bus
-        self.stop_requested = threading.Event()
+        # the service's one stop event: its signal handler and the run's stop Control both set it
+        self.stop = stop if stop is not None else threading.Event()
+        self.declared: list[tuple[str, str]] = []   # (role, key expression): this service's wiring
         self.failure: ServiceFailure | None = None
         self.router_lost_since: float | None = None   # monotonic time the router went away, None: connected
         self._closed = threading.Event()
         if run:
-            self._keep.append(self.session.liveliness().declare_token(keys.alive(run, service, self.instance)))
+            self.declare_token(keys.alive(run, service, self.instance))
             self.subscribe(keys.control(run), Control, self._on_control)
         self._follow, self._grace_s = follow_launcher, launcher_grace_s
         self._launchers: set[str] = set()
         if follow_launcher:
-            self._keep.append(self.session.liveliness().declare_subscriber(
-                keys.launcher_alive(follow_launcher), self._on_launcher, history=True))
-        if settings.mode == "client" or follow_launcher:
+            self.watch_presence(keys.launcher_alive(follow_launcher), self._on_launcher)
+        if self.mode == "client" or follow_launcher:
             threading.Thread(target=self._watch, name=f"{service}-watch", daemon=True).start()
 
     # ------------------------------------------------------------- failure
@@ -111,18 +116,17 @@ class Bus:
         log.error("%s: %s", self.service, exc)
         fail_process(exc)
 
-    def should_stop(self, stop: threading.Event | None = None) -> bool:
+    def should_stop(self) -> bool:
         """True when the service should end cleanly; raises the failure that ends it otherwise."""
         if self.failure is not None:
             raise self.failure
-        return self.stop_requested.is_set() or (stop is not None and stop.is_set())
+        return self.stop.is_set()
 
     def connected(self) -> bool:
-        return self.settings.mode != "client" or bool(list(self.session.info.routers_zid()))
+        return self.mode != "client" or bool(list(self.session.info.routers_zid()))
 
-    def _on_launcher(self, sample: zenoh.Sample) -> None:
-        key = str(sample.key_expr)
-        if sample.kind == zenoh.SampleKind.PUT:
+    def _on_launcher(self, key: str, alive: bool) -> None:
+        if alive:
             self._launchers.add(key)
         else:
             self._launchers.discard(key)
@@ -154,6 +158,16 @@ class Bus:
                 self.fail(ServiceFailure(f"launcher gone: run {self._follow!r} has had no launcher for "
                                          f"{now - absent_since:.0f}s; stopping", EXIT_ORPHANED))
 
+    def _write_wiring(self) -> None:
+        """With PBRS_WIRING=<folder>: this service's declarations as JSON there (the topology test)."""
+        folder = os.environ.get("PBRS_WIRING")
+        if not folder:
+            return
+        path = Path(folder) / f"{self.instance}-{self.incarnation}.json"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps({"service": self.service, "instance": self.instance, "run": self.run,
+                                    "declared": sorted(set(self.declared))}))
+
     # ------------------------------------------------------------- rejections
     def reject(self, where: str, reason: str) -> None:
         with self._rejected_lock:
@@ -182,9 +196,18 @@ class Bus:
         if pub is None:
             cc = zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP
             pub = self._publishers[key] = self.session.declare_publisher(key, congestion_control=cc)
+            self.declared.append(("put", key))
         pub.put(encode(msg))
 
+    def put(self, key: str, payload: bytes, *, block: bool = True) -> None:
+        """An encoded message, put as it is (an actor's chunk, encoded once and re-sent as is)."""
+        if ("put", key) not in self.declared:
+            self.declared.append(("put", key))
+        cc = zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP
+        self.session.put(key, payload, congestion_control=cc)
+
     def subscribe(self, key: str, expected: type[M], deliver: Callable[[M], None]) -> None:
+        self.declared.append(("subscribe", key))
         self._keep.append(self.session.declare_subscriber(key, self._decoder(expected, deliver)))
 
     def subscribe_queue(self, key: str, expected: type[M], maxsize: int) -> "queue.Queue[M]":
@@ -203,29 +226,31 @@ class Bus:
         return q
 
     # ------------------------------------------------------------- request/reply
-    def serve(self, key: str, expected: type[M], answer: Callable[[M], Message | None]) -> None:
-        """Declare a queryable answering requests of type ``expected`` (None: no reply)."""
+    def serve(self, key: str, expected: type[M], accept: Callable[[M, "Responder"], None]) -> None:
+        """Declare a queryable: each valid request of type ``expected`` goes to ``accept`` with a
+        :class:`Responder`, which it answers at once or keeps and answers later (the labeler
+        batches). A malformed request, or one ``accept`` refuses with MessageRejected, gets an
+        error reply and is counted; any other exception in ``accept`` fails the service."""
         def on_query(query: zenoh.Query) -> None:
+            responder = Responder(query)
             try:
                 if query.payload is None:
                     raise MessageRejected("query without payload")
-                request = decode(query.payload.to_bytes(), expected)
+                accept(decode(query.payload.to_bytes(), expected), responder)
             except MessageRejected as e:
                 self.reject(str(query.key_expr), str(e))
-                query.reply_err(str(e).encode())
-                return
-            try:
-                reply = answer(request)
-            except Exception as e:
+                responder.error(str(e))
+            except Exception as e:  # noqa: BLE001 — a broken handler breaks the service: answer, then fail
                 log.exception("%s: answering %s failed", self.service, query.key_expr)
-                query.reply_err(f"{type(e).__name__}: {e}".encode())
-                return
-            if reply is not None:
-                query.reply(query.key_expr, encode(reply))
+                responder.error(f"{self.service} failed: {type(e).__name__}: {e}")
+                self.fail(ServiceFailure(f"query handler for {query.key_expr} failed: {type(e).__name__}: {e}"))
+        self.declared.append(("serve", key))
         self._keep.append(self.session.declare_queryable(key, on_query))
 
     def request(self, key: str, msg: Message | None, expected: type[M], timeout_s: float) -> M | None:
         """Send a query and return the first valid reply, or None on timeout/error replies."""
+        if ("request", key) not in self.declared:
+            self.declared.append(("request", key))
         kwargs = {"timeout": timeout_s}
         if msg is not None:
             kwargs["payload"] = encode(msg)
@@ -248,7 +273,28 @@ class Bus:
             msg = latest()
             if msg is not None:
                 query.reply(query.key_expr, encode(msg))
+        self.declared.append(("serve", key))
         self._keep.append(self.session.declare_queryable(key, on_query))
+
+    # ------------------------------------------------------------- presence (liveliness)
+    def declare_token(self, key: str) -> None:
+        """Say "I am here" on ``key`` for as long as this bus lives."""
+        self.declared.append(("token", key))
+        self._keep.append(self.session.liveliness().declare_token(key))
+
+    def watch_presence(self, key: str, on_change: Callable[[str, bool], None]) -> None:
+        """``on_change(token key, alive)`` for every token on ``key`` that appears (also those already
+        there) or goes away."""
+        def on_sample(sample: zenoh.Sample) -> None:
+            on_change(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+        self.declared.append(("watch", key))
+        self._keep.append(self.session.liveliness().declare_subscriber(key, on_sample, history=True))
+
+    def present(self, key: str, timeout_s: float = 2.0) -> list[str]:
+        """The tokens on ``key`` alive now."""
+        if ("watch", key) not in self.declared:
+            self.declared.append(("watch", key))
+        return [str(r.ok.key_expr) for r in self.session.liveliness().get(key, timeout=timeout_s) if r.ok is not None]
 
     def metrics(self, env_step: int, values: dict[str, float]) -> None:
         self._last_env_step = int(env_step)
@@ -259,7 +305,11 @@ class Bus:
     def _on_control(self, msg: Control) -> None:
         if msg.command == "stop":
             log.info("%s: stop requested (%s)", self.service, msg.reason)
-            self.stop_requested.set()
+            self.stop.set()
+
+    @property
+    def zid(self) -> str:
+        return str(self.session.zid())
 
     def close(self) -> None:
         """Last word (the final rejection count, so the run's summary has every service's), then close."""
@@ -272,6 +322,7 @@ class Bus:
                                  congestion_control=zenoh.CongestionControl.BLOCK)
             except Exception:  # the router is gone: nobody to tell
                 pass
+        self._write_wiring()
         self._keep.clear()
         self._publishers.clear()
         try:
@@ -280,69 +331,18 @@ class Bus:
             pass
 
 
-class SeqSet:
-    """The chunk numbers of one stream taken so far: all of 0..low, and those in ``ahead``.
+class Responder:
+    """One query being answered: ``reply`` with a message or ``error`` with a reason, once. Zenoh
+    sends the query's final response when this object (holding the query) is dropped."""
 
-    Chunks may arrive out of order (one sent before its receiver subscribed comes again later);
-    ``floor`` is the sender's oldest unacknowledged chunk, so everything below it was already
-    taken by someone — a receiver that (re)starts mid-stream does not wait for it."""
+    def __init__(self, query: zenoh.Query):
+        self._query = query
 
-    def __init__(self) -> None:
-        self.low = -1
-        self._ahead: set[int] = set()
+    def reply(self, msg: Message) -> None:
+        self._query.reply(self._query.key_expr, encode(msg))
 
-    def add(self, seq: int, floor: int = 0) -> bool:
-        """Take ``seq``; False if it was taken before."""
-        if floor - 1 > self.low:
-            self.low = floor - 1
-            self._ahead = {s for s in self._ahead if s > self.low}
-        if seq <= self.low or seq in self._ahead:
-            return False
-        self._ahead.add(seq)
-        while self.low + 1 in self._ahead:
-            self.low += 1
-            self._ahead.remove(self.low)
-        return True
-
-
-class FirstDelivery:
-    """Chunks arrive at least once (actors re-send what was not acknowledged): keep only the first."""
-
-    def __init__(self) -> None:
-        self._taken: dict[str, SeqSet] = {}
-        self.duplicates = 0
-
-    def is_new(self, chunk: TransitionChunk) -> bool:
-        if not self._taken.setdefault(chunk.stream, SeqSet()).add(chunk.seq, chunk.first_unacked):
-            self.duplicates += 1
-            return False
-        return True
-
-
-WeightsTemplate = dict[str, tuple[tuple[int, ...], str]]   # tensor name -> (shape, dtype name)
-
-
-def weights_template(state_dict: dict) -> WeightsTemplate:
-    """What a receiver's model expects: names, shapes and dtypes of its state dict."""
-    return {k: (tuple(v.shape), str(v.dtype).removeprefix("torch.")) for k, v in state_dict.items()}
-
-
-def check_weights(msg: Weights, kind: str, template: WeightsTemplate | None) -> str | None:
-    """Why ``msg`` cannot be loaded into the receiver's model, or None if it can."""
-    if msg.kind != kind:
-        return f"weights of kind {msg.kind!r} on the {kind} key"
-    if template is None:
-        return None
-    if set(msg.tensors) != set(template):
-        missing, extra = sorted(set(template) - set(msg.tensors)), sorted(set(msg.tensors) - set(template))
-        return f"{kind} weights: tensor names differ (missing {missing[:3]}, unexpected {extra[:3]})"
-    for name, (shape, dtype) in template.items():
-        a = msg.tensors[name]
-        if tuple(a.shape) != shape or a.dtype.name != dtype:
-            return f"{kind} weights: {name} is {a.dtype.name}{list(a.shape)}, the model needs {dtype}{list(shape)}"
-        if a.dtype.kind == "f" and not np.isfinite(a).all():
-            return f"{kind} weights: {name} has non-finite values"
-    return None
+    def error(self, reason: str) -> None:
+        self._query.reply_err(reason.encode())
 
 
 class LatestWeights:

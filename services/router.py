@@ -14,43 +14,29 @@ from __future__ import annotations
 import argparse
 import logging
 import threading
-import time
-
-import zenoh
 
 from common import keys
 from common.config import Config
-from common.runtime import EXIT_ORPHANED, ServiceFailure, service_main
-from common.transport import zenoh_config
+from common.runtime import service_main
+from common.transport import Bus
 
 log = logging.getLogger("router")
 
 
 def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
     listen = args.listen or cfg.zenoh.router_listen
-    session = zenoh.open(zenoh_config(cfg.zenoh, mode="router", listen=listen))
     owner = args.owner or "standalone"
-    token = session.liveliness().declare_token(keys.router_owner(owner, str(session.zid())))
-    launchers: set[str] = set()
-
-    def on_launcher(sample: zenoh.Sample) -> None:
-        (launchers.add if sample.kind == zenoh.SampleKind.PUT else launchers.discard)(str(sample.key_expr))
-
-    watch = (session.liveliness().declare_subscriber(keys.launcher_alive(args.owner), on_launcher, history=True)
-             if args.owner else None)
-    log.info("zenoh router %s (owner %s) listening on %s", session.zid(), owner, ", ".join(listen))
-    absent_since = time.monotonic()
+    # an owned router follows its run's launcher, later than the services (2 × grace + 2 s), so they
+    # learn that their launcher is gone through this router rather than by losing it
+    bus = Bus(cfg.zenoh, "", "router", stop=stop, mode="router", listen=listen, follow_launcher=args.owner,
+              launcher_grace_s=2 * cfg.run.launcher_grace_s + 2)
+    bus.declare_token(keys.router_owner(owner, bus.zid))
+    log.info("zenoh router %s (owner %s) listening on %s", bus.zid, owner, ", ".join(listen))
     try:
-        while not stop.wait(0.25):
-            if watch is None or launchers:
-                absent_since = time.monotonic()
-            elif time.monotonic() - absent_since > 2 * cfg.run.launcher_grace_s + 2:
-                # (later than the services, so they learn of it through this router, not by losing it)
-                raise ServiceFailure(f"launcher gone: run {args.owner!r} has had no launcher for "
-                                     f"{time.monotonic() - absent_since:.0f}s; stopping", EXIT_ORPHANED)
+        while not bus.should_stop():
+            stop.wait(0.25)
     finally:
-        del watch, token
-        session.close()
+        bus.close()
 
 
 def _args(parser: argparse.ArgumentParser) -> None:

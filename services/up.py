@@ -18,6 +18,7 @@ import importlib.util
 import json
 import logging
 import os
+import queue
 import signal
 import subprocess
 import sys
@@ -27,17 +28,15 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import yaml
-import zenoh
 
 from common import keys
 from common.config import Config, dump_config
 from common.messages import Control, Credit, Metrics, RunInfo
 from common.runtime import (EXIT_CONFIG, EXIT_CRASH, EXIT_NAMES, EXIT_OK, EXIT_ROUTER_LOST, FATAL_MARK,
-                            add_config_args, config_from_args, setup_logging, stop_event)
+                            Every, add_config_args, config_from_args, drain, setup_logging, stop_event)
 from common.transport import Bus, endpoint_free
 
 log = logging.getLogger("up")
-_PUT = zenoh.SampleKind.PUT
 MAX_RESTARTS = 3          # crashes of one service before the run fails
 MAX_CLEAN_EXITS = 10      # exits with code 0 that nobody asked for (restarted, not counted as crashes)
 EXIT_INTERRUPTED = 130
@@ -80,7 +79,10 @@ class Child:
 
 
 class Recorder:
-    """Every Metrics message → one CSV row per value, and the same scalar in TensorBoard."""
+    """Every Metrics message → one CSV row per value, and the same scalar in TensorBoard.
+
+    Zenoh's callback only queues the message (``offer``); the launcher's loop writes (``write``),
+    so no file I/O runs on Zenoh's thread."""
 
     def __init__(self, run_dir: Path):
         self.path = run_dir / "metrics.csv"
@@ -93,16 +95,24 @@ class Recorder:
 
         self._tb = SummaryWriter(str(run_dir / "tensorboard"))
         self.latest: dict[tuple[str, str], float] = {}
-        self._lock = threading.Lock()
+        self._inbox: queue.SimpleQueue[Metrics] = queue.SimpleQueue()   # unbounded: no metric is dropped
 
-    def record(self, m: Metrics) -> None:
-        with self._lock:
-            for name, value in m.values.items():
-                self._csv.writerow([f"{m.wall_time:.3f}", m.env_step, m.source, name, repr(float(value))])
-                tag = name if not m.source.startswith("actor") else f"{name}/{m.source}"
-                self._tb.add_scalar(tag, value, m.env_step, walltime=m.wall_time)
-                self.latest[(m.source, name)] = float(value)
+    def offer(self, m: Metrics) -> None:
+        self._inbox.put(m)
+
+    def write(self) -> int:
+        """Write every queued message; how many."""
+        n = drain(self._inbox, self._record)
+        if n:
             self._file.flush()
+        return n
+
+    def _record(self, m: Metrics) -> None:
+        for name, value in m.values.items():
+            self._csv.writerow([f"{m.wall_time:.3f}", m.env_step, m.source, name, repr(float(value))])
+            tag = name if not m.source.startswith("actor") else f"{name}/{m.source}"
+            self._tb.add_scalar(tag, value, m.env_step, walltime=m.wall_time)
+            self.latest[(m.source, name)] = float(value)
 
     def get(self, metric: str, source: str | None = None, default: float = float("nan")) -> float:
         if source is not None:
@@ -114,6 +124,7 @@ class Recorder:
         return sum(v for (s, n), v in self.latest.items() if n == metric)
 
     def close(self) -> None:
+        self.write()
         self._tb.close()
         self._file.close()
 
@@ -186,43 +197,42 @@ def _progress(rec: Recorder, env_steps: int, budget: int, t0: float, bus: Bus) -
             f"| rejected {rec.total('messages/rejected') + bus.rejected:.0f}{router}")
 
 
-class RunFailed(Exception):
-    """A part of the run failed for good: the run stops, status ``failed``."""
+@dataclass(frozen=True)
+class Outcome:
+    """Why the run stopped: ``ok`` (the budget was reached), ``interrupted`` or ``failed`` (a part
+    failed for good: ``child``, if it was one service)."""
+    status: str
+    reason: str
+    child: Child | None = None
 
-    def __init__(self, reason: str, child: Child | None = None):
-        super().__init__(reason)
-        self.child = child
 
-
-def _supervise(kid: Child, env: dict[str, str], own_router: bool) -> bool:
-    """Deal with a child that exited; True if it was restarted. Raises RunFailed when it cannot be."""
+def _supervise(kid: Child, env: dict[str, str], own_router: bool) -> Outcome | None:
+    """Deal with a child that exited: restart it (None), or the run's failure if it cannot be."""
     code = kid.proc.returncode
     what = EXIT_NAMES.get(code, f"exit code {code}")
     if code == EXIT_OK:      # it stopped though nobody asked (a stray stop message?): restart, not a crash
         kid.clean_exits += 1
         if kid.clean_exits > MAX_CLEAN_EXITS:
-            raise RunFailed(f"{kid.name} exited {kid.clean_exits} times without being asked to", kid)
+            return Outcome("failed", f"{kid.name} exited {kid.clean_exits} times without being asked to", kid)
         log.warning("%s exited with code 0 while the run goes on; restarting", kid.name)
     elif code == EXIT_CONFIG:
-        raise RunFailed(f"{kid.name} cannot run with this config or install: {kid.failure_line()}", kid)
+        return Outcome("failed", f"{kid.name} cannot run with this config or install: {kid.failure_line()}", kid)
     elif code == EXIT_ROUTER_LOST and not own_router:
-        raise RunFailed(f"router lost: {kid.name}: {kid.failure_line()}", kid)
+        return Outcome("failed", f"router lost: {kid.name}: {kid.failure_line()}", kid)
     elif kid.restarts >= MAX_RESTARTS:
-        raise RunFailed(f"{kid.name} failed {kid.restarts + 1} times ({what}), last: {kid.failure_line()}", kid)
+        return Outcome("failed", f"{kid.name} failed {kid.restarts + 1} times ({what}), last: {kid.failure_line()}",
+                       kid)
     else:
         kid.restarts += 1
         log.warning("%s ended (%s: %s); restarting (%d/%d), log %s", kid.name, what, kid.failure_line(),
                     kid.restarts, MAX_RESTARTS, kid.log_path)
     kid.start(env)
-    return True
+    return None
 
 
 def _dependent_router_warning(bus: Bus, run: str) -> str | None:
     """A warning if the router this run connects to belongs to another run (it ends with that run)."""
-    owners = set()
-    for reply in bus.session.liveliness().get(keys.all_routers(), timeout=2.0):
-        if reply.ok is not None:
-            owners.add(str(reply.ok.key_expr).split("/")[2])
+    owners = {key.split("/")[2] for key in bus.present(keys.all_routers())}
     others = sorted(o for o in owners if o not in ("standalone", run))
     if not others:
         return None
@@ -288,14 +298,13 @@ class Launcher:
             time.sleep(0.5)
         bus = Bus(cfg.zenoh, cfg.run.name, "launcher")
         rec = Recorder(run_dir)
-        bus.subscribe(keys.all_metrics(cfg.run.name), Metrics, rec.record)
+        bus.subscribe(keys.all_metrics(cfg.run.name), Metrics, rec.offer)
         bus.subscribe(keys.credit(cfg.run.name), Credit, self._on_credit)
         info = RunInfo(run=cfg.run.name, config_yaml=self.cfg_path.read_text())
         bus.serve_latest(keys.run_info(cfg.run.name), lambda: info)
-        presence = bus.session.liveliness().declare_subscriber(
-            keys.all_alive(cfg.run.name),
-            lambda s: log.info("%s %s", str(s.key_expr).split("/alive/", 1)[-1],
-                               "joined" if s.kind == _PUT else "left"))
+        bus.watch_presence(keys.all_alive(cfg.run.name),
+                           lambda key, alive: log.info("%s %s", key.split("/alive/", 1)[-1],
+                                                       "joined" if alive else "left"))
         if self.router is None:
             warning = _dependent_router_warning(bus, cfg.run.name)
             if warning:
@@ -304,27 +313,15 @@ class Launcher:
             if k is not self.router:
                 k.start(self.env)
         self._write_pids()
-        t0, t_print = time.monotonic(), 0.0
-        status, reason, failed = "ok", "budget reached", None
+        t0 = time.monotonic()
         try:
-            while self.env_steps < cfg.run.steps:
-                if stop.wait(0.5):
-                    status, reason = "interrupted", "interrupted"
-                    break
-                if bus.failure is not None:
-                    raise RunFailed(f"launcher: {bus.failure}")
-                for k in self.kids:
-                    if not k.alive() and _supervise(k, self.env, own_router=self.router is not None):
-                        self._write_pids()
-                now = time.monotonic()
-                lost_news = bus.router_lost_since is not None and t_print < bus.router_lost_since
-                if now - t_print >= 5.0 or lost_news:     # a lost router is shown at once
-                    print(_progress(rec, self.env_steps, cfg.run.steps, t0, bus), flush=True)
-                    t_print = now
-        except RunFailed as e:
-            status, reason, failed = "failed", str(e), e.child
+            outcome = self._watch(stop, bus, rec, t0)
+        except BaseException as e:  # a bug here: the run still stops, says so, and the error is raised
+            outcome = Outcome("failed", f"the launcher failed: {type(e).__name__}: {e}")
+            raise
         finally:
             wall = time.monotonic() - t0
+            reason = outcome.reason
             print(f"stopping ({reason})...", flush=True)
             try:
                 bus.publish(keys.control(cfg.run.name), Control(command="stop", reason=reason))
@@ -333,18 +330,42 @@ class Launcher:
             services = [k for k in self.kids if k is not self.router]
             _shutdown(services, grace_s=20.0)
             time.sleep(1.0)   # last metrics
-            summary = self._summary(rec, bus, wall, status, reason)
-            del presence
+            rec.write()
+            summary = self._summary(rec, bus, wall, outcome.status, reason)
             bus.close()
             if self.router is not None:
                 _shutdown([self.router], grace_s=5.0)
             rec.close()
             (run_dir / "pids").unlink(missing_ok=True)
-        if summary["status"] == "failed" and failed is not None:
-            print(f"\n--- last lines of {failed.log_path}:\n" + "\n".join(failed.tail()), flush=True)
+        if summary["status"] == "failed" and outcome.child is not None:
+            print(f"\n--- last lines of {outcome.child.log_path}:\n" + "\n".join(outcome.child.tail()), flush=True)
         (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
         print(_format_summary(summary), flush=True)
         return {"ok": EXIT_OK, "interrupted": EXIT_INTERRUPTED}.get(summary["status"], EXIT_CRASH)
+
+    def _watch(self, stop: threading.Event, bus: Bus, rec: Recorder, t0: float) -> Outcome:
+        """Supervise the services, record metrics and show progress until the run is over."""
+        cfg = self.cfg
+        progress = Every(cfg.run.report_every_s)
+        progress.now()
+        shown_lost = None
+        while self.env_steps < cfg.run.steps:
+            if stop.wait(0.5):
+                return Outcome("interrupted", "interrupted")
+            if bus.failure is not None:
+                return Outcome("failed", f"launcher: {bus.failure}")
+            for k in self.kids:
+                if not k.alive():
+                    outcome = _supervise(k, self.env, own_router=self.router is not None)
+                    if outcome is not None:
+                        return outcome
+                    self._write_pids()
+            rec.write()
+            lost = bus.router_lost_since
+            if progress.due() or (lost is not None and lost != shown_lost):     # a lost router is shown at once
+                shown_lost = lost
+                print(_progress(rec, self.env_steps, cfg.run.steps, t0, bus), flush=True)
+        return Outcome("ok", "budget reached")
 
     def _on_credit(self, c: Credit) -> None:
         # the budget counts acknowledged transitions only; the learner never counts past it

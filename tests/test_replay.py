@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from common.replay import ReplayBuffer
+from common.replay import ReplayBuffer, Transitions
 
 IMG = (4, 4, 3)
 
@@ -22,9 +22,9 @@ def feed(buf: ReplayBuffer, stream: str, episode: int, start_value: int, values:
     term[-1], trunc[-1] = last_terminated, last_truncated
     start = np.zeros(n, bool)
     start[0] = first
-    buf.add(stream, obs, np.zeros((n, 2), np.float32), np.zeros(n, np.float32), obs + 1, term, trunc,
-            np.full(n, episode), start, np.stack([image_of(v) for v in values]),
-            np.stack([image_of(start_value)]) if first else np.zeros((0, *IMG), np.uint8))
+    buf.add(stream, Transitions(obs, np.zeros((n, 2), np.float32), np.zeros(n, np.float32), obs + 1, term, trunc,
+                                np.full(n, episode), start, np.stack([image_of(v) for v in values]),
+                                np.stack([image_of(start_value)]) if first else np.zeros((0, *IMG), np.uint8)))
 
 
 def value_potential(offset: float):
@@ -132,9 +132,10 @@ def _two_step_buffer(mode: str) -> ReplayBuffer:
     buf = ReplayBuffer(4, 3, 2, IMG, gamma=0.5, reward_mode=mode)
     n = 2
     obs = np.zeros((n, 3), np.float32)
-    buf.add("a", obs, np.zeros((n, 2), np.float32), np.array([0.0, 1.0], np.float32), obs, np.zeros(n, bool),
-            np.zeros(n, bool), np.zeros(n), np.array([True, False]), np.stack([image_of(100), image_of(250)]),
-            np.stack([image_of(200)]), dense_reward=np.array([-0.7, -0.1], np.float32))
+    buf.add("a", Transitions(obs, np.zeros((n, 2), np.float32), np.array([0.0, 1.0], np.float32), obs,
+                             np.zeros(n, bool), np.zeros(n, bool), np.zeros(n), np.array([True, False]),
+                             np.stack([image_of(100), image_of(250)]), np.stack([image_of(200)]),
+                             dense_reward=np.array([-0.7, -0.1], np.float32)))
     buf.begin_relabel(1, value_potential(0.0))
     buf.relabel_step(10)
     return buf

@@ -124,7 +124,7 @@ def test_one_labeler_serves_several_runs_at_once(zenoh_router):
     from services import labeler
 
     cfg = load_config("paper", overrides=[f"zenoh.connect={zenoh_router.connect}", "labeler.name=shared",
-                                          "labeler.metrics_every_s=0.2", "run.follow_launcher=false"])
+                                          "run.report_every_s=0.2", "run.follow_launcher=false"])
     stop, thread = _start_labeler(labeler, cfg)
     runs = ("seed-0", "seed-1", "window-open")
     clients = {run: Bus(zenoh_router, run, "potential_trainer") for run in runs}

@@ -20,7 +20,8 @@ from common.config import ConfigError, load_config, preference_model_problem
 from common.messages import MESSAGE_TYPES, MessageRejected, Weights, decode, encode
 from common.preference import build_preference_model
 from common.runtime import EXIT_CONFIG, EXIT_CRASH, EXIT_OK, EXIT_ORPHANED, EXIT_ROUTER_LOST
-from common.transport import Bus, LatestWeights, weights_template
+from common.transport import Bus, LatestWeights
+from common.weights import weights_template
 from tests import fuzz
 from tests.conftest import wait_for
 
@@ -144,34 +145,18 @@ def test_weights_template_matches_what_the_learner_publishes():
     sac = SAC(39, 4, low, high, hidden=8, layers=2, device="cpu")
     msg = Weights(kind="policy", version=1, tensors={k: v.numpy() for k, v in sac.policy_state_dict().items()})
     back = decode(encode(msg), Weights)
-    from common.transport import check_weights
+    from common.weights import check_weights
 
     assert check_weights(back, "policy", weights_template(Actor(39, 4, low, high, 8, 2).state_dict())) is None
 
 
 # ----------------------------------------------------------------------------- learner budget
-class _StubBus:
-    incarnation = "stub"
-
-    def __init__(self):
-        self.rejected = 0
-
-    def reject(self, where, reason):
-        self.rejected += 1
-
-    def publish(self, *a, **k):
-        pass
-
-    def metrics(self, *a, **k):
-        pass
-
-
 def test_learner_never_takes_a_step_past_the_budget(tmp_path):
-    from services.learner import Learner
+    from common.cores.learner import LearnerCore
     from tests.test_messages import chunk
 
     cfg = load_config("smoke", overrides=[f"run.runs_dir={tmp_path}", "run.steps=70", "run.method=dense"])
-    learner = Learner(cfg, _StubBus())
+    learner = LearnerCore(cfg, "test")
     obs_dim, act_dim = learner.buffer.obs.shape[1], learner.buffer.action.shape[1]
     for seq in range(4):                                  # 4 chunks of 25 steps against a budget of 70
         c = chunk(n=25, k=1, size=8)
@@ -180,7 +165,7 @@ def test_learner_never_takes_a_step_past_the_budget(tmp_path):
                                  "action": np.zeros((25, act_dim), np.float32),
                                  "next_image": np.zeros((25, 0, 0, 3), np.uint8),
                                  "start_images": np.zeros((1, 0, 0, 3), np.uint8)})
-        learner.ingest(c)
+        assert learner.ingest(c) is None
     assert learner.env_steps == 70 and learner.buffer.size == 70
     assert learner.over_budget == 30                        # the 3rd chunk's last 5 rows and the 4th chunk
     assert [p[1] for p in learner.pending] == [0, 1, 2]     # the 4th never acknowledged: actors wait
@@ -198,21 +183,21 @@ def _child(tmp_path, code):
 
 
 def test_restarts_are_counted_by_cause(tmp_path):
-    from services.up import MAX_RESTARTS, RunFailed, _supervise
+    from services.up import MAX_RESTARTS, _supervise
 
     kid = _child(tmp_path, EXIT_OK)                     # exit 0 after a stop request: not a crash
-    assert _supervise(kid, {}, own_router=True) and kid.restarts == 0 and kid.clean_exits == 1
+    assert _supervise(kid, {}, own_router=True) is None and kid.restarts == 0 and kid.clean_exits == 1
     kid.proc.wait()
-    with pytest.raises(RunFailed, match="cannot run with this config"):
-        _supervise(_child(tmp_path, EXIT_CONFIG), {}, own_router=True)     # never restarted
-    with pytest.raises(RunFailed, match="router lost"):
-        _supervise(_child(tmp_path, EXIT_ROUTER_LOST), {}, own_router=False)
+    config = _supervise(_child(tmp_path, EXIT_CONFIG), {}, own_router=True)     # never restarted
+    assert config.status == "failed" and "cannot run with this config" in config.reason
+    lost = _supervise(_child(tmp_path, EXIT_ROUTER_LOST), {}, own_router=False)
+    assert lost.status == "failed" and lost.reason.startswith("router lost")
     kid = _child(tmp_path, EXIT_CRASH)
     for i in range(MAX_RESTARTS):
-        assert _supervise(kid, {}, own_router=True) and kid.restarts == i + 1
+        assert _supervise(kid, {}, own_router=True) is None and kid.restarts == i + 1
         kid.proc.wait()
-    with pytest.raises(RunFailed, match=r"svc failed 4 times \(crashed\), last: crashed: Boom: bad"):
-        _supervise(kid, {}, own_router=True)
+    last = _supervise(kid, {}, own_router=True)
+    assert last.child is kid and last.reason == "svc failed 4 times (crashed), last: crashed: Boom: bad"
 
 
 def test_check_outcome_fails_a_labelled_run_without_labels():
@@ -294,7 +279,7 @@ def test_dry_run_prints_config_and_services_and_starts_nothing(tmp_path):
 def test_a_chunk_arriving_after_a_later_one_is_taken_not_dropped():
     """Chunk 0 sent before the learner subscribed arrives again after chunk 1: it was once dropped
     as a duplicate (and acknowledged with chunk 1), so 25 acknowledged steps were lost."""
-    from common.transport import FirstDelivery, SeqSet
+    from common.delivery import FirstDelivery, SeqSet
     from tests.test_messages import chunk
 
     d = FirstDelivery()

@@ -8,7 +8,7 @@ import pytest
 
 from common.config import LabelerSettings, load_config
 from common.labeling import PairBatch
-from common.messages import LabelReply, LabelRequest, decode
+from common.messages import LabelReply, LabelRequest, MessageRejected, decode, encode
 from common.vlm.base import Answer, VLMBackend
 from common.vlm.cache import CachedBackend, LabelCache
 from common.vlm.stats import LabelerStats
@@ -116,7 +116,7 @@ def test_no_label_answers_are_cached_failures_are_not(tmp_path):
 
 
 def test_labeler_blinds_the_truth_and_fills_task_and_run():
-    from services.labeler import _answer
+    from common.cores.labeler import LabelerCore
 
     got = {}
 
@@ -130,35 +130,27 @@ def test_labeler_blinds_the_truth_and_fills_task_and_run():
             n = len(batch.goal)
             return Labels([0] * n, ["the answer is 0"] * n, parsed=[True] * n, cached=[False] * n, failed=[False] * n)
 
-    class FakeQuery:
-        key_expr = "pbrs/labeler/x/pairs"
-
-        def __init__(self):
-            self.replies = []
-
-        def reply(self, key, payload):
-            self.replies.append(payload)
-
-        def reply_err(self, payload):
-            raise AssertionError(payload)
-
     def req(run, task, n):
         rng = np.random.default_rng(0)
         img = rng.integers(0, 255, (n, 4, 4, 3), dtype=np.uint8)
         return LabelRequest(run=run, request_id=run, task=task, goal="g", images0=img, images1=img,
                             truth0=np.full((n, 2), 0.1, np.float32), truth1=np.full((n, 2), 0.9, np.float32))
 
-    q1, q2 = FakeQuery(), FakeQuery()
-    stats = LabelerStats()
-    _answer(Spy(), [(q1, req("a", "button-press", 2), 0.0), (q2, req("b", "microwave", 1), 0.0)], stats, bus=None)
+    core = LabelerCore(Spy())
+    r1, r2 = core.answer([req("a", "button-press", 2), req("b", "microwave", 1)], [0.0, 0.0])
     b = got["batch"]
     assert np.isnan(b.truth0).all() and np.isnan(b.truth1).all()      # the VLM never sees the state
     assert b.task == ["button-press", "button-press", "microwave"] and b.run == ["a", "a", "b"]
-    r1 = decode(q1.replies[0], LabelReply)
+    r1 = decode(encode(r1), LabelReply)
     assert r1.labels == [0, 0] and r1.parsed == [True, True] and r1.answers == ["the answer is 0"] * 2
-    snap = stats.snapshot("a")
+    assert r2.request_id == "b" and r2.labels == [0]
+    snap = core.stats.snapshot("a")
     assert snap["labeler/truth_agreement"] == 1.0          # computed outside the backend
     assert snap["labeler/served"] == 2
+    with pytest.raises(MessageRejected, match="empty goal"):
+        core.admit(req("a", "button-press", 1).model_copy(update={"goal": " "}))
+    with pytest.raises(MessageRejected, match="run"):
+        core.admit(req("a/b", "button-press", 1))
 
 
 def test_stats_distribution_order_bias_and_failures():

@@ -63,7 +63,7 @@ def test_service_counts_the_random_models_answers_as_no_label(tiny_model, zenoh_
     cfg = load_config("paper", overrides=[
         f"zenoh.connect={zenoh_router.connect}", "labeler.name=tiny", "labeler.backend=transformers",
         f"labeler.model={path}", "labeler.device=cpu", "labeler.max_tokens=8", "labeler.cache_path=",
-        "labeler.metrics_every_s=0.2", "run.follow_launcher=false"])
+        "run.report_every_s=0.2", "run.follow_launcher=false"])
     stop = threading.Event()
     thread = threading.Thread(target=labeler.main, args=(cfg, argparse.Namespace(), stop), daemon=True)
     thread.start()

@@ -1,6 +1,6 @@
 """Labeler metrics per run: throughput, latency, parse failures, label distribution, order bias.
 
-Published by the labeler every ``labeler.metrics_every_s`` on ``pbrs/<run>/metrics/labeler`` of
+Published by the labeler every ``run.report_every_s`` on ``pbrs/<run>/metrics/labeler`` of
 each run it served, so they land in that run's ``metrics.csv`` and TensorBoard:
 
 | metric | what |

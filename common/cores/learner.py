@@ -1,0 +1,254 @@
+"""The learner's logic: replay buffer 𝓑, SAC on the shaped reward, Φ relabel, credit, policy cadence.
+
+Algorithm 2, lines 7–10, with Algorithm 1's relabel step:
+  - every transition chunk goes into 𝓑 with Φ(s), Φ(s') under the newest potential;
+  - 𝒩_π = updates_per_step gradient updates per env step, on R' = r + γΦ(s') − Φ(s) (Eq. 1, 2),
+    Φ = λσ(r_ψ), Φ = 0 at terminal states (Eq. 5);
+  - a new potential version → Φ recomputed for every stored transition, in slices between updates;
+  - a chunk is acknowledged (Credit) once its updates are done, which holds the actors back;
+  - under the ``sync`` schedule, collection may not pass round n's env step b_n until potential
+    version n is relabelled over the whole buffer (the gate): chunks past it are held.
+
+Plain values in, plain values out: the shell (services/learner.py) publishes what ``credit()``
+and ``policy()`` return, counts what ``ingest`` rejects, and reports what ``update`` returns.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections import deque
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from common.config import Config
+from common.delivery import FirstDelivery, SeqSet
+from common.envs import action_dim, observation_dim
+from common.messages import Credit, TransitionChunk, Weights
+from common.methods import potential_scale
+from common.preference import Potential, build_preference_model
+from common.replay import ReplayBuffer
+from common.runtime import save_atomic
+from common.sac import SAC
+from common.schedule import max_rounds, round_step
+from common.weights import state_dict_of, tensors_of
+
+log = logging.getLogger("learner")
+
+
+def preference_model(cfg: Config) -> torch.nn.Module:
+    """r_ψ as this run's config builds it (untrained)."""
+    p = cfg.potential
+    return build_preference_model(cfg.env.image_size, p.kernels, p.channels, p.strides, p.model, p.head)
+
+
+def potential_from_weights(w: Weights, cfg: Config, device: str) -> Potential:
+    """VLM-PBRS: Φ = λσ(r_ψ) (Eq. 5); RL-VLM-F: the learned reward σ(r_ψ) itself (common/methods.py)."""
+    model = preference_model(cfg)
+    model.load_state_dict(state_dict_of(w))
+    return Potential(model, potential_scale(cfg.run.method, cfg.potential.lam), device)
+
+
+class LearnerCore:
+    def __init__(self, cfg: Config, incarnation: str, clock=time.monotonic):
+        self.cfg, self.incarnation, self._clock = cfg, incarnation, clock
+        s = cfg.sac
+        self.device = cfg.resolved_device()
+        # state and action sizes from the task table alone (actions are in [-1, 1] for every task)
+        obs_dim, act_dim = observation_dim(cfg.env.task, cfg.env.observation), action_dim(cfg.env.task)
+        size = cfg.env.image_size if cfg.uses_labels else 0      # sparse/dense keep no images
+        self.buffer = ReplayBuffer(s.replay_capacity, obs_dim, act_dim, (size, size, 3), s.gamma, cfg.run.seed,
+                                   reward_mode=cfg.method.reward_mode)
+        self.sac = SAC(obs_dim, act_dim, -np.ones(act_dim, np.float32), np.ones(act_dim, np.float32),
+                       hidden=s.hidden, layers=s.layers, actor_lr=s.actor_lr,
+                       critic_lr=s.critic_lr, alpha_lr=s.alpha_lr, init_temperature=s.init_temperature,
+                       gamma=s.gamma, tau=s.tau, target_update_every=s.target_update_every,
+                       device=self.device, seed=cfg.run.seed)
+        self.env_steps = 0
+        self.updates_owed = 0.0                       # 𝒩_π accrued by env steps, not yet done
+        self.policy_version = 0
+        self.policy_msg: Weights | None = None        # the newest policy (served to late joiners)
+        self._published_at = -1                       # sac.updates when the newest policy was made
+        self.delivery = FirstDelivery()
+        self.over_budget = 0                          # env steps that arrived after run.steps: dropped
+        self.sync = cfg.uses_labels and cfg.potential.schedule == "sync"
+        self.max_rounds = max_rounds(cfg.potential.query_budget, cfg.potential.queries_per_round)
+        self.held: deque[TransitionChunk] = deque()   # chunks past the gate, in arrival order (sync)
+        self.held_since = 0.0
+        self.gate_wait_s = 0.0                        # time collection stood at a gate, waiting for Φ
+        self.acked: dict[str, int] = {}
+        # (stream, seq, sender's first unacked, updates needed before ack)
+        self.pending: deque[tuple[str, int, int, int]] = deque()
+        self.trained: dict[str, SeqSet] = {}          # per stream: chunks trained on; acks are its contiguous prefix
+        self.relabel_started = 0.0
+        self.ckpt: Path = cfg.run_dir() / "checkpoints" / "learner.pt"
+        self.next_checkpoint = cfg.run.checkpoint_every_steps
+        self.resumed = self._restore()
+
+    # ------------------------------------------------------------------ state
+    def _restore(self) -> bool:
+        if not self.ckpt.exists():
+            return False
+        state = torch.load(self.ckpt, map_location=self.device, weights_only=False)
+        self.sac.load_state_dict(state["sac"])
+        self.env_steps, self.policy_version = state["env_steps"], state["policy_version"]
+        self.next_checkpoint = self.env_steps + self.cfg.run.checkpoint_every_steps
+        log.info("resumed from %s: %d env steps, %d updates, policy v%d (replay starts empty)",
+                 self.ckpt, self.env_steps, self.sac.updates, self.policy_version)
+        return True
+
+    def checkpoint(self) -> None:
+        save_atomic({"sac": self.sac.state_dict(), "env_steps": self.env_steps,
+                     "policy_version": self.policy_version}, self.ckpt)
+
+    def checkpoint_due(self) -> bool:
+        if self.env_steps < self.next_checkpoint:
+            return False
+        self.next_checkpoint += self.cfg.run.checkpoint_every_steps
+        return True
+
+    # ------------------------------------------------------------------ inputs
+    def ingest(self, chunk: TransitionChunk) -> str | None:
+        """Take a chunk (or hold it behind the gate); the reason it is refused, or None."""
+        b = self.buffer
+        if (chunk.next_image.shape[1:] != b.image_shape or chunk.obs.shape[1] != b.obs.shape[1]
+                or chunk.action.shape[1] != b.action.shape[1]):
+            return (f"chunk shapes obs {chunk.obs.shape[1:]}, action {chunk.action.shape[1:]}, "
+                    f"image {chunk.next_image.shape[1:]} do not match this run's "
+                    f"{b.obs.shape[1:]}, {b.action.shape[1:]}, {b.image_shape}")
+        if not self.delivery.is_new(chunk):
+            return None                 # a re-send we already have: the next Credit acknowledges it again
+        if self.held:                   # behind a gate: keep the arrival order
+            self._hold(chunk)
+            return None
+        rest = self._take(chunk)
+        if rest is not None:
+            self._hold(rest)
+        return None
+
+    def gate(self) -> int | None:
+        """Sync schedule (Algorithm 1): the env step b_v that collection may not pass until potential
+        version v + 1 is relabelled over the whole buffer (v = the version relabelled so far)."""
+        if not self.sync or self.buffer.version >= self.max_rounds:
+            return None
+        return round_step(self.buffer.version, self.cfg.sac.initial_exploration_steps,
+                          self.cfg.potential.label_every_steps)
+
+    def _take(self, chunk: TransitionChunk) -> TransitionChunk | None:
+        """Put as much of ``chunk`` into 𝓑 as the budget and the gate allow; return the rest to hold."""
+        budget, gate = self.cfg.run.steps, self.gate()
+        room = min(budget, gate if gate is not None else budget) - self.env_steps
+        if self.env_steps >= budget:    # past the budget: never trained on, never acknowledged (actors wait)
+            self.over_budget += chunk.steps
+            return None
+        if room <= 0:
+            return chunk
+        head = chunk.rows(0, room)      # the budget holds even with no launcher to stop the run
+        self.buffer.add(chunk.stream, head)
+        n = head.steps
+        learning_from = self.cfg.sac.initial_exploration_steps
+        learning_steps = max(0, self.env_steps + n - max(learning_from, self.env_steps))
+        self.env_steps += n
+        self.updates_owed += learning_steps * self.cfg.sac.updates_per_step   # replay ratio 𝒩_π per env step
+        if head is not chunk and self.env_steps < budget:
+            return chunk.rows(room)     # the rest waits at the gate; the chunk is acknowledged once it is in
+        if head is not chunk:
+            self.over_budget += chunk.steps - n
+        self.pending.append((chunk.stream, chunk.seq, chunk.first_unacked, self.sac.updates + int(self.updates_owed)))
+        return None
+
+    def _hold(self, chunk: TransitionChunk) -> None:
+        if not self.held:
+            self.held_since = self._clock()
+        self.held.append(chunk)
+
+    def release(self) -> None:
+        """Take held chunks, in arrival order, as far as the (new) gate allows."""
+        while self.held:
+            rest = self._take(self.held.popleft())
+            if rest is not None:
+                self.held.appendleft(rest)
+                return
+        self.gate_wait_s += self._clock() - self.held_since
+
+    def on_potential(self, w: Weights) -> None:
+        fn = potential_from_weights(w, self.cfg, self.device)
+        self.buffer.begin_relabel(w.version, fn)
+        self.relabel_started = self._clock()
+        log.info("potential v%d received: recomputing Φ over %d stored transitions", w.version, self.buffer.size)
+
+    # ------------------------------------------------------------------ work
+    def idle(self) -> bool:
+        """Nothing to do until a chunk or a potential arrives."""
+        return not self.can_update() and not self.buffer.relabel_pending
+
+    def can_update(self) -> bool:
+        return self.updates_owed >= 1 and self.buffer.size >= self.cfg.sac.batch_size
+
+    def update(self) -> dict[str, float]:
+        """One SAC gradient update on a batch from 𝓑; its losses and temperature."""
+        b = self.buffer.sample(self.cfg.sac.batch_size)
+        t = lambda a: torch.from_numpy(a).to(self.device, non_blocking=True)  # noqa: E731
+        info = self.sac.update(t(b.obs), t(b.action), t(b.reward), t(b.next_obs), t(b.terminated))
+        self.updates_owed -= 1
+        return info
+
+    def relabel_slice(self) -> dict[str, float] | None:
+        """Recompute Φ for the next slice of 𝓑; the relabel's metrics when it completed."""
+        if not self.buffer.relabel_step(self.cfg.sac.relabel_batch):
+            return None
+        took = self._clock() - self.relabel_started
+        log.info("relabelled %d transitions with potential v%d in %.2fs", self.buffer.size, self.buffer.version, took)
+        if self.held:
+            self.release()        # Algorithm 1: collection goes on once the buffer is relabelled
+        return {"potential/relabelled_version": float(self.buffer.version), "potential/relabel_s": took,
+                "potential/relabelled": float(self.buffer.size)}
+
+    # ------------------------------------------------------------------ outputs
+    def credit(self, force: bool = False) -> Credit | None:
+        """The Credit to publish: when chunks became acknowledged (their updates are done), or ``force``."""
+        changed = False
+        while self.pending and (self.pending[0][3] <= self.sac.updates or not self.can_update()):
+            stream, seq, floor, _ = self.pending.popleft()
+            trained = self.trained.setdefault(stream, SeqSet())
+            trained.add(seq, floor)
+            self.acked[stream] = trained.low      # cumulative: every chunk up to it is trained on
+            changed = True
+        if not (changed or force):
+            return None
+        return Credit(acked=dict(self.acked), env_steps=self.env_steps, updates=self.sac.updates)
+
+    def policy_due(self) -> bool:
+        """A policy to publish: a resumed learner's at once, the first after the first update, then
+        one every ``sac.policy_publish_every`` updates."""
+        u = self.sac.updates
+        if u == self._published_at:
+            return False
+        if self.policy_msg is None:
+            return self.resumed or u > 0
+        return u % self.cfg.sac.policy_publish_every == 0
+
+    def policy(self) -> Weights:
+        """The next policy version π_θ (the shell publishes it)."""
+        self.policy_version += 1
+        self._published_at = self.sac.updates
+        self.policy_msg = Weights(kind="policy", version=self.policy_version, env_steps=self.env_steps,
+                                  incarnation=self.incarnation, tensors=tensors_of(self.sac.policy_state_dict()),
+                                  meta={"updates": self.sac.updates})
+        if self.policy_version == 1:
+            self.checkpoint()   # a restart must never reuse version numbers receivers already hold
+        return self.policy_msg
+
+    def report(self, info: dict[str, float], updates_per_s: float) -> dict[str, float]:
+        values = {"learner/updates": float(self.sac.updates), "learner/updates_per_s": updates_per_s,
+                  "learner/env_steps": float(self.env_steps), "replay/size": float(self.buffer.size),
+                  "potential/version": float(self.buffer.version), "learner/relabels": float(self.buffer.relabels),
+                  "learner/policy_version": float(self.policy_version),
+                  "learner/duplicate_chunks": float(self.delivery.duplicates),
+                  "learner/steps_over_budget": float(self.over_budget),
+                  "learner/gate_wait_s": self.gate_wait_s + (self._clock() - self.held_since if self.held else 0.0),
+                  "learner/held_chunks": float(len(self.held))}
+        values.update({f"sac/{k}": float(v) for k, v in info.items()})
+        return {k: v for k, v in values.items() if v == v}     # NaN: not measured

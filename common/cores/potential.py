@@ -1,0 +1,162 @@
+"""The potential trainer's logic: image reservoir 𝓘, label rounds, preference set 𝓓, r_ψ training.
+
+Algorithm 1, lines 9–17: at the end of the initial exploration and then every K env steps
+(common/schedule.py; the clock is the learner's Credit, so a restarted trainer keeps it), sample M
+image pairs (σ⁰, σ¹) uniformly from 𝓘, get labels y for them, store (σ⁰, σ¹, y) in 𝓓 (persisted
+in the run folder before anything else happens), train r_ψ for 𝒩_r minibatches with the
+Bradley–Terry cross-entropy (Eq. 3; or MAE, Eq. 4), and make the new weights. Querying stops at
+the budget N. A restarted trainer reloads 𝓓 and r_ψ from the run folder.
+
+The shell (services/potential_trainer.py) asks the labeler for the request ``make_request``
+returns, on a worker thread, and hands the reply to ``complete_round``.
+"""
+
+from __future__ import annotations
+
+import logging
+import uuid
+
+import numpy as np
+import torch
+
+from common.config import Config
+from common.delivery import FirstDelivery
+from common.envs import task_spec
+from common.messages import Credit, LabelReply, LabelRequest, TransitionChunk, Weights
+from common.preference import LOSSES, build_preference_model, loss_scores, preference_accuracy
+from common.replay import PreferenceDataset, Reservoir
+from common.runtime import save_atomic
+from common.schedule import first_round, round_step
+from common.weights import tensors_of
+
+log = logging.getLogger("potential_trainer")
+
+
+class TrainerCore:
+    def __init__(self, cfg: Config, incarnation: str):
+        self.cfg, self.incarnation = cfg, incarnation
+        p = cfg.potential
+        size = cfg.env.image_size
+        self.device = cfg.resolved_device()
+        self.model = build_preference_model(size, p.kernels, p.channels, p.strides, p.model, p.head).to(self.device)   # r_ψ
+        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=p.lr)
+        self.loss_fn = LOSSES[p.loss]
+        self.reservoir = Reservoir(p.reservoir_size, (size, size, 3), cfg.run.seed + 17)
+        self.rng = np.random.default_rng(cfg.run.seed + 29)
+        run_dir = cfg.run_dir()
+        self.dataset = PreferenceDataset(run_dir / "preferences")
+        self.ckpt = run_dir / "checkpoints" / "potential.pt"
+        self.version = 0
+        self.weights: Weights | None = None
+        self.env_steps = 0              # the run's clock: env steps the learner has taken (its Credit)
+        self.delivery = FirstDelivery()
+        self.sync = p.schedule == "sync"
+        self.next_round_at = first_round(cfg.sac.initial_exploration_steps, p.label_every_steps)   # async only
+        self.goal = task_spec(cfg.env.task).goal
+        self.stats: dict[str, float] = {}
+        self.label_counts = {0: 0, 1: 0, -1: 0, "none": 0}   # "none": the answer held no label
+        if self.ckpt.exists():
+            state = torch.load(self.ckpt, map_location=self.device, weights_only=False)
+            self.model.load_state_dict(state["model"])
+            self.optimizer.load_state_dict(state["optimizer"])
+            self.version, self.next_round_at = state["version"], state["next_round_at"]
+            self._make_weights()
+            log.info("resumed r_ψ v%d with %d labelled pairs", self.version, self.dataset.count)
+
+    # ------------------------------------------------------------------ inputs
+    def ingest(self, chunk: TransitionChunk) -> str | None:
+        """The chunk's images into 𝓘; the reason it is refused, or None."""
+        if chunk.next_image.shape[1:] != self.reservoir.images.shape[1:]:
+            return f"image shape {chunk.next_image.shape[1:]}, this run uses {self.reservoir.images.shape[1:]}"
+        if not self.delivery.is_new(chunk):
+            return None
+        self.reservoir.offer(chunk.start_images, chunk.start_truth)     # 𝓘 ← 𝓘 ∪ {I}
+        self.reservoir.offer(chunk.next_image, chunk.next_truth)
+        return None
+
+    def on_credit(self, credit: Credit) -> None:
+        self.env_steps = max(self.env_steps, credit.env_steps)
+
+    # ------------------------------------------------------------------ rounds
+    def round_at(self) -> int:
+        """The env step the next label round is due at (sync: b_n of Algorithm 1; async: K after the last)."""
+        p = self.cfg.potential
+        if self.sync:
+            return round_step(self.version, self.cfg.sac.initial_exploration_steps, p.label_every_steps)
+        return self.next_round_at
+
+    def due(self) -> bool:
+        return (self.round_at() <= self.env_steps < self.cfg.run.steps     # a round at b_n < T only
+                and self.reservoir.size >= 2 and self.dataset.count < self.cfg.potential.query_budget)
+
+    def make_request(self) -> LabelRequest:
+        """M pairs (σ⁰, σ¹) sampled uniformly from 𝓘, copied out of the reservoir (which goes on filling)."""
+        p = self.cfg.potential
+        m = min(p.queries_per_round, p.query_budget - self.dataset.count)
+        i, j = self.reservoir.sample_pairs(m)
+        r = self.reservoir
+        return LabelRequest(run=self.cfg.run.name, request_id=uuid.uuid4().hex, task=self.cfg.env.task,
+                            goal=self.goal, images0=r.images[i], images1=r.images[j],
+                            truth0=r.truth[i], truth1=r.truth[j])
+
+    @staticmethod
+    def reply_problem(request: LabelRequest, reply: LabelReply) -> str | None:
+        """Why ``reply`` does not answer ``request`` (then the round asks again), or None."""
+        m = len(request.images0)
+        if reply.request_id == request.request_id and len(reply.labels) == m:
+            return None
+        return (f"label reply for {reply.request_id} with {len(reply.labels)} labels, "
+                f"expected {request.request_id} with {m}")
+
+    def complete_round(self, request: LabelRequest, reply: LabelReply) -> Weights:
+        """𝓓 ← 𝓓 ∪ {(σ⁰, σ¹, y)} (on disk first), train r_ψ, and the new potential version to publish."""
+        self.dataset.add(request.images0, request.images1, np.asarray(reply.labels, np.int8),
+                         request.truth0, request.truth1, reply.answers, reply.parsed)
+        for y, ok in zip(reply.labels, reply.parsed or [True] * len(reply.labels)):
+            self.label_counts[y if ok else "none"] += 1
+        self.train()
+        self.next_round_at = self.env_steps + self.cfg.potential.label_every_steps
+        self.version += 1
+        self._make_weights()
+        save_atomic({"model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
+                     "version": self.version, "next_round_at": self.next_round_at}, self.ckpt)
+        return self.weights
+
+    def train(self) -> None:
+        """𝒩_r minibatch steps on 𝓓 (Eq. 3 or 4); −1 labels are excluded by the loss."""
+        i0, i1, y = self.dataset.arrays()
+        valid = np.flatnonzero(y >= 0)
+        if len(valid) == 0:
+            return
+        p = self.cfg.potential
+        self.model.train()
+        losses, accs = [], []
+        for _ in range(p.updates_per_round):
+            idx = self.rng.choice(valid, size=min(p.batch_size, len(valid)), replace=len(valid) < p.batch_size)
+            x0 = torch.from_numpy(i0[idx]).to(self.device)
+            x1 = torch.from_numpy(i1[idx]).to(self.device)
+            labels = torch.from_numpy(y[idx].astype(np.int64)).to(self.device)
+            s0, s1 = self.model(x0), self.model(x1)     # r_ψ(σ⁰), r_ψ(σ¹)
+            loss = self.loss_fn(loss_scores(self.model, s0), loss_scores(self.model, s1), labels)
+            self.optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            self.optimizer.step()
+            losses.append(loss.detach())
+            accs.append(preference_accuracy(s0.detach(), s1.detach(), labels))
+        self.model.eval()
+        self.stats["potential/loss"] = float(torch.stack(losses).mean())
+        self.stats["potential/train_accuracy"] = float(np.nanmean(accs))
+
+    def _make_weights(self) -> None:
+        self.weights = Weights(kind="potential", version=self.version, env_steps=self.env_steps,
+                               incarnation=self.incarnation, tensors=tensors_of(self.model.state_dict()),
+                               meta={"labels": self.dataset.count, "image_size": self.cfg.env.image_size})
+
+    # ------------------------------------------------------------------ outputs
+    def report(self) -> dict[str, float]:
+        c = self.label_counts
+        return {"labels/count": float(self.dataset.count), "potential/version": float(self.version),
+                "labels/image1": float(c[0]), "labels/image2": float(c[1]),
+                "labels/no_preference": float(c[-1]), "labels/no_label": float(c["none"]),
+                "potential/reservoir": float(self.reservoir.size), "potential/images_seen": float(self.reservoir.seen),
+                **self.stats}
