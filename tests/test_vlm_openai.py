@@ -65,12 +65,23 @@ def test_requests_carry_both_images_the_prompt_and_the_sampling_settings(monkeyp
 
 def test_no_key_no_authorization_header_and_hosted_api_mode(monkeypatch):
     monkeypatch.delenv("PBRS_TEST_VLM_KEY", raising=False)
+    for var in ("OPENAI_API_KEY", "OPENAI_ORG_ID", "OPENAI_PROJECT_ID"):   # the client's own: never used
+        monkeypatch.setenv(var, "from-the-client-environment")
     with StubChatServer() as srv:
         OpenAIBackend(settings(srv.url, extended_sampling=False)).label(batch(1))
         assert "Authorization" not in srv.headers[0]
+        assert "from-the-client-environment" not in str(srv.headers[0].items())
         assert "top_k" not in srv.requests[0] and "repetition_penalty" not in srv.requests[0]
         system_less = srv.requests[0]["messages"]
         assert [m["role"] for m in system_less] == ["user"]        # Meta-World: no system prompt
+
+
+def test_vllm_sampling_fields_reach_the_server_as_top_level_body_fields():
+    with StubChatServer() as srv:
+        OpenAIBackend(settings(srv.url, top_k=7, repetition_penalty=1.05, temperature=0.3)).label(batch(1))
+        body = srv.requests[0]
+        assert (body["top_k"], body["repetition_penalty"], body["temperature"]) == (7, 1.05, 0.3)
+        assert "extra_body" not in body
 
 
 def test_timeout_is_retried_then_answered():
@@ -81,9 +92,11 @@ def test_timeout_is_retried_then_answered():
         return Reply(text="the answer is 0", delay_s=1.0 if len(calls) == 1 else 0.0)
 
     with StubChatServer(respond) as srv:
-        out = OpenAIBackend(settings(srv.url, request_timeout_s=0.3)).label(batch(1))
+        be = OpenAIBackend(settings(srv.url, request_timeout_s=0.3))
+        out = be.label(batch(1))
         assert out.labels == [0] and out.parsed == [True]
         assert len(calls) == 2
+        assert be.stats == {"requests": 2, "retries": 1, "errors": 0}
 
 
 def test_every_pair_timing_out_is_backend_unavailable_not_a_crash():
@@ -117,6 +130,31 @@ def test_http_errors_retryable_and_not():
         bodies = [r["messages"][0]["content"][-1]["text"] for r in srv.requests]
         assert sum("fail-400" in t for t in bodies) == 1                 # 400: not retried
         assert sum("fail-400" not in t for t in bodies) == 2             # 503: retried once
+
+
+def test_a_server_that_is_down_is_backend_unavailable():
+    with StubChatServer() as srv:
+        url = srv.url
+    be = OpenAIBackend(settings(url, retries=1))                 # nothing listens there any more
+    with pytest.raises(BackendUnavailable, match="no pair of 1.*APIConnectionError"):
+        be.label(batch(1))
+    assert be.stats == {"requests": 2, "retries": 1, "errors": 1}
+    be.close()
+
+
+@pytest.mark.parametrize("retries,answered", [(2, True), (1, False)])
+def test_http_and_body_retries_share_one_budget(retries, answered):
+    replies = iter([Reply(503, {"error": {"message": "loading"}}), Reply(body=b"not json"),
+                    Reply(text="So the answer is 1.")])
+    with StubChatServer(lambda body: next(replies)) as srv:
+        be = OpenAIBackend(settings(srv.url, retries=retries))
+        if answered:
+            assert be.label(batch(1)).labels == [1]
+        else:
+            with pytest.raises(BackendUnavailable, match="not JSON"):
+                be.label(batch(1))
+        assert len(srv.requests) == retries + 1                  # at most retries + 1 requests per pair
+        assert be.stats == {"requests": retries + 1, "retries": retries, "errors": 0 if answered else 1}
 
 
 def test_unauthorized_names_the_key_variable():
@@ -153,9 +191,11 @@ def test_garbage_answers_are_no_label_never_a_crash(reply, label, parsed, failed
 
 def test_concurrency_is_bounded():
     with StubChatServer(lambda body: Reply(text="the answer is 1", delay_s=0.15)) as srv:
-        OpenAIBackend(settings(srv.url, concurrency=2)).label(batch(6))
+        be = OpenAIBackend(settings(srv.url, concurrency=2))
+        be.label(batch(6))
         assert len(srv.requests) == 6
-        assert srv.max_inflight <= 2
+        assert srv.max_inflight == 2                           # two at once, never more
+        be.close()
 
 
 def test_cached_pairs_never_reach_the_server_even_after_a_restart(tmp_path):
@@ -180,7 +220,7 @@ def test_labeler_service_over_zenoh_with_the_openai_backend(zenoh_router):
     with StubChatServer() as srv:
         cfg = load_config("paper", overrides=[
             f"zenoh.connect={zenoh_router.connect}", "labeler.name=vlm-t", "labeler.backend=openai",
-            f"labeler.base_url={srv.url}", "labeler.cache_path=", "labeler.metrics_every_s=0.2",
+            f"labeler.base_url={srv.url}", "labeler.cache_path=", "run.report_every_s=0.2",
             "labeler.retry_backoff_s=0.01", "run.follow_launcher=false"])
         stop = threading.Event()
         thread = threading.Thread(target=labeler.main, args=(cfg, argparse.Namespace(), stop), daemon=True)

@@ -1,19 +1,17 @@
 """Images for VLM backends: RGB uint8 arrays → PNG bytes / data URLs / PIL, and content hashes.
 
-The PNG encoder is the standard library's zlib (no Pillow needed for the ``openai`` backend);
-``decode_png`` reads back what ``encode_png`` writes (tests, the stub server).
+PNG encoding and decoding is Pillow's; ``decode_png`` reads an 8-bit RGB PNG (what
+``encode_png`` writes) back to an array (tests, the stub server).
 """
 
 from __future__ import annotations
 
 import base64
 import hashlib
-import struct
-import zlib
+import io
 
 import numpy as np
-
-_SIG = b"\x89PNG\r\n\x1a\n"
+from PIL import Image, UnidentifiedImageError
 
 
 def check_rgb(img: np.ndarray) -> np.ndarray:
@@ -31,48 +29,26 @@ def image_hash(img: np.ndarray) -> str:
     return h.hexdigest()
 
 
-def _chunk(tag: bytes, data: bytes) -> bytes:
-    return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", zlib.crc32(tag + data) & 0xFFFFFFFF)
-
-
 def encode_png(img: np.ndarray, level: int = 6) -> bytes:
-    a = check_rgb(img)
-    h, w, _ = a.shape
-    rows = np.zeros((h, 1 + 3 * w), np.uint8)      # filter byte 0 (None) before every row
-    rows[:, 1:] = a.reshape(h, 3 * w)
-    return (_SIG + _chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0))
-            + _chunk(b"IDAT", zlib.compress(rows.tobytes(), level)) + _chunk(b"IEND", b""))
+    buf = io.BytesIO()
+    to_pil(img).save(buf, format="PNG", compress_level=level)
+    return buf.getvalue()
 
 
 def decode_png(data: bytes) -> np.ndarray:
-    """Decode an 8-bit RGB PNG with filter type 0 on every row (what ``encode_png`` writes)."""
-    if not data.startswith(_SIG):
-        raise ValueError("not a PNG")
-    pos, idat = len(_SIG), b""
-    w = h = 0
-    while pos < len(data):
-        (n,) = struct.unpack(">I", data[pos:pos + 4])
-        tag, body = data[pos + 4:pos + 8], data[pos + 8:pos + 8 + n]
-        pos += 12 + n
-        if tag == b"IHDR":
-            w, h, depth, color = struct.unpack(">IIBB", body[:10])
-            if (depth, color) != (8, 2):
-                raise ValueError("only 8-bit RGB PNGs are supported")
-        elif tag == b"IDAT":
-            idat += body
-        elif tag == b"IEND":
-            break
-    rows = np.frombuffer(zlib.decompress(idat), np.uint8).reshape(h, 1 + 3 * w)
-    if rows[:, 0].any():
-        raise ValueError("PNG row filters other than 0 are not supported")
-    return rows[:, 1:].reshape(h, w, 3).copy()
+    """Decode an 8-bit RGB PNG to an (H, W, 3) uint8 array."""
+    try:
+        with Image.open(io.BytesIO(data), formats=["PNG"]) as im:
+            if im.mode != "RGB":
+                raise ValueError(f"only 8-bit RGB PNGs are supported (got mode {im.mode})")
+            return np.array(im)
+    except UnidentifiedImageError:
+        raise ValueError("not a PNG") from None
 
 
 def data_url(img: np.ndarray) -> str:
     return "data:image/png;base64," + base64.b64encode(encode_png(img)).decode("ascii")
 
 
-def to_pil(img: np.ndarray):
-    from PIL import Image
-
+def to_pil(img: np.ndarray) -> Image.Image:
     return Image.fromarray(check_rgb(img))      # (H, W, 3) uint8 → an RGB image

@@ -1,51 +1,54 @@
 """``openai`` backend: any OpenAI-compatible chat-completions server.
 
-``vllm serve``, SGLang, llama.cpp's ``llama-server``, LM Studio, a hosted API — one POST to
+``vllm serve``, SGLang, llama.cpp's ``llama-server``, LM Studio, a hosted API — one request to
 ``{base_url}/chat/completions`` per pair, the two images as base64 PNG data URLs in their places
 in the prompt, the system prompt (Kitchen template) as a system message.
 
-Standard library only (urllib + a thread pool): nothing to install. Per request: a socket
-timeout (``request_timeout_s``), retries with exponential back-off and jitter on connection
-errors, timeouts, HTTP 408/409/429/5xx and unreadable bodies (``Retry-After`` is honoured,
-≤ 30 s); other HTTP errors (400, 401, 404, …) are not retried. ``concurrency`` requests are in
-flight at once. The API key comes from the environment variable named by ``api_key_env`` and
-is never logged; unset means no ``Authorization`` header (local servers).
+Built on the official ``openai`` client (``AsyncOpenAI``, on an event loop of its own for the
+backend's life): a semaphore keeps ``concurrency`` requests in flight. Per request: the client's
+timeout (``request_timeout_s``) and its retries (``max_retries`` = ``retries``) on connection
+errors, timeouts and HTTP 408/409/429/5xx, with the client's exponential back-off and jitter
+(``Retry-After`` honoured); other HTTP errors (400, 401, 404, …) are not retried. A reply the
+client accepts but that holds no answer (not JSON, no choices) is retried here, after
+``retry_backoff_s`` doubling each try (with jitter, ≤ 30 s), from the same budget: at most
+``retries + 1`` requests per pair. The API key comes from the environment variable named by
+``api_key_env`` and is never logged; unset means no ``Authorization`` header (local servers).
+The client's own environment variables (``OPENAI_API_KEY``, ``OPENAI_ORG_ID``, …) are not used.
 
 Sampling: temperature, top_p, presence_penalty, max_tokens always; top_k and
-repetition_penalty too when ``extended_sampling`` (vLLM, SGLang and llama.cpp accept them; a
-hosted API may refuse unknown fields — set it false there).
+repetition_penalty too, through ``extra_body``, when ``extended_sampling`` (vLLM, SGLang and
+llama.cpp accept them; a hosted API may refuse unknown fields — set it false there).
 """
 
 from __future__ import annotations
 
+import asyncio
 import json
 import logging
 import os
 import random
-import socket
 import threading
-import time
-import urllib.error
-import urllib.request
-from concurrent.futures import ThreadPoolExecutor
+import weakref
+from functools import partial
 
-from common.vlm.base import Answer, Query, VLMBackend
+from common.vlm.base import Answer, BackendUnavailable, Query, VLMBackend
 from common.vlm.images import data_url
+
+try:
+    import openai
+except ImportError:          # a core dependency; a stale install gets BackendUnavailable, not a traceback
+    openai = None
 
 log = logging.getLogger("labeler.openai")
 
-RETRY_STATUS = frozenset({408, 409, 425, 429, 500, 502, 503, 504})
+EXTRA_SAMPLING = ("top_k", "repetition_penalty")   # not OpenAI API fields: sent through ``extra_body``
 MAX_BACKOFF_S = 30.0
+NO_KEY = "no-key"            # the client wants a key; with none set its Authorization header is omitted
+ENV_HEADERS = ("OpenAI-Organization", "OpenAI-Project")   # filled by the client from its environment
 
 
 class _Retryable(Exception):
-    def __init__(self, msg: str, retry_after: float | None = None):
-        super().__init__(msg)
-        self.retry_after = retry_after
-
-
-class _Fatal(Exception):
-    pass
+    """A reply that holds no answer although the client took it as a success."""
 
 
 def endpoint(base_url: str) -> str:
@@ -97,91 +100,107 @@ def answer_text(payload: object) -> tuple[str, dict]:
     return content, meta
 
 
+def _payload(raw: str) -> object:
+    try:
+        return json.loads(raw)
+    except ValueError:
+        raise _Retryable(f"response is not JSON: {raw[:120]!r}") from None
+
+
 class OpenAIBackend(VLMBackend):
     name = "openai"
 
     def __init__(self, settings):
         super().__init__(settings)
+        if openai is None:
+            raise BackendUnavailable("the openai backend needs the `openai` package: pip install -e .")
         self.url = endpoint(settings.base_url)
         key = os.environ.get(settings.api_key_env, "") if settings.api_key_env else ""
-        self._headers = {"Content-Type": "application/json", "Accept": "application/json"}
-        if key:
-            self._headers["Authorization"] = f"Bearer {key}"
-        self._pool = ThreadPoolExecutor(max_workers=settings.concurrency, thread_name_prefix="openai")
-        self._rng = random.Random(settings.seed)
-        self._lock = threading.Lock()
+        self._headers = {h: openai.Omit() for h in ENV_HEADERS + (() if key else ("Authorization",))}
         self.stats = {"requests": 0, "retries": 0, "errors": 0}
+        self._rng = random.Random(settings.seed)
+        for name in ("httpx", "httpx2"):   # not a log line per request (the old backend wrote none)
+            if logging.getLogger(name).level == logging.NOTSET:
+                logging.getLogger(name).setLevel(logging.WARNING)
+        self._client = openai.AsyncOpenAI(
+            api_key=key or NO_KEY, base_url=self.url.removesuffix("/chat/completions"),
+            timeout=settings.request_timeout_s, max_retries=settings.retries,
+            http_client=openai.DefaultAsyncHttpxClient(event_hooks={"request": [partial(_count, self.stats)]}))
+        self._gate = asyncio.Semaphore(settings.concurrency)
+        self._loop = asyncio.new_event_loop()
+        thread = threading.Thread(target=self._loop.run_forever, name="openai", daemon=True)
+        thread.start()
+        self._closer = weakref.finalize(self, _stop, self._loop, self._client, thread)   # close(), or when dropped
         log.info("openai backend: %s, model %r, %d in flight, key from $%s (%s)", self.url, settings.model,
                  settings.concurrency, settings.api_key_env, "set" if key else "unset: no key sent")
 
     def generate(self, queries: list[Query]) -> list[Answer]:
-        return list(self._pool.map(self._one, queries))
+        return asyncio.run_coroutine_threadsafe(self._all(queries), self._loop).result()
 
-    def _one(self, query: Query) -> Answer:
+    async def _all(self, queries: list[Query]) -> list[Answer]:
+        return list(await asyncio.gather(*(self._one(q) for q in queries)))
+
+    async def _one(self, query: Query) -> Answer:
+        async with self._gate:
+            return await self._ask(query)
+
+    async def _ask(self, query: Query) -> Answer:
         s = self.settings
-        data = json.dumps(request_body(s, query)).encode()
-        error, retry_after = "not tried", None
-        for attempt in range(s.retries + 1):
-            if attempt:
-                with self._lock:
-                    jitter = self._rng.uniform(0.5, 1.0)
-                    self.stats["retries"] += 1
-                delay = min(MAX_BACKOFF_S, s.retry_backoff_s * 2 ** (attempt - 1)) * jitter
-                if retry_after is not None:
-                    delay = max(delay, min(retry_after, MAX_BACKOFF_S))
-                time.sleep(delay)
-            retry_after = None
+        body = request_body(s, query)
+        extra = {k: body.pop(k) for k in EXTRA_SAMPLING if k in body}
+        left, attempt = s.retries, 0          # retries left for this pair, the client's and ours
+        while True:
             try:
-                with self._lock:
-                    self.stats["requests"] += 1
-                text, meta = self._post(data)
+                raw = await self._client.with_options(max_retries=left).chat.completions.with_raw_response.create(
+                    **body, extra_body=extra or None, extra_headers=self._headers)
+                text, meta = answer_text(_payload(raw.text))
                 return Answer(text, meta=meta)
-            except _Fatal as e:
-                error = str(e)
+            except openai.APIStatusError as e:      # not retryable, or the client's retries are spent
+                error = f"HTTP {e.status_code} {e.response.reason_phrase}: {e.response.text[:300].strip()}"
+                if e.status_code in (401, 403):
+                    error += f" (check the key in ${s.api_key_env})"
+                break
+            except openai.APIConnectionError as e:  # connection errors and timeouts, retries spent
+                cause = e.__cause__
+                detail = ": ".join(filter(None, (type(cause).__name__, str(cause)))) if cause else ""
+                error = f"{type(e).__name__}: {e}" + (f" ({detail})" if detail else "")
                 break
             except _Retryable as e:
-                error, retry_after = str(e), e.retry_after
-                log.info("request failed (try %d of %d): %s", attempt + 1, s.retries + 1, error)
-        with self._lock:
-            self.stats["errors"] += 1
+                error = str(e)
+                left -= raw.retries_taken
+                if left <= 0:
+                    break
+                log.info("request failed (try %d of %d): %s", s.retries - left + 1, s.retries + 1, error)
+                left, attempt = left - 1, attempt + 1
+                self.stats["retries"] += 1
+                delay = min(MAX_BACKOFF_S, s.retry_backoff_s * 2 ** (attempt - 1)) * self._rng.uniform(0.5, 1.0)
+                await asyncio.sleep(delay)
+        self.stats["errors"] += 1
         log.warning("no answer from %s for one pair: %s", self.url, error)
         return Answer(None, error=error)
 
-    def _post(self, data: bytes) -> tuple[str, dict]:
-        req = urllib.request.Request(self.url, data=data, headers=self._headers, method="POST")
-        try:
-            with urllib.request.urlopen(req, timeout=self.settings.request_timeout_s) as resp:
-                raw = resp.read()
-        except urllib.error.HTTPError as e:
-            detail = _snippet(e)
-            msg = f"HTTP {e.code} {e.reason}: {detail}"
-            if e.code in RETRY_STATUS:
-                raise _Retryable(msg, _retry_after(e.headers.get("Retry-After") if e.headers else None)) from None
-            if e.code in (401, 403):
-                msg += f" (check the key in ${self.settings.api_key_env})"
-            raise _Fatal(msg) from None
-        except (urllib.error.URLError, socket.timeout, TimeoutError, ConnectionError, OSError) as e:
-            reason = getattr(e, "reason", e)
-            raise _Retryable(f"{type(e).__name__}: {reason}") from None
-        try:
-            payload = json.loads(raw)
-        except (ValueError, UnicodeDecodeError):
-            raise _Retryable(f"response is not JSON: {raw[:120]!r}") from None
-        return answer_text(payload)
-
     def close(self) -> None:
-        self._pool.shutdown(wait=False, cancel_futures=True)
+        self._closer()
 
 
-def _snippet(e: urllib.error.HTTPError) -> str:
-    try:
-        return e.read(300).decode(errors="replace").strip()
-    except Exception:  # noqa: BLE001 — the body of an error response is best effort
-        return ""
+async def _count(stats: dict, request) -> None:
+    """Every request the client sends, its own retries included (they carry their number)."""
+    stats["requests"] += 1
+    if request.headers.get("x-stainless-retry-count", "0") != "0":
+        stats["retries"] += 1
 
 
-def _retry_after(value: str | None) -> float | None:
-    try:
-        return max(0.0, float(value)) if value is not None else None
-    except ValueError:
-        return None
+def _stop(loop: asyncio.AbstractEventLoop, client, thread: threading.Thread) -> None:
+    if thread.is_alive():
+        asyncio.run_coroutine_threadsafe(_shutdown(client), loop)
+        thread.join(5)
+    if not thread.is_alive():
+        loop.close()
+
+
+async def _shutdown(client) -> None:
+    for task in asyncio.all_tasks():             # pairs in flight end (their generate raises)
+        if task is not asyncio.current_task():
+            task.cancel()
+    await client.close()                         # its connections
+    asyncio.get_running_loop().stop()

@@ -1,13 +1,15 @@
 """A minimal OpenAI-compatible chat-completions server on 127.0.0.1, for tests and benchmarks.
 
 It speaks just enough of ``POST /v1/chat/completions`` for the ``openai`` backend: it records
-every request (headers and JSON body), and answers through a ``respond(body) -> Reply`` callback
-(status, body, headers, delay), so a test can script timeouts, HTTP errors and garbage. The
-default answer is a fake "VLM": the brighter image wins, "... the answer is y.".
+every request (its JSON body, and its headers, looked up case-insensitively), and answers
+through a ``respond(body) -> Reply`` callback (status, body, headers, delay), so a test can
+script timeouts, HTTP errors and garbage. The default answer is a fake "VLM": the brighter
+image wins, "... the answer is y.".
 
     python -m common.vlm.stub_server --port 8000     # then labeler.backend=openai (a dry run, no GPU)
 
-Standard library only; it binds the loopback address and nothing else.
+The standard library's http.server (images decoded with Pillow); it binds the loopback address
+and nothing else.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ import json
 import threading
 import time
 from dataclasses import dataclass, field
+from email.message import Message
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from typing import Callable
 
@@ -73,7 +76,7 @@ class StubChatServer:
     def __init__(self, respond: Callable[[dict], Reply] = brighter_wins, port: int = 0):
         self.respond = respond
         self.requests: list[dict] = []
-        self.headers: list[dict] = []
+        self.headers: list[Message] = []        # case-insensitive: headers[i]["Authorization"]
         self.inflight = 0
         self.max_inflight = 0
         self._lock = threading.Lock()
@@ -107,7 +110,7 @@ class StubChatServer:
                     return self._send(Reply(400, {"error": {"message": "body is not JSON"}}))
                 with server._lock:
                     server.requests.append(body)
-                    server.headers.append(dict(self.headers))
+                    server.headers.append(self.headers)
                 reply = server.respond(body)
                 if reply.delay_s:
                     time.sleep(min(reply.delay_s, MAX_DELAY_S))
