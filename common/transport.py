@@ -37,8 +37,10 @@ def zenoh_config(settings: ZenohSettings, *, mode: str | None = None, listen: li
     conf.insert_json5("mode", json.dumps(mode))
     if mode != "router" and settings.connect:
         conf.insert_json5("connect/endpoints", json.dumps(settings.connect))
-        # keep trying the router forever instead of failing at start (a peer that is not up yet)
-        conf.insert_json5("connect/timeout_ms", json.dumps(-1 if mode == "client" else 0))
+        # a client waits for its router up to zenoh.router_timeout_s at start (0: forever), then fails
+        # like a client that lost it; a peer does not wait (the others may not be up yet)
+        wait_ms = int(settings.router_timeout_s * 1000) or -1 if mode == "client" else 0
+        conf.insert_json5("connect/timeout_ms", json.dumps(wait_ms))
         conf.insert_json5("connect/exit_on_failure", "false")
     if listen is not None:
         conf.insert_json5("listen/endpoints", json.dumps(listen))
@@ -83,7 +85,13 @@ class Bus:
         self.incarnation = uuid.uuid4().hex[:12]
         self.settings = settings
         self.mode = mode or settings.mode      # "router": this process is the run's Zenoh router
-        self.session = zenoh.open(zenoh_config(settings, mode=self.mode, listen=listen))
+        try:
+            self.session = zenoh.open(zenoh_config(settings, mode=self.mode, listen=listen))
+        except zenoh.ZError as e:
+            if self.mode != "client":
+                raise
+            raise ServiceFailure(f"router lost: no Zenoh router at {', '.join(settings.connect)} within "
+                                 f"{settings.router_timeout_s:.0f}s of starting ({e})", EXIT_ROUTER_LOST) from None
         self.rejected = 0
         self.dropped = 0          # messages a full queue had no room for (subscribe_queue)
         self._rejected_lock = threading.Lock()

@@ -65,7 +65,7 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
             if core.buffer.relabel_pending:
                 done = core.relabel_slice()
                 if done is not None:      # one metrics message per relabel, so every version's is on record
-                    bus.metrics(core.env_steps, done)
+                    bus.metrics(*done)
             if core.can_update():
                 info = core.update()
             if core.policy_due():

@@ -16,6 +16,7 @@ import zenoh
 
 from common import keys
 from common.config import ZenohSettings
+from common.runtime import EXIT_ROUTER_LOST
 from common.messages import (Control, Credit, LabelRequest, MessageRejected, Metrics, TransitionChunk, Weights,
                              decode, encode)
 from common.transport import zenoh_config
@@ -136,8 +137,9 @@ def test_a_run_that_loses_its_router_says_so_and_exits(tmp_path):
     s = json.loads((tmp_path / "dependent" / "summary.json").read_text())
     assert s["status"] == "failed" and "router lost" in s["reason"], s
     logs = {p.stem: p.read_text() for p in (tmp_path / "dependent" / "logs").glob("*.log")}
-    for name in ("learner", "evaluator", "actor-0", "actor-1"):
-        assert "lost the Zenoh router" in logs[name], logs[name][-1500:]
+    for name in ("learner", "evaluator", "actor-0", "actor-1"):   # lost it, or never reached it (A ended first)
+        assert "lost the Zenoh router" in logs[name] or "no Zenoh router at" in logs[name], logs[name][-1500:]
+        assert s["exit_codes"][name] == EXIT_ROUTER_LOST, s["exit_codes"]    # each said so itself, none was killed
     assert took < 60
     print(f"run B stopped {took:.1f}s after run A ended; reason: {s['reason']}; exit codes {s['exit_codes']}")
 

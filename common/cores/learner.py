@@ -195,16 +195,18 @@ class LearnerCore:
         self.updates_owed -= 1
         return info
 
-    def relabel_slice(self) -> dict[str, float] | None:
-        """Recompute Φ for the next slice of 𝓑; the relabel's metrics when it completed."""
+    def relabel_slice(self) -> tuple[int, dict[str, float]] | None:
+        """Recompute Φ for the next slice of 𝓑. When the relabel completed: the env step it completed
+        at (before held chunks go in) and its metrics."""
         if not self.buffer.relabel_step(self.cfg.sac.relabel_batch):
             return None
         took = self._clock() - self.relabel_started
         log.info("relabelled %d transitions with potential v%d in %.2fs", self.buffer.size, self.buffer.version, took)
+        done = self.env_steps, {"potential/relabelled_version": float(self.buffer.version),
+                                "potential/relabel_s": took, "potential/relabelled": float(self.buffer.size)}
         if self.held:
             self.release()        # Algorithm 1: collection goes on once the buffer is relabelled
-        return {"potential/relabelled_version": float(self.buffer.version), "potential/relabel_s": took,
-                "potential/relabelled": float(self.buffer.size)}
+        return done
 
     # ------------------------------------------------------------------ outputs
     def credit(self, force: bool = False) -> Credit | None:
