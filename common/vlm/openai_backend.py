@@ -5,7 +5,13 @@
 in the prompt, the system prompt (Kitchen template) as a system message.
 
 Built on the official ``openai`` client (``AsyncOpenAI``, on an event loop of its own for the
-backend's life): a semaphore keeps ``concurrency`` requests in flight. Per request: the client's
+backend's life): a semaphore keeps ``concurrency`` requests in flight. Requests go through the
+client's own ``post`` (its call for an endpoint with a body as given), not
+``chat.completions.create``: the body is plain JSON already, and ``create`` walks it, base64
+images included, through its typed-params transform (~0.8 ms a request here) and more per-call
+wrapping (~1.2 ms a request in all, about what the HTTP exchange with a local server costs); the
+bytes sent are the same. Retries, timeout, headers, authentication and ``extra_body`` (the
+client's ``extra_json``) are the client's either way. Per request: the client's
 timeout (``request_timeout_s``) and its retries (``max_retries`` = ``retries``) on connection
 errors, timeouts and HTTP 408/409/429/5xx, with the client's exponential back-off and jitter
 (``Retry-After`` honoured); other HTTP errors (400, 401, 404, …) are not retried. A reply the
@@ -45,6 +51,9 @@ EXTRA_SAMPLING = ("top_k", "repetition_penalty")   # not OpenAI API fields: sent
 MAX_BACKOFF_S = 30.0
 NO_KEY = "no-key"            # the client wants a key; with none set its Authorization header is omitted
 ENV_HEADERS = ("OpenAI-Organization", "OpenAI-Project")   # filled by the client from its environment
+CHAT = "/chat/completions"
+BEARER = {"bearer_auth": True}   # as create sends: the api_key only (never $OPENAI_ADMIN_KEY)
+RAW = openai.AsyncAPIResponse[object] if openai is not None else None   # the reply unparsed, with retries_taken
 
 
 class _Retryable(Exception):
@@ -123,7 +132,7 @@ class OpenAIBackend(VLMBackend):
             if logging.getLogger(name).level == logging.NOTSET:
                 logging.getLogger(name).setLevel(logging.WARNING)
         self._client = openai.AsyncOpenAI(
-            api_key=key or NO_KEY, base_url=self.url.removesuffix("/chat/completions"),
+            api_key=key or NO_KEY, base_url=self.url.removesuffix(CHAT),
             timeout=settings.request_timeout_s, max_retries=settings.retries,
             http_client=openai.DefaultAsyncHttpxClient(event_hooks={"request": [partial(_count, self.stats)]}))
         self._gate = asyncio.Semaphore(settings.concurrency)
@@ -151,9 +160,11 @@ class OpenAIBackend(VLMBackend):
         left, attempt = s.retries, 0          # retries left for this pair, the client's and ours
         while True:
             try:
-                raw = await self._client.with_options(max_retries=left).chat.completions.with_raw_response.create(
-                    **body, extra_body=extra or None, extra_headers=self._headers)
-                text, meta = answer_text(_payload(raw.text))
+                options = {"max_retries": left, "headers": self._headers, "security": BEARER}
+                if extra:
+                    options["extra_json"] = extra        # what create's extra_body becomes
+                raw = await self._client.post(CHAT, cast_to=RAW, body=body, options=options)
+                text, meta = answer_text(_payload(await raw.text()))
                 return Answer(text, meta=meta)
             except openai.APIStatusError as e:      # not retryable, or the client's retries are spent
                 error = f"HTTP {e.status_code} {e.response.reason_phrase}: {e.response.text[:300].strip()}"

@@ -84,6 +84,11 @@ class StubChatServer:
 
         class Handler(BaseHTTPRequestHandler):
             protocol_version = "HTTP/1.1"
+            # TCP_NODELAY, as asyncio (uvicorn, so vLLM) sets on every connection. http.server writes
+            # a reply's headers and body in two sends; with Nagle on, the body waits for the
+            # client's delayed ACK of the headers (~40 ms on Linux) on every reused keep-alive
+            # connection — which the openai client pools, and the old urllib backend did not.
+            disable_nagle_algorithm = True
 
             def log_message(self, *args) -> None:   # quiet
                 pass
