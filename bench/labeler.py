@@ -87,9 +87,9 @@ def bench_openai(n: int, size: int) -> None:
             lat: list[float] = []
             one = be._one
 
-            def timed(q, one=one, lat=lat):
+            async def timed(q, one=one, lat=lat):    # the backend's per-pair coroutine, timed
                 t = time.perf_counter()
-                a = one(q)
+                a = await one(q)
                 lat.append(time.perf_counter() - t)
                 return a
 

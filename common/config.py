@@ -101,7 +101,7 @@ class LabelerSettings(_Section):
     concurrency: int = Field(8, ge=1, le=256)        # requests in flight at once
     request_timeout_s: float = Field(600.0, gt=0)    # per HTTP request (socket connect/read)
     retries: int = Field(3, ge=0, le=20)             # extra tries on timeouts, 408/409/429/5xx, bad bodies
-    retry_backoff_s: float = Field(1.0, ge=0.0)      # first back-off; doubles each try (with jitter), ≤ 30 s
+    retry_backoff_s: float = Field(1.0, ge=0.0)      # unusable 200 replies: first back-off, doubling (HTTP errors: the openai client's own back-off)
     extended_sampling: bool = True        # also send top_k, repetition_penalty (vLLM/SGLang/llama.cpp; hosted APIs may refuse)
     # vllm / transformers
     device: Literal["auto", "cpu", "cuda"] = "auto"  # transformers

@@ -35,7 +35,7 @@ class ChunkWriter:
         self.episode = 0
         self.resent = 0
         self._starting = True       # the next row opens an episode: its s-image is the reset image
-        self._start_image, self._start_truth = NO_IMAGE, [np.nan, np.nan]
+        self._start_image, self._start_truth = NO_IMAGE, None
         self._rows: dict[str, list] = {c: [] for c in self._COLUMNS}
 
     # ------------------------------------------------------------------ rows
@@ -48,6 +48,8 @@ class ChunkWriter:
     def add(self, obs: np.ndarray, action: np.ndarray, step) -> bool:
         """One env step (``step``: a ``common.envs.Step``); True when a chunk's worth of rows waits for
         ``flush``. An episode ends at terminated or truncated: call ``reset`` before the next row."""
+        if self._start_truth is None:
+            raise ValueError("ChunkWriter.add before the first reset(): the episode's reset frame is needed")
         r = self._rows
         r["obs"].append(obs)
         r["action"].append(action)

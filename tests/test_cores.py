@@ -1,0 +1,246 @@
+"""The service cores without Zenoh: replay-ratio accounting, bounded lag, re-sends, duplicates,
+policy cadence, the sync gate and label-round scheduling — each in milliseconds."""
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import pytest
+
+from common.config import load_config
+from common.cores.actor import ChunkWriter
+from common.cores.evaluator import EvalSchedule
+from common.cores.learner import LearnerCore
+from common.cores.potential import TrainerCore
+from common.messages import LabelReply, TransitionChunk, decode
+from common.schedule import round_step
+
+
+@dataclass
+class FakeStep:
+    obs: np.ndarray
+    reward: float = 0.0
+    dense_reward: float = -1.0
+    terminated: bool = False
+    truncated: bool = False
+    success: bool = False
+    image: np.ndarray | None = None
+    truth: dict = field(default_factory=lambda: {"obj_to_goal": 0.5, "grip_to_obj": 0.2})
+
+
+class Clock:
+    def __init__(self):
+        self.t = 0.0
+
+    def __call__(self):
+        return self.t
+
+
+def _cfg(tmp_path, *overrides):
+    return load_config("smoke", overrides=[f"run.runs_dir={tmp_path}", "run.name=core", *overrides])
+
+
+def _writer(cfg, sent, clock=None, image_size=0, obs_dim=18, max_unacked=None):
+    a = cfg.actors
+    return ChunkWriter(cfg.run.name, "actor-0", "inc", a.chunk_steps, max_unacked or a.max_unacked_chunks,
+                       a.resend_after_s, send=sent.append, clock=clock or Clock())
+
+
+def _chunks(cfg, n_chunks, *, image_size=0, obs_dim=18, episode_steps=10_000, writer=None, sent=None):
+    """``n_chunks`` chunks as an actor makes them (through a real ChunkWriter, or ``writer`` sending
+    into ``sent``), decoded."""
+    sent = [] if sent is None else sent
+    w = writer or _writer(cfg, sent)
+    img = np.zeros((image_size, image_size, 3), np.uint8) if image_size else None
+    w.reset(img, {"obj_to_goal": 1.0, "grip_to_obj": 1.0})
+    steps = 0
+    while len(sent) < n_chunks:
+        steps += 1
+        step = FakeStep(np.full(obs_dim, steps, np.float32), image=img, truncated=steps % episode_steps == 0)
+        if w.add(np.zeros(obs_dim, np.float32), np.zeros(4, np.float32), step):
+            w.flush(policy_version=0)
+        if step.truncated:
+            w.reset(img, {"obj_to_goal": 1.0, "grip_to_obj": 1.0})
+    return [decode(p, TransitionChunk) for p in sent]
+
+
+# ----------------------------------------------------------------------------- actor: ChunkWriter
+def test_chunks_carry_episodes_and_start_images():
+    cfg = _cfg(None)
+    chunks = _chunks(cfg, 3, image_size=4, episode_steps=30)
+    n = cfg.actors.chunk_steps                                    # 25
+    assert [c.seq for c in chunks] == [0, 1, 2] and all(c.steps == n for c in chunks)
+    episodes = np.concatenate([c.episode for c in chunks])
+    assert (episodes == np.arange(3 * n) // 30).all()            # a new episode after each truncation
+    starts = np.concatenate([c.episode_start for c in chunks])
+    assert np.flatnonzero(starts).tolist() == [0, 30, 60]
+    assert sum(len(c.start_images) for c in chunks) == 3         # one reset image per episode opened
+    assert chunks[1].first_unacked == 0                          # nothing acknowledged yet
+
+
+def test_bounded_lag_blocks_until_credit():
+    cfg = _cfg(None)
+    sent: list[bytes] = []
+    w = _writer(cfg, sent, max_unacked=2)
+    step = FakeStep(np.zeros(18, np.float32))
+    with pytest.raises(ValueError, match="reset"):
+        w.add(step.obs, np.zeros(4, np.float32), step)
+    w.reset(None, step.truth)
+    for _ in range(2 * cfg.actors.chunk_steps):
+        if w.add(step.obs, np.zeros(4, np.float32), step):
+            w.flush(0)
+    assert len(sent) == 2 and w.blocked
+    w.acked(0)                                   # the learner trained on chunk 0
+    assert not w.blocked and list(w.outbox) == [1]
+    w.acked(-1)                                  # an older Credit arriving late changes nothing
+    assert list(w.outbox) == [1]
+
+
+def test_resend_after_a_lost_ack_is_byte_for_byte():
+    cfg = _cfg(None)
+    sent: list[bytes] = []
+    clock = Clock()
+    w = _writer(cfg, sent, clock=clock)
+    _chunks(cfg, 2, writer=w, sent=sent)
+    assert len(sent) == 2 and w.due_for_resend() == []
+    clock.t = cfg.actors.resend_after_s + 0.1          # no Credit came: both are stale
+    w.acked(0)                                         # ... but chunk 0's arrives now
+    assert w.resend_due() == [1] and sent[2] == sent[1] and w.resent == 1
+    assert w.due_for_resend() == []                    # re-sent just now: not due again yet
+    clock.t += cfg.actors.resend_after_s + 0.1
+    assert w.resend_due() == [1]
+
+
+# ----------------------------------------------------------------------------- learner core
+def test_replay_ratio_is_updates_per_step_after_initial_exploration(tmp_path):
+    cfg = _cfg(tmp_path, "run.method=dense")             # 0.5 updates per env step after 400 steps
+    core = LearnerCore(cfg, "test")
+    for c in _chunks(cfg, 24):                            # 600 env steps
+        assert core.ingest(c) is None
+    assert core.env_steps == 600
+    assert core.updates_owed == pytest.approx((600 - 400) * 0.5)
+    updates = 0
+    while core.can_update():
+        core.update()
+        updates += 1
+    assert updates == 100 and core.sac.updates == 100
+    credit = core.credit()
+    assert credit.acked == {"actor-0/inc": 23} and credit.env_steps == 600 and credit.updates == 100
+
+
+def test_credit_waits_for_the_chunks_updates(tmp_path):
+    cfg = _cfg(tmp_path, "run.method=dense", "sac.initial_exploration_steps=50", "sac.batch_size=8")
+    core = LearnerCore(cfg, "test")
+    for c in _chunks(cfg, 3):                    # 75 env steps: chunk 2 brings 25 × 0.5 = 12.5 updates owed
+        core.ingest(c)
+    assert core.credit().acked == {"actor-0/inc": 1}     # chunks 0, 1 (exploration) owe nothing: acked at once
+    for _ in range(5):
+        core.update()
+    assert core.credit() is None                 # chunk 2 needs its 12 updates first: no news
+    assert core.credit(force=True).acked == {"actor-0/inc": 1}
+    while core.can_update():
+        core.update()
+    assert core.sac.updates == 12 and core.credit().acked == {"actor-0/inc": 2}
+
+
+def test_duplicates_are_dropped_but_acknowledged_again(tmp_path):
+    cfg = _cfg(tmp_path, "run.method=dense")
+    core = LearnerCore(cfg, "test")
+    c0, c1 = _chunks(cfg, 2)
+    for c in (c0, c1, c0, c1):
+        assert core.ingest(c) is None
+    assert core.env_steps == 50 and core.buffer.size == 50 and core.delivery.duplicates == 2
+    assert core.credit(force=True).acked == {"actor-0/inc": 1}
+
+
+def test_malformed_chunk_is_a_rejection_not_a_crash(tmp_path):
+    cfg = _cfg(tmp_path, "run.method=dense")
+    core = LearnerCore(cfg, "test")
+    bad = _chunks(cfg, 1, obs_dim=39)[0]                 # the full 39-d observation on an 18-d run
+    assert "do not match" in core.ingest(bad) and core.env_steps == 0
+
+
+def test_policy_cadence(tmp_path):
+    cfg = _cfg(tmp_path, "run.method=dense", "sac.initial_exploration_steps=0", "sac.batch_size=8",
+               "sac.updates_per_step=1", "sac.policy_publish_every=10")
+    core = LearnerCore(cfg, "test")
+    for c in _chunks(cfg, 4):
+        core.ingest(c)
+    assert not core.policy_due()                         # no update yet: nothing to publish
+    versions = []
+    while core.can_update():
+        core.update()
+        if core.policy_due():
+            versions.append((core.sac.updates, core.policy().version))
+    assert versions == [(1, 1), (10, 2), (20, 3), (30, 4), (40, 5), (50, 6), (60, 7), (70, 8), (80, 9),
+                        (90, 10), (100, 11)]
+    assert not core.policy_due()                         # published at 100 already
+    assert core.policy_msg.kind == "policy" and core.policy_msg.incarnation == "test"
+    again = LearnerCore(cfg, "test2")                    # a restart resumes from the first policy's checkpoint
+    assert again.resumed and again.policy_due() and again.policy().version == 2
+
+
+def test_sync_gate_holds_collection_at_b_n_until_the_relabel(tmp_path):
+    from common.cores.learner import preference_model
+    from common.messages import Weights
+    from common.weights import tensors_of
+
+    cfg = _cfg(tmp_path, "potential.channels=[4,4,4,4]")
+    core = LearnerCore(cfg, "test")
+    b0 = round_step(0, cfg.sac.initial_exploration_steps, cfg.potential.label_every_steps)
+    for c in _chunks(cfg, 20, image_size=48):            # 500 env steps offered, b_0 = 400
+        core.ingest(c)
+    assert core.env_steps == b0 == 400 and len(core.held) == 4 and core.gate() == 400
+    w = Weights(kind="potential", version=1, tensors=tensors_of(preference_model(cfg).state_dict()))
+    core.on_potential(w)
+    done = None
+    while done is None:
+        done = core.relabel_slice()
+    step, metrics = done
+    assert step == 400 and metrics["potential/relabelled_version"] == 1.0    # at b_0, before the release
+    assert core.env_steps == 500 and not core.held and core.gate() == 700
+
+
+# ----------------------------------------------------------------------------- potential trainer core
+def test_label_rounds_at_b_n_on_the_learners_clock(tmp_path):
+    from common.messages import Credit
+
+    cfg = _cfg(tmp_path, "potential.channels=[4,4,4,4]", "potential.updates_per_round=2")
+    core = TrainerCore(cfg, "test")
+    for c in _chunks(cfg, 2, image_size=48):
+        assert core.ingest(c) is None
+    assert core.reservoir.seen == 51                       # 50 s'-images and the reset image
+    for env_steps, due in ((0, False), (399, False), (400, True)):
+        core.on_credit(Credit(acked={}, env_steps=env_steps, updates=0))
+        assert core.due() is due, env_steps
+    request = core.make_request()
+    assert len(request.images0) == cfg.potential.queries_per_round
+    bad = LabelReply(request_id="other", labels=[0] * 10, backend="oracle")
+    assert "expected" in core.reply_problem(request, bad)
+    reply = LabelReply(request_id=request.request_id, labels=[0, 1] * 5, backend="oracle")
+    assert core.reply_problem(request, reply) is None
+    w = core.complete_round(request, reply)
+    assert w.version == 1 == core.version and core.dataset.count == 10
+    assert core.report()["labels/image1"] == 5.0
+    assert not core.due()                                  # b_1 = 700
+    core.on_credit(Credit(acked={}, env_steps=700, updates=0))
+    assert core.due()
+    again = TrainerCore(cfg, "test2")                      # a restart reloads 𝓓 and r_ψ
+    assert again.version == 1 and again.dataset.count == 10 and again.weights.version == 1
+
+
+def test_no_round_at_or_past_the_budget(tmp_path):
+    from common.messages import Credit
+
+    cfg = _cfg(tmp_path, "potential.channels=[4,4,4,4]", "run.steps=400")
+    core = TrainerCore(cfg, "test")
+    for c in _chunks(cfg, 1, image_size=48):
+        core.ingest(c)
+    core.on_credit(Credit(acked={}, env_steps=400, updates=0))
+    assert not core.due()                                  # b_0 = 400 = T: Algorithm 1 asks at b_n < T only
+
+
+def test_eval_schedule():
+    s = EvalSchedule(500)
+    assert not s.due(499) and s.due(510)
+    s.done(510)
+    assert s.count == 1 and not s.due(990) and s.due(1000)
