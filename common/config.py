@@ -14,8 +14,9 @@ from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from common import keys
 from common.methods import METHODS, Method, MethodName
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
@@ -39,7 +40,7 @@ class ZenohSettings(_Section):
 
 
 class RunSettings(_Section):
-    name: str = "default"
+    name: str = "default"                # the run's Zenoh namespace pbrs/<name>/ and its folder
     method: MethodName = "vlm-pbrs"      # common/methods.py: what each method means
     steps: int = Field(1_000_000, gt=0)   # env-step budget (paper: 1M training steps)
     seed: int = 0
@@ -49,6 +50,12 @@ class RunSettings(_Section):
     follow_launcher: bool = True       # services stop when the run's launcher is gone (no orphans)
     launcher_grace_s: float = Field(5.0, gt=0)   # ... once it has been gone (router still there) this long
     report_every_s: float = Field(5.0, gt=0)     # every service's metrics, and the launcher's progress line
+
+    @field_validator("name")
+    @classmethod
+    def _name_is_a_namespace(cls, name: str) -> str:
+        keys.control(name)     # raises ValueError with the reason
+        return name
 
 
 class EnvSettings(_Section):

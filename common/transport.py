@@ -326,8 +326,7 @@ class Bus:
             try:
                 final = Metrics(source=self.instance, env_step=self._last_env_step, wall_time=time.time(),
                                 values={"messages/rejected": float(self.rejected)})
-                self.session.put(keys.metrics(self.run, self.instance), encode(final),
-                                 congestion_control=zenoh.CongestionControl.BLOCK)
+                self.put(keys.metrics(self.run, self.instance), encode(final), block=True)
             except Exception:  # the router is gone: nobody to tell
                 pass
         self._write_wiring()

@@ -27,9 +27,10 @@ from common.transport import Bus
 log = logging.getLogger("potential_trainer")
 
 
-def query_labels(bus: Bus, cfg: Config, request: LabelRequest) -> LabelReply | None:
+def query_labels(bus: Bus, cfg: Config, request: LabelRequest, labelers: set[str]) -> LabelReply | None:
     """Ask the labeler for the request's labels; retry (same pairs) until answered or stopping.
-    Runs on a worker thread: the service loop keeps taking chunks meanwhile."""
+    Runs on a worker thread: the service loop keeps taking chunks meanwhile. ``labelers``: the
+    liveliness tokens of the labelers of that name that are up (to say so when none is)."""
     key = keys.labeler_queries(cfg.labeler.name)
     delay = 0.5
     while not bus.should_stop():
@@ -39,7 +40,8 @@ def query_labels(bus: Bus, cfg: Config, request: LabelRequest) -> LabelReply | N
             if problem is None:
                 return reply
             bus.reject(key, problem)
-        log.warning("no labels from %s yet; retrying in %.1fs", key, delay)
+        log.warning("no labels from %s yet%s; retrying in %.1fs", key,
+                    "" if labelers else f" (no labeler {cfg.labeler.name!r} is up)", delay)
         bus.stop.wait(delay)
         delay = min(delay * 2, 10.0)
     return None
@@ -54,6 +56,9 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
     chunks = bus.subscribe_queue(keys.all_transitions(run), TransitionChunk, maxsize=64)
     bus.subscribe(keys.credit(run), Credit, core.on_credit)
     bus.serve_latest(keys.potential(run), lambda: core.weights)
+    labelers: set[str] = set()
+    bus.watch_presence(keys.labeler_alive(cfg.labeler.name, "*"),
+                       lambda key, alive: labelers.add(key) if alive else labelers.discard(key))
     reporting = Every(cfg.run.report_every_s)
     log.info("potential trainer: K=%d, M=%d, N=%d, reservoir %d, labeler %r, %s schedule",
              cfg.potential.label_every_steps, cfg.potential.queries_per_round, cfg.potential.query_budget,
@@ -68,7 +73,8 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
 
     def report() -> None:
         bus.metrics(core.env_steps, {**core.report(), "potential/dropped_chunks": float(bus.dropped),
-                                     "labels/round_pending": float(pending is not None)})
+                                     "labels/round_pending": float(pending is not None),
+                                     "labels/labeler_up": float(bool(labelers))})
 
     try:
         while not bus.should_stop():
@@ -76,7 +82,7 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
             drain(chunks, ingest, timeout_s=0.1)       # 𝓘 keeps filling while a round waits
             if pending is None and core.due():
                 request = core.make_request()
-                pending = (asking.submit(query_labels, bus, cfg, request), request, time.monotonic(), core.env_steps)
+                pending = (asking.submit(query_labels, bus, cfg, request, labelers), request, time.monotonic(), core.env_steps)
                 bus.metrics(core.env_steps, {"labels/round_started": float(core.version)})
             if pending is not None and pending[0].done():
                 future, request, t0, at = pending

@@ -22,7 +22,8 @@ def smoke_run(tmp_path_factory):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     cmd = [sys.executable, "-m", "services.up", "--profile", "smoke", "run.name=system", f"run.runs_dir={runs}",
            f"zenoh.connect=[{endpoint}]", f"zenoh.router_listen=[{endpoint}]", "labeler.name=system-test"]
-    env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
+    # PBRS_WIRING: every service writes the keys it declared (the topology test)
+    env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"), PBRS_WIRING=str(runs / "wiring"))
     proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
     run_dir = runs / "system"
     logs = "\n".join(f"--- {p.name}\n{p.read_text()[-3000:]}" for p in sorted((run_dir / "logs").glob("*.log")))
@@ -80,6 +81,32 @@ def test_evaluator_rows_and_no_rejections(smoke_run):
     assert len(evals) >= 1 and all(0.0 <= v <= 100.0 for _, v in evals)
     assert rows[("evaluator", "eval/success_rate")]
     assert all(v == 0 for (s, m), vs in rows.items() if m == "messages/rejected" for _, v in vs)
+
+
+def test_topology_is_what_the_services_declare(smoke_run):
+    """common/keys.py TOPOLOGY against the keys each service of a real vlm-pbrs run declared."""
+    from common.keys import CONSUMING, PRODUCING, TOPOLOGY, topology_link
+
+    run_dir, _, _ = smoke_run
+    files = sorted((run_dir.parent / "wiring").glob("*.json"))
+    declared = [json.loads(f.read_text()) for f in files]
+    services = {d["service"] for d in declared}
+    assert services == {"launcher", "router", "labeler", "potential_trainer", "learner", "evaluator", "actor"}, services
+    seen: dict[tuple[str, str], set[str]] = defaultdict(set)     # (topology key, producer|consumer) -> services
+    for d in declared:
+        for role, key in d["declared"]:
+            link = topology_link(key)
+            assert link is not None, f"{d['service']} declares {role} {key}: not in TOPOLOGY"
+            side = "producer" if role in PRODUCING else "consumer"
+            assert role in PRODUCING + CONSUMING, role
+            seen[(link.key, side)].add(d["service"])
+    for link in TOPOLOGY:
+        for side, named in (("producer", link.producers), ("consumer", link.consumers)):
+            required = {n for n in named if not n.endswith("?")}
+            allowed = required | {n.rstrip("?") for n in named}
+            got = seen[(link.key, side)]
+            assert required <= got, f"{link.key}: TOPOLOGY says {sorted(required - got)} {side}s it; nobody did"
+            assert got <= allowed, f"{link.key}: {sorted(got - allowed)} {side} it, TOPOLOGY does not say so"
 
 
 def test_dense_method_runs_without_labeler_trainer_or_images(tmp_path):
