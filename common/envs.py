@@ -51,6 +51,9 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 # ----------------------------------------------------------------------------- task table
 
 
+OBSERVATIONS = ("paper", "full")
+
+
 @dataclass(frozen=True)
 class TaskSpec:
     name: str                 # e.g. "button-press"
@@ -58,40 +61,41 @@ class TaskSpec:
     goal: str                 # the paper's goal description (appendix table), verbatim
     episode_steps: int        # 500 Meta-World, 280 Kitchen (Sec. Environments)
     default_image_size: int   # 300 Meta-World, 360 Kitchen (hyperparameter table, GPU default)
+    # the state the policy sees, per env.observation: Meta-World's current 18-d frame ("Each
+    # observation is 18-dimensional": hand xyz, gripper, object 1 xyz + quat, object 2 xyz + quat)
+    # or its full 39-d vector (+ the previous frame and the goal xyz); Franka Kitchen: 59-d either way
+    observation_dims: dict[str, int]
+    action_dim: int           # Meta-World: 4 (end-effector xyz, gripper); Kitchen: 9 (joint velocities); in [-1, 1]
 
 
-TASKS: dict[str, TaskSpec] = {
-    "button-press": TaskSpec("button-press", "metaworld", "Press a button.", 500, 300),
-    "window-open": TaskSpec("window-open", "metaworld", "Push and open a window.", 500, 300),
-    "drawer-open": TaskSpec("drawer-open", "metaworld", "Open a drawer.", 500, 300),
-    "door-open": TaskSpec("door-open", "metaworld", "Open a door with a revolving joint.", 500, 300),
-    "microwave": TaskSpec("microwave", "kitchen", "Open the microwave door.", 280, 360),
-    "light-switch": TaskSpec("light-switch", "kitchen",
-                             "Flip the switch on the panel to turn on the stove light.", 280, 360),
-    "top-burner": TaskSpec("top-burner", "kitchen",
-                           "Turn the oven knob that activates the top left burner.", 280, 360),
-}
+def _metaworld(name: str, goal: str) -> TaskSpec:
+    return TaskSpec(name, "metaworld", goal, 500, 300, {"paper": 18, "full": 39}, 4)
 
 
-OBSERVATIONS = ("paper", "full")
-_MW_FRAME = 18    # Meta-World v3's 39-d obs: [current frame (18): hand xyz, gripper, object 1 xyz + quat,
-#                   object 2 xyz + quat] + [previous frame (18)] + [goal xyz (3)]
+def _kitchen(name: str, goal: str) -> TaskSpec:
+    return TaskSpec(name, "kitchen", goal, 280, 360, {"paper": 59, "full": 59}, 9)
+
+
+TASKS: dict[str, TaskSpec] = {t.name: t for t in (
+    _metaworld("button-press", "Press a button."),
+    _metaworld("window-open", "Push and open a window."),
+    _metaworld("drawer-open", "Open a drawer."),
+    _metaworld("door-open", "Open a door with a revolving joint."),
+    _kitchen("microwave", "Open the microwave door."),
+    _kitchen("light-switch", "Flip the switch on the panel to turn on the stove light."),
+    _kitchen("top-burner", "Turn the oven knob that activates the top left burner."),
+)}
 
 
 def observation_dim(task: str, observation: str = "paper") -> int:
-    """The state the policy sees, from the task alone (no env is built). ``paper``: Meta-World's
-    current 18-d frame ("Each observation is 18-dimensional"); ``full``: its 39-d vector, with the
-    previous frame and the goal. Franka Kitchen: its 59-d observation either way."""
+    """The state the policy sees, from the task table alone (no env is built)."""
     if observation not in OBSERVATIONS:
         raise ValueError(f"observation {observation!r}; one of {', '.join(OBSERVATIONS)}")
-    if task_spec(task).family == "kitchen":
-        return 59
-    return _MW_FRAME if observation == "paper" else 39
+    return task_spec(task).observation_dims[observation]
 
 
 def action_dim(task: str) -> int:
-    """Meta-World: 4 (end-effector xyz, gripper); Franka Kitchen: 9 (joint velocities); all in [-1, 1]."""
-    return 9 if task_spec(task).family == "kitchen" else 4
+    return task_spec(task).action_dim
 
 
 class UnknownTask(ValueError):

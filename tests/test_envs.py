@@ -95,6 +95,8 @@ def _finite_truth(truth):
 def test_constructs_resets_steps_and_renders(rendering_envs, task):
     env = _rendering_env(rendering_envs, task)
     assert (env.obs_dim, env.act_dim) == ((18, 4) if task in METAWORLD else (59, 9))   # the paper's 18-d state
+    from common.envs import action_dim
+    assert action_dim(task) == env.act_dim          # the task table says what the simulator has
     assert env.action_low.shape == env.action_high.shape == (env.act_dim,)
     obs, image, truth = env.reset()
     assert obs.shape == (env.obs_dim,) and obs.dtype == np.float32
