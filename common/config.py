@@ -61,7 +61,7 @@ class RunSettings(_Section):
 class EnvSettings(_Section):
     task: str = "button-press"
     image_size: int = Field(300, ge=16, le=1024)   # Table 2: 300×300 (Meta-World), 360×360 (Franka Kitchen)
-    shadows: bool = False                          # rendering cost: see DESIGN.md figures
+    shadows: bool = False                          # off: cheaper CPU rendering; the paper does not say (docs/fidelity.md)
     # paper: Meta-World's current 18-d frame ("Each observation is 18-dimensional"); full: its 39-d
     # vector (adds the previous frame and the goal position). Franka Kitchen: 59-d either way.
     observation: Literal["paper", "full"] = "paper"

@@ -25,15 +25,13 @@ import queue
 import threading
 import time
 
-import zenoh
-
 from common import keys
 from common.config import Config
 from common.cores.labeler import LabelerCore
 from common.labeling import make_backend
 from common.messages import LabelRequest, Metrics
 from common.runtime import EXIT_CONFIG, Every, fault_point, service_main
-from common.transport import Bus, Responder, endpoint_free, zenoh_config
+from common.transport import Bus, Responder, endpoint_free
 from common.vlm.base import BackendUnavailable
 from common.vlm.prompts import TemplateError
 
@@ -131,15 +129,16 @@ def _answer(core: LabelerCore, batch: list[tuple[Responder, LabelRequest, float]
         responder.reply(reply)
 
 
-def _maybe_router(cfg: Config):
+def _maybe_router(cfg: Config) -> Bus | None:
     """A Zenoh router in this process on zenoh.router_listen, unless something listens there already."""
     busy = [e for e in cfg.zenoh.router_listen if not endpoint_free(e)]
     if busy:
         log.info("a router already listens on %s: connecting to it", ", ".join(busy))
         return None
-    session = zenoh.open(zenoh_config(cfg.zenoh, mode="router", listen=cfg.zenoh.router_listen))
+    router = Bus(cfg.zenoh, "", "router", mode="router", listen=cfg.zenoh.router_listen)
+    router.declare_token(keys.router_owner("standalone", router.zid))     # shared: runs on it are not warned
     log.info("zenoh router listening on %s", ", ".join(cfg.zenoh.router_listen))
-    return session
+    return router
 
 
 def _args(parser: argparse.ArgumentParser) -> None:

@@ -244,3 +244,14 @@ def test_eval_schedule():
     assert not s.due(499) and s.due(510)
     s.done(510)
     assert s.count == 1 and not s.due(990) and s.due(1000)
+
+
+def test_no_core_imports_zenoh_or_the_transport():
+    import subprocess
+    import sys
+
+    code = ("import sys, common.cores.actor, common.cores.learner, common.cores.potential, common.cores.labeler, "
+            "common.cores.evaluator; bad = [m for m in ('zenoh', 'common.transport') if m in sys.modules]; "
+            "print(bad); sys.exit(1 if bad else 0)")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
