@@ -47,9 +47,9 @@ router: $(STAMP)
 test: $(STAMP)
 	$(PY) -m pytest -q
 
-# the inner loop: everything but the whole-system runs (about a minute)
+# the inner loop: everything but the whole-system runs, on every core (pytest-xdist)
 test-fast: $(STAMP)
-	$(PY) -m pytest -q -m "not system"
+	$(PY) -m pytest -q -m "not system" -n auto
 
 bench: bench-system bench-learner bench-relabel bench-labeler
 
