@@ -155,7 +155,7 @@ class OpenAIBackend(VLMBackend):
 
     async def _ask(self, query: Query) -> Answer:
         s = self.settings
-        body = request_body(s, query)
+        body = await asyncio.to_thread(request_body, s, query)   # PNG encoding off the loop: overlaps requests
         extra = {k: body.pop(k) for k in EXTRA_SAMPLING if k in body}
         left, attempt = s.retries, 0          # retries left for this pair, the client's and ours
         while True:
