@@ -37,6 +37,9 @@ class ZenohSettings(_Section):
     start_router: bool = True                        # false: use a router already running (e.g. zenohd)
     multicast_scouting: bool = False                 # off: only explicit endpoints, nothing leaves loopback
     router_timeout_s: float = Field(30.0, ge=0)      # a service without its router this long exits (0: waits forever)
+    # routers the run's own router also connects to (a shared labeler's, on this or another machine):
+    # the run keeps its own router for its traffic and reaches the labeler through it
+    router_connect: list[str] = []
 
 
 class RunSettings(_Section):
@@ -45,6 +48,7 @@ class RunSettings(_Section):
     steps: int = Field(1_000_000, gt=0)   # env-step budget (paper: 1M training steps)
     seed: int = 0
     runs_dir: str = "runs"
+    folder: str = ""                     # the run's folder; empty: <runs_dir>/<name> (a sweep names each cell's)
     device: Literal["auto", "cpu", "cuda"] = "auto"
     checkpoint_every_steps: int = Field(20_000, gt=0)
     follow_launcher: bool = True       # services stop when the run's launcher is gone (no orphans)
@@ -272,7 +276,7 @@ class Config(_Section):
         return "cuda" if torch.cuda.is_available() else "cpu"
 
     def run_dir(self) -> Path:
-        return Path(self.run.runs_dir) / self.run.name
+        return Path(self.run.folder) if self.run.folder else Path(self.run.runs_dir) / self.run.name
 
 
 VLM_BY_FAMILY = {"metaworld": "AIDC-AI/Ovis2-16B", "kitchen": "Qwen/Qwen3-VL-8B-Instruct"}   # the paper's

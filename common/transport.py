@@ -42,6 +42,10 @@ def zenoh_config(settings: ZenohSettings, *, mode: str | None = None, listen: li
         wait_ms = int(settings.router_timeout_s * 1000) or -1 if mode == "client" else 0
         conf.insert_json5("connect/timeout_ms", json.dumps(wait_ms))
         conf.insert_json5("connect/exit_on_failure", "false")
+    if mode == "router" and settings.router_connect:      # router to router: e.g. a shared labeler's
+        conf.insert_json5("connect/endpoints", json.dumps(settings.router_connect))
+        conf.insert_json5("connect/timeout_ms", json.dumps(-1))    # a router keeps trying in the background
+        conf.insert_json5("connect/exit_on_failure", "false")
     if listen is not None:
         conf.insert_json5("listen/endpoints", json.dumps(listen))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(settings.multicast_scouting))
@@ -304,11 +308,16 @@ class Bus:
             self.declared.append(("watch", key))
         return [str(r.ok.key_expr) for r in self.session.liveliness().get(key, timeout=timeout_s) if r.ok is not None]
 
-    def metrics(self, env_step: int, values: dict[str, float]) -> None:
+    def metrics(self, env_step: int, values: dict[str, float], *, block: bool = False,
+                with_rejected: bool = True) -> None:
+        """This service's metrics at ``env_step`` (with its rejection count unless ``with_rejected`` is
+        false). ``block``: never dropped under congestion (the first call on the bus decides)."""
         self._last_env_step = int(env_step)
-        values = {**values, "messages/rejected": float(self.rejected)}
+        if with_rejected:
+            values = {**values, "messages/rejected": float(self.rejected)}
         self.publish(keys.metrics(self.run, self.instance),
-                     Metrics(source=self.instance, env_step=int(env_step), wall_time=time.time(), values=values))
+                     Metrics(source=self.instance, env_step=int(env_step), wall_time=time.time(), values=values),
+                     block=block)
 
     def _on_control(self, msg: Control) -> None:
         if msg.command == "stop":

@@ -22,8 +22,10 @@ from __future__ import annotations
 import argparse
 import logging
 import queue
+import socket
 import threading
 import time
+from pathlib import Path
 
 from common import keys
 from common.config import Config
@@ -80,6 +82,8 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
 
     log.info("labeler %r (%s backend%s) answering on %s", cfg.labeler.name, backend.name,
              f", model {cfg.labeler.model}" if core.vlm else "", key)
+    if getattr(args, "endpoint_file", None):     # for runs that find this labeler by a file (experiments)
+        _write_endpoint(Path(args.endpoint_file), cfg.zenoh.router_listen if router is not None else cfg.zenoh.connect)
     try:
         while not bus.should_stop():
             fault_point("labeler", "loop")
@@ -141,9 +145,24 @@ def _maybe_router(cfg: Config) -> Bus | None:
     return router
 
 
+def _write_endpoint(path: Path, endpoints: list[str]) -> None:
+    """The endpoint another machine's router connects to: a wildcard host is replaced by this host's name."""
+    proto, _, addr = endpoints[0].partition("/")
+    host, _, port = addr.rpartition(":")
+    if host in ("0.0.0.0", "[::]", ""):
+        host = socket.getfqdn()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(f"{proto}/{host}:{port}\n")
+    tmp.replace(path)
+    log.info("endpoint %s/%s:%s written to %s", proto, host, port, path)
+
+
 def _args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--router", action="store_true",
                         help="also run the Zenoh router here (standalone labeler shared by several runs)")
+    parser.add_argument("--endpoint-file", default=None,
+                        help="once answering, write the endpoint runs connect to into this file (experiments)")
 
 
 if __name__ == "__main__":

@@ -1,0 +1,181 @@
+"""One cell of an experiment: its folder, its lock, its config — then the run itself (``services.up``).
+
+    python -m experiments.cell <experiment folder> <cell path>       # e.g. runs/x button-press/sparse/seed-0
+    python -m experiments.cell <experiment folder> --list FILE --index I   # the I-th path of FILE (Slurm arrays)
+
+Both executors start cells this way, so a cell behaves the same on a laptop and on a cluster:
+  - a lock (``cell.lock``, flock) held for the run's life: a second process for the same cell exits
+    EXIT_BUSY at once, so two runs never write one folder; the lock dies with its process;
+  - the cell's config is the spec's for it; a folder made from a different config (the spec
+    changed) is refused, never mixed;
+  - a finished cell (summary ``ok`` at its budget) is not run again; an unfinished one resumes from
+    its checkpoints (learner, r_ψ, 𝓓: see README "When something fails");
+  - its own Zenoh router on a free port; runs that use labels reach the experiment's shared labeler
+    through it (``zenoh.router_connect``, the endpoint the labeler wrote to ``labeler.endpoint``);
+  - ``cell.json`` records what the cell is and every attempt (host, pid, Slurm job and task ids).
+Exit code: the launcher's (0 ok, 1 failed, 2 config, 130 interrupted), or EXIT_BUSY / EXIT_CHANGED.
+"""
+
+from __future__ import annotations
+
+import argparse
+import fcntl
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import yaml
+
+from common.config import dump_config
+from experiments.spec import Cell, Spec, SpecError, config_hash, load_spec
+
+ROOT = Path(__file__).resolve().parent.parent
+EXIT_BUSY = 75            # another process runs this cell now
+EXIT_CHANGED = 65         # the folder holds a run of another config
+SLURM_VARS = ("SLURM_JOB_ID", "SLURM_ARRAY_JOB_ID", "SLURM_ARRAY_TASK_ID", "SLURM_JOB_NODELIST", "SLURMD_NODENAME")
+
+
+def experiment_spec(exp_dir: Path) -> tuple[Spec, float]:
+    """The spec and scale an experiment folder was made with (``experiment.yaml``)."""
+    meta = yaml.safe_load((exp_dir / "experiment.yaml").read_text())
+    return load_spec(exp_dir / "spec.yaml"), float(meta["scale"])
+
+
+def run_name(spec: Spec, cell: Cell) -> str:
+    """The run's Zenoh namespace: unique within everything that shares a router or a labeler."""
+    return ".".join([spec.name, *cell.path.parts]).replace("/", ".")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def state(spec: Spec, cell: Cell, exp_dir: Path) -> str:
+    """done | failed | interrupted | running | new — from the folder alone."""
+    folder = exp_dir / cell.path
+    if not folder.exists():
+        return "new"
+    if locked(folder):
+        return "running"
+    summary = _summary(folder)
+    if summary is None:
+        return "interrupted" if (folder / "metrics.csv").exists() else "new"
+    if summary.get("status") == "ok" and summary.get("env_steps", 0) >= summary.get("budget", 1):
+        return "done"
+    return summary.get("status", "failed")
+
+
+def locked(folder: Path) -> bool:
+    path = folder / "cell.lock"
+    if not path.exists():
+        return False
+    with open(path, "a") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            return True
+        fcntl.flock(f, fcntl.LOCK_UN)
+    return False
+
+
+def wait_for_endpoint(path: Path, timeout_s: float) -> str:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if path.exists() and path.read_text().strip():
+            return path.read_text().strip()
+        time.sleep(1.0)
+    raise SystemExit(f"error: no shared labeler: {path} did not appear within {timeout_s:.0f}s "
+                     "(is the labeler job running? `squeue`)")
+
+
+def run_cell(exp_dir: Path, cell_path: str, labeler_wait_s: float) -> int:
+    spec, scale = experiment_spec(exp_dir)
+    cells = {str(c.path): c for c in spec.cells()}
+    if cell_path not in cells:
+        print(f"error: {cell_path!r} is not a cell of {spec.name}", file=sys.stderr)
+        return 2
+    cell = cells[cell_path]
+    folder = exp_dir / cell.path
+    folder.mkdir(parents=True, exist_ok=True)
+    lock = open(folder / "cell.lock", "a")
+    try:
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        print(f"{cell_path}: another process runs this cell; not starting a second", file=sys.stderr)
+        return EXIT_BUSY
+    if state(spec, cell, exp_dir) == "done":
+        print(f"{cell_path}: done already")
+        return 0
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    extra = [f"run.name={run_name(spec, cell)}", f"run.folder={folder}", f"zenoh.connect=[{endpoint}]",
+             f"zenoh.router_listen=[{endpoint}]", "zenoh.start_router=true"]
+    if spec.shares_labeler(cell):
+        shared = wait_for_endpoint(exp_dir / "labeler.endpoint", labeler_wait_s)
+        extra += ["labeler.external=true", f"labeler.name={spec.name}-labeler", f"zenoh.router_connect=[{shared}]"]
+    cfg = spec.config(cell, scale, extra)
+    digest = config_hash(cfg)
+    info_path = folder / "cell.json"
+    info = json.loads(info_path.read_text()) if info_path.exists() else {}
+    if info.get("config_hash") not in (None, digest):
+        print(f"error: {folder} holds a run of another config (hash {info['config_hash']}, the spec now makes "
+              f"{digest}): use a new experiment name, or delete the folder to start this cell again",
+              file=sys.stderr)
+        return EXIT_CHANGED
+    attempt = {"started": time.strftime("%Y-%m-%dT%H:%M:%S"), "host": socket.gethostname(), "pid": os.getpid(),
+               **{k.lower(): os.environ[k] for k in SLURM_VARS if k in os.environ}}
+    info.update({"experiment": spec.name, "task": cell.task, "method": cell.method, "seed": cell.seed,
+                 "axes": dict(cell.axes), "scale": scale, "budget": cfg.run.steps, "run": cfg.run.name,
+                 "profile": spec.profile, "config_hash": digest, "shared_labeler": spec.shares_labeler(cell),
+                 "attempts": [*info.get("attempts", []), attempt]})
+    info_path.write_text(json.dumps(info, indent=2))
+    cfg_path = folder / "cell.yaml"          # the cell's whole config; the launcher copies it to config.yaml
+    dump_config(cfg, cfg_path)
+    cmd = [sys.executable, "-m", "services.up", "--profile", "paper", "--config", str(cfg_path)]
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    forward = lambda signum, _frame: proc.send_signal(signum)   # noqa: E731 — the launcher stops cleanly
+    signal.signal(signal.SIGTERM, forward)
+    signal.signal(signal.SIGINT, forward)
+    code = proc.wait()
+    attempt["exit_code"] = code
+    info_path.write_text(json.dumps(info, indent=2))
+    return code
+
+
+def _summary(folder: Path) -> dict | None:
+    try:
+        return json.loads((folder / "summary.json").read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(prog="python -m experiments.cell", description=__doc__.split("\n\n")[0])
+    ap.add_argument("experiment", type=Path)
+    ap.add_argument("cell", nargs="?", help="the cell's path inside the experiment folder")
+    ap.add_argument("--list", type=Path, help="a file of cell paths, one per line (Slurm arrays)")
+    ap.add_argument("--index", type=int, help="which line of --list")
+    ap.add_argument("--labeler-wait-s", type=float, default=3600.0,
+                    help="how long to wait for the shared labeler's endpoint file")
+    args = ap.parse_args()
+    cell = args.cell
+    if cell is None:
+        if args.list is None or args.index is None:
+            ap.error("give a cell path, or --list and --index")
+        cell = args.list.read_text().splitlines()[args.index]
+    try:
+        return run_cell(args.experiment.resolve(), cell, args.labeler_wait_s)
+    except SpecError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

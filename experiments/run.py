@@ -1,0 +1,379 @@
+"""Run an experiment: every cell of a spec, here or on a Slurm cluster, resumable — then its report.
+
+    python -m experiments.run configs/experiments/cpu.yaml                  # local executor
+    python -m experiments.run SPEC --executor slurm --partition cpu --time 24:00:00
+    python -m experiments.run SPEC --scale 0.05     # every budget × 0.05 (recorded in each cell)
+    make experiment SPEC=configs/experiments/cpu.yaml [SCALE=0.05] [EXECUTOR=slurm] [ARGS=...]
+
+Re-running the same command skips finished cells and resumes unfinished ones from their checkpoints
+(experiments/cell.py); a cell another process still runs is left alone. One line per cell is
+printed as it changes state, and a progress line (done/total, env steps, estimated time left) every
+``--every`` seconds.
+
+Executors, behind one interface (``start(cells)``, ``poll()``, ``stop()``):
+  - local: at most ``--parallel`` cells at once (default: the spec's ``parallel``, else one per two
+    cores), each its own launcher on its own Zenoh port; one shared labeler for every cell that uses
+    labels, started and stopped here;
+  - slurm: one array job for the cells (``sbatch --array``, at most ``--parallel`` at once), plus one
+    long-running labeler job (``--gres=gpu:1`` by default for a VLM backend) that the cell jobs
+    reach over Zenoh; partitions, time limits, accounts and extra ``#SBATCH`` lines from the spec's
+    ``slurm`` section or the command line. A cell job near its time limit stops its run (the
+    checkpoints stay) and requeues itself; the requeued job resumes.
+Exit code: 0 every cell done, 1 some cell failed, 2 a bad spec, 130 interrupted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shlex
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from collections import deque
+from pathlib import Path
+
+import yaml
+
+from experiments.cell import EXIT_BUSY, ROOT, state
+from experiments.spec import Cell, Spec, SpecError, load_spec, scaled
+
+EXIT_INTERRUPTED = 130
+VLM_BACKENDS = ("vllm", "transformers")      # need a GPU: the labeler job asks for one by default
+
+
+# ----------------------------------------------------------------------------- the experiment folder
+def prepare(spec: Spec, runs_dir: Path, scale: float, executor: str) -> Path:
+    """runs/<name>/ with the spec (spec.yaml) and how it runs (experiment.yaml); refuses a folder made
+    at another scale (its cells' budgets differ: never mixed)."""
+    exp_dir = (runs_dir / spec.name).resolve()
+    exp_dir.mkdir(parents=True, exist_ok=True)
+    meta_path = exp_dir / "experiment.yaml"
+    if meta_path.exists():
+        old = yaml.safe_load(meta_path.read_text()) or {}
+        if float(old.get("scale", scale)) != scale:
+            raise SpecError(f"{exp_dir} was run at --scale {old['scale']}, not {scale}: use a new experiment "
+                            "name (or the same scale)")
+    shutil.copyfile(spec.source, exp_dir / "spec.yaml")
+    meta_path.write_text(yaml.safe_dump({"name": spec.name, "scale": scale, "executor": executor,
+                                         "spec": str(spec.source), "cells": len(spec.cells())}, sort_keys=False))
+    return exp_dir
+
+
+def _cell_progress(exp_dir: Path, cell: Cell) -> tuple[int, float | None]:
+    """(env steps, last eval success rate) from the tail of the cell's metrics.csv."""
+    path = exp_dir / cell.path / "metrics.csv"
+    steps, success = 0, None
+    try:
+        with open(path, "rb") as f:
+            f.seek(max(0, f.seek(0, os.SEEK_END) - 65536))
+            lines = f.read().decode(errors="replace").splitlines()[1:]
+    except OSError:
+        return steps, success
+    for line in lines:
+        parts = line.split(",")
+        if len(parts) != 5:
+            continue
+        if parts[3] == "learner/env_steps":
+            steps = max(steps, int(float(parts[4])))
+        elif parts[3] == "eval/success_rate":
+            success = float(parts[4])
+    return steps, success
+
+
+# ----------------------------------------------------------------------------- executors
+class LocalExecutor:
+    """Cells as subprocesses of this process, at most ``parallel`` at once; one shared labeler."""
+
+    def __init__(self, spec: Spec, exp_dir: Path, parallel: int):
+        self.spec, self.exp_dir, self.parallel = spec, exp_dir, parallel
+        self.queue: deque[Cell] = deque()
+        self.running: dict[Cell, subprocess.Popen] = {}
+        self.labeler: subprocess.Popen | None = None
+        self.codes: dict[Cell, int] = {}
+
+    def start(self, cells: list[Cell]) -> None:
+        if any(self.spec.shares_labeler(c) for c in cells):
+            self._start_labeler()
+        self.queue.extend(cells)
+
+    def _start_labeler(self) -> None:
+        from experiments.cell import free_port
+
+        endpoint_file = self.exp_dir / "labeler.endpoint"
+        endpoint_file.unlink(missing_ok=True)
+        endpoint = f"tcp/127.0.0.1:{free_port()}"
+        cmd = [sys.executable, "-m", "services.labeler", "--router", "--profile", self.spec.profile,
+               "--endpoint-file", str(endpoint_file), f"labeler.name={self.spec.name}-labeler",
+               f"zenoh.router_listen=[{endpoint}]", f"zenoh.connect=[{endpoint}]", "run.follow_launcher=false",
+               *[f"labeler.{k}={v}" for k, v in self.spec.labeler.items()]]
+        log = open(self.exp_dir / "labeler.log", "ab")
+        self.labeler = subprocess.Popen(cmd, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+        log.close()
+        print(f"shared labeler ({self.spec.labeler.get('backend', 'oracle')}) on {endpoint}, "
+              f"log {self.exp_dir / 'labeler.log'}", flush=True)
+
+    def poll(self) -> dict[Cell, int]:
+        """Start what may start; the cells that ended since the last poll, with their exit codes."""
+        ended = {}
+        for cell, proc in list(self.running.items()):
+            if proc.poll() is not None:
+                ended[cell] = proc.returncode
+                del self.running[cell]
+        if self.labeler is not None and self.labeler.poll() is not None:
+            raise RuntimeError(f"the shared labeler exited with code {self.labeler.returncode}; "
+                               f"see {self.exp_dir / 'labeler.log'}")
+        while self.queue and len(self.running) < self.parallel:
+            cell = self.queue.popleft()
+            (self.exp_dir / cell.path).mkdir(parents=True, exist_ok=True)
+            log = open(self.exp_dir / cell.path / "cell.log", "ab")       # the launcher's output
+            self.running[cell] = subprocess.Popen(
+                [sys.executable, "-m", "experiments.cell", str(self.exp_dir), str(cell.path), "--labeler-wait-s", "120"],
+                cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+            log.close()
+        return ended
+
+    def busy(self) -> bool:
+        return bool(self.queue or self.running)
+
+    def stop(self) -> None:
+        for proc in self.running.values():
+            proc.send_signal(signal.SIGTERM)          # the launcher stops; checkpoints stay: resumable
+        for proc in self.running.values():
+            try:
+                proc.wait(60)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+        self.running.clear()
+        self.queue.clear()
+        if self.labeler is not None and self.labeler.poll() is None:
+            self.labeler.send_signal(signal.SIGTERM)
+            try:
+                self.labeler.wait(30)
+            except subprocess.TimeoutExpired:
+                self.labeler.kill()
+        (self.exp_dir / "labeler.endpoint").unlink(missing_ok=True)
+
+
+class SlurmExecutor:
+    """An array job for the cells, one labeler job; Slurm places and requeues, this process watches."""
+
+    def __init__(self, spec: Spec, exp_dir: Path, parallel: int, options: dict, env: dict | None = None):
+        self.spec, self.exp_dir, self.parallel = spec, exp_dir, parallel
+        self.options = {**spec.slurm, **{k: v for k, v in options.items() if v}}
+        self.env = env or dict(os.environ)
+        self.folder = exp_dir / "slurm"
+        self.folder.mkdir(exist_ok=True)
+        self.cells: list[Cell] = []
+        self.array_job: str | None = None
+        self.labeler_job: str | None = None
+
+    def _sbatch(self, script: Path) -> str:
+        out = subprocess.run(["sbatch", "--parsable", str(script)], env=self.env, capture_output=True, text=True)
+        if out.returncode != 0:
+            raise RuntimeError(f"sbatch {script} failed: {out.stderr.strip()}")
+        return out.stdout.strip().split(";")[0]
+
+    def _header(self, name: str, opts: dict, output: str) -> list[str]:
+        lines = ["#!/bin/bash", f"#SBATCH --job-name={name}", f"#SBATCH --output={output}", f"#SBATCH --chdir={ROOT}"]
+        for key, flag in (("partition", "partition"), ("time", "time"), ("account", "account"),
+                          ("cpus_per_task", "cpus-per-task"), ("mem", "mem"), ("gres", "gres")):
+            if opts.get(key):
+                lines.append(f"#SBATCH --{flag}={opts[key]}")
+        lines += [f"#SBATCH {x}" for x in opts.get("extra", [])]
+        return lines
+
+    def start(self, cells: list[Cell]) -> None:
+        self.cells = cells
+        py = shlex.quote(sys.executable)
+        if any(self.spec.shares_labeler(c) for c in cells) and not self._labeler_alive():
+            (self.exp_dir / "labeler.endpoint").unlink(missing_ok=True)
+            lab_opts = {**{k: v for k, v in self.options.items() if k in ("partition", "account", "time", "extra")},
+                        **self.options.get("labeler", {})}
+            if "gres" not in lab_opts and self.spec.labeler.get("backend", "oracle") in VLM_BACKENDS:
+                lab_opts["gres"] = "gpu:1"
+            port = int(self.options.get("labeler_port", 17447))
+            script = self.folder / "labeler.sbatch"
+            script.write_text("\n".join(self._header(f"{self.spec.name}-labeler", lab_opts,
+                                                     str(self.folder / "labeler-%j.out")) + [
+                f"exec {py} -m services.labeler --router --profile {self.spec.profile} "
+                f"--endpoint-file {shlex.quote(str(self.exp_dir / 'labeler.endpoint'))} "
+                f"labeler.name={self.spec.name}-labeler 'zenoh.router_listen=[tcp/0.0.0.0:{port}]' "
+                f"'zenoh.connect=[tcp/127.0.0.1:{port}]' run.follow_launcher=false "
+                + " ".join(shlex.quote(f"labeler.{k}={v}") for k, v in self.spec.labeler.items()), ""]))
+            self.labeler_job = self._sbatch(script)
+            (self.folder / "labeler.job").write_text(self.labeler_job)
+            print(f"labeler job {self.labeler_job} submitted", flush=True)
+        listing = self.folder / f"cells-{int(time.time())}.txt"
+        listing.write_text("".join(f"{c.path}\n" for c in cells))
+        grace = int(self.options.get("requeue_grace_s", 120))
+        opts = {k: v for k, v in self.options.items() if k != "labeler"}
+        script = self.folder / "cells.sbatch"
+        script.write_text("\n".join(self._header(f"{self.spec.name}-cells", opts, str(self.folder / "cell-%A_%a.out")) + [
+            f"#SBATCH --array=0-{len(cells) - 1}%{self.parallel}", "#SBATCH --requeue",
+            f"#SBATCH --signal=B:USR1@{grace}",
+            "# near the time limit: stop the run (its checkpoints stay), requeue; the requeued job resumes",
+            "trap 'kill -TERM $child; wait $child; scontrol requeue $SLURM_JOB_ID' USR1",
+            f"{py} -m experiments.cell {shlex.quote(str(self.exp_dir))} --list {shlex.quote(str(listing))} "
+            "--index $SLURM_ARRAY_TASK_ID &", "child=$!", "wait $child", "code=$?", "wait $child 2>/dev/null",
+            "exit $code", ""]))
+        self.array_job = self._sbatch(script)
+        print(f"cells array job {self.array_job}: {len(cells)} tasks, at most {self.parallel} at once "
+              f"(sbatch script {script})", flush=True)
+
+    def _labeler_alive(self) -> bool:
+        job = self.folder / "labeler.job"
+        if not job.exists():
+            return False
+        self.labeler_job = job.read_text().strip()
+        return bool(self._squeue(self.labeler_job))
+
+    def _squeue(self, job: str) -> list[str]:
+        out = subprocess.run(["squeue", "-h", "-j", job, "-o", "%i %T"], env=self.env, capture_output=True, text=True)
+        return [ln for ln in out.stdout.splitlines() if ln.strip()] if out.returncode == 0 else []
+
+    def poll(self) -> dict[Cell, int]:
+        ended = {}
+        if self.array_job and not self._squeue(self.array_job):
+            for cell in self.cells:
+                st = state(self.spec, cell, self.exp_dir)
+                ended[cell] = 0 if st == "done" else (EXIT_INTERRUPTED if st == "interrupted" else 1)
+            self.array_job = None
+        if self.labeler_job and self.array_job and not self._squeue(self.labeler_job):
+            raise RuntimeError(f"the labeler job {self.labeler_job} ended; see {self.folder}/labeler-*.out")
+        return ended
+
+    def busy(self) -> bool:
+        return self.array_job is not None
+
+    def stop(self, cells_too: bool = False) -> None:
+        jobs = [j for j in (self.labeler_job, self.array_job if cells_too else None) if j]
+        if jobs:
+            subprocess.run(["scancel", *jobs], env=self.env, capture_output=True)
+        (self.exp_dir / "labeler.endpoint").unlink(missing_ok=True)
+
+
+# ----------------------------------------------------------------------------- the runner
+def run(spec: Spec, exp_dir: Path, executor, scale: float, every_s: float, stop_flag: list[bool]) -> int:
+    cells = spec.cells()
+    states = {c: state(spec, c, exp_dir) for c in cells}
+    todo = [c for c in cells if states[c] not in ("done", "running")]
+    for c in cells:
+        print(f"  {states[c]:<11} {c.path}", flush=True)
+    elsewhere = [c for c in cells if states[c] == "running"]
+    if elsewhere:
+        print(f"{len(elsewhere)} cell(s) run in another process now: left alone", flush=True)
+    total, done0 = len(cells), sum(s == "done" for s in states.values())
+    print(f"experiment {spec.name}: {total} cells, {done0} done, {len(todo)} to run "
+          f"(budget {scaled(spec.budget, scale)} env steps each, scale {scale})", flush=True)
+    if not todo:
+        return 0
+    executor.start(todo)
+    t0, last_print, failed = time.monotonic(), 0.0, []
+    budget = scaled(spec.budget, scale)
+    try:
+        while executor.busy():
+            if stop_flag[0]:
+                print("interrupted: stopping the running cells (they resume on the next run)", flush=True)
+                executor.stop(cells_too=True) if isinstance(executor, SlurmExecutor) else executor.stop()
+                return EXIT_INTERRUPTED
+            for cell, code in executor.poll().items():
+                st = state(spec, cell, exp_dir)
+                print(f"  {st:<11} {cell.path} (exit {code})", flush=True)
+                if st != "done" and code != EXIT_BUSY:
+                    failed.append(cell)
+            now = time.monotonic()
+            if now - last_print >= every_s:
+                last_print = now
+                progress = {c: _cell_progress(exp_dir, c) for c in todo}
+                steps = sum(min(s, budget) for s, _ in progress.values())
+                done = sum(state(spec, c, exp_dir) == "done" for c in cells)
+                rate = steps / max(now - t0, 1e-9)
+                left = (len(todo) * budget - steps) / rate if rate > 0 else float("nan")
+                lines = [f"[{now - t0:6.0f}s] {done}/{total} done | {steps}/{len(todo) * budget} env steps "
+                         f"({rate:.0f}/s) | ~{left / 60:.0f} min left"]
+                for c in todo:
+                    s, succ = progress[c]
+                    if 0 < s < budget:
+                        lines.append(f"    {str(c.path):<50} {s:>8} steps  success {succ if succ is not None else '-'}")
+                print("\n".join(lines), flush=True)
+            time.sleep(1.0)
+    finally:
+        executor.stop()
+    failed = [c for c in cells if state(spec, c, exp_dir) != "done"]
+    print(f"experiment {spec.name}: {total - len(failed)}/{total} cells done"
+          + (f"; not done: {', '.join(str(c.path) for c in failed)}" if failed else ""), flush=True)
+    return 1 if failed else 0
+
+
+def default_parallel(spec: Spec) -> int:
+    return int(spec.parallel or max(1, (os.cpu_count() or 2) // 2))
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(prog="python -m experiments.run", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("spec", type=Path, help="configs/experiments/<name>.yaml")
+    ap.add_argument("--executor", choices=("local", "slurm"), default="local")
+    ap.add_argument("--scale", type=float, default=1.0, help="multiply every budget (a CPU-only machine: e.g. 0.05)")
+    ap.add_argument("--parallel", type=int, default=None, help="cells at once (default: the spec's, else cores/2)")
+    ap.add_argument("--runs-dir", type=Path, default=Path("runs"))
+    ap.add_argument("--every", type=float, default=30.0, help="seconds between progress lines")
+    ap.add_argument("--dry-run", action="store_true", help="list the cells and their state; run nothing")
+    ap.add_argument("--no-report", action="store_true", help="do not aggregate and plot at the end")
+    slurm = ap.add_argument_group("slurm (override the spec's slurm section)")
+    for flag in ("partition", "time", "account", "cpus-per-task", "mem"):
+        slurm.add_argument(f"--{flag}", default=None)
+    slurm.add_argument("--sbatch", action="append", default=[], help="an extra #SBATCH line, e.g. --sbatch=--qos=high")
+    slurm.add_argument("--labeler-gres", default=None, help="the labeler job's --gres (default gpu:1 for a VLM)")
+    args = ap.parse_args()
+    try:
+        spec = load_spec(args.spec)
+        if args.scale <= 0:
+            raise SpecError("--scale must be > 0")
+        exp_dir = prepare(spec, args.runs_dir, args.scale, args.executor)
+    except SpecError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    if args.dry_run:
+        for c in spec.cells():
+            print(f"  {state(spec, c, exp_dir):<11} {c.path}")
+        return 0
+    parallel = args.parallel or default_parallel(spec)
+    if args.executor == "local":
+        executor = LocalExecutor(spec, exp_dir, parallel)
+    else:
+        opts = {"partition": args.partition, "time": args.time, "account": args.account,
+                "cpus_per_task": args.cpus_per_task, "mem": args.mem}
+        if args.sbatch:
+            opts["extra"] = [*spec.slurm.get("extra", []), *args.sbatch]
+        if args.labeler_gres:
+            opts["labeler"] = {**spec.slurm.get("labeler", {}), "gres": args.labeler_gres}
+        executor = SlurmExecutor(spec, exp_dir, parallel, opts)
+    stop_flag = [False]
+
+    def on_signal(signum, _frame):
+        stop_flag[0] = True
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    try:
+        code = run(spec, exp_dir, executor, args.scale, args.every, stop_flag)
+    except RuntimeError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    if code != EXIT_INTERRUPTED and not args.no_report:
+        try:
+            from experiments.report import report
+        except ImportError:
+            print("(no experiments.report: figures not made)", file=sys.stderr)
+        else:
+            print(f"report: {report(exp_dir)}", flush=True)
+    return code
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

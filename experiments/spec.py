@@ -1,0 +1,175 @@
+"""Experiment specs: tasks × methods × ablation axes × seeds, as data (configs/experiments/<name>.yaml).
+
+    name: main-comparison            # the folder runs/<name>/ (default: the file's stem)
+    profile: paper                   # the config profile every cell starts from
+    budget: 1000000                  # run.steps of every cell (× --scale)
+    tasks: [button-press, door-open]
+    methods: [sparse, dense, rl-vlm-f, vlm-pbrs]
+    seeds: 5                         # a count (0..n-1) or a list
+    axes:                            # optional: any config field → values; cells are their product
+      labeler.accuracy: [0.6, 0.8, 1.0]
+    overrides:                       # optional: config fields set in every cell
+      actors.count: 4
+    labeler: {backend: oracle}       # the shared labeler's settings (every run that uses labels asks it)
+    parallel: 2                      # local executor: runs at once (default: what fits this machine)
+    slurm: {partition: gpu, time: "24:00:00", account: lab, cpus_per_task: 8, extra: ["--qos=normal"],
+            labeler: {gres: "gpu:1", time: "48:00:00"}}
+    notes: free text (e.g. where the paper does not state a grid)
+
+One cell is one run, in its own folder ``runs/<name>/<task>/<method>[/<axis>=<value>,...]/seed-<n>/``
+with its resolved config and ``cell.json`` — any curve can be regenerated from the folder alone.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import itertools
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from common.config import Config, ConfigError, load_config
+from common.methods import METHODS
+
+SPEC_KEYS = {"name", "profile", "budget", "tasks", "methods", "seeds", "axes", "overrides", "labeler", "parallel",
+             "slurm", "notes"}
+
+
+class SpecError(ValueError):
+    """A spec that cannot run: the message names the field."""
+
+
+@dataclass(frozen=True)
+class Cell:
+    task: str
+    method: str
+    seed: int
+    axes: tuple[tuple[str, Any], ...] = ()      # (config field, value), in the spec's order
+
+    @property
+    def path(self) -> Path:
+        """The cell's folder inside the experiment's."""
+        parts = [self.task, self.method]
+        if self.axes:
+            parts.append(",".join(f"{k}={_fmt(v)}" for k, v in self.axes))
+        return Path(*parts, f"seed-{self.seed}")
+
+    def label(self) -> str:
+        return str(self.path)
+
+
+@dataclass
+class Spec:
+    name: str
+    profile: str
+    budget: int
+    tasks: list[str]
+    methods: list[str]
+    seeds: list[int]
+    axes: dict[str, list[Any]] = field(default_factory=dict)
+    overrides: dict[str, Any] = field(default_factory=dict)
+    labeler: dict[str, Any] = field(default_factory=lambda: {"backend": "oracle"})
+    parallel: int | None = None
+    slurm: dict[str, Any] = field(default_factory=dict)
+    notes: str = ""
+    source: str = ""                     # the file it came from
+
+    def cells(self) -> list[Cell]:
+        grid = list(itertools.product(*self.axes.values())) if self.axes else [()]
+        return [Cell(t, m, s, tuple(zip(self.axes, values)))
+                for t in self.tasks for m in self.methods for values in grid for s in self.seeds]
+
+    def cell_overrides(self, cell: Cell, scale: float) -> list[str]:
+        """The ``section.field=value`` overrides that make ``cell``'s config (from the profile)."""
+        out = [f"{k}={_yaml(v)}" for k, v in self.overrides.items()]
+        out += [f"labeler.{k}={_yaml(v)}" for k, v in self.labeler.items()]
+        out += [f"env.task={cell.task}", f"run.method={cell.method}", f"run.seed={cell.seed}",
+                f"run.steps={scaled(self.budget, scale)}"]
+        out += [f"{k}={_yaml(v)}" for k, v in cell.axes]
+        return out
+
+    def config(self, cell: Cell, scale: float, extra: list[str] = ()) -> Config:
+        return load_config(self.profile, [], [*self.cell_overrides(cell, scale), *extra])
+
+    def shares_labeler(self, cell: Cell) -> bool:
+        """Cells that use labels ask the experiment's shared labeler — unless an axis varies the
+        labeler itself (e.g. labeler.accuracy), then the cell runs its own."""
+        return METHODS[cell.method].uses_labels and not any(k.startswith("labeler.") for k, _ in cell.axes)
+
+
+def scaled(budget: int, scale: float) -> int:
+    return max(1, int(round(budget * scale)))
+
+
+def config_hash(cfg: Config) -> str:
+    """Of what the run computes: the resolved config without where it runs (name, folder, endpoints)."""
+    d = cfg.model_dump(mode="json")
+    for k in ("name", "runs_dir", "folder"):
+        d["run"].pop(k, None)
+    d.pop("zenoh", None)
+    d["labeler"].pop("name", None)
+    d["labeler"].pop("external", None)
+    return hashlib.sha256(yaml.safe_dump(d, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def load_spec(path: str | Path) -> Spec:
+    path = Path(path)
+    try:
+        raw = yaml.safe_load(path.read_text()) or {}
+    except (OSError, yaml.YAMLError) as e:
+        raise SpecError(f"{path}: {e}") from None
+    if not isinstance(raw, dict):
+        raise SpecError(f"{path}: a spec is a mapping (name, profile, budget, tasks, methods, seeds, ...)")
+    unknown = set(raw) - SPEC_KEYS
+    if unknown:
+        raise SpecError(f"{path}: unknown field(s) {', '.join(sorted(unknown))}; valid: {', '.join(sorted(SPEC_KEYS))}")
+    for need in ("budget", "tasks", "methods", "seeds"):
+        if need not in raw:
+            raise SpecError(f"{path}: {need} is missing")
+    seeds = raw["seeds"]
+    seeds = list(range(seeds)) if isinstance(seeds, int) else list(seeds)
+    spec = Spec(name=str(raw.get("name") or path.stem), profile=str(raw.get("profile", "paper")),
+                budget=int(raw["budget"]), tasks=list(_as_list(raw["tasks"])), methods=list(_as_list(raw["methods"])),
+                seeds=[int(s) for s in seeds], axes={k: list(_as_list(v)) for k, v in (raw.get("axes") or {}).items()},
+                overrides=dict(raw.get("overrides") or {}), labeler=dict(raw.get("labeler") or {"backend": "oracle"}),
+                parallel=raw.get("parallel"), slurm=dict(raw.get("slurm") or {}), notes=str(raw.get("notes", "")),
+                source=str(path))
+    check(spec)
+    return spec
+
+
+def check(spec: Spec) -> None:
+    """Every cell's config must load: a bad task, method, axis or value is found before anything runs."""
+    if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]*", spec.name):
+        raise SpecError(f"name {spec.name!r}: letters, digits, '.', '_', '-' only")
+    if spec.budget < 1 or not spec.seeds or not spec.tasks or not spec.methods:
+        raise SpecError("budget must be >= 1, and tasks, methods and seeds non-empty")
+    if len(set(spec.seeds)) != len(spec.seeds):
+        raise SpecError(f"seeds repeat: {spec.seeds}")
+    for key, values in spec.axes.items():
+        if not values:
+            raise SpecError(f"axes.{key}: no values")
+    for cell in spec.cells():
+        try:
+            spec.config(cell, 1.0)
+        except ConfigError as e:
+            raise SpecError(f"cell {cell.label()}: {e}") from None
+
+
+def _as_list(v: Any) -> list:
+    return v if isinstance(v, list) else [v]
+
+
+def _fmt(v: Any) -> str:
+    text = _yaml(v)
+    return re.sub(r"[^A-Za-z0-9._+-]", "_", text)
+
+
+def _yaml(v: Any) -> str:
+    """A value as an override's right-hand side (YAML flow style, one line)."""
+    if isinstance(v, str):
+        return v
+    return yaml.safe_dump(v, default_flow_style=True).strip().removesuffix("...").strip()
