@@ -18,7 +18,7 @@ PROFILE_ARG := $(if $(PROFILE),--profile $(PROFILE)) $(if $(DRY_RUN),--dry-run)
 
 export MUJOCO_GL ?= egl
 
-.PHONY: up down router test test-fast smoke bench bench-system bench-learner bench-relabel bench-labeler labeler install clean
+.PHONY: up down router test test-fast smoke experiment plot bench bench-system bench-learner bench-relabel bench-labeler labeler install clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -43,6 +43,15 @@ down:
 #   make up ARGS="zenoh.start_router=false"      (zenohd -c deploy/router.json5 does the same job)
 router: $(STAMP)
 	$(PY) -m services.router --profile paper $(ARGS)
+
+# An experiment (configs/experiments/<name>.yaml): every cell, resumable; its figures at the end.
+#   make experiment SPEC=configs/experiments/cpu.yaml [SCALE=0.5] [EXECUTOR=slurm] [ARGS="--partition cpu --time 24:00:00"]
+#   make plot EXP=cpu            (figures and report of runs/cpu/ again, e.g. while it runs)
+experiment: $(STAMP)
+	$(PY) -m experiments.run $(SPEC) $(if $(SCALE),--scale $(SCALE)) $(if $(EXECUTOR),--executor $(EXECUTOR)) $(ARGS)
+
+plot: $(STAMP)
+	$(PY) -m experiments.report runs/$(EXP)
 
 test: $(STAMP)
 	$(PY) -m pytest -q

@@ -40,6 +40,17 @@ EXIT_CHANGED = 65         # the folder holds a run of another config
 SLURM_VARS = ("SLURM_JOB_ID", "SLURM_ARRAY_JOB_ID", "SLURM_ARRAY_TASK_ID", "SLURM_JOB_NODELIST", "SLURMD_NODENAME")
 
 
+def die_with_parent() -> None:
+    """In a child (preexec_fn): SIGTERM it when the process that started it dies, even by SIGKILL —
+    so a killed runner leaves no cell or labeler behind (Linux; elsewhere a no-op)."""
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)   # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
 def experiment_spec(exp_dir: Path) -> tuple[Spec, float]:
     """The spec and scale an experiment folder was made with (``experiment.yaml``)."""
     meta = yaml.safe_load((exp_dir / "experiment.yaml").read_text())
@@ -139,7 +150,7 @@ def run_cell(exp_dir: Path, cell_path: str, labeler_wait_s: float) -> int:
     cfg_path = folder / "cell.yaml"          # the cell's whole config; the launcher copies it to config.yaml
     dump_config(cfg, cfg_path)
     cmd = [sys.executable, "-m", "services.up", "--profile", "paper", "--config", str(cfg_path)]
-    proc = subprocess.Popen(cmd, cwd=ROOT, env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=dict(os.environ, PYTHONUNBUFFERED="1"), preexec_fn=die_with_parent)
     forward = lambda signum, _frame: proc.send_signal(signum)   # noqa: E731 — the launcher stops cleanly
     signal.signal(signal.SIGTERM, forward)
     signal.signal(signal.SIGINT, forward)

@@ -38,7 +38,7 @@ from pathlib import Path
 
 import yaml
 
-from experiments.cell import EXIT_BUSY, ROOT, state
+from experiments.cell import ROOT, die_with_parent, state
 from experiments.spec import Cell, Spec, SpecError, load_spec, scaled
 
 EXIT_INTERRUPTED = 130
@@ -96,7 +96,7 @@ class LocalExecutor:
         self.codes: dict[Cell, int] = {}
 
     def start(self, cells: list[Cell]) -> None:
-        if any(self.spec.shares_labeler(c) for c in cells):
+        if any(self.spec.shares_labeler(c) for c in cells) and (self.labeler is None or self.labeler.poll() is not None):
             self._start_labeler()
         self.queue.extend(cells)
 
@@ -111,7 +111,8 @@ class LocalExecutor:
                f"zenoh.router_listen=[{endpoint}]", f"zenoh.connect=[{endpoint}]", "run.follow_launcher=false",
                *[f"labeler.{k}={v}" for k, v in self.spec.labeler.items()]]
         log = open(self.exp_dir / "labeler.log", "ab")
-        self.labeler = subprocess.Popen(cmd, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+        self.labeler = subprocess.Popen(cmd, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
+                                        preexec_fn=die_with_parent)
         log.close()
         print(f"shared labeler ({self.spec.labeler.get('backend', 'oracle')}) on {endpoint}, "
               f"log {self.exp_dir / 'labeler.log'}", flush=True)
@@ -132,7 +133,7 @@ class LocalExecutor:
             log = open(self.exp_dir / cell.path / "cell.log", "ab")       # the launcher's output
             self.running[cell] = subprocess.Popen(
                 [sys.executable, "-m", "experiments.cell", str(self.exp_dir), str(cell.path), "--labeler-wait-s", "120"],
-                cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+                cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, start_new_session=True, preexec_fn=die_with_parent)
             log.close()
         return ended
 
@@ -167,8 +168,7 @@ class SlurmExecutor:
         self.env = env or dict(os.environ)
         self.folder = exp_dir / "slurm"
         self.folder.mkdir(exist_ok=True)
-        self.cells: list[Cell] = []
-        self.array_job: str | None = None
+        self.arrays: dict[str, list[Cell]] = {}      # array job id -> its cells
         self.labeler_job: str | None = None
 
     def _sbatch(self, script: Path) -> str:
@@ -187,7 +187,6 @@ class SlurmExecutor:
         return lines
 
     def start(self, cells: list[Cell]) -> None:
-        self.cells = cells
         py = shlex.quote(sys.executable)
         if any(self.spec.shares_labeler(c) for c in cells) and not self._labeler_alive():
             (self.exp_dir / "labeler.endpoint").unlink(missing_ok=True)
@@ -220,8 +219,10 @@ class SlurmExecutor:
             f"{py} -m experiments.cell {shlex.quote(str(self.exp_dir))} --list {shlex.quote(str(listing))} "
             "--index $SLURM_ARRAY_TASK_ID &", "child=$!", "wait $child", "code=$?", "wait $child 2>/dev/null",
             "exit $code", ""]))
-        self.array_job = self._sbatch(script)
-        print(f"cells array job {self.array_job}: {len(cells)} tasks, at most {self.parallel} at once "
+        job = self._sbatch(script)
+        self.arrays[job] = list(cells)
+        (self.folder / "arrays").open("a").write(f"{job} {listing.name}\n")
+        print(f"cells array job {job}: {len(cells)} tasks, at most {self.parallel} at once "
               f"(sbatch script {script})", flush=True)
 
     def _labeler_alive(self) -> bool:
@@ -237,20 +238,19 @@ class SlurmExecutor:
 
     def poll(self) -> dict[Cell, int]:
         ended = {}
-        if self.array_job and not self._squeue(self.array_job):
-            for cell in self.cells:
+        for job in [j for j in self.arrays if not self._squeue(j)]:
+            for cell in self.arrays.pop(job):
                 st = state(self.spec, cell, self.exp_dir)
                 ended[cell] = 0 if st == "done" else (EXIT_INTERRUPTED if st == "interrupted" else 1)
-            self.array_job = None
-        if self.labeler_job and self.array_job and not self._squeue(self.labeler_job):
+        if self.labeler_job and self.arrays and not self._squeue(self.labeler_job):
             raise RuntimeError(f"the labeler job {self.labeler_job} ended; see {self.folder}/labeler-*.out")
         return ended
 
     def busy(self) -> bool:
-        return self.array_job is not None
+        return bool(self.arrays)
 
     def stop(self, cells_too: bool = False) -> None:
-        jobs = [j for j in (self.labeler_job, self.array_job if cells_too else None) if j]
+        jobs = [j for j in (self.labeler_job, *(self.arrays if cells_too else ())) if j]
         if jobs:
             subprocess.run(["scancel", *jobs], env=self.env, capture_output=True)
         (self.exp_dir / "labeler.endpoint").unlink(missing_ok=True)
@@ -269,22 +269,25 @@ def run(spec: Spec, exp_dir: Path, executor, scale: float, every_s: float, stop_
     total, done0 = len(cells), sum(s == "done" for s in states.values())
     print(f"experiment {spec.name}: {total} cells, {done0} done, {len(todo)} to run "
           f"(budget {scaled(spec.budget, scale)} env steps each, scale {scale})", flush=True)
-    if not todo:
+    if not todo and not elsewhere:
         return 0
     executor.start(todo)
-    t0, last_print, failed = time.monotonic(), 0.0, []
+    todo += elsewhere             # watched: if one ends unfinished (its runner died), it is run here
+    t0, last_print = time.monotonic(), 0.0
     budget = scaled(spec.budget, scale)
     try:
-        while executor.busy():
+        while executor.busy() or elsewhere:
             if stop_flag[0]:
                 print("interrupted: stopping the running cells (they resume on the next run)", flush=True)
                 executor.stop(cells_too=True) if isinstance(executor, SlurmExecutor) else executor.stop()
                 return EXIT_INTERRUPTED
+            for cell in [c for c in elsewhere if state(spec, c, exp_dir) != "running"]:
+                elsewhere.remove(cell)
+                if state(spec, cell, exp_dir) != "done":
+                    print(f"  resuming   {cell.path} (its other process ended)", flush=True)
+                    executor.start([cell])
             for cell, code in executor.poll().items():
-                st = state(spec, cell, exp_dir)
-                print(f"  {st:<11} {cell.path} (exit {code})", flush=True)
-                if st != "done" and code != EXIT_BUSY:
-                    failed.append(cell)
+                print(f"  {state(spec, cell, exp_dir):<11} {cell.path} (exit {code})", flush=True)
             now = time.monotonic()
             if now - last_print >= every_s:
                 last_print = now

@@ -1,0 +1,121 @@
+"""Experiments: specs, cells and the local executor end to end — killed mid-way, resumed without
+redoing finished cells, aggregated."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+
+from experiments.cell import locked, run_name
+from experiments.spec import SpecError, load_spec
+from tests.conftest import wait_for
+
+ROOT = Path(__file__).resolve().parent.parent
+TINY = ROOT / "configs" / "experiments" / "tiny.yaml"
+ENV = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
+
+
+def _spec(tmp_path, **fields):
+    raw = {**yaml.safe_load(TINY.read_text()), **fields}
+    path = tmp_path / f"{raw['name']}.yaml"
+    path.write_text(yaml.safe_dump(raw))
+    return path
+
+
+# ----------------------------------------------------------------------------- specs
+def test_cells_are_the_product_and_name_their_folders(tmp_path):
+    spec = load_spec(_spec(tmp_path, axes={"labeler.accuracy": [0.5, 1.0], "potential.loss": ["ce", "mae"]}))
+    cells = spec.cells()
+    assert len(cells) == 1 * 2 * 4 * 2                       # tasks × methods × axis grid × seeds
+    paths = {str(c.path) for c in cells}
+    assert "button-press/vlm-pbrs/labeler.accuracy=0.5,potential.loss=mae/seed-1" in paths
+    assert len(paths) == len(cells)
+    names = {run_name(spec, c) for c in cells}
+    assert len(names) == len(cells) and all("/" not in n for n in names)
+    c = next(c for c in cells if c.method == "vlm-pbrs")
+    assert not spec.shares_labeler(c)                         # the axis varies the labeler: its own
+    cfg = spec.config(c, scale=0.5)
+    assert cfg.run.steps == 300 and cfg.env.task == "button-press" and cfg.labeler.accuracy == c.axes[0][1]
+    plain = load_spec(_spec(tmp_path))
+    assert [plain.shares_labeler(c) for c in plain.cells()] == [False, False, True, True]
+
+
+@pytest.mark.parametrize("fields,match", [
+    ({"methods": ["sparse", "magic"]}, "run.method"),
+    ({"axes": {"labeler.acuracy": [1.0]}}, "acuracy"),
+    ({"tasks": ["no-such-task"]}, "no-such-task"),
+    ({"seeds": [1, 1]}, "repeat"),
+    ({"budgett": 5}, "unknown field"),
+])
+def test_a_bad_spec_is_refused_naming_the_field(tmp_path, fields, match):
+    with pytest.raises(SpecError, match=match):
+        load_spec(_spec(tmp_path, **fields))
+
+
+def test_every_shipped_spec_loads():
+    specs = sorted((ROOT / "configs" / "experiments").glob("*.yaml"))
+    assert specs
+    for path in specs:
+        spec = load_spec(path)
+        assert spec.cells(), path
+
+
+# ----------------------------------------------------------------------------- local executor
+def _runner(runs, *extra):
+    return subprocess.Popen([sys.executable, "-m", "experiments.run", str(TINY), "--runs-dir", str(runs),
+                             "--every", "5", *extra], cwd=ROOT, env=ENV, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+
+
+def _attempts(folder):
+    return len(json.loads((folder / "cell.json").read_text())["attempts"])
+
+
+@pytest.mark.system
+def test_tiny_experiment_killed_and_resumed(tmp_path):
+    runs = tmp_path / "runs"
+    exp = runs / "tiny"
+    spec = load_spec(TINY)
+    folders = [exp / c.path for c in spec.cells()]
+    pbrs = [f for f in folders if "vlm-pbrs" in str(f)]
+    first = _runner(runs, "--no-report")
+    # killed (SIGKILL) once the sparse cells are done and a vlm-pbrs cell has a checkpoint
+    ok = wait_for(lambda: any((f / "checkpoints" / "learner.pt").exists() for f in pbrs), 300)
+    first.kill()
+    out1, _ = first.communicate()
+    assert ok, out1[-3000:]
+    done_before = [f for f in folders if (f / "summary.json").exists()
+                   and json.loads((f / "summary.json").read_text())["status"] == "ok"]
+    assert len(done_before) >= 2, out1[-3000:]
+    # the killed runner's cells and labeler end with it: no lock is held a little later
+    assert wait_for(lambda: not any(locked(f) for f in folders if f.exists()), 90), "cells outlived their runner"
+    second = _runner(runs)
+    out2, _ = second.communicate(timeout=600)
+    assert second.returncode == 0, out2[-4000:]
+    for f in folders:
+        s = json.loads((f / "summary.json").read_text())
+        assert s["status"] == "ok" and s["env_steps"] == 600, (f, s)
+    for f in done_before:
+        assert _attempts(f) == 1, f                         # a finished cell is not run again
+    resumed = [f for f in pbrs if f not in done_before]
+    assert resumed
+    for f in resumed:
+        assert _attempts(f) == 2
+        assert "resumed from" in (f / "logs" / "learner.log").read_text()
+        assert json.loads((f / "summary.json").read_text())["labels"] > 0     # the shared labeler answered
+    # the report: one curve per method (2 seeds each), on the common grid
+    import csv
+
+    rows = list(csv.DictReader(open(exp / "analysis" / "curves.csv")))
+    curves = {(r["task"], r["method"], r["metric"]) for r in rows}
+    assert {m for _, m, _ in curves} == {"sparse", "vlm-pbrs"}, curves
+    for key in curves:
+        points = [r for r in rows if (r["task"], r["method"], r["metric"]) == key]
+        assert len(points) == len({r["env_step"] for r in points}) >= 3, (key, points)
+    assert (exp / "analysis" / "report.md").exists()
