@@ -1,0 +1,1 @@
+"""Experiments: sweeps of seeds × methods × tasks × ablation axes, their aggregation and figures."""

@@ -1,0 +1,302 @@
+"""An experiment's report: its curves, statistics and figures, from the folder alone.
+
+    python -m experiments.report runs/<experiment> [--out DIR]     # default DIR: runs/<experiment>/analysis/
+
+Writes into DIR
+  curves.csv        every aggregated curve point: task, method, axes, env_step, metric, mean, sem, n_seeds
+  per_seed.csv      each seed's interpolated value at every grid step it reached
+  summary.csv       per (task, method, axes): final return / success, steps to first success and to
+                    success >= 0.8, AUC, IQM [95 % CI], seeds used, cells found
+  curves_return.png/.pdf, curves_success.png/.pdf   one panel per task, mean ± SEM per method (and axis value)
+  iqm.png/.pdf      IQM and its bootstrap CI of final return, final success and AUC, per task
+  report.md         the figures, a table per task, how the curves were aligned, the cells left out
+and prints a short table. ``report(experiment_dir)`` does the same from Python (the sweep runner calls it
+at the end of an experiment) and returns the report.md path.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import pandas as pd  # noqa: E402
+from matplotlib.colors import to_rgb  # noqa: E402
+
+from experiments.aggregate import (DEFAULT_REPS, DEFAULT_SNAP, METHOD_ORDER, RETURN, SUCCESS,  # noqa: E402
+                                   SUCCESS_THRESHOLD, Aggregate, aggregate)
+
+# One colour per method in every figure (the paper draws VLM-PBRS in green); other methods take the rest.
+METHOD_COLORS = {"sparse": "#1f77b4", "dense": "#ff7f0e", "rl-vlm-f": "#d62728", "vlm-pbrs": "#2ca02c"}
+_SPARE_COLORS = ("#9467bd", "#8c564b", "#e377c2", "#7f7f7f", "#bcbd22", "#17becf")
+_LINESTYLES = ("-", "--", ":", "-.")
+assert tuple(METHOD_COLORS) == METHOD_ORDER
+
+FIGURES = ("curves_return", "curves_success", "iqm")
+
+
+def method_color(method: str, methods: list[str]) -> str:
+    """The method's colour: fixed for the paper's four, the spare ones in order of the others' names."""
+    if method in METHOD_COLORS:
+        return METHOD_COLORS[method]
+    others = sorted(m for m in set(methods) if m not in METHOD_COLORS)
+    return _SPARE_COLORS[others.index(method) % len(_SPARE_COLORS)] if method in others else _SPARE_COLORS[0]
+
+
+def line_styles(summary: pd.DataFrame) -> dict[tuple[str, str], tuple[tuple[float, float, float], str]]:
+    """(method, axes) → (colour, linestyle): the method's colour, lighter and dashed for each further axis value."""
+    methods = list(summary["method"].unique()) if len(summary) else []
+    styles = {}
+    for method in methods:
+        variants = sorted(set(summary.loc[summary["method"] == method, "axes"]), key=_axes_sort_key)
+        base = np.array(to_rgb(method_color(method, methods)))
+        for i, axes in enumerate(variants):
+            light = 0.55 * i / max(len(variants) - 1, 1)
+            styles[(method, axes)] = (tuple(base + (1 - base) * light), _LINESTYLES[i % len(_LINESTYLES)])
+    return styles
+
+
+def _axes_sort_key(axes: str) -> tuple:
+    """No axes first, then by value (numbers numerically)."""
+    out = []
+    for item in axes.split(",") if axes else []:
+        _, _, v = item.partition("=")
+        try:
+            out.append((0, float(v), ""))
+        except ValueError:
+            out.append((1, 0.0, v))
+    return tuple(out)
+
+
+def _task_grid(n: int) -> tuple[int, int]:
+    cols = min(n, 3)
+    return max(1, math.ceil(n / max(cols, 1))), max(cols, 1)
+
+
+def _save(fig, out: Path, name: str) -> None:
+    fig.savefig(out / f"{name}.png", dpi=130, bbox_inches="tight")
+    fig.savefig(out / f"{name}.pdf", bbox_inches="tight")
+    plt.close(fig)
+
+
+def plot_curves(agg: Aggregate, metric: str, out: Path, name: str) -> None:
+    tasks = sorted(agg.grids)
+    rows, cols = _task_grid(len(tasks))
+    fig, axs = plt.subplots(rows, cols, figsize=(4.6 * cols, 3.4 * rows), squeeze=False)
+    styles = line_styles(agg.summary)
+    curves = agg.curves[agg.curves["metric"] == metric]
+    for ax, task in zip(axs.flat, tasks):
+        rows_t = agg.summary[(agg.summary["task"] == task) & (agg.summary["n_seeds"] > 0)]
+        for _, g in rows_t.iterrows():
+            c = curves[(curves["task"] == task) & (curves["method"] == g["method"]) & (curves["axes"] == g["axes"])]
+            c = c.sort_values("env_step")
+            color, ls = styles[(g["method"], g["axes"])]
+            ax.plot(c["env_step"], c["mean"], color=color, ls=ls, lw=1.6, label=f"{g['label']} (n={g['n_seeds']})")
+            sem = c["sem"].fillna(0.0)
+            ax.fill_between(c["env_step"], c["mean"] - sem, c["mean"] + sem, color=color, alpha=0.2, lw=0)
+        ax.set_title(task)
+        ax.set_xlabel("env steps")
+        ax.set_ylabel("discounted return (sparse)" if metric == RETURN else "success rate")
+        if metric == SUCCESS:
+            ax.set_ylim(-0.03, 1.03)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="best")
+    for ax in list(axs.flat)[len(tasks):]:
+        ax.set_visible(False)
+    fig.suptitle(f"{agg.experiment}: mean ± SEM over seeds", fontsize=10)
+    fig.tight_layout()
+    _save(fig, out, name)
+
+
+def plot_iqm(agg: Aggregate, out: Path) -> None:
+    tasks = sorted(agg.grids)
+    panels = (("final_return", "IQM final return"), ("final_success", "IQM final success rate"),
+              ("auc_return", "IQM AUC (return)"))
+    fig, axs = plt.subplots(len(panels), max(len(tasks), 1), squeeze=False,
+                            figsize=(4.2 * max(len(tasks), 1), 1.2 + 0.45 * _max_groups(agg) * len(panels)))
+    styles = line_styles(agg.summary)
+    labels_of = lambda t: [f"{lab} (n={n})" for lab, n in agg.summary.loc[   # noqa: E731
+        (agg.summary["task"] == t) & (agg.summary["n_seeds"] > 0), ["label", "n_seeds"]].itertuples(index=False)]
+    same = all(labels_of(t) == labels_of(tasks[0]) for t in tasks)
+    for j, task in enumerate(tasks):
+        rows_t = agg.summary[(agg.summary["task"] == task) & (agg.summary["n_seeds"] > 0)].reset_index(drop=True)
+        for i, (col, title) in enumerate(panels):
+            ax = axs[i, j]
+            for k, g in rows_t.iterrows():
+                p, lo, hi = g[f"iqm_{col}"], g[f"iqm_{col}_lo"], g[f"iqm_{col}_hi"]
+                color = styles[(g["method"], g["axes"])][0]
+                ax.errorbar([p], [k], xerr=[[p - lo], [hi - p]], fmt="o", color=color, capsize=3)
+            ax.set_yticks(range(len(rows_t)))
+            ax.set_yticklabels(labels_of(task) if j == 0 or not same else [], fontsize=7)
+            ax.set_ylim(-0.6, len(rows_t) - 0.4)
+            ax.invert_yaxis()
+            ax.grid(axis="x", alpha=0.3)
+            ax.set_title(f"{task}: {title}", fontsize=9)
+    fig.suptitle(f"{agg.experiment}: interquartile mean, 95 % stratified-bootstrap CI (rliable)", fontsize=10)
+    fig.tight_layout()
+    _save(fig, out, "iqm")
+
+
+def _max_groups(agg: Aggregate) -> int:
+    ok = agg.summary[agg.summary["n_seeds"] > 0] if len(agg.summary) else agg.summary
+    return max([int((ok["task"] == t).sum()) for t in agg.grids] or [1])
+
+
+# ------------------------------------------------------------------------------------------------- text
+
+def _num(v: float, digits: int = 3) -> str:
+    return "–" if v is None or not np.isfinite(v) else f"{v:.{digits}g}"
+
+
+def _pm(mean: float, sem: float, digits: int = 3) -> str:
+    if mean is None or not np.isfinite(mean):
+        return "–"
+    if np.isfinite(sem) and sem < 1e-12 * max(1.0, abs(mean)):
+        sem = 0.0                     # seeds that agree up to rounding
+    return f"{_num(mean, digits)} ± {_num(sem, 2)}" if np.isfinite(sem) else _num(mean, digits)
+
+
+def _steps(mean: float, sem: float, never: float, n: int) -> str:
+    never = int(never) if np.isfinite(never) else 0
+    text = "never" if not np.isfinite(mean) else (f"{mean:,.0f}" + (f" ± {sem:,.0f}" if np.isfinite(sem) else ""))
+    return f"{text} (never: {never}/{n})" if never and np.isfinite(mean) else text
+
+
+def _ci(p: float, lo: float, hi: float) -> str:
+    return "–" if not np.isfinite(p) else f"{_num(p)} [{_num(lo)}, {_num(hi)}]"
+
+
+def table_rows(agg: Aggregate, task: str) -> list[list[str]]:
+    rows = []
+    for _, g in agg.summary[agg.summary["task"] == task].iterrows():
+        n = int(g["n_seeds"])
+        found = f"{n} ok / {int(g['n_cells'])} found" + (
+            f" / {int(g['n_expected'])} in spec" if np.isfinite(g.get("n_expected", math.nan)) else "")
+        if not n:
+            rows.append([g["label"], *["–"] * 7, found])
+            continue
+        rows.append([g["label"], _pm(g["final_return_mean"], g["final_return_sem"]),
+                     _pm(g["final_success_mean"], g["final_success_sem"]),
+                     _steps(g["first_success_mean"], g["first_success_sem"], g["first_success_never"], n),
+                     _steps(g["success80_mean"], g["success80_sem"], g["success80_never"], n),
+                     _pm(g["auc_return_mean"], g["auc_return_sem"]),
+                     _ci(g["iqm_final_return"], g["iqm_final_return_lo"], g["iqm_final_return_hi"]),
+                     _ci(g["iqm_auc_return"], g["iqm_auc_return_lo"], g["iqm_auc_return_hi"]), found])
+    return rows
+
+
+HEADER = ["method", "final return", "final success", "steps to first success",
+          f"steps to success ≥ {SUCCESS_THRESHOLD:g}", "AUC (return)", "IQM final return [95 % CI]",
+          "IQM AUC [95 % CI]", "seeds"]
+
+
+def _md_table(header: list[str], rows: list[list[str]]) -> list[str]:
+    esc = lambda s: str(s).replace("|", "\\|")   # noqa: E731
+    return ["| " + " | ".join(map(esc, header)) + " |", "|" + "---|" * len(header),
+            *("| " + " | ".join(map(esc, r)) + " |" for r in rows)]
+
+
+def markdown(agg: Aggregate) -> str:
+    n_ok = len(agg.used)
+    lines = [f"# Experiment {agg.experiment}", "",
+             f"{len(agg.cells)} cells found, {n_ok} finished ok and counted, {len(agg.excluded)} left out"
+             + (f", {len(agg.missing)} in the spec with no folder" if agg.missing else "") + ".", "",
+             "## How the curves were aligned and what is shown", "", agg.alignment, ""]
+    if n_ok:
+        lines += ["## Figures", "", "Discounted return on the sparse reward (the paper's y-axis):", "",
+                  "![discounted return](curves_return.png)", "", "Success rate:", "",
+                  "![success rate](curves_success.png)", "",
+                  "IQM with 95 % stratified-bootstrap confidence intervals:", "", "![IQM](iqm.png)", ""]
+    lines += ["## Results per task", "",
+              "Mean ± SEM over the counted seeds; steps are env steps; 'never' counts the seeds that never got "
+              "there (the mean is over the others).", ""]
+    for task in sorted(agg.summary["task"].unique()) if len(agg.summary) else []:
+        span = agg.summary[(agg.summary["task"] == task) & (agg.summary["n_seeds"] > 0)]
+        lines += [f"### {task}", ""]
+        if len(span):
+            lines += [f"AUC over env steps {span['auc_from'].min():,.0f}–{span['auc_to'].max():,.0f} "
+                      "(per group: the grid steps all its seeds reached); final = each seed's last evaluation, "
+                      f"at env steps {span['final_step_min'].min():,.0f}–{span['final_step_max'].max():,.0f}.", ""]
+        lines += [*_md_table(HEADER, table_rows(agg, task)), ""]
+    lines += ["## Cells left out of the statistics", ""]
+    if agg.excluded:
+        lines += _md_table(["cell", "status", "reason"],
+                           [[c.rel, c.status, (c.reason or "")[:200]] for c in agg.excluded])
+    else:
+        lines += ["None: every cell found finished ok."]
+    lines += [""]
+    if agg.missing:
+        lines += ["## Cells in the spec with no folder", "", *(f"- {m}" for m in agg.missing), ""]
+    lines += ["## Files", "", "- `curves.csv`: task, method, axes, env_step, metric, mean, sem, n_seeds",
+              "- `per_seed.csv`: each seed's interpolated value at each grid step it reached",
+              "- `summary.csv`: the statistics above, unrounded", ""]
+    return "\n".join(lines)
+
+
+def text_table(agg: Aggregate) -> str:
+    head = f"{'task':<16} {'method':<34} {'n':>3} {'final return':>16} {'final succ':>14} {'1st success':>12} {'AUC':>14}"
+    out = [head, "-" * len(head)]
+    for _, g in agg.summary.iterrows():
+        n = int(g["n_seeds"])
+        if not n:
+            out.append(f"{g['task']:<16} {g['label']:<34} {0:>3}   (no cell finished ok)")
+            continue
+        fs = "never" if not np.isfinite(g["first_success_mean"]) else f"{g['first_success_mean']:,.0f}"
+        out.append(f"{g['task']:<16} {g['label']:<34} {n:>3} {_pm(g['final_return_mean'], g['final_return_sem']):>16} "
+                   f"{_pm(g['final_success_mean'], g['final_success_sem']):>14} {fs:>12} "
+                   f"{_pm(g['auc_return_mean'], g['auc_return_sem']):>14}")
+    if agg.excluded:
+        out.append(f"left out: {len(agg.excluded)} cell(s): "
+                   + ", ".join(f"{c.rel} ({c.status})" for c in agg.excluded[:10])
+                   + (" …" if len(agg.excluded) > 10 else ""))
+    return "\n".join(out)
+
+
+def report(experiment_dir: Path, out: Path | None = None, *, grid_step: int | None = None,
+           snap: float = DEFAULT_SNAP, reps: int = DEFAULT_REPS, seed: int = 0, quiet: bool = False) -> Path:
+    """Aggregate ``experiment_dir``, write every output into ``out`` (default <experiment>/analysis/) and
+    return the path of report.md."""
+    experiment_dir = Path(experiment_dir)
+    out = Path(out) if out is not None else experiment_dir / "analysis"
+    out.mkdir(parents=True, exist_ok=True)
+    agg = aggregate(experiment_dir, grid_step=grid_step, snap=snap, reps=reps, seed=seed)
+    agg.curves.to_csv(out / "curves.csv", index=False)
+    agg.per_seed.to_csv(out / "per_seed.csv", index=False)
+    agg.summary.to_csv(out / "summary.csv", index=False)
+    if agg.used:
+        plot_curves(agg, RETURN, out, "curves_return")
+        plot_curves(agg, SUCCESS, out, "curves_success")
+        plot_iqm(agg, out)
+    path = out / "report.md"
+    path.write_text(markdown(agg))
+    if not quiet:
+        print(text_table(agg))
+        print(f"report: {path}")
+    return path
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m experiments.report", description=__doc__.split("\n\n")[0])
+    ap.add_argument("experiment", type=Path, help="the experiment folder, runs/<experiment>")
+    ap.add_argument("--out", type=Path, help="where to write (default: <experiment>/analysis/)")
+    ap.add_argument("--grid-step", type=int, help="grid spacing in env steps (default: the cells' eval.every_steps)")
+    ap.add_argument("--snap", type=float, default=DEFAULT_SNAP,
+                    help="evaluations within this fraction of the spacing are placed on the grid step (default %(default)s)")
+    ap.add_argument("--reps", type=int, default=DEFAULT_REPS, help="bootstrap resamples (default %(default)s)")
+    ap.add_argument("--seed", type=int, default=0, help="the bootstrap's random seed")
+    args = ap.parse_args(argv)
+    if not args.experiment.is_dir():
+        print(f"error: {args.experiment} is not a folder", file=sys.stderr)
+        return 2
+    report(args.experiment, args.out, grid_step=args.grid_step, snap=args.snap, reps=args.reps, seed=args.seed)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
