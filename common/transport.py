@@ -97,6 +97,7 @@ class Bus:
             raise ServiceFailure(f"router lost: no Zenoh router at {', '.join(settings.connect)} within "
                                  f"{settings.router_timeout_s:.0f}s of starting ({e})", EXIT_ROUTER_LOST) from None
         self.rejected = 0
+        self.last_error: str | None = None    # the error text of the last request's error reply
         self.dropped = 0          # messages a full queue had no room for (subscribe_queue)
         self._rejected_lock = threading.Lock()
         self._last_reject_log = 0.0
@@ -267,10 +268,11 @@ class Bus:
         if msg is not None:
             kwargs["payload"] = encode(msg)
         replies = self.session.get(key, **kwargs)
+        self.last_error = None
         for reply in replies:
             if reply.ok is None:
-                log.warning("%s: %s answered an error: %s", self.service, key,
-                            reply.err.payload.to_bytes().decode(errors="replace"))
+                self.last_error = reply.err.payload.to_bytes().decode(errors="replace")
+                log.warning("%s: %s answered an error: %s", self.service, key, self.last_error)
                 continue
             try:
                 return decode(reply.ok.payload.to_bytes(), expected)

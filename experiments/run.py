@@ -374,7 +374,7 @@ def main() -> int:
         except ImportError:
             print("(no experiments.report: figures not made)", file=sys.stderr)
         else:
-            print(f"report: {report(exp_dir)}", flush=True)
+            print(f"report: {report(exp_dir, quiet=True)}", flush=True)
     return code
 
 

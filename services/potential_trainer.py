@@ -21,10 +21,12 @@ from common import keys
 from common.config import Config
 from common.cores.potential import TrainerCore
 from common.messages import Credit, LabelReply, LabelRequest, TransitionChunk
-from common.runtime import Every, drain, fault_point, service_main
+from common.runtime import EXIT_CONFIG, Every, ServiceFailure, drain, fault_point, service_main
 from common.transport import Bus
 
 log = logging.getLogger("potential_trainer")
+REFUSED = "label_request:"     # how the labeler's refusal of a malformed request begins (common/cores/labeler.py)
+MAX_REFUSED = 3
 
 
 def query_labels(bus: Bus, cfg: Config, request: LabelRequest, labelers: set[str]) -> LabelReply | None:
@@ -32,7 +34,7 @@ def query_labels(bus: Bus, cfg: Config, request: LabelRequest, labelers: set[str
     Runs on a worker thread: the service loop keeps taking chunks meanwhile. ``labelers``: the
     liveliness tokens of the labelers of that name that are up (to say so when none is)."""
     key = keys.labeler_queries(cfg.labeler.name)
-    delay = 0.5
+    delay, refused = 0.5, 0
     while not bus.should_stop():
         reply = bus.request(key, request, LabelReply, cfg.labeler.timeout_s)
         if reply is not None:
@@ -40,6 +42,12 @@ def query_labels(bus: Bus, cfg: Config, request: LabelRequest, labelers: set[str
             if problem is None:
                 return reply
             bus.reject(key, problem)
+        # a labeler that refuses the request itself (not busy, not failing) will refuse it again:
+        # e.g. a labeler of another version. Waiting would hold the run at the sync gate forever.
+        refused = refused + 1 if (bus.last_error or "").startswith(REFUSED) else 0
+        if refused >= MAX_REFUSED:
+            raise ServiceFailure(f"the labeler {cfg.labeler.name!r} refuses this run's label requests "
+                                 f"({refused} times): {bus.last_error}", EXIT_CONFIG)
         log.warning("no labels from %s yet%s; retrying in %.1fs", key,
                     "" if labelers else f" (no labeler {cfg.labeler.name!r} is up)", delay)
         bus.stop.wait(delay)

@@ -139,7 +139,8 @@ def test_a_run_that_loses_its_router_says_so_and_exits(tmp_path):
     logs = {p.stem: p.read_text() for p in (tmp_path / "dependent" / "logs").glob("*.log")}
     for name in ("learner", "evaluator", "actor-0", "actor-1"):   # lost it, or never reached it (A ended first)
         assert "lost the Zenoh router" in logs[name] or "no Zenoh router at" in logs[name], logs[name][-1500:]
-        assert s["exit_codes"][name] == EXIT_ROUTER_LOST, s["exit_codes"]    # each said so itself, none was killed
+        # each said so itself, or stopped when its launcher (which lost the router too) asked: none was killed
+        assert s["exit_codes"][name] in (EXIT_ROUTER_LOST, 0), s["exit_codes"]
     assert took < 60
     print(f"run B stopped {took:.1f}s after run A ended; reason: {s['reason']}; exit codes {s['exit_codes']}")
 
@@ -147,7 +148,7 @@ def test_a_run_that_loses_its_router_says_so_and_exits(tmp_path):
 # ----------------------------------------------------------------------------- fuzz
 # Who takes what on each key in a smoke vlm-pbrs run with two actors: each invalid payload is
 # rejected (and counted) once by every receiver (credit: both actors, the trainer, the launcher).
-RECEIVERS = {"transitions": 2, "credit": 4, "policy": 3, "potential": 1, "metrics": 1, "control": 6}
+RECEIVERS = {"transitions": 2, "credit": 4, "policy": 2, "eval": 1, "potential": 1, "metrics": 1, "control": 6}
 
 
 def test_fuzzed_messages_on_every_key_are_all_counted_and_the_run_finishes_ok(tmp_path):
@@ -158,6 +159,7 @@ def test_fuzzed_messages_on_every_key_are_all_counted_and_the_run_finishes_ok(tm
     block = zenoh.CongestionControl.BLOCK
     targets = [("transitions", keys.transitions(run, "fuzzer"), TransitionChunk),
                ("credit", keys.credit(run), Credit), ("policy", keys.policy(run), Weights),
+               ("eval", keys.eval_policy(run), Weights),
                ("potential", keys.potential(run), Weights), ("metrics", keys.metrics(run, "fuzzer"), Metrics),
                ("control", keys.control(run), Control)]
     expected, sent, skipped = 0, 0, 0
@@ -165,7 +167,8 @@ def test_fuzzed_messages_on_every_key_are_all_counted_and_the_run_finishes_ok(tm
         assert _wait(lambda: any(v >= 1 for v in _metric(run_dir / "metrics.csv", "learner", "potential/version")),
                      240), "the run made no progress before the fuzz"
         # well-formed weights with wrong shapes and a huge version: decoded, then refused by the receiver
-        for name, key, kind in (("policy", keys.policy(run), "policy"), ("potential", keys.potential(run), "potential")):
+        for name, key, kind in (("policy", keys.policy(run), "policy"), ("eval", keys.eval_policy(run), "policy"),
+                                ("potential", keys.potential(run), "potential")):
             w = Weights(kind=kind, version=2**62, incarnation="intruder", tensors={"x": np.zeros(3, np.float32)})
             session.put(key, encode(w), congestion_control=block)
             expected += RECEIVERS[name]

@@ -312,3 +312,33 @@ def test_chunk_rows_split_keeps_each_episode_start_image_with_its_row():
 def test_label_noise_follows_the_run_seed_unless_set():
     assert load_config("smoke", overrides=["run.seed=3"]).labeler.seed == 3
     assert load_config("smoke", overrides=["run.seed=3", "labeler.seed=9"]).labeler.seed == 9
+
+
+def test_a_trainer_whose_labeler_refuses_its_requests_fails_instead_of_waiting_forever():
+    import threading
+
+    from common.runtime import EXIT_CONFIG, ServiceFailure
+    from services.potential_trainer import MAX_REFUSED, query_labels
+
+    class RefusingBus:
+        stop = threading.Event()
+        last_error = None
+        asked = 0
+
+        def should_stop(self):
+            return False
+
+        def request(self, *a, **k):
+            self.asked += 1
+            self.last_error = "label_request: env_step: Extra inputs are not permitted (1 errors)"
+            return None
+
+        def reject(self, *a):
+            pass
+
+    bus = RefusingBus()
+    bus.stop.wait = lambda s: None                       # no back-off sleeps in the test
+    cfg = load_config("smoke")
+    with pytest.raises(ServiceFailure, match="refuses this run's label requests") as e:
+        query_labels(bus, cfg, None, labelers={"x"})
+    assert e.value.code == EXIT_CONFIG and bus.asked == MAX_REFUSED

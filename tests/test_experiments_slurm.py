@@ -1,0 +1,67 @@
+"""The tiny experiment through the Slurm executor, on a real single-node Slurm this test starts:
+the cells run as an array job, the labeler as its own job that serves them, and a cell whose job
+is scancel'd resumes from its checkpoints when the same command runs again."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from experiments.spec import load_spec
+from tests.conftest import wait_for
+from tests.slurm_cluster import single_node_slurm
+
+ROOT = Path(__file__).resolve().parent.parent
+TINY = ROOT / "configs" / "experiments" / "tiny.yaml"
+pytestmark = pytest.mark.system
+
+
+def _runner(cluster, runs):
+    return subprocess.Popen([sys.executable, "-m", "experiments.run", str(TINY), "--executor", "slurm",
+                             "--runs-dir", str(runs), "--every", "10", "--no-report"],
+                            cwd=ROOT, env=dict(cluster.env, MUJOCO_GL="egl"), stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+
+
+def _info(folder):
+    return json.loads((folder / "cell.json").read_text())
+
+
+def test_tiny_experiment_on_slurm_scancel_and_resume(tmp_path):
+    runs = tmp_path / "runs"
+    exp = runs / "tiny"
+    folders = [exp / c.path for c in load_spec(TINY).cells()]
+    pbrs = [f for f in folders if "vlm-pbrs" in str(f)]
+    with single_node_slurm(tmp_path / "slurm") as cluster:
+        first = _runner(cluster, runs)
+        # a vlm-pbrs cell with a checkpoint: cancel its job, mid-run
+        ok = wait_for(lambda: any((f / "checkpoints" / "learner.pt").exists() and not (f / "summary.json").exists()
+                                  for f in pbrs), 400)
+        assert ok, first.communicate(timeout=60)[0][-3000:] if first.poll() is not None else "no checkpoint in time"
+        victim = next(f for f in pbrs if (f / "checkpoints" / "learner.pt").exists())
+        job = _info(victim)["attempts"][-1]["slurm_job_id"]
+        cluster.run("scancel", job)
+        out1, _ = first.communicate(timeout=600)
+        assert first.returncode == 1, out1[-3000:]               # a cell is not done: the run says so
+        assert "not done" in out1 and str(victim.relative_to(exp)) in out1
+        second = _runner(cluster, runs)
+        out2, _ = second.communicate(timeout=600)
+        assert second.returncode == 0, out2[-3000:]
+        assert not cluster.jobs(), cluster.jobs()                 # the labeler job was stopped at the end
+    for f in folders:
+        s = json.loads((f / "summary.json").read_text())
+        assert s["status"] == "ok" and s["env_steps"] == 600, (f, s)
+        attempts = _info(f)["attempts"]
+        assert all(a.get("slurm_job_id") for a in attempts), attempts        # every attempt ran under Slurm
+    victim_attempts = _info(victim)["attempts"]
+    assert len(victim_attempts) == 2 and victim_attempts[0]["slurm_job_id"] != victim_attempts[1]["slurm_job_id"]
+    assert "resumed from" in (victim / "logs" / "learner.log").read_text()
+    others = [f for f in folders if f != victim]
+    assert all(len(_info(f)["attempts"]) == 1 for f in others)            # finished cells are not run again
+    for f in pbrs:          # the labeler job served the cell jobs: no labeler of their own, labels all the same
+        assert _info(f)["shared_labeler"] and not (f / "logs" / "labeler.log").exists()
+        assert json.loads((f / "summary.json").read_text())["labels"] > 0
+    labeler_out = "".join(p.read_text() for p in (exp / "slurm").glob("labeler-*.out"))
+    assert "answering on pbrs/labeler/tiny-labeler/pairs" in labeler_out
