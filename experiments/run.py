@@ -258,7 +258,7 @@ class SlurmExecutor:
 
 # ----------------------------------------------------------------------------- the runner
 def run(spec: Spec, exp_dir: Path, executor, scale: float, every_s: float, stop_flag: list[bool]) -> int:
-    cells = spec.cells()
+    cells = spec.selected()
     states = {c: state(spec, c, exp_dir) for c in cells}
     todo = [c for c in cells if states[c] not in ("done", "running")]
     for c in cells:
@@ -325,6 +325,7 @@ def main() -> int:
     ap.add_argument("--parallel", type=int, default=None, help="cells at once (default: the spec's, else cores/2)")
     ap.add_argument("--runs-dir", type=Path, default=Path("runs"))
     ap.add_argument("--every", type=float, default=30.0, help="seconds between progress lines")
+    ap.add_argument("--methods", default=None, help="only these methods' cells, e.g. sparse,vlm-pbrs (part of a sweep)")
     ap.add_argument("--dry-run", action="store_true", help="list the cells and their state; run nothing")
     ap.add_argument("--no-report", action="store_true", help="do not aggregate and plot at the end")
     slurm = ap.add_argument_group("slurm (override the spec's slurm section)")
@@ -335,6 +336,12 @@ def main() -> int:
     args = ap.parse_args()
     try:
         spec = load_spec(args.spec)
+        if args.methods:
+            only = args.methods.split(",")
+            unknown = sorted(set(only) - set(spec.methods))
+            if unknown:
+                raise SpecError(f"--methods: {', '.join(unknown)} not in the spec's {spec.methods}")
+            spec.only_methods = only
         if args.scale <= 0:
             raise SpecError("--scale must be > 0")
         exp_dir = prepare(spec, args.runs_dir, args.scale, args.executor)
@@ -342,7 +349,7 @@ def main() -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     if args.dry_run:
-        for c in spec.cells():
+        for c in spec.selected():
             print(f"  {state(spec, c, exp_dir):<11} {c.path}")
         return 0
     parallel = args.parallel or default_parallel(spec)

@@ -76,11 +76,16 @@ class Spec:
     slurm: dict[str, Any] = field(default_factory=dict)
     notes: str = ""
     source: str = ""                     # the file it came from
+    only_methods: list[str] | None = None   # run only these methods' cells (the others stay as they are)
 
     def cells(self) -> list[Cell]:
         grid = list(itertools.product(*self.axes.values())) if self.axes else [()]
         return [Cell(t, m, s, tuple(zip(self.axes, values)))
                 for t in self.tasks for m in self.methods for values in grid for s in self.seeds]
+
+    def selected(self) -> list[Cell]:
+        """The cells this invocation runs (all, or those of ``only_methods``)."""
+        return [c for c in self.cells() if self.only_methods is None or c.method in self.only_methods]
 
     def cell_overrides(self, cell: Cell, scale: float) -> list[str]:
         """The ``section.field=value`` overrides that make ``cell``'s config (from the profile)."""
