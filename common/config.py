@@ -190,8 +190,10 @@ class SACSettings(_Section):
 
 
 class EvalSettings(_Section):
-    every_steps: int = Field(10_000, ge=1)
+    every_steps: int = Field(10_000, ge=1)     # evaluated at each multiple of it, and at run.steps
     episodes: int = Field(10, ge=1)
+    # at the budget the launcher waits up to this long for the evaluation at run.steps before it stops
+    final_wait_s: float = Field(300.0, ge=0)
 
 
 class Config(_Section):
@@ -360,10 +362,15 @@ def parse_override(item: str) -> tuple[str, Any]:
     return key.strip(), value
 
 
+def resolve_profile(profile: str | None = None) -> str:
+    """The profile a config is built from: the one asked for, else $PBRS_PROFILE, else the default."""
+    return profile or os.environ.get("PBRS_PROFILE") or default_profile()
+
+
 def load_config(profile: str | None = None, files: list[str | Path] = (), overrides: list[str] = ()) -> Config:
     """Build the config from profile, files and ``a.b=c`` overrides; raise ConfigError if invalid."""
     tree: dict[str, Any] = {}
-    profile = profile or os.environ.get("PBRS_PROFILE") or default_profile()
+    profile = resolve_profile(profile)
     if profile != "paper":
         path = CONFIG_DIR / f"{profile}.yaml"
         if not path.exists():

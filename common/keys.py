@@ -38,6 +38,11 @@ def policy(run: str) -> str:
     return f"{_ns(run)}/weights/policy"
 
 
+def eval_policy(run: str) -> str:
+    """The learner's evaluation snapshots: π_θ at exactly each evaluation env step (common/cores/evaluator.py)."""
+    return f"{_ns(run)}/weights/eval"
+
+
 def potential(run: str) -> str:
     return f"{_ns(run)}/weights/potential"
 
@@ -114,7 +119,10 @@ TOPOLOGY: tuple[Link, ...] = (
     Link("pbrs/<run>/credit", "Credit", "pub/sub", ("learner",), ("actor", "potential_trainer", "launcher"),
          "actors: bounded lag; trainer: the K clock; launcher: the budget"),
     Link("pbrs/<run>/weights/policy", "Weights(kind=policy)", "pub/sub + queryable for late joiners",
-         ("learner",), ("actor", "evaluator")),
+         ("learner",), ("actor",)),
+    Link("pbrs/<run>/weights/eval", "Weights(kind=policy, meta.eval)", "pub/sub, blocking + queryable (newest)",
+         ("learner",), ("evaluator",), "a snapshot at each multiple of eval.every_steps and at the budget, "
+         "after the updates owed up to it; the evaluator takes every one, in order"),
     Link("pbrs/<run>/weights/potential", "Weights(kind=potential)", "pub/sub + queryable for late joiners",
          ("potential_trainer",), ("learner",), "the learner relabels Φ"),
     Link("pbrs/labeler/<name>/pairs", "LabelRequest → LabelReply", "queryable (request/reply)",

@@ -1,26 +1,29 @@
 """Evaluator service: deterministic-policy episodes on the sparse reward, every ``eval.every_steps``.
 
-The shell around ``common.cores.evaluator``: it takes the newest policy π_θ over Zenoh, evaluates
-it when the schedule says so, and reports what the paper reports (discounted sparse return and
-success rate) at the policy's env step.
+The shell around ``common.cores.evaluator``: it takes the learner's evaluation snapshots — a policy
+at exactly each multiple of ``eval.every_steps`` and at the budget (``pbrs/<run>/weights/eval``) —
+from a bounded queue, every one in order, evaluates each and reports what the paper reports
+(discounted sparse return and success rate, and each episode's) at the snapshot's env step.
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
+import queue
 import threading
 
 import torch
 
 from common import keys
 from common.config import Config
-from common.cores.evaluator import EvalSchedule, evaluate
+from common.cores.evaluator import EvalSchedule, eval_steps, evaluate
 from common.envs import TaskEnv
+from common.messages import Weights
 from common.runtime import fault_point, service_main
 from common.sac import Actor
-from common.transport import Bus, LatestWeights
-from common.weights import state_dict_of, weights_template
+from common.transport import Bus
+from common.weights import check_weights, state_dict_of, weights_template
 
 log = logging.getLogger("evaluator")
 
@@ -32,24 +35,44 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
                   observation=cfg.env.observation)
     bus = Bus(cfg.zenoh, run, "evaluator", stop=stop, **cfg.bus_options())
     pi = Actor(env.obs_dim, env.act_dim, env.action_low, env.action_high, cfg.sac.hidden, cfg.sac.layers)
-    source = LatestWeights(bus, keys.policy(run), "policy", weights_template(pi.state_dict()))
-    source.fetch()
-    schedule = EvalSchedule(cfg.eval.every_steps)
+    template = weights_template(pi.state_dict())
+    key = keys.eval_policy(run)
+    # room for every snapshot of the run (and a restarted learner's repeats): none is dropped
+    snapshots: queue.Queue[Weights] = bus.subscribe_queue(
+        key, Weights, maxsize=len(eval_steps(cfg.eval.every_steps, cfg.run.steps)) + 8)
+    newest = bus.request(key, None, Weights, timeout_s=2.0)     # a restarted evaluator: the one it may have missed
+    schedule = EvalSchedule()
+
+    def run_eval(w: Weights) -> None:
+        problem = check_weights(w, "policy", template)
+        if problem is not None:
+            bus.reject(key, problem)
+            return
+        if not schedule.due(w.env_steps):      # evaluated already
+            return
+        pi.load_state_dict(state_dict_of(w))
+        result, episodes = evaluate(env, pi, cfg.eval.episodes, cfg.sac.gamma)
+        schedule.done(w.env_steps)
+        for values in episodes:                # one row per episode in metrics.csv, at the snapshot's step
+            bus.metrics(w.env_steps, values, block=True, with_rejected=False)
+        result["eval/policy_version"] = float(w.meta.get("policy_version", w.version))
+        result["eval/updates"] = float(w.meta.get("updates", 0))
+        result["eval/count"] = float(schedule.count)
+        result["eval/snapshots_dropped"] = float(bus.dropped)
+        bus.metrics(w.env_steps, result, block=True)
+        log.info("eval at %d env steps (%s updates): discounted return %.3f, success %.2f", w.env_steps,
+                 w.meta.get("updates", "?"), result["eval/return_discounted"], result["eval/success_rate"])
+
     try:
+        if newest is not None:
+            run_eval(newest)
         while not bus.should_stop():
             fault_point("evaluator", "loop")
-            w = source.take_new()
-            if w is None or not schedule.due(w.env_steps):
-                stop.wait(0.2)
+            try:
+                w = snapshots.get(timeout=0.2)
+            except queue.Empty:
                 continue
-            pi.load_state_dict(state_dict_of(w))
-            result = evaluate(env, pi, cfg.eval.episodes, cfg.sac.gamma)
-            schedule.done(w.env_steps)
-            result["eval/policy_version"] = float(w.version)
-            result["eval/count"] = float(schedule.count)
-            bus.metrics(w.env_steps, result)
-            log.info("eval at %d env steps (policy v%d): discounted return %.3f, success %.2f",
-                     w.env_steps, w.version, result["eval/return_discounted"], result["eval/success_rate"])
+            run_eval(w)
     finally:
         env.close()
         bus.close()

@@ -76,9 +76,9 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
     own_runs = set() if standalone else {cfg.run.name}
 
     def report() -> None:
-        for run, values in core.report(own_runs, bus.rejected, time.monotonic()).items():
+        for run, (env_step, values) in core.report(own_runs, bus.rejected, time.monotonic()).items():
             bus.publish(keys.metrics(run, "labeler"),
-                        Metrics(source="labeler", env_step=0, wall_time=time.time(), values=values), block=True)
+                        Metrics(source="labeler", env_step=env_step, wall_time=time.time(), values=values), block=True)
 
     log.info("labeler %r (%s backend%s) answering on %s", cfg.labeler.name, backend.name,
              f", model {cfg.labeler.model}" if core.vlm else "", key)

@@ -1,8 +1,9 @@
 """Learner service: the shell around ``common.cores.learner.LearnerCore``.
 
 It owns the Zenoh side and the loop: transition chunks from every actor into the core, the newest
-potential Φ from the trainer, Credit and policy weights out, metrics every ``run.report_every_s``,
-checkpoints every ``run.checkpoint_every_steps``. The logic (replay ratio, the sync gate, credit,
+potential Φ from the trainer, Credit and policy weights out, the evaluation snapshots out on their own
+key (blocking: the evaluator takes every one), metrics every ``run.report_every_s``, checkpoints every
+``run.checkpoint_every_steps``. The logic (replay ratio, the sync gate, evaluation steps, credit,
 policy cadence) is the core's.
 """
 
@@ -37,6 +38,7 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
     potential = (LatestWeights(bus, keys.potential(run), "potential", weights_template(preference_model(cfg).state_dict()))
                  if cfg.uses_labels else None)
     bus.serve_latest(keys.policy(run), lambda: core.policy_msg)
+    bus.serve_latest(keys.eval_policy(run), lambda: core.eval_msg)
     if potential is not None:
         potential.fetch()
 
@@ -68,6 +70,9 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
                     bus.metrics(*done)
             if core.can_update():
                 info = core.update()
+            snapshot = core.eval_snapshot()
+            if snapshot is not None:
+                bus.publish(keys.eval_policy(run), snapshot, block=True)
             if core.policy_due():
                 bus.publish(keys.policy(run), core.policy())
             credit = core.credit(force=idle)

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import hashlib
 import importlib.util
 import json
 import logging
@@ -30,7 +31,7 @@ from pathlib import Path
 import yaml
 
 from common import keys
-from common.config import Config, dump_config
+from common.config import Config, dump_config, resolve_profile
 from common.messages import Control, Credit, Metrics, RunInfo
 from common.runtime import (EXIT_CONFIG, EXIT_CRASH, EXIT_NAMES, EXIT_OK, EXIT_ROUTER_LOST, FATAL_MARK,
                             Every, add_config_args, config_from_args, drain, setup_logging, stop_event)
@@ -79,7 +80,9 @@ class Child:
 
 
 class Recorder:
-    """Every Metrics message → one CSV row per value, and the same scalar in TensorBoard.
+    """Every Metrics message → one CSV row per value, and the same scalar in TensorBoard as the tag
+    ``<metric>/<source>`` (one tag per metric and source: several sources report e.g.
+    ``messages/rejected`` and ``potential/version``).
 
     Zenoh's callback only queues the message (``offer``); the launcher's loop writes (``write``),
     so no file I/O runs on Zenoh's thread."""
@@ -95,6 +98,7 @@ class Recorder:
 
         self._tb = SummaryWriter(str(run_dir / "tensorboard"))
         self.latest: dict[tuple[str, str], float] = {}
+        self.steps: dict[tuple[str, str], int] = {}     # (source, metric) -> the highest env step reported
         self._inbox: queue.SimpleQueue[Metrics] = queue.SimpleQueue()   # unbounded: no metric is dropped
 
     def offer(self, m: Metrics) -> None:
@@ -110,9 +114,9 @@ class Recorder:
     def _record(self, m: Metrics) -> None:
         for name, value in m.values.items():
             self._csv.writerow([f"{m.wall_time:.3f}", m.env_step, m.source, name, repr(float(value))])
-            tag = name if not m.source.startswith("actor") else f"{name}/{m.source}"
-            self._tb.add_scalar(tag, value, m.env_step, walltime=m.wall_time)
+            self._tb.add_scalar(f"{name}/{m.source}", value, m.env_step, walltime=m.wall_time)
             self.latest[(m.source, name)] = float(value)
+            self.steps[(m.source, name)] = max(m.env_step, self.steps.get((m.source, name), m.env_step))
 
     def get(self, metric: str, source: str | None = None, default: float = float("nan")) -> float:
         if source is not None:
@@ -271,12 +275,25 @@ def main() -> int:
         for p in problems:
             print(f"error: {p}", file=sys.stderr)
         return EXIT_CONFIG
-    return Launcher(cfg, run_dir).run()
+    return Launcher(cfg, run_dir, resolve_profile(args.profile)).run()
+
+
+def code_version(root: Path = Path(__file__).resolve().parent.parent) -> str:
+    """The git commit of the checkout the code runs from, "-dirty" if it has changes; "unknown" when
+    it is not a git checkout or git cannot say (never an error)."""
+    def git(*argv: str) -> str:
+        return subprocess.run(["git", *argv], cwd=root, capture_output=True, text=True, timeout=10,
+                              check=True).stdout.strip()
+    try:
+        commit = git("rev-parse", "HEAD")
+        return commit + ("-dirty" if git("status", "--porcelain") else "")
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
 
 
 class Launcher:
-    def __init__(self, cfg: Config, run_dir: Path):
-        self.cfg, self.run_dir = cfg, run_dir
+    def __init__(self, cfg: Config, run_dir: Path, profile: str = "paper"):
+        self.cfg, self.run_dir, self.profile = cfg, run_dir, profile
         run_dir.mkdir(parents=True, exist_ok=True)
         self.cfg_path = run_dir / "config.yaml"
         dump_config(cfg, self.cfg_path)
@@ -285,6 +302,7 @@ class Launcher:
         self.router: Child | None = self.kids[0] if cfg.zenoh.start_router else None
         self.kids = self.kids if cfg.zenoh.start_router else self.kids[1:]
         self.env_steps = 0
+        self.code_version = code_version()        # at the start: what the services run
 
     def run(self) -> int:
         cfg, run_dir = self.cfg, self.run_dir
@@ -344,12 +362,21 @@ class Launcher:
         return {"ok": EXIT_OK, "interrupted": EXIT_INTERRUPTED}.get(summary["status"], EXIT_CRASH)
 
     def _watch(self, stop: threading.Event, bus: Bus, rec: Recorder, t0: float) -> Outcome:
-        """Supervise the services, record metrics and show progress until the run is over."""
+        """Supervise the services, record metrics and show progress until the run is over: at the
+        budget, and then the evaluation at the budget (waited for up to ``eval.final_wait_s``)."""
         cfg = self.cfg
         progress = Every(cfg.run.report_every_s)
         progress.now()
-        shown_lost = None
-        while self.env_steps < cfg.run.steps:
+        shown_lost, reached = None, None
+        while True:
+            if self.env_steps >= cfg.run.steps:
+                reached = time.monotonic() if reached is None else reached
+                if evaluated_at(rec, cfg.run.steps):
+                    return Outcome("ok", "budget reached")
+                if time.monotonic() - reached >= cfg.eval.final_wait_s:
+                    log.warning("no evaluation at the budget (%d env steps) within eval.final_wait_s=%.0fs; "
+                                "stopping without it", cfg.run.steps, cfg.eval.final_wait_s)
+                    return Outcome("ok", "budget reached")
             if stop.wait(0.5):
                 return Outcome("interrupted", "interrupted")
             if bus.failure is not None:
@@ -364,8 +391,8 @@ class Launcher:
             lost = bus.router_lost_since
             if progress.due() or (lost is not None and lost != shown_lost):     # a lost router is shown at once
                 shown_lost = lost
-                print(_progress(rec, self.env_steps, cfg.run.steps, t0, bus), flush=True)
-        return Outcome("ok", "budget reached")
+                print(_progress(rec, self.env_steps, cfg.run.steps, t0, bus)
+                      + (" | waiting for the final evaluation" if reached is not None else ""), flush=True)
 
     def _on_credit(self, c: Credit) -> None:
         # the budget counts acknowledged transitions only; the learner never counts past it
@@ -379,7 +406,9 @@ class Launcher:
 
     def _summary(self, rec: Recorder, bus: Bus, wall: float, status: str, reason: str) -> dict:
         cfg, env_steps = self.cfg, self.env_steps
-        s = {"run": cfg.run.name, "task": cfg.env.task, "method": cfg.run.method, "status": status, "reason": reason,
+        s = {"run": cfg.run.name, "task": cfg.env.task, "method": cfg.run.method, "seed": cfg.run.seed,
+             "profile": self.profile, "config_hash": hashlib.sha256(self.cfg_path.read_bytes()).hexdigest()[:16],
+             "code_version": self.code_version, "status": status, "reason": reason,
              "env_steps": env_steps, "budget": cfg.run.steps,
              "wall_s": round(wall, 1), "env_steps_per_s": round(env_steps / max(wall, 1e-9), 2),
              "updates": rec.get("learner/updates", "learner", 0), "labels": rec.get("labels/count", "potential_trainer", 0),
@@ -387,6 +416,7 @@ class Launcher:
              "relabelled_version": rec.get("potential/version", "learner", 0),
              "policy_version": rec.get("learner/policy_version", "learner", 0),
              "evaluations": int(rec.get("eval/count", "evaluator", 0)),
+             "evaluated_at_budget": evaluated_at(rec, cfg.run.steps),
              "eval_return_discounted": rec.get("eval/return_discounted", "evaluator"),
              "eval_success_rate": rec.get("eval/success_rate", "evaluator"),
              "messages_rejected": rec.total("messages/rejected") + bus.rejected,
@@ -407,6 +437,11 @@ class Launcher:
 
     def _kid(self, name: str) -> Child:
         return next(k for k in self.kids if k.name == name)
+
+
+def evaluated_at(rec: Recorder, env_step: int) -> bool:
+    """Whether the evaluator has reported an evaluation at ``env_step`` (or later)."""
+    return rec.steps.get(("evaluator", "eval/return_discounted"), -1) >= env_step
 
 
 def _shutdown(kids: list[Child], grace_s: float) -> None:

@@ -8,7 +8,7 @@ import pytest
 
 from common.config import load_config
 from common.cores.actor import ChunkWriter
-from common.cores.evaluator import EvalSchedule
+from common.cores.evaluator import EvalSchedule, eval_steps, next_eval_step
 from common.cores.learner import LearnerCore
 from common.cores.potential import TrainerCore
 from common.messages import LabelReply, TransitionChunk, decode
@@ -112,7 +112,8 @@ def test_resend_after_a_lost_ack_is_byte_for_byte():
 
 # ----------------------------------------------------------------------------- learner core
 def test_replay_ratio_is_updates_per_step_after_initial_exploration(tmp_path):
-    cfg = _cfg(tmp_path, "run.method=dense")             # 0.5 updates per env step after 400 steps
+    cfg = _cfg(tmp_path, "run.method=dense",             # 0.5 updates per env step after 400 steps
+               "eval.every_steps=1000")                  # (no evaluation step to stop at on the way)
     core = LearnerCore(cfg, "test")
     for c in _chunks(cfg, 24):                            # 600 env steps
         assert core.ingest(c) is None
@@ -185,11 +186,13 @@ def test_sync_gate_holds_collection_at_b_n_until_the_relabel(tmp_path):
     from common.weights import tensors_of
 
     cfg = _cfg(tmp_path, "potential.channels=[4,4,4,4]")
-    core = LearnerCore(cfg, "test")
+    clock = Clock()
+    core = LearnerCore(cfg, "test", clock=clock)
     b0 = round_step(0, cfg.sac.initial_exploration_steps, cfg.potential.label_every_steps)
     for c in _chunks(cfg, 20, image_size=48):            # 500 env steps offered, b_0 = 400
         core.ingest(c)
     assert core.env_steps == b0 == 400 and len(core.held) == 4 and core.gate() == 400
+    clock.t = 3.0                                        # waiting for Φ v1
     w = Weights(kind="potential", version=1, tensors=tensors_of(preference_model(cfg).state_dict()))
     core.on_potential(w)
     done = None
@@ -198,6 +201,26 @@ def test_sync_gate_holds_collection_at_b_n_until_the_relabel(tmp_path):
     step, metrics = done
     assert step == 400 and metrics["potential/relabelled_version"] == 1.0    # at b_0, before the release
     assert core.env_steps == 500 and not core.held and core.gate() == 700
+    waits = core.report({}, 0.0)
+    assert waits["learner/gate_wait_s"] == 3.0 and waits["learner/eval_wait_s"] == 0.0
+
+
+def test_an_evaluation_step_holds_collection_only_for_the_updates_owed(tmp_path):
+    cfg = _cfg(tmp_path, "run.method=dense", "eval.every_steps=60", "sac.initial_exploration_steps=0",
+               "sac.batch_size=8")
+    clock = Clock()
+    core = LearnerCore(cfg, "test", clock=clock)
+    for c in _chunks(cfg, 4):                            # 100 env steps offered: 60 taken, the rest held
+        core.ingest(c)
+    assert core.env_steps == 60 and len(core.held) == 2 and core.eval_snapshot() is None   # 30 updates owed
+    clock.t = 2.0
+    while core.can_update():
+        core.update()
+    w = core.eval_snapshot()
+    assert (w.env_steps, w.meta["updates"], w.version) == (60, 30, 1) and w.incarnation == "test"
+    assert core.env_steps == 100 and not core.held and core.eval_snapshot() is None and core.next_eval == 120
+    waits = core.report({}, 0.0)
+    assert waits["learner/eval_wait_s"] == 2.0 and waits["learner/gate_wait_s"] == 0.0
 
 
 # ----------------------------------------------------------------------------- potential trainer core
@@ -214,6 +237,7 @@ def test_label_rounds_at_b_n_on_the_learners_clock(tmp_path):
         assert core.due() is due, env_steps
     request = core.make_request()
     assert len(request.images0) == cfg.potential.queries_per_round
+    assert request.env_step == 400                         # the run's clock: the labeler reports at it
     bad = LabelReply(request_id="other", labels=[0] * 10, backend="oracle")
     assert "expected" in core.reply_problem(request, bad)
     reply = LabelReply(request_id=request.request_id, labels=[0, 1] * 5, backend="oracle")
@@ -239,11 +263,77 @@ def test_no_round_at_or_past_the_budget(tmp_path):
     assert not core.due()                                  # b_0 = 400 = T: Algorithm 1 asks at b_n < T only
 
 
-def test_eval_schedule():
-    s = EvalSchedule(500)
-    assert not s.due(499) and s.due(510)
-    s.done(510)
-    assert s.count == 1 and not s.due(990) and s.due(1000)
+def test_eval_steps_are_the_multiples_and_the_budget():
+    assert eval_steps(60, 310) == [60, 120, 180, 240, 300, 310]
+    assert eval_steps(100, 300) == [100, 200, 300] and eval_steps(500, 400) == [400]
+    assert [next_eval_step(x, 60, 310) for x in (0, 1, 60, 61, 300, 301, 310, 311)] == [60, 60, 60, 120, 300, 310,
+                                                                                        310, None]
+    s = EvalSchedule()
+    assert s.due(60)
+    s.done(60)
+    assert s.count == 1 and not s.due(60) and s.due(120)          # a repeated snapshot is skipped
+
+
+def _drive(core, chunks):
+    """The learner shell's loop, with the potential trainer's part played at each sync gate: offer a
+    chunk, relabel, update, take an evaluation snapshot — until nothing moves. The snapshots' (env
+    step, gradient updates behind it)."""
+    from common.cores.learner import preference_model
+    from common.messages import Weights
+    from common.weights import tensors_of
+
+    snapshots, todo, idle = [], list(chunks), 0
+    while idle < 3:
+        before = (len(todo), core.env_steps, core.sac.updates, len(snapshots), core.buffer.version)
+        if todo:
+            assert core.ingest(todo.pop(0)) is None
+        if core.gate() is not None and core.env_steps == core.gate() and not core.buffer.relabel_pending:
+            version = core.buffer.version + 1          # the trainer's round at b_n: a new r_ψ version
+            core.on_potential(Weights(kind="potential", version=version,
+                                      tensors=tensors_of(preference_model(core.cfg).state_dict())))
+        if core.buffer.relabel_pending:
+            core.relabel_slice()
+        if core.can_update():
+            core.update()
+        w = core.eval_snapshot()
+        if w is not None:
+            assert w.kind == "policy" and w.meta["eval"] == 1 and w.meta["updates"] == core.sac.updates
+            snapshots.append((w.env_steps, w.meta["updates"]))
+        after = (len(todo), core.env_steps, core.sac.updates, len(snapshots), core.buffer.version)
+        idle = idle + 1 if after == before else 0
+    return snapshots
+
+
+@pytest.mark.parametrize("method, extra", [
+    ("sparse", ()), ("dense", ("sac.updates_per_step=3",)),
+    # the sync gate at b_n = 60 + 60n: at every evaluation step too
+    ("vlm-pbrs", ("sac.initial_exploration_steps=60", "potential.label_every_steps=60")),
+    ("vlm-pbrs", ("potential.label_every_steps=45",)),
+])
+def test_eval_snapshots_at_exact_multiples_and_the_budget_after_the_owed_updates(tmp_path, method, extra):
+    cfg = _cfg(tmp_path, f"run.method={method}", "run.steps=310", "eval.every_steps=60", "sac.batch_size=8",
+               "sac.initial_exploration_steps=50", "potential.channels=[4,4,4,4]", *extra)
+    core = LearnerCore(cfg, "test")
+    image_size = cfg.env.image_size if cfg.uses_labels else 0
+    snapshots = _drive(core, _chunks(cfg, 14, image_size=image_size))       # 350 env steps offered, in 25s
+    assert [m for m, _ in snapshots] == [60, 120, 180, 240, 300, 310]
+    initial, ups = cfg.sac.initial_exploration_steps, cfg.sac.updates_per_step
+    for m, updates in snapshots:          # every whole update owed for the steps up to m, and none past them
+        assert updates == int(max(0, m - initial) * ups), (m, updates)
+    assert core.env_steps == 310 and not core.held and core.over_budget == 40
+    if cfg.uses_labels:
+        assert core.buffer.version >= 4                                   # the gates were passed too
+    assert core.credit(force=True).acked == {"actor-0/inc": 12}     # chunk 12 holds step 310; 13 is past it
+
+
+def test_eval_snapshot_with_a_buffer_smaller_than_a_batch_does_not_wait(tmp_path):
+    """Updates owed that cannot be done yet (𝓑 holds fewer transitions than a batch) do not hold
+    the snapshot: they are owed on (and done by the next one), and collection goes on."""
+    cfg = _cfg(tmp_path, "run.method=dense", "run.steps=200", "eval.every_steps=60", "sac.batch_size=100",
+               "sac.initial_exploration_steps=0", "sac.updates_per_step=1")
+    core = LearnerCore(cfg, "test")
+    snapshots = _drive(core, _chunks(cfg, 8))
+    assert snapshots == [(60, 0), (120, 120), (180, 180), (200, 200)]
 
 
 def test_no_core_imports_zenoh_or_the_transport():

@@ -1,6 +1,7 @@
 """The whole system: every service its own process over Zenoh on loopback, a few thousand env steps."""
 
 import csv
+import hashlib
 import json
 import os
 import subprocess
@@ -76,11 +77,30 @@ def test_actors_received_increasing_policy_versions(smoke_run):
 
 
 def test_evaluator_rows_and_no_rejections(smoke_run):
-    _, rows, _ = smoke_run
+    from common.config import load_config
+    from common.cores.evaluator import eval_steps
+
+    run_dir, rows, _ = smoke_run
+    cfg = load_config("smoke")
     evals = rows[("evaluator", "eval/return_discounted")]
     assert len(evals) >= 1 and all(0.0 <= v <= 100.0 for _, v in evals)
     assert rows[("evaluator", "eval/success_rate")]
     assert all(v == 0 for (s, m), vs in rows.items() if m == "messages/rejected" for _, v in vs)
+    # exactly at each multiple of eval.every_steps and at the budget, each once
+    assert [step for step, _ in evals] == eval_steps(cfg.eval.every_steps, cfg.run.steps) == [500, 1000, 1500, 2000]
+    updates = dict(rows[("evaluator", "eval/updates")])       # each after the updates owed up to its step
+    assert all(updates[m] == (m - cfg.sac.initial_exploration_steps) * cfg.sac.updates_per_step for m in updates)
+    for metric in ("eval/episode_return_discounted", "eval/episode_success", "eval/episode"):   # one row per episode
+        assert sorted(step for step, _ in rows[("evaluator", metric)]) == sorted(
+            m for m, _ in evals for _ in range(cfg.eval.episodes)), metric
+    # the labeler's rows on the run's clock: at the env step of the latest label round, once there was one
+    served = rows[("labeler", "labeler/served")]
+    assert all(step >= cfg.sac.initial_exploration_steps for step, n in served if n > 0) and max(served)[0] > 0
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert (summary["method"], summary["task"], summary["seed"], summary["profile"]) == (
+        "vlm-pbrs", "button-press", 0, "smoke")
+    assert summary["config_hash"] == hashlib.sha256((run_dir / "config.yaml").read_bytes()).hexdigest()[:16]
+    assert summary["code_version"] and summary["status"] == "ok" and summary["evaluated_at_budget"] is True
 
 
 def test_topology_is_what_the_services_declare(smoke_run):
@@ -111,8 +131,9 @@ def test_topology_is_what_the_services_declare(smoke_run):
 
 def test_dense_method_runs_without_labeler_trainer_or_images(tmp_path):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
+    # a budget that is no multiple of eval.every_steps (500) nor of the chunk (25): evaluated at it too
     cmd = [sys.executable, "-m", "services.up", "--profile", "smoke", "run.name=dense", f"run.runs_dir={tmp_path}",
-           "run.method=dense", "run.steps=1000", f"zenoh.connect=[{endpoint}]", f"zenoh.router_listen=[{endpoint}]"]
+           "run.method=dense", "run.steps=1010", f"zenoh.connect=[{endpoint}]", f"zenoh.router_listen=[{endpoint}]"]
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600,
                           env=dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl")))
     run_dir = tmp_path / "dense"
@@ -124,3 +145,8 @@ def test_dense_method_runs_without_labeler_trainer_or_images(tmp_path):
     assert "images off" in (run_dir / "logs" / "actor-0.log").read_text()
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["updates"] > 0 and summary["labels"] == 0
+    assert summary["env_steps"] == 1010 and summary["evaluated_at_budget"] is True
+    with open(run_dir / "metrics.csv") as f:
+        steps = [int(r["env_step"]) for r in csv.DictReader(f)
+                 if r["source"] == "evaluator" and r["metric"] == "eval/return_discounted"]
+    assert steps == [500, 1000, 1010], steps

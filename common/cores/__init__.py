@@ -7,9 +7,11 @@ wires the two together. So the protocol logic — replay-ratio accounting, credi
 rounds — is tested in milliseconds (tests/test_cores.py). No module here imports ``zenoh`` or
 ``common.transport``.
 
-  learner.LearnerCore           replay 𝓑, SAC on R', Φ relabel, the sync gate, credit, policy cadence
+  learner.LearnerCore           replay 𝓑, SAC on R', Φ relabel, the sync gate, evaluation snapshots, credit,
+                                policy cadence
   actor.ChunkWriter             chunks, the outbox of unacknowledged ones, bounded lag, re-sends
   potential.TrainerCore         reservoir 𝓘, label rounds (Algorithm 1's schedule), 𝓓, r_ψ training
   labeler.LabelerCore           admission of label queries, batched answers, per-run statistics
-  evaluator.EvalSchedule        evaluations at exact multiples of eval.every_steps; ``evaluate``
+  evaluator.eval_steps          the evaluation env steps (multiples of eval.every_steps, and the budget);
+                                ``EvalSchedule`` (each once), ``evaluate``
 """

@@ -1,8 +1,14 @@
-"""The evaluator's logic: when to evaluate, and the evaluation the paper reports.
+"""The evaluator's logic: which env steps are evaluated, and the evaluation the paper reports.
 
-The discounted return Σ_t γ^t r_t on the sparse ground-truth reward, averaged over episodes, and
-the success rate (an episode succeeds if it reaches the goal state at any step), with the
-deterministic policy. No rendering: the policy acts on the state vector.
+The learner hands out a policy snapshot at exactly each evaluation step (``eval_steps``: every
+multiple of ``eval.every_steps`` up to the budget, and the budget itself), taken after the gradient
+updates owed for the env steps up to it (common/cores/learner.py). The evaluator evaluates every
+snapshot once, in order.
+
+The evaluation: the discounted return Σ_t γ^t r_t on the sparse ground-truth reward, averaged over
+episodes, and the success rate (an episode succeeds if it reaches the goal state at any step), with
+the deterministic policy; each episode's own figures are kept too. No rendering: the policy acts on
+the state vector.
 """
 
 from __future__ import annotations
@@ -10,26 +16,41 @@ from __future__ import annotations
 import numpy as np
 
 
-class EvalSchedule:
-    """An evaluation for the first policy at or past each multiple of ``every_steps`` env steps."""
+def next_eval_step(at_least: int, every_steps: int, budget: int) -> int | None:
+    """The first evaluation env step ≥ ``at_least`` (≥ 1): a multiple of ``every_steps``, or the budget
+    itself when no multiple is left below it; None past the budget."""
+    if at_least > budget:
+        return None
+    return min(max(1, -(-at_least // every_steps)) * every_steps, budget)
 
-    def __init__(self, every_steps: int):
-        self.every_steps = every_steps
-        self.next_at = every_steps
+
+def eval_steps(every_steps: int, budget: int) -> list[int]:
+    """Every env step a run of ``budget`` env steps is evaluated at."""
+    return [*range(every_steps, budget + 1, every_steps), *([budget] if budget % every_steps else [])]
+
+
+class EvalSchedule:
+    """Each snapshot's env step is evaluated once: a repeat (a restarted learner hands out the one
+    at its checkpoint's step again; a restarted evaluator asks for the newest) is skipped."""
+
+    def __init__(self):
+        self.last = 0        # env step of the last evaluation
         self.count = 0
 
-    def due(self, policy_env_steps: int) -> bool:
-        return policy_env_steps >= self.next_at
+    def due(self, env_steps: int) -> bool:
+        return env_steps > self.last
 
-    def done(self, policy_env_steps: int) -> None:
+    def done(self, env_steps: int) -> None:
         self.count += 1
-        self.next_at = (policy_env_steps // self.every_steps + 1) * self.every_steps
+        self.last = env_steps
 
 
-def evaluate(env, pi, episodes: int, gamma: float) -> dict[str, float]:
-    """``episodes`` deterministic episodes of ``pi`` (an ``Actor``) in ``env`` (a ``TaskEnv``)."""
-    returns, discounted, successes = [], [], []
-    for _ in range(episodes):
+def evaluate(env, pi, episodes: int, gamma: float) -> tuple[dict[str, float], list[dict[str, float]]]:
+    """``episodes`` deterministic episodes of ``pi`` (an ``Actor``) in ``env`` (a ``TaskEnv``): the means,
+    and each episode's ``eval/episode`` (index), ``eval/episode_return_discounted``,
+    ``eval/episode_return`` and ``eval/episode_success``."""
+    per_episode = []
+    for i in range(episodes):
         obs, _, _ = env.reset()
         ret = disc = 0.0
         success, t = False, 0
@@ -42,8 +63,9 @@ def evaluate(env, pi, episodes: int, gamma: float) -> dict[str, float]:
             obs = step.obs
             if step.terminated or step.truncated:
                 break
-        returns.append(ret)
-        discounted.append(disc)
-        successes.append(success)
-    return {"eval/return_discounted": float(np.mean(discounted)), "eval/return": float(np.mean(returns)),
-            "eval/success_rate": float(np.mean(successes))}
+        per_episode.append({"eval/episode": float(i), "eval/episode_return_discounted": disc,
+                            "eval/episode_return": ret, "eval/episode_success": float(success)})
+    mean = lambda name: float(np.mean([e[name] for e in per_episode]))  # noqa: E731
+    return ({"eval/return_discounted": mean("eval/episode_return_discounted"),
+             "eval/return": mean("eval/episode_return"), "eval/success_rate": mean("eval/episode_success")},
+            per_episode)

@@ -64,7 +64,7 @@ class LabelerCore:
                                       parsed=[bool(p) for p in parsed]))
             self.stats.record(request.run, ys, parsed, labels.cached[sl] if labels.cached else [],
                               labels.failed[sl] if labels.failed else [], self.truth_preferences(request),
-                              time.monotonic() - t_arrived)
+                              time.monotonic() - t_arrived, env_step=request.env_step)
         return replies
 
     def truth_preferences(self, request: LabelRequest) -> list[int | None]:
@@ -77,7 +77,8 @@ class LabelerCore:
                 out.append(None)
         return out
 
-    def report(self, runs: set[str], rejected: int, now: float) -> dict[str, dict[str, float]]:
-        """Per run: its labeler metrics."""
-        return {run: {**self.stats.snapshot(run, now), "messages/rejected": float(rejected),
-                      "labeler/busy_replies": float(self.busy_replies)} for run in set(self.stats.runs) | runs}
+    def report(self, runs: set[str], rejected: int, now: float) -> dict[str, tuple[int, dict[str, float]]]:
+        """Per run: the run's env step of its latest query (the metrics' step) and its labeler metrics."""
+        return {run: (self.stats.env_step(run), {**self.stats.snapshot(run, now), "messages/rejected": float(rejected),
+                                                 "labeler/busy_replies": float(self.busy_replies)})
+                for run in set(self.stats.runs) | runs}

@@ -7,10 +7,14 @@ Algorithm 2, lines 7–10, with Algorithm 1's relabel step:
   - a new potential version → Φ recomputed for every stored transition, in slices between updates;
   - a chunk is acknowledged (Credit) once its updates are done, which holds the actors back;
   - under the ``sync`` schedule, collection may not pass round n's env step b_n until potential
-    version n is relabelled over the whole buffer (the gate): chunks past it are held.
+    version n is relabelled over the whole buffer (the gate): chunks past it are held;
+  - at each evaluation step m (every multiple of ``eval.every_steps`` and the budget) collection
+    stops at exactly m until the updates owed for the steps up to m are done; then ``eval_snapshot``
+    hands out the policy at m for the evaluator, and collection goes on.
 
 Plain values in, plain values out: the shell (services/learner.py) publishes what ``credit()``
-and ``policy()`` return, counts what ``ingest`` rejects, and reports what ``update`` returns.
+and ``policy()`` return (and ``eval_snapshot()``, on its own key), counts what ``ingest`` rejects,
+and reports what ``update`` returns.
 """
 
 from __future__ import annotations
@@ -24,6 +28,7 @@ import numpy as np
 import torch
 
 from common.config import Config
+from common.cores.evaluator import next_eval_step
 from common.delivery import FirstDelivery, SeqSet
 from common.envs import action_dim, observation_dim
 from common.messages import Credit, TransitionChunk, Weights
@@ -77,7 +82,8 @@ class LearnerCore:
         self.max_rounds = max_rounds(cfg.potential.query_budget, cfg.potential.queries_per_round)
         self.held: deque[TransitionChunk] = deque()   # chunks past the gate, in arrival order (sync)
         self.held_since = 0.0
-        self.gate_wait_s = 0.0                        # time collection stood at a gate, waiting for Φ
+        self._held_by = "gate"                        # what holds them: the sync "gate" or an "eval" step
+        self.waits = {"gate": 0.0, "eval": 0.0}       # time collection stood held, by what held it
         self.acked: dict[str, int] = {}
         # (stream, seq, sender's first unacked, updates needed before ack)
         self.pending: deque[tuple[str, int, int, int]] = deque()
@@ -86,6 +92,10 @@ class LearnerCore:
         self.ckpt: Path = cfg.run_dir() / "checkpoints" / "learner.pt"
         self.next_checkpoint = cfg.run.checkpoint_every_steps
         self.resumed = self._restore()
+        # a resumed learner hands out the snapshot at its checkpoint's step again (the evaluator skips repeats)
+        self.next_eval: int | None = next_eval_step(self.env_steps, cfg.eval.every_steps, cfg.run.steps)
+        self.eval_msg: Weights | None = None          # the newest evaluation snapshot (served to late joiners)
+        self.eval_count = 0
 
     # ------------------------------------------------------------------ state
     def _restore(self) -> bool:
@@ -137,12 +147,15 @@ class LearnerCore:
                           self.cfg.potential.label_every_steps)
 
     def _take(self, chunk: TransitionChunk) -> TransitionChunk | None:
-        """Put as much of ``chunk`` into 𝓑 as the budget and the gate allow; return the rest to hold."""
+        """Put as much of ``chunk`` into 𝓑 as the budget, the gate and the next evaluation step allow;
+        return the rest to hold."""
         budget, gate = self.cfg.run.steps, self.gate()
-        room = min(budget, gate if gate is not None else budget) - self.env_steps
+        limit = min(x for x in (budget, gate, self.next_eval) if x is not None)
+        room = limit - self.env_steps
         if self.env_steps >= budget:    # past the budget: never trained on, never acknowledged (actors wait)
             self.over_budget += chunk.steps
             return None
+        self._held_by = "gate" if limit == gate else "eval"     # what holds a rest returned below
         if room <= 0:
             return chunk
         head = chunk.rows(0, room)      # the budget holds even with no launcher to stop the run
@@ -153,7 +166,7 @@ class LearnerCore:
         self.env_steps += n
         self.updates_owed += learning_steps * self.cfg.sac.updates_per_step   # replay ratio 𝒩_π per env step
         if head is not chunk and self.env_steps < budget:
-            return chunk.rows(room)     # the rest waits at the gate; the chunk is acknowledged once it is in
+            return chunk.rows(room)     # the rest waits; the chunk is acknowledged once it is in
         if head is not chunk:
             self.over_budget += chunk.steps - n
         self.pending.append((chunk.stream, chunk.seq, chunk.first_unacked, self.sac.updates + int(self.updates_owed)))
@@ -165,13 +178,17 @@ class LearnerCore:
         self.held.append(chunk)
 
     def release(self) -> None:
-        """Take held chunks, in arrival order, as far as the (new) gate allows."""
+        """Take held chunks, in arrival order, as far as the (new) gate and evaluation step allow."""
+        if not self.held:
+            return
+        now = self._clock()
+        self.waits[self._held_by] += now - self.held_since     # the wait so far, to what held it
+        self.held_since = now
         while self.held:
             rest = self._take(self.held.popleft())
             if rest is not None:
                 self.held.appendleft(rest)
                 return
-        self.gate_wait_s += self._clock() - self.held_since
 
     def on_potential(self, w: Weights) -> None:
         fn = potential_from_weights(w, self.cfg, self.device)
@@ -222,6 +239,20 @@ class LearnerCore:
             return None
         return Credit(acked=dict(self.acked), env_steps=self.env_steps, updates=self.sac.updates)
 
+    def eval_snapshot(self) -> Weights | None:
+        """The policy at evaluation step m, once collection stands at exactly m and every update owed
+        for the steps up to m that can be done is done (a buffer smaller than a batch owes them on);
+        then collection goes on. None while none is due."""
+        if self.next_eval is None or self.env_steps < self.next_eval or self.can_update():
+            return None
+        self.eval_count += 1
+        self.eval_msg = Weights(kind="policy", version=self.eval_count, env_steps=self.env_steps,
+                                incarnation=self.incarnation, tensors=tensors_of(self.sac.policy_state_dict()),
+                                meta={"eval": 1, "updates": self.sac.updates, "policy_version": self.policy_version})
+        self.next_eval = next_eval_step(self.env_steps + 1, self.cfg.eval.every_steps, self.cfg.run.steps)
+        self.release()
+        return self.eval_msg
+
     def policy_due(self) -> bool:
         """A policy to publish: a resumed learner's at once, the first after the first update, then
         one every ``sac.policy_publish_every`` updates."""
@@ -250,7 +281,13 @@ class LearnerCore:
                   "learner/policy_version": float(self.policy_version),
                   "learner/duplicate_chunks": float(self.delivery.duplicates),
                   "learner/steps_over_budget": float(self.over_budget),
-                  "learner/gate_wait_s": self.gate_wait_s + (self._clock() - self.held_since if self.held else 0.0),
+                  "learner/gate_wait_s": self._waited("gate"), "learner/eval_wait_s": self._waited("eval"),
+                  "learner/eval_snapshots": float(self.eval_count),
                   "learner/held_chunks": float(len(self.held))}
         values.update({f"sac/{k}": float(v) for k, v in info.items()})
         return {k: v for k, v in values.items() if v == v}     # NaN: not measured
+
+    def _waited(self, by: str) -> float:
+        """Seconds collection stood held by ``by`` ("gate" or "eval"), the current hold included."""
+        current = self._clock() - self.held_since if self.held and self._held_by == by else 0.0
+        return self.waits[by] + current

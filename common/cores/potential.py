@@ -97,7 +97,7 @@ class TrainerCore:
         r = self.reservoir
         return LabelRequest(run=self.cfg.run.name, request_id=uuid.uuid4().hex, task=self.cfg.env.task,
                             goal=self.goal, images0=r.images[i], images1=r.images[j],
-                            truth0=r.truth[i], truth1=r.truth[j])
+                            truth0=r.truth[i], truth1=r.truth[j], env_step=self.env_steps)
 
     @staticmethod
     def reply_problem(request: LabelRequest, reply: LabelReply) -> str | None:

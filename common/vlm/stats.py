@@ -1,7 +1,8 @@
 """Labeler metrics per run: throughput, latency, parse failures, label distribution, order bias.
 
 Published by the labeler every ``run.report_every_s`` on ``pbrs/<run>/metrics/labeler`` of
-each run it served, so they land in that run's ``metrics.csv`` and TensorBoard:
+each run it served, at the env step of that run's latest query (``LabelRequest.env_step``; 0 before
+the first), so they land in that run's ``metrics.csv`` and TensorBoard on the run's own clock:
 
 | metric | what |
 |---|---|
@@ -37,6 +38,7 @@ class RunStats:
     window_served: int = 0
     window_start: float = field(default_factory=time.monotonic)
     latencies: list[float] = field(default_factory=list)
+    env_step: int = 0            # the run's env step of its latest query
 
 
 class LabelerStats:
@@ -51,8 +53,9 @@ class LabelerStats:
             self.backend_s += seconds
 
     def record(self, run: str, labels: list[int], parsed: list[bool], cached: list[bool], failed: list[bool],
-               truth: list[int | None], latency_s: float) -> None:
+               truth: list[int | None], latency_s: float, env_step: int = 0) -> None:
         r = self.runs.setdefault(run, RunStats())
+        r.env_step = max(r.env_step, env_step)
         n = len(labels)
         r.served += n
         r.window_served += n
@@ -67,6 +70,11 @@ class LabelerStats:
             if ok and y in (0, 1) and t in (0, 1):
                 r.agree_n += 1
                 r.agree += int(y == t)
+
+    def env_step(self, run: str) -> int:
+        """The run's env step of its latest query (0 before any)."""
+        r = self.runs.get(run)
+        return r.env_step if r is not None else 0
 
     def snapshot(self, run: str, now: float | None = None) -> dict[str, float]:
         """This run's metrics; starts a new window for the rates and latencies."""
