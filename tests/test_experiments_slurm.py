@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import yaml
 
 from experiments.spec import load_spec
 from tests.conftest import wait_for
@@ -18,8 +19,8 @@ TINY = ROOT / "configs" / "experiments" / "tiny.yaml"
 pytestmark = pytest.mark.system
 
 
-def _runner(cluster, runs):
-    return subprocess.Popen([sys.executable, "-m", "experiments.run", str(TINY), "--executor", "slurm",
+def _runner(cluster, runs, spec):
+    return subprocess.Popen([sys.executable, "-m", "experiments.run", str(spec), "--executor", "slurm",
                              "--runs-dir", str(runs), "--every", "10", "--no-report"],
                             cwd=ROOT, env=dict(cluster.env, MUJOCO_GL="egl"), stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True)
@@ -32,24 +33,32 @@ def _info(folder):
 def test_tiny_experiment_on_slurm_scancel_and_resume(tmp_path):
     runs = tmp_path / "runs"
     exp = runs / "tiny"
-    folders = [exp / c.path for c in load_spec(TINY).cells()]
+    # the tiny spec, with a labeler slow enough (sync schedule: collection waits at each round) that
+    # a vlm-pbrs cell is caught mid-run, after its first checkpoint
+    raw = yaml.safe_load(TINY.read_text())
+    raw["labeler"] = {**raw["labeler"], "delay_s": 4.0}
+    spec = tmp_path / "tiny.yaml"
+    spec.write_text(yaml.safe_dump(raw))
+    folders = [exp / c.path for c in load_spec(spec).cells()]
     pbrs = [f for f in folders if "vlm-pbrs" in str(f)]
     with single_node_slurm(tmp_path / "slurm") as cluster:
-        first = _runner(cluster, runs)
+        first = _runner(cluster, runs, spec)
         # a vlm-pbrs cell with a checkpoint: cancel its job, mid-run
-        ok = wait_for(lambda: any((f / "checkpoints" / "learner.pt").exists() and not (f / "summary.json").exists()
-                                  for f in pbrs), 400)
+        def midway():
+            return [f for f in pbrs if (f / "checkpoints" / "learner.pt").exists() and not (f / "summary.json").exists()]
+
+        ok = wait_for(lambda: bool(midway()), 400)
         assert ok, first.communicate(timeout=60)[0][-3000:] if first.poll() is not None else "no checkpoint in time"
-        victim = next(f for f in pbrs if (f / "checkpoints" / "learner.pt").exists())
-        job = _info(victim)["attempts"][-1]["slurm_job_id"]
-        cluster.run("scancel", job)
+        victim = midway()[0]
+        attempt = _info(victim)["attempts"][-1]
+        cluster.run("scancel", f"{attempt['slurm_array_job_id']}_{attempt['slurm_array_task_id']}")
         out1, _ = first.communicate(timeout=600)
         assert first.returncode == 1, out1[-3000:]               # a cell is not done: the run says so
         assert "not done" in out1 and str(victim.relative_to(exp)) in out1
-        second = _runner(cluster, runs)
+        second = _runner(cluster, runs, spec)
         out2, _ = second.communicate(timeout=600)
         assert second.returncode == 0, out2[-3000:]
-        assert not cluster.jobs(), cluster.jobs()                 # the labeler job was stopped at the end
+        assert wait_for(lambda: not cluster.jobs(), 60), cluster.jobs()     # the labeler job was stopped at the end
     for f in folders:
         s = json.loads((f / "summary.json").read_text())
         assert s["status"] == "ok" and s["env_steps"] == 600, (f, s)
