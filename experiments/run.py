@@ -25,7 +25,6 @@ Exit code: 0 every cell done, 1 some cell failed, 2 a bad spec, 130 interrupted.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import shlex
 import shutil

@@ -3,10 +3,8 @@ redoing finished cells, aggregated."""
 
 import json
 import os
-import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
