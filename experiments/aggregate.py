@@ -47,8 +47,8 @@ KEY = ["task", "method", "axes"]
 
 ALIGNMENT = (
     "Curves are aligned per task on a grid of the multiples of the evaluation interval (eval.every_steps; "
-    "{grid}) from one interval up to the largest budget. The evaluator evaluates the first policy at or past "
-    "each multiple, so an evaluation within {snap:g} × the interval of a grid step is placed on that step; each "
+    "{grid}) from one interval up to the largest budget. Runs evaluate at exactly these multiples (and at their "
+    "budget); an evaluation of an older run within {snap:g} × the interval of a grid step is placed on that step; each "
     "seed's curve is then linearly interpolated between its own evaluations — never extrapolated before its "
     "first or past its last evaluation, so a seed that has not reached a grid step contributes nothing there "
     "(n_seeds in curves.csv counts the seeds at each step). Lines are the mean over seeds, bands ± one standard "
