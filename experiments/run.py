@@ -214,7 +214,8 @@ class SlurmExecutor:
             f"#SBATCH --array=0-{len(cells) - 1}%{self.parallel}", "#SBATCH --requeue",
             f"#SBATCH --signal=B:USR1@{grace}",
             "# near the time limit: stop the run (its checkpoints stay), requeue; the requeued job resumes",
-            "trap 'kill -TERM $child; wait $child; scontrol requeue $SLURM_JOB_ID' USR1",
+            # (an array task is named <array job>_<task>: its own job id is not always accepted)
+            "trap 'kill -TERM $child; wait $child; scontrol requeue ${SLURM_ARRAY_JOB_ID}_${SLURM_ARRAY_TASK_ID}' USR1",
             f"{py} -m experiments.cell {shlex.quote(str(self.exp_dir))} --list {shlex.quote(str(listing))} "
             "--index $SLURM_ARRAY_TASK_ID &", "child=$!", "wait $child", "code=$?", "wait $child 2>/dev/null",
             "exit $code", ""]))
