@@ -92,7 +92,6 @@ class LocalExecutor:
         self.queue: deque[Cell] = deque()
         self.running: dict[Cell, subprocess.Popen] = {}
         self.labeler: subprocess.Popen | None = None
-        self.codes: dict[Cell, int] = {}
 
     def start(self, cells: list[Cell]) -> None:
         if any(self.spec.shares_labeler(c) for c in cells) and (self.labeler is None or self.labeler.poll() is not None):
@@ -139,7 +138,8 @@ class LocalExecutor:
     def busy(self) -> bool:
         return bool(self.queue or self.running)
 
-    def stop(self) -> None:
+    def stop(self, cells_too: bool = True) -> None:
+        """Stop the labeler, and the cells still running (always: they are this process's children)."""
         for proc in self.running.values():
             proc.send_signal(signal.SIGTERM)          # the launcher stops; checkpoints stay: resumable
         for proc in self.running.values():
@@ -279,7 +279,7 @@ def run(spec: Spec, exp_dir: Path, executor, scale: float, every_s: float, stop_
         while executor.busy() or elsewhere:
             if stop_flag[0]:
                 print("interrupted: stopping the running cells (they resume on the next run)", flush=True)
-                executor.stop(cells_too=True) if isinstance(executor, SlurmExecutor) else executor.stop()
+                executor.stop(cells_too=True)
                 return EXIT_INTERRUPTED
             for cell in [c for c in elsewhere if state(spec, c, exp_dir) != "running"]:
                 elsewhere.remove(cell)

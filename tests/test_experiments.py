@@ -87,6 +87,7 @@ def test_tiny_experiment_killed_and_resumed(tmp_path):
     ok = wait_for(lambda: any((f / "checkpoints" / "learner.pt").exists() for f in pbrs), 300)
     first.kill()
     out1, _ = first.communicate()
+    checkpointed = [f for f in pbrs if (f / "checkpoints" / "learner.pt").exists()]
     assert ok, out1[-3000:]
     done_before = [f for f in folders if (f / "summary.json").exists()
                    and json.loads((f / "summary.json").read_text())["status"] == "ok"]
@@ -105,8 +106,10 @@ def test_tiny_experiment_killed_and_resumed(tmp_path):
     assert resumed
     for f in resumed:
         assert _attempts(f) == 2
-        assert "resumed from" in (f / "logs" / "learner.log").read_text()
+        if f in checkpointed:                                # (one killed before its first checkpoint starts over)
+            assert "resumed from" in (f / "logs" / "learner.log").read_text()
         assert json.loads((f / "summary.json").read_text())["labels"] > 0     # the shared labeler answered
+    assert any(f in checkpointed for f in resumed)
     # the report: one curve per method (2 seeds each), on the common grid
     import csv
 
