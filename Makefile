@@ -58,7 +58,7 @@ test: $(STAMP)
 
 # the inner loop: everything but the whole-system runs, on every core (pytest-xdist)
 test-fast: $(STAMP)
-	$(PY) -m pytest -q -m "not system" -n auto
+	PBRS_TEST_PROFILE=fast $(PY) -m pytest -q -m "not system" -n auto
 
 bench: bench-system bench-learner bench-relabel bench-labeler
 

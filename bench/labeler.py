@@ -4,7 +4,8 @@
 
 Measures, each printed as a figure:
   1. ``openai`` backend against the local stub chat-completions server (its own process on
-     127.0.0.1, answers at once): labels/s and per-request latency at concurrency 1 and 4 — the overhead
+     127.0.0.1, answers at once): labels/s and per-request latency (sent → answered; PNG encoding runs
+     before, overlapped with the requests in flight) at concurrency 1 and 4 — the overhead
      (PNG encoding, JSON, HTTP) a real server's generation time adds to;
   2. the same through the labeler service over Zenoh (M = 20 pairs per query, as the paper's
      potential trainer asks): query round-trip latency and labels/s, cold and from the cache;
@@ -61,10 +62,40 @@ def stub_server_process():
         proc.wait(10)
 
 
-def pairs(n: int, size: int, seed: int = 0) -> PairBatch:
+def frames(size: int, k: int = 24, seed: int = 0) -> np.ndarray:
+    """``k`` real renders of button-press along one random-action trajectory: what the labeler is sent in
+    a run. (Uniform noise, which this bench once used, is incompressible and makes PNG encoders spend
+    their time on filter search a real render never needs.)"""
+    from common.envs import TaskEnv, action_dim
+
     rng = np.random.default_rng(seed)
-    return PairBatch(goal=["Press a button."] * n, images0=rng.integers(0, 256, (n, size, size, 3), dtype=np.uint8),
-                     images1=rng.integers(0, 256, (n, size, size, 3), dtype=np.uint8),
+    out = []
+    with TaskEnv("button-press", image_size=size, seed=seed, render=True) as env:
+        _, img, _ = env.reset()
+        out.append(img)
+        while len(out) < k:
+            for _ in range(4):
+                step = env.step(rng.uniform(-1, 1, action_dim("button-press")).astype(np.float32))
+            out.append(step.image)
+    return np.stack(out)
+
+
+_FRAMES: dict[int, np.ndarray] = {}
+WARM = 500          # warm-up pairs come from past every measured range
+
+
+def pairs(n: int, size: int, start: int = 0) -> PairBatch:
+    """Pairs ``start`` … ``start + n`` of one fixed shuffle of every ordered pair of real renders: disjoint
+    ranges never share a pair, so a cold labeler cannot answer from its cache."""
+    if size not in _FRAMES:
+        _FRAMES[size] = frames(size)
+    f = _FRAMES[size]
+    k = len(f)
+    order = np.random.default_rng(0).permutation([(i, j) for i in range(k) for j in range(k) if i != j])
+    if start + n > len(order):
+        raise ValueError(f"pairs {start}…{start + n} asked, {len(order)} distinct pairs of {k} frames")
+    i, j = order[start:start + n, 0], order[start:start + n, 1]
+    return PairBatch(goal=["Press a button."] * n, images0=f[i], images1=f[j],
                      truth0=np.zeros((n, 2), np.float32), truth1=np.zeros((n, 2), np.float32),
                      task=["button-press"] * n, run=["bench"] * n)
 
@@ -85,17 +116,17 @@ def bench_openai(n: int, size: int) -> None:
         for conc in (1, 4):
             be = OpenAIBackend(LabelerSettings(backend="openai", base_url=url, concurrency=conc, cache_path=""))
             lat: list[float] = []
-            one = be._one
+            ask = be._ask
 
-            async def timed(q, one=one, lat=lat):    # the backend's per-pair coroutine, timed
+            async def timed(body, ask=ask, lat=lat):    # one request, sent → answered (encoding is before it)
                 t = time.perf_counter()
-                a = await one(q)
+                a = await ask(body)
                 lat.append(time.perf_counter() - t)
                 return a
 
-            be._one = timed
+            be._ask = timed
             b = pairs(n, size)
-            be.label(pairs(4, size, seed=9))     # warm-up
+            be.label(pairs(4, size, start=WARM))     # warm-up
             lat.clear()
             t0 = time.perf_counter()
             out = be.label(b)
@@ -133,7 +164,7 @@ def bench_service(n_queries: int, size: int) -> None:
         try:
             reqs = []
             for q in range(n_queries):
-                b = pairs(20, size, seed=100 + q)
+                b = pairs(20, size, start=20 * q)
                 reqs.append(LabelRequest(run="bench", request_id=f"q{q}", task="button-press", goal=b.goal[0],
                                          images0=b.images0, images1=b.images1, truth0=b.truth0, truth1=b.truth1))
             warm = LabelRequest(**{**reqs[0].__dict__, "request_id": "warm", "images0": reqs[0].images1,
@@ -186,7 +217,7 @@ def bench_transformers(n: int, size: int, max_tokens: int, batch: int) -> None:
             return a
 
         be._generate = timed
-        be.label(pairs(batch, size, seed=9))   # warm-up
+        be.label(pairs(batch, size, start=WARM))   # warm-up
         lat.clear()
         t0 = time.perf_counter()
         out = be.label(pairs(n, size))

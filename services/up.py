@@ -244,13 +244,13 @@ def _dependent_router_warning(bus: Bus, run: str) -> str | None:
             f"and fails. For routers shared by several runs, start a standalone one: `make router`.")
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m services.up", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     add_config_args(parser)
     parser.add_argument("--dry-run", "--print-config", dest="dry_run", action="store_true",
                         help="print the resolved config and the services that would start, then exit")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     setup_logging("up")
     cfg = config_from_args(args)            # an invalid config exits 2 here, before anything starts
     if cfg.run.name == "default":

@@ -5,8 +5,19 @@ import time
 from pathlib import Path
 
 import pytest
+from hypothesis import settings
+
+# Fuzzing depth: `make test` (and CI) runs 150 examples per fuzzed test; `make test-fast` sets
+# PBRS_TEST_PROFILE=fast for 25, enough to catch a regression in the inner loop.
+settings.register_profile("full", max_examples=150)
+settings.register_profile("fast", max_examples=25)
+settings.load_profile(os.environ.get("PBRS_TEST_PROFILE", "full"))
 
 os.environ.setdefault("MUJOCO_GL", "egl")
+# One torch thread per test process, as every service runs (sac.torch_threads, potential.torch_threads …):
+# torch's default, a thread per core, spins against the other test workers — on 2 busy cores it made the SAC
+# core tests 8× and the preference-CNN test 20× slower.
+os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 
 def free_port() -> int:

@@ -74,7 +74,7 @@ wire_values = st.recursive(
 
 
 @pytest.mark.parametrize("kind", MESSAGE_TYPES, ids=lambda k: k.TAG)
-@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(deadline=None, suppress_health_check=[HealthCheck.too_slow])   # examples: the profile (conftest)
 @given(data=st.data())
 def test_decode_raises_only_message_rejected(kind, data):
     """Any value in any field (nested, unhashable, huge): a message or MessageRejected, nothing else."""
@@ -255,23 +255,34 @@ def test_preference_model_arithmetic_agrees_with_torch():
     ("env.image_size=32", "too small for the preference CNN"),
     ("sac.batch_size=5000", "sac.batch_size 5000 > sac.replay_capacity 1500"),
 ])
-def test_config_errors_are_found_before_any_service_starts(override, expect, tmp_path):
+def test_config_errors_are_found_before_any_service_starts(override, expect, tmp_path, capsys):
+    from services import up
+
     with pytest.raises(ConfigError, match=expect):
         load_config("smoke", overrides=[override])
-    proc = subprocess.run([sys.executable, "-m", "services.up", "--profile", "smoke", "run.name=bad",
-                           f"run.runs_dir={tmp_path}", override], cwd=ROOT, capture_output=True, text=True, timeout=120)
-    assert proc.returncode == EXIT_CONFIG and expect in proc.stderr, proc.stderr
+    with pytest.raises(SystemExit) as exit_:
+        up.main(["--profile", "smoke", "run.name=bad", f"run.runs_dir={tmp_path}", override])
+    assert exit_.value.code == EXIT_CONFIG and expect in capsys.readouterr().err
     assert not (tmp_path / "bad").exists()                 # nothing started, nothing written
 
 
-def test_dry_run_prints_config_and_services_and_starts_nothing(tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "services.up", "--profile", "smoke", "run.name=dry",
-                           f"run.runs_dir={tmp_path}", "--dry-run"], cwd=ROOT, capture_output=True, text=True,
+def test_the_launcher_command_exits_with_the_config_error_code(tmp_path):
+    """The same through the real command line, once (the cases above run in this process)."""
+    proc = subprocess.run([sys.executable, "-m", "services.up", "--profile", "smoke", "run.name=bad",
+                           f"run.runs_dir={tmp_path}", "run.stepz=100"], cwd=ROOT, capture_output=True, text=True,
                           timeout=120)
-    assert proc.returncode == 0, proc.stderr
-    assert "image_size: 48" in proc.stdout
+    assert proc.returncode == EXIT_CONFIG and "did you mean 'steps'" in proc.stderr, proc.stderr
+    assert not (tmp_path / "bad").exists()
+
+
+def test_dry_run_prints_config_and_services_and_starts_nothing(tmp_path, capsys):
+    from services import up
+
+    assert up.main(["--profile", "smoke", "run.name=dry", f"run.runs_dir={tmp_path}", "--dry-run"]) == 0
+    out = capsys.readouterr().out
+    assert "image_size: 48" in out
     for service in ("router", "labeler", "potential_trainer", "learner", "evaluator", "actor-0", "actor-1"):
-        assert f"#   {service} " in proc.stdout
+        assert f"#   {service} " in out
     assert not (tmp_path / "dry").exists()
 
 

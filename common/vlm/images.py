@@ -29,7 +29,9 @@ def image_hash(img: np.ndarray) -> str:
     return h.hexdigest()
 
 
-def encode_png(img: np.ndarray, level: int = 6) -> bytes:
+def encode_png(img: np.ndarray, level: int = 1) -> bytes:
+    """PNG bytes of an RGB image. zlib level 1: on real renders it is 2.5× (84 px) to 4× (300 px)
+    faster than level 6 for files 2–8% larger (measured with ``bench/labeler.py``'s frames)."""
     buf = io.BytesIO()
     to_pil(img).save(buf, format="PNG", compress_level=level)
     return buf.getvalue()

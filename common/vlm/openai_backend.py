@@ -136,6 +136,7 @@ class OpenAIBackend(VLMBackend):
             timeout=settings.request_timeout_s, max_retries=settings.retries,
             http_client=openai.DefaultAsyncHttpxClient(event_hooks={"request": [partial(_count, self.stats)]}))
         self._gate = asyncio.Semaphore(settings.concurrency)
+        self._encoding = asyncio.Semaphore(2 * settings.concurrency)   # requests in flight + as many encoded
         self._loop = asyncio.new_event_loop()
         thread = threading.Thread(target=self._loop.run_forever, name="openai", daemon=True)
         thread.start()
@@ -150,12 +151,13 @@ class OpenAIBackend(VLMBackend):
         return list(await asyncio.gather(*(self._one(q) for q in queries)))
 
     async def _one(self, query: Query) -> Answer:
-        async with self._gate:
-            return await self._ask(query)
+        async with self._encoding:       # PNG encoding off the loop, for the next pairs while these are asked
+            body = await asyncio.to_thread(request_body, self.settings, query)
+            async with self._gate:       # at most `concurrency` requests in flight
+                return await self._ask(body)
 
-    async def _ask(self, query: Query) -> Answer:
+    async def _ask(self, body: dict) -> Answer:
         s = self.settings
-        body = await asyncio.to_thread(request_body, s, query)   # PNG encoding off the loop: overlaps requests
         extra = {k: body.pop(k) for k in EXTRA_SAMPLING if k in body}
         left, attempt = s.retries, 0          # retries left for this pair, the client's and ours
         while True:
