@@ -37,7 +37,8 @@ from experiments.spec import Cell, Spec, SpecError, config_hash, load_spec
 ROOT = Path(__file__).resolve().parent.parent
 EXIT_BUSY = 75            # another process runs this cell now
 EXIT_CHANGED = 65         # the folder holds a run of another config
-SLURM_VARS = ("SLURM_JOB_ID", "SLURM_ARRAY_JOB_ID", "SLURM_ARRAY_TASK_ID", "SLURM_JOB_NODELIST", "SLURMD_NODENAME")
+SLURM_VARS = ("SLURM_JOB_ID", "SLURM_ARRAY_JOB_ID", "SLURM_ARRAY_TASK_ID", "SLURM_JOB_NODELIST", "SLURMD_NODENAME",
+              "SLURM_RESTART_COUNT")
 
 
 def die_with_parent() -> None:

@@ -1,6 +1,8 @@
 """The tiny experiment through the Slurm executor, on a real single-node Slurm this test starts:
-the cells run as an array job, the labeler as its own job that serves them, and a cell whose job
-is scancel'd resumes from its checkpoints when the same command runs again."""
+the cells run as an array job, the labeler as its own job that serves them; a cell whose job gets
+the time-limit warning (USR1, what ``--signal=B:USR1@<grace>`` sends before the limit) stops, requeues
+itself and resumes from its checkpoints in the same sweep; and a cell whose job is scancel'd resumes
+when the same command runs again."""
 
 import json
 import subprocess
@@ -52,6 +54,13 @@ def test_tiny_experiment_on_slurm_scancel_and_resume(tmp_path):
         victim = midway()[0]
         attempt = _info(victim)["attempts"][-1]
         cluster.run("scancel", f"{attempt['slurm_array_job_id']}_{attempt['slurm_array_task_id']}")
+        # the other vlm-pbrs cell (the two run at once: parallel 2) gets the time-limit warning instead
+        ok = wait_for(lambda: any(f != victim for f in midway()), 200)
+        assert ok, "the second vlm-pbrs cell was not caught mid-run"
+        warned = next(f for f in midway() if f != victim)
+        attempt = _info(warned)["attempts"][-1]
+        cluster.run("scancel", "--signal=USR1", "--batch",
+                    f"{attempt['slurm_array_job_id']}_{attempt['slurm_array_task_id']}")
         out1, _ = first.communicate(timeout=600)
         assert first.returncode == 1, out1[-3000:]               # a cell is not done: the run says so
         assert "not done" in out1 and str(victim.relative_to(exp)) in out1
@@ -64,10 +73,16 @@ def test_tiny_experiment_on_slurm_scancel_and_resume(tmp_path):
         assert s["status"] == "ok" and s["env_steps"] == 600, (f, s)
         attempts = _info(f)["attempts"]
         assert all(a.get("slurm_job_id") for a in attempts), attempts        # every attempt ran under Slurm
+    warned_attempts = _info(warned)["attempts"]     # requeued by its own trap, resumed in the first sweep
+    assert len(warned_attempts) == 2, warned_attempts
+    assert warned_attempts[0]["exit_code"] != 0 and warned_attempts[1]["exit_code"] == 0, warned_attempts
+    assert warned_attempts[0]["slurm_job_id"] == warned_attempts[1]["slurm_job_id"]      # requeued: the same job
+    assert warned_attempts[1].get("slurm_restart_count") == "1", warned_attempts
+    assert "resumed from" in (warned / "logs" / "learner.log").read_text()
     victim_attempts = _info(victim)["attempts"]
     assert len(victim_attempts) == 2 and victim_attempts[0]["slurm_job_id"] != victim_attempts[1]["slurm_job_id"]
     assert "resumed from" in (victim / "logs" / "learner.log").read_text()
-    others = [f for f in folders if f != victim]
+    others = [f for f in folders if f not in (victim, warned)]
     assert all(len(_info(f)["attempts"]) == 1 for f in others)            # finished cells are not run again
     for f in pbrs:          # the labeler job served the cell jobs: no labeler of their own, labels all the same
         assert _info(f)["shared_labeler"] and not (f / "logs" / "labeler.log").exists()
