@@ -12,6 +12,8 @@ Both executors start cells this way, so a cell behaves the same on a laptop and 
     its checkpoints (learner, r_ψ, 𝓓: see README "When something fails");
   - its own Zenoh router on a free port; runs that use labels reach the experiment's shared labeler
     through it (``zenoh.router_connect``, the endpoint the labeler wrote to ``labeler.endpoint``);
+    when that file names another endpoint (the labeler job restarted on another node or port), the
+    run is stopped and started again from its checkpoints, connected to the labeler's new place;
   - ``cell.json`` records what the cell is and every attempt (host, pid, Slurm job and task ids).
 Exit code: the launcher's (0 ok, 1 failed, 2 config, 130 interrupted), or EXIT_BUSY / EXIT_CHANGED.
 """
@@ -37,6 +39,7 @@ from experiments.spec import Cell, Spec, SpecError, config_hash, load_spec
 ROOT = Path(__file__).resolve().parent.parent
 EXIT_BUSY = 75            # another process runs this cell now
 EXIT_CHANGED = 65         # the folder holds a run of another config
+LABELER_CHECK_S = 2.0     # how often a running cell looks whether the shared labeler moved
 SLURM_VARS = ("SLURM_JOB_ID", "SLURM_ARRAY_JOB_ID", "SLURM_ARRAY_TASK_ID", "SLURM_JOB_NODELIST", "SLURMD_NODENAME",
               "SLURM_RESTART_COUNT")
 
@@ -125,40 +128,86 @@ def run_cell(exp_dir: Path, cell_path: str, labeler_wait_s: float) -> int:
     if state(spec, cell, exp_dir) == "done":
         print(f"{cell_path}: done already")
         return 0
+    endpoint_file = exp_dir / "labeler.endpoint"
+    if spec.shares_labeler(cell):
+        wait_for_endpoint(endpoint_file, labeler_wait_s)
+    shared = _read_endpoint(endpoint_file) if spec.shares_labeler(cell) else None
+    info_path = folder / "cell.json"
+    while True:
+        code, moved = _attempt(spec, cell, scale, folder, info_path, shared, endpoint_file)
+        if moved is None:
+            return code
+        print(f"{cell_path}: the shared labeler started again (at {moved[0]}; was {shared[0]}): restarting the "
+              "run from its checkpoints, connected to it", flush=True)
+        shared = moved
+
+
+def _attempt(spec: Spec, cell: Cell, scale: float, folder: Path, info_path: Path,
+             shared: tuple[str, int] | None, endpoint_file: Path) -> tuple[int, tuple[str, int] | None]:
+    """One start of the cell's run. (exit code, None) when it ended; (exit code, the labeler's new
+    endpoint) when the shared labeler started again — its file rewritten, on another node or port or
+    the same — and the run was stopped to reconnect (a stop the runner asked for is never restarted)."""
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     extra = [f"run.name={run_name(spec, cell)}", f"run.folder={folder}", f"zenoh.connect=[{endpoint}]",
              f"zenoh.router_listen=[{endpoint}]", "zenoh.start_router=true"]
-    if spec.shares_labeler(cell):
-        shared = wait_for_endpoint(exp_dir / "labeler.endpoint", labeler_wait_s)
-        extra += ["labeler.external=true", f"labeler.name={spec.name}-labeler", f"zenoh.router_connect=[{shared}]"]
+    if shared is not None:
+        extra += ["labeler.external=true", f"labeler.name={spec.name}-labeler", f"zenoh.router_connect=[{shared[0]}]"]
     cfg = spec.config(cell, scale, extra)
     digest = config_hash(cfg)
-    info_path = folder / "cell.json"
     info = json.loads(info_path.read_text()) if info_path.exists() else {}
     if info.get("config_hash") not in (None, digest):
         print(f"error: {folder} holds a run of another config (hash {info['config_hash']}, the spec now makes "
               f"{digest}): use a new experiment name, or delete the folder to start this cell again",
               file=sys.stderr)
-        return EXIT_CHANGED
+        return EXIT_CHANGED, None
     attempt = {"started": time.strftime("%Y-%m-%dT%H:%M:%S"), "host": socket.gethostname(), "pid": os.getpid(),
+               **({"labeler": shared[0]} if shared else {}),
                **{k.lower(): os.environ[k] for k in SLURM_VARS if k in os.environ}}
     info.update({"experiment": spec.name, "task": cell.task, "method": cell.method, "seed": cell.seed,
                  "axes": dict(cell.axes), "scale": scale, "budget": cfg.run.steps, "run": cfg.run.name,
-                 "profile": spec.profile, "config_hash": digest, "shared_labeler": spec.shares_labeler(cell),
+                 "profile": spec.profile, "config_hash": digest, "shared_labeler": shared is not None,
                  "attempts": [*info.get("attempts", []), attempt]})
     info_path.write_text(json.dumps(info, indent=2))
     cfg_path = folder / "cell.yaml"          # the cell's whole config; the launcher copies it to config.yaml
     dump_config(cfg, cfg_path)
     cmd = [sys.executable, "-m", "services.up", "--profile", "paper", "--config", str(cfg_path)]
     proc = subprocess.Popen(cmd, cwd=ROOT, env=dict(os.environ, PYTHONUNBUFFERED="1"), preexec_fn=die_with_parent)
-    forward = lambda signum, _frame: proc.send_signal(signum)   # noqa: E731 — the launcher stops cleanly
+    asked_to_stop = []
+
+    def forward(signum, _frame):          # the launcher stops cleanly
+        asked_to_stop.append(signum)
+        proc.send_signal(signum)
+
     signal.signal(signal.SIGTERM, forward)
     signal.signal(signal.SIGINT, forward)
-    code = proc.wait()
+    moved = None
+    while True:
+        try:
+            code = proc.wait(timeout=LABELER_CHECK_S)
+            break
+        except subprocess.TimeoutExpired:
+            pass
+        now = _read_endpoint(endpoint_file) if shared is not None else None
+        if now is not None and now != shared and moved is None:   # the labeler (job) started again
+            moved = now
+            proc.send_signal(signal.SIGTERM)             # checkpoints stay; the next attempt resumes from them
     attempt["exit_code"] = code
+    if moved is not None and not asked_to_stop:
+        attempt["ended"] = f"the shared labeler started again at {moved[0]}"
+    else:
+        moved = None
     info_path.write_text(json.dumps(info, indent=2))
-    return code
+    return code, moved
+
+
+def _read_endpoint(path: Path) -> tuple[str, int] | None:
+    """(endpoint, when the file was written): a labeler that starts again rewrites it, even at the same place."""
+    try:
+        text, written = path.read_text().strip(), path.stat().st_mtime_ns
+    except OSError:
+        return None        # none now (the labeler is between starts): the run waits for labels meanwhile
+    return (text, written) if text else None
 
 
 def _summary(folder: Path) -> dict | None:

@@ -42,6 +42,7 @@ from experiments.spec import Cell, Spec, SpecError, load_spec, scaled
 
 EXIT_INTERRUPTED = 130
 VLM_BACKENDS = ("vllm", "transformers")      # need a GPU: the labeler job asks for one by default
+MAX_LABELER_RESTARTS = 3      # a shared labeler (process or job) that ends while cells need it is started again
 
 
 # ----------------------------------------------------------------------------- the experiment folder
@@ -92,6 +93,7 @@ class LocalExecutor:
         self.queue: deque[Cell] = deque()
         self.running: dict[Cell, subprocess.Popen] = {}
         self.labeler: subprocess.Popen | None = None
+        self.labeler_restarts = 0
 
     def start(self, cells: list[Cell]) -> None:
         if any(self.spec.shares_labeler(c) for c in cells) and (self.labeler is None or self.labeler.poll() is not None):
@@ -123,8 +125,14 @@ class LocalExecutor:
                 ended[cell] = proc.returncode
                 del self.running[cell]
         if self.labeler is not None and self.labeler.poll() is not None:
-            raise RuntimeError(f"the shared labeler exited with code {self.labeler.returncode}; "
-                               f"see {self.exp_dir / 'labeler.log'}")
+            if self.labeler_restarts >= MAX_LABELER_RESTARTS:
+                raise RuntimeError(f"the shared labeler exited with code {self.labeler.returncode}, "
+                                   f"{MAX_LABELER_RESTARTS + 1} times; see {self.exp_dir / 'labeler.log'}")
+            self.labeler_restarts += 1
+            print(f"the shared labeler exited with code {self.labeler.returncode}: starting it again "
+                  f"({self.labeler_restarts} of {MAX_LABELER_RESTARTS}); its cells reconnect from their checkpoints",
+                  flush=True)
+            self._start_labeler()
         while self.queue and len(self.running) < self.parallel:
             cell = self.queue.popleft()
             (self.exp_dir / cell.path).mkdir(parents=True, exist_ok=True)
@@ -169,6 +177,7 @@ class SlurmExecutor:
         self.folder.mkdir(exist_ok=True)
         self.arrays: dict[str, list[Cell]] = {}      # array job id -> its cells
         self.labeler_job: str | None = None
+        self.labeler_restarts = 0
 
     def _sbatch(self, script: Path) -> str:
         out = subprocess.run(["sbatch", "--parsable", str(script)], env=self.env, capture_output=True, text=True)
@@ -188,23 +197,7 @@ class SlurmExecutor:
     def start(self, cells: list[Cell]) -> None:
         py = shlex.quote(sys.executable)
         if any(self.spec.shares_labeler(c) for c in cells) and not self._labeler_alive():
-            (self.exp_dir / "labeler.endpoint").unlink(missing_ok=True)
-            lab_opts = {**{k: v for k, v in self.options.items() if k in ("partition", "account", "time", "extra")},
-                        **self.options.get("labeler", {})}
-            if "gres" not in lab_opts and self.spec.labeler.get("backend", "oracle") in VLM_BACKENDS:
-                lab_opts["gres"] = "gpu:1"
-            port = int(self.options.get("labeler_port", 17447))
-            script = self.folder / "labeler.sbatch"
-            script.write_text("\n".join(self._header(f"{self.spec.name}-labeler", lab_opts,
-                                                     str(self.folder / "labeler-%j.out")) + [
-                f"exec {py} -m services.labeler --router --profile {self.spec.profile} "
-                f"--endpoint-file {shlex.quote(str(self.exp_dir / 'labeler.endpoint'))} "
-                f"labeler.name={self.spec.name}-labeler 'zenoh.router_listen=[tcp/0.0.0.0:{port}]' "
-                f"'zenoh.connect=[tcp/127.0.0.1:{port}]' run.follow_launcher=false "
-                + " ".join(shlex.quote(f"labeler.{k}={v}") for k, v in self.spec.labeler.items()), ""]))
-            self.labeler_job = self._sbatch(script)
-            (self.folder / "labeler.job").write_text(self.labeler_job)
-            print(f"labeler job {self.labeler_job} submitted", flush=True)
+            self._submit_labeler()
         listing = self.folder / f"cells-{int(time.time())}.txt"
         listing.write_text("".join(f"{c.path}\n" for c in cells))
         grace = int(self.options.get("requeue_grace_s", 120))
@@ -225,6 +218,26 @@ class SlurmExecutor:
         print(f"cells array job {job}: {len(cells)} tasks, at most {self.parallel} at once "
               f"(sbatch script {script})", flush=True)
 
+    def _submit_labeler(self) -> None:
+        py = shlex.quote(sys.executable)
+        (self.exp_dir / "labeler.endpoint").unlink(missing_ok=True)
+        lab_opts = {**{k: v for k, v in self.options.items() if k in ("partition", "account", "time", "extra")},
+                    **self.options.get("labeler", {})}
+        if "gres" not in lab_opts and self.spec.labeler.get("backend", "oracle") in VLM_BACKENDS:
+            lab_opts["gres"] = "gpu:1"
+        port = int(self.options.get("labeler_port", 17447))
+        script = self.folder / "labeler.sbatch"
+        script.write_text("\n".join(self._header(f"{self.spec.name}-labeler", lab_opts,
+                                                 str(self.folder / "labeler-%j.out")) + [
+            f"exec {py} -m services.labeler --router --profile {self.spec.profile} "
+            f"--endpoint-file {shlex.quote(str(self.exp_dir / 'labeler.endpoint'))} "
+            f"labeler.name={self.spec.name}-labeler 'zenoh.router_listen=[tcp/0.0.0.0:{port}]' "
+            f"'zenoh.connect=[tcp/127.0.0.1:{port}]' run.follow_launcher=false "
+            + " ".join(shlex.quote(f"labeler.{k}={v}") for k, v in self.spec.labeler.items()), ""]))
+        self.labeler_job = self._sbatch(script)
+        (self.folder / "labeler.job").write_text(self.labeler_job)
+        print(f"labeler job {self.labeler_job} submitted", flush=True)
+
     def _labeler_alive(self) -> bool:
         job = self.folder / "labeler.job"
         if not job.exists():
@@ -243,7 +256,13 @@ class SlurmExecutor:
                 st = state(self.spec, cell, self.exp_dir)
                 ended[cell] = 0 if st == "done" else (EXIT_INTERRUPTED if st == "interrupted" else 1)
         if self.labeler_job and self.arrays and not self._squeue(self.labeler_job):
-            raise RuntimeError(f"the labeler job {self.labeler_job} ended; see {self.folder}/labeler-*.out")
+            if self.labeler_restarts >= MAX_LABELER_RESTARTS:
+                raise RuntimeError(f"the labeler job ended, {MAX_LABELER_RESTARTS + 1} times (last {self.labeler_job}); "
+                                   f"see {self.folder}/labeler-*.out")
+            self.labeler_restarts += 1
+            print(f"the labeler job {self.labeler_job} ended: submitting it again ({self.labeler_restarts} of "
+                  f"{MAX_LABELER_RESTARTS}); its cells reconnect from their checkpoints", flush=True)
+            self._submit_labeler()
         return ended
 
     def busy(self) -> bool:

@@ -3,6 +3,7 @@ redoing finished cells, aggregated."""
 
 import json
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -65,8 +66,8 @@ def test_every_shipped_spec_loads():
 
 
 # ----------------------------------------------------------------------------- local executor
-def _runner(runs, *extra):
-    return subprocess.Popen([sys.executable, "-m", "experiments.run", str(TINY), "--runs-dir", str(runs),
+def _runner(runs, *extra, spec=TINY):
+    return subprocess.Popen([sys.executable, "-m", "experiments.run", str(spec), "--runs-dir", str(runs),
                              "--every", "5", *extra], cwd=ROOT, env=ENV, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True)
 
@@ -120,3 +121,44 @@ def test_tiny_experiment_killed_and_resumed(tmp_path):
         points = [r for r in rows if (r["task"], r["method"], r["metric"]) == key]
         assert len(points) == len({r["env_step"] for r in points}) >= 3, (key, points)
     assert (exp / "analysis" / "report.md").exists()
+
+
+@pytest.mark.system
+def test_a_shared_labeler_that_dies_is_started_again_and_its_cells_follow_it(tmp_path):
+    """SIGKILL the shared labeler while the vlm-pbrs cells run: the runner starts it again (another
+    port), each running cell restarts from its checkpoints connected to the new one, and the sweep ends
+    done — the run says what happened, in its output and in each cell's attempts."""
+    raw = yaml.safe_load(TINY.read_text())
+    raw["labeler"] = {**raw["labeler"], "delay_s": 2.0}      # rounds take a while: cells are caught mid-run
+    spec = tmp_path / "tiny.yaml"
+    spec.write_text(yaml.safe_dump(raw))
+    runs = tmp_path / "runs"
+    exp = runs / "tiny"
+    pbrs = [exp / c.path for c in load_spec(spec).cells() if c.method == "vlm-pbrs"]
+    runner = _runner(runs, "--methods", "vlm-pbrs", "--no-report", spec=spec)
+    ok = wait_for(lambda: any((f / "checkpoints" / "learner.pt").exists() for f in pbrs), 300)
+    assert ok, runner.communicate(timeout=60)[0][-3000:] if runner.poll() is not None else "no checkpoint in time"
+    running = [f for f in pbrs if not (f / "summary.json").exists()]
+    checkpointed = [f for f in running if (f / "checkpoints" / "learner.pt").exists()]
+    endpoint = (exp / "labeler.endpoint").read_text().strip()
+    pids = subprocess.run(["pgrep", "-f", f"services.labeler .*--endpoint-file {exp / 'labeler.endpoint'}"],
+                          capture_output=True, text=True).stdout.split()
+    assert len(pids) == 1, pids
+    os.kill(int(pids[0]), signal.SIGKILL)
+    out, _ = runner.communicate(timeout=600)
+    assert runner.returncode == 0, out[-4000:]
+    assert "the shared labeler exited with code -9: starting it again (1 of 3)" in out, out[-3000:]
+    assert (exp / "labeler.endpoint").exists() is False                  # stopped at the end, file removed
+    for f in pbrs:
+        s = json.loads((f / "summary.json").read_text())
+        assert s["status"] == "ok" and s["env_steps"] == 600 and s["labels"] > 0, (f, s)
+    assert running
+    for f in running:                     # each cell running at the kill: a second attempt, at the new labeler
+        attempts = json.loads((f / "cell.json").read_text())["attempts"]
+        assert len(attempts) == 2, attempts
+        assert attempts[0]["labeler"] == endpoint != attempts[1]["labeler"], attempts
+        assert attempts[0]["ended"].startswith("the shared labeler started again at "), attempts
+        assert attempts[1]["exit_code"] == 0
+    assert checkpointed
+    for f in checkpointed:
+        assert "resumed from" in (f / "logs" / "learner.log").read_text()
