@@ -79,6 +79,32 @@ class ActorSettings(_Section):
     torch_threads: int = Field(1, ge=1)
 
 
+NOISE_FIELDS = ("accuracy", "order_bias", "no_preference_rate", "first_image_bias")
+
+
+def calibrated_noise(lab: "LabelerSettings", task: str):
+    """The oracle noise of ``labeler.profile`` / ``labeler.stats`` for ``task``, or None; a ValueError
+    when the combination is wrong (a VLM backend, both set, or hand-set noise fields beside them)."""
+    from common.oracle import noise_from_stats, table1_noise
+
+    if lab.profile == "none" and lab.stats is None:
+        return None
+    what = "labeler.profile" if lab.profile != "none" else "labeler.stats"
+    if lab.backend != "oracle":
+        raise ValueError(f"{what} calibrates the oracle backend; labeler.backend is {lab.backend!r}")
+    if lab.profile != "none" and lab.stats is not None:
+        raise ValueError("labeler.profile and labeler.stats both set: give one")
+    hand_set = [f for f in NOISE_FIELDS if f in lab.model_fields_set]
+    if hand_set:
+        raise ValueError(f"{what} sets the oracle's noise; do not set labeler.{hand_set[0]} too")
+    if lab.stats is not None:
+        if len(lab.stats) != 4:
+            raise ValueError("labeler.stats must be [prefers image 1, prefers image 2, no preference, accuracy], "
+                             f"got {len(lab.stats)} numbers")
+        return noise_from_stats(*lab.stats)
+    return table1_noise(task)
+
+
 class LabelerSettings(_Section):
     # oracle: privileged state, accuracy a; vllm: in-process engine (GPU); openai: any OpenAI-compatible
     # chat-completions server; transformers: a local model via transformers (CPU or GPU). See common/vlm/.
@@ -86,8 +112,14 @@ class LabelerSettings(_Section):
     name: str = "default"                  # labeler namespace: runs naming the same labeler share it
     external: bool = False                 # true: runs use a standalone labeler (`make labeler`); none is started
     accuracy: float = Field(1.0, ge=0.0, le=1.0)   # oracle ablation a: labels flipped with prob. 1-a
-    order_bias: float = Field(0.0, ge=0.0, le=1.0)
-    no_preference_rate: float = Field(0.0, ge=0.0, le=1.0)
+    order_bias: float = Field(0.0, ge=0.0, le=1.0)           # oracle: answers "image 2" regardless, this often
+    no_preference_rate: float = Field(0.0, ge=0.0, le=1.0)   # oracle: answers "no preference" regardless
+    first_image_bias: float = Field(0.0, ge=0.0, le=1.0)     # oracle: answers "image 1" regardless
+    # oracle as a simulated VLM (common/oracle.py, noise_from_stats): "table1" — per task, the noise that
+    # reproduces the paper's Table 1 (Ovis2-16B on Meta-World, Qwen3-VL-8B on Kitchen); or `stats`: the
+    # [prefers image 1, prefers image 2, no preference, accuracy] a label study measured for your VLM
+    profile: Literal["none", "table1"] = "none"
+    stats: list[float] | None = None
     same_state_tol: float = Field(1e-3, ge=0.0)
     seed: int = 0                          # oracle noise; VLM sampling seed (vllm, transformers); run.seed unless set
     timeout_s: float = Field(30.0, gt=0)   # trainer's wait for one reply; 900 by default with a VLM / external labeler
@@ -222,8 +254,11 @@ class Config(_Section):
             _default(self.potential, "model", "resnet18")  # Table 2
         _default(self.sac, "replay_capacity", self.method.replay_capacity)   # Table 3, per method
         _default(self.labeler, "seed", self.run.seed)   # each seed its own label noise, not one shared sequence
-        if self.labeler.order_bias + self.labeler.no_preference_rate > 1:
-            raise ValueError("labeler.order_bias + labeler.no_preference_rate must be <= 1")
+        lab = self.labeler
+        if lab.order_bias + lab.no_preference_rate + lab.first_image_bias > 1:
+            raise ValueError("labeler.order_bias + labeler.no_preference_rate + labeler.first_image_bias must be <= 1")
+        if lab.profile != "none" or lab.stats is not None:
+            calibrated_noise(lab, self.env.task)      # the profile's or the statistics' noise, checked now
         if self.labeler.backend != "oracle":
             _default(self.labeler, "model", VLM_BY_FAMILY[spec.family])     # the paper's labeler per family
             family = vlm_family(self.labeler.model)

@@ -7,12 +7,13 @@ a VLM backend must see only the images and the goal text.
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass, field
 from typing import Protocol
 
 import numpy as np
 
-from common.config import LabelerSettings
+from common.config import NOISE_FIELDS, LabelerSettings, calibrated_noise
 from common.oracle import Oracle, OracleNoise
 
 
@@ -56,14 +57,31 @@ class OracleBackend:
     uses_truth = True      # the only backend that is given the privileged state
 
     def __init__(self, settings: LabelerSettings):
-        noise = OracleNoise(accuracy=settings.accuracy, order_bias=settings.order_bias,
-                            no_preference_rate=settings.no_preference_rate)
+        self.settings = settings
+        self.calibrated = settings.profile != "none" or settings.stats is not None
+        noise = OracleNoise(**{f: getattr(settings, f) for f in NOISE_FIELDS})
         self.oracle = Oracle(noise, seed=settings.seed, same_state_tol=settings.same_state_tol)
+        self._per_task: dict[str, Oracle] = {}      # labeler.profile: each task its simulated VLM
+
+    def _oracle(self, task: str) -> Oracle:
+        if task not in self._per_task:
+            s = self.settings
+            seed = [s.seed, int.from_bytes(hashlib.sha256(task.encode()).digest()[:4], "little")]
+            self._per_task[task] = Oracle(calibrated_noise(s, task), seed=seed, same_state_tol=s.same_state_tol)
+        return self._per_task[task]
 
     def label(self, batch: PairBatch) -> Labels:
         pairs = [(dict(zip(TRUTH_KEYS, map(float, a))), dict(zip(TRUTH_KEYS, map(float, b))))
                  for a, b in zip(batch.truth0, batch.truth1)]
-        return Labels(self.oracle.label_batch(pairs))
+        if not self.calibrated:
+            return Labels(self.oracle.label_batch(pairs))
+        tasks = batch.task or [""] * len(pairs)
+        labels = [0] * len(pairs)
+        for task in dict.fromkeys(tasks):           # each task's pairs, in order, from its own oracle
+            idx = [i for i, t in enumerate(tasks) if t == task]
+            for i, y in zip(idx, self._oracle(task).label_batch([pairs[i] for i in idx])):
+                labels[i] = y
+        return Labels(labels)
 
 
 def make_backend(settings: LabelerSettings) -> LabelBackend:
