@@ -120,6 +120,10 @@ class LabelerSettings(_Section):
     # [prefers image 1, prefers image 2, no preference, accuracy] a label study measured for your VLM
     profile: Literal["none", "table1"] = "none"
     stats: list[float] | None = None
+    # both: each pair is asked in both orders and keeps its label only when the answers agree (else no
+    # preference) — against a VLM's position bias. The label budget is in VLM calls: a round of M
+    # (potential.queries_per_round) calls asks M/2 pairs twice (common/cores/labeler.py, both_orders)
+    order: Literal["single", "both"] = "single"
     same_state_tol: float = Field(1e-3, ge=0.0)
     seed: int = 0                          # oracle noise; VLM sampling seed (vllm, transformers); run.seed unless set
     timeout_s: float = Field(30.0, gt=0)   # trainer's wait for one reply; 900 by default with a VLM / external labeler
@@ -259,6 +263,9 @@ class Config(_Section):
             raise ValueError("labeler.order_bias + labeler.no_preference_rate + labeler.first_image_bias must be <= 1")
         if lab.profile != "none" or lab.stats is not None:
             calibrated_noise(lab, self.env.task)      # the profile's or the statistics' noise, checked now
+        if lab.order == "both" and self.potential.queries_per_round % 2:
+            raise ValueError(f"labeler.order=both asks each pair twice: potential.queries_per_round (M, in VLM calls) "
+                             f"must be even, got {self.potential.queries_per_round}")
         if self.labeler.backend != "oracle":
             _default(self.labeler, "model", VLM_BY_FAMILY[spec.family])     # the paper's labeler per family
             family = vlm_family(self.labeler.model)

@@ -175,6 +175,7 @@ class LabelRequest(Message):
     truth0: Array               # (m, 2) float32 privileged [obj_to_goal, grip_to_obj]; oracle only
     truth1: Array
     env_step: int = Field(0, ge=0)   # the run's env step when the round was asked (its labeler metrics' step)
+    order: Literal["single", "both"] = "single"   # both: the labeler asks each pair in both orders (debiasing)
 
     def model_post_init(self, _: Any) -> None:
         m = self.images0.shape[0]

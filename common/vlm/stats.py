@@ -15,6 +15,9 @@ the first), so they land in that run's ``metrics.csv`` and TensorBoard on the ru
 | ``labeler/cache_hits`` | pairs answered from the label cache, cumulative |
 | ``labeler/image1_fraction``, ``image2_fraction``, ``no_preference_fraction``, ``no_label_fraction`` | label distribution over all served pairs (image 1 / image 2 / −1 / none) |
 | ``labeler/order_bias`` (± ``_se``) | (n_image2 − n_image1) / (n_image1 + n_image2) over decisive labels: pairs are sampled uniformly, so an unbiased labeler sits at 0; the paper's Ovis2 (≥ 80 % "image 2") would read ≥ 0.6 |
+| ``labeler/calls`` | pairs the backend was asked for this run (cumulative): the label budget in VLM calls — twice the pairs served with ``labeler.order=both`` |
+| ``labeler/usable_per_call`` | decisive (0/1) labels served per call: what a budget of calls buys |
+| ``labeler/order_disagreement_fraction`` | with ``labeler.order=both``: pairs whose two orders got contradicting answers (served as no preference) |
 | ``labeler/truth_agreement`` | among decisive labels of pairs whose privileged state has a preference, the fraction that agrees with it (the paper's label accuracy); computed by the labeler service, never shown to the VLM |
 """
 
@@ -39,6 +42,9 @@ class RunStats:
     window_start: float = field(default_factory=time.monotonic)
     latencies: list[float] = field(default_factory=list)
     env_step: int = 0            # the run's env step of its latest query
+    calls: int = 0               # pairs the backend was asked (both orders count twice)
+    both_pairs: int = 0          # pairs asked in both orders
+    disagreements: int = 0       # of those, the ones whose two answers contradict each other
 
 
 class LabelerStats:
@@ -53,10 +59,14 @@ class LabelerStats:
             self.backend_s += seconds
 
     def record(self, run: str, labels: list[int], parsed: list[bool], cached: list[bool], failed: list[bool],
-               truth: list[int | None], latency_s: float, env_step: int = 0) -> None:
+               truth: list[int | None], latency_s: float, env_step: int = 0, calls: int | None = None,
+               both_orders: int = 0, disagreements: int = 0) -> None:
         r = self.runs.setdefault(run, RunStats())
         r.env_step = max(r.env_step, env_step)
         n = len(labels)
+        r.calls += n if calls is None else calls
+        r.both_pairs += both_orders
+        r.disagreements += disagreements
         r.served += n
         r.window_served += n
         r.latencies.append(latency_s)
@@ -92,7 +102,11 @@ class LabelerStats:
             "labeler/image2_fraction": n1 / total,
             "labeler/no_preference_fraction": r.counts[-1] / total,
             "labeler/no_label_fraction": r.counts["none"] / total,
+            "labeler/calls": float(r.calls),
+            "labeler/usable_per_call": (n0 + n1) / max(1, r.calls),
         }
+        if r.both_pairs:
+            out["labeler/order_disagreement_fraction"] = r.disagreements / r.both_pairs
         if n0 + n1:
             p = n1 / (n0 + n1)
             out["labeler/order_bias"] = 2 * p - 1
