@@ -18,7 +18,7 @@ PROFILE_ARG := $(if $(PROFILE),--profile $(PROFILE)) $(if $(DRY_RUN),--dry-run)
 
 export MUJOCO_GL ?= egl
 
-.PHONY: up down router test test-fast smoke experiment plot bench bench-system bench-learner bench-relabel bench-labeler labeler install clean
+.PHONY: up down router test test-fast smoke experiment plot label-study bench bench-system bench-learner bench-relabel bench-labeler labeler install clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -59,6 +59,12 @@ test: $(STAMP)
 # the inner loop: everything but the whole-system runs, on every core (pytest-xdist)
 test-fast: $(STAMP)
 	PBRS_TEST_PROFILE=fast $(PY) -m pytest -q -m "not system" -n auto
+
+# The paper's label study (Table 1) for a labeler: TASK=<task>|all, BACKEND=oracle|vllm|openai|transformers,
+# MODEL=..., ARGS="labeler.profile=table1 env.image_size=300 ..."  → runs/label-study/<task>/report.md
+label-study: $(STAMP)
+	$(PY) -m experiments.label_study --task $(or $(TASK),button-press) $(if $(PROFILE),--profile $(PROFILE)) \
+	  $(if $(BACKEND),labeler.backend=$(BACKEND)) $(if $(MODEL),labeler.model=$(MODEL)) $(ARGS)
 
 bench: bench-system bench-learner bench-relabel bench-labeler
 
