@@ -197,14 +197,25 @@ def analyse(pairs: np.ndarray, truth: np.ndarray, labels: np.ndarray, parsed: np
            # always answering the side the truth names more often (the paper's 49.5 %: 4,950 of 10,000)
            "majority_baseline": max((truth == 0).sum(), (truth == 1).sum()) / len(pairs)}
     index = {(int(i), int(j)): k for k, (i, j) in enumerate(pairs)}
-    agree = both = 0
+    agree = both = kept = kept_right = asked_twice = 0
     for (i, j), k in index.items():          # the two orders of one pair: do they name the same image?
         r = index.get((j, i))
-        if i < j and r is not None and answered[k] and answered[r]:
-            both += 1
-            agree += int(labels[k] == 1 - labels[r])
+        if i < j and r is not None:
+            asked_twice += 1
+            if answered[k] and answered[r]:
+                both += 1
+                agree += int(labels[k] == 1 - labels[r])
+                if labels[k] == 1 - labels[r]:        # labeler.order=both keeps this label (both_orders)
+                    kept += 1
+                    kept_right += int(labels[k] == truth[k])
     out["order_agreement"] = agree / both if both else math.nan
     out["order_pairs"] = float(both)
+    # labeler.order=both on these same answers, at equal VLM calls: each pair i < j asked twice
+    decisive = int(answered.sum())
+    out["single_usable_per_call"] = decisive / len(pairs)
+    if asked_twice:
+        out["both_usable_per_call"] = kept / (2 * asked_twice)
+        out["both_accuracy"] = kept_right / kept if kept else math.nan
     return out
 
 
@@ -221,7 +232,7 @@ ROWS = (("total", "total"), ("prefers_image_1", "pref. image 1"), ("prefers_imag
 def _fmt(key: str, v: float) -> str:
     if isinstance(v, float) and math.isnan(v):
         return "–"
-    return f"{v:.3f}" if key in ("accuracy", "order_bias", "majority_baseline", "order_agreement") else f"{int(v):,}"
+    return f"{int(v):,}" if key in ("total", "prefers_image_1", "prefers_image_2", "no_preference") else f"{v:.3f}"
 
 
 def write_task(folder: Path, task: str, s: StudySet, pairs: np.ndarray, truth: np.ndarray, labels: np.ndarray,
@@ -253,7 +264,12 @@ def write_task(folder: Path, task: str, s: StudySet, pairs: np.ndarray, truth: n
               "is asked in both orders, so an unbiased labeler prefers each side equally often)",
               f"- chance baseline, always the majority side: {_fmt('majority_baseline', stats['majority_baseline'])}",
               f"- the two orders of a pair name the same image: {_fmt('order_agreement', stats['order_agreement'])} "
-              f"(over {int(stats['order_pairs']):,} pairs answered both ways)", "",
+              f"(over {int(stats['order_pairs']):,} pairs answered both ways)",
+              f"- `labeler.order=both` on these answers, at equal VLM calls: accuracy "
+              f"{_fmt('accuracy', stats.get('both_accuracy', math.nan))} (single order "
+              f"{_fmt('accuracy', stats['accuracy'])}), usable labels per call "
+              f"{_fmt('accuracy', stats.get('both_usable_per_call', math.nan))} (single order "
+              f"{_fmt('accuracy', stats['single_usable_per_call'])})", "",
               "Confusion (rows: truth; columns: answer):", "",
               "| truth \\ answer | image 1 | image 2 | no preference | no label |", "|---|---|---|---|---|"]
     for name, row in zip(("image 1", "image 2", "no preference"), cm):
@@ -314,7 +330,9 @@ def write_table(root: Path) -> Path | None:
         w = csv.writer(f)
         w.writerow(["row", "source", *tasks])
         for key, name in ROWS + (("order_bias", "order bias"), ("majority_baseline", "majority baseline"),
-                                 ("order_agreement", "orders agree")):
+                                 ("order_agreement", "orders agree"), ("both_accuracy", "order=both: accuracy"),
+                                 ("single_usable_per_call", "single: usable per call"),
+                                 ("both_usable_per_call", "order=both: usable per call")):
             ours = [found[t][0].get(key, math.nan) for t in tasks]
             lines.append(f"| *{name}* | " + " | ".join(_fmt(key, v) for v in ours) + " |")
             w.writerow([key, "ours", *ours])

@@ -35,6 +35,9 @@ def test_statistics_of_hand_made_answers():
     # (0,1)/(1,0): 0 then 1 — the same image (image 1 of the first order) → agree;
     # (1,2)/(2,1): 1 and 1 — "image 2" both times → disagree; (0,2)/(2,0): not answered both ways
     assert s["order_agreement"] == 0.5 and s["order_pairs"] == 2
+    # order=both on these answers: of the 3 pairs asked twice, (0,1) is kept (and right); 6 calls
+    assert s["both_usable_per_call"] == pytest.approx(1 / 6) and s["both_accuracy"] == 1.0
+    assert s["single_usable_per_call"] == pytest.approx(5 / 7)
     assert confusion(truth, labels, parsed) == [[1, 1, 1, 0], [0, 2, 0, 1], [0, 1, 0, 0]]
 
 
