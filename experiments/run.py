@@ -314,13 +314,15 @@ def run(spec: Spec, exp_dir: Path, executor, scale: float, every_s: float, stop_
                 steps = sum(min(s, budget) for s, _ in progress.values())
                 done = sum(state(spec, c, exp_dir) == "done" for c in cells)
                 rate = steps / max(now - t0, 1e-9)
-                left = (len(todo) * budget - steps) / rate if rate > 0 else float("nan")
+                eta = (f"~{(len(todo) * budget - steps) / rate / 60:.0f} min left" if rate > 0
+                       else "time left: after the first env steps")
                 lines = [f"[{now - t0:6.0f}s] {done}/{total} done | {steps}/{len(todo) * budget} env steps "
-                         f"({rate:.0f}/s) | ~{left / 60:.0f} min left"]
+                         f"({rate:.0f}/s) | {eta}"]
                 for c in todo:
                     s, succ = progress[c]
                     if 0 < s < budget:
-                        lines.append(f"    {str(c.path):<50} {s:>8} steps  success {succ if succ is not None else '-'}")
+                        lines.append(f"    {str(c.path):<50} {s:>8} steps  success "
+                                     f"{f'{succ:.2f}' if succ is not None else '-'}")
                 print("\n".join(lines), flush=True)
             time.sleep(1.0)
     finally:
