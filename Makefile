@@ -18,7 +18,7 @@ PROFILE_ARG := $(if $(PROFILE),--profile $(PROFILE)) $(if $(DRY_RUN),--dry-run)
 
 export MUJOCO_GL ?= egl
 
-.PHONY: up down router test test-fast smoke experiment plot label-study bench bench-system bench-learner bench-relabel bench-labeler labeler install clean
+.PHONY: up down router test test-fast smoke experiment plot label-study show-labels bench bench-system bench-learner bench-relabel bench-labeler labeler install clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -65,6 +65,10 @@ test-fast: $(STAMP)
 label-study: $(STAMP)
 	$(PY) -m experiments.label_study --task $(or $(TASK),button-press) $(if $(PROFILE),--profile $(PROFILE)) \
 	  $(if $(BACKEND),labeler.backend=$(BACKEND)) $(if $(MODEL),labeler.model=$(MODEL)) $(ARGS)
+
+# A contact sheet of a run's labelled pairs (label, truth, answer): RUN=<name> [ROUND=n]
+show-labels: $(STAMP)
+	$(PY) -m experiments.show_labels $(RUN) $(if $(ROUND),--round $(ROUND))
 
 bench: bench-system bench-learner bench-relabel bench-labeler
 

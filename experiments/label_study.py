@@ -283,34 +283,44 @@ def write_task(folder: Path, task: str, s: StudySet, pairs: np.ndarray, truth: n
 def contact_sheet(path: Path, s: StudySet, pairs, truth, labels, parsed, texts, n: int = 12) -> bool:
     """The ``n`` wrong answers with the largest object-progress gap (the clearest truths), image pairs
     side by side with the answer, the truth and the model's text. False when nothing was wrong."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     wrong = np.flatnonzero(parsed & (labels != truth) & (truth != NO_PREFERENCE))
     if not len(wrong):
         return False
     gap = np.abs(s.truth[pairs[wrong, 0], 0] - s.truth[pairs[wrong, 1], 0])
     chosen = wrong[np.argsort(-gap, kind="stable")[:n]]
-    fig, axes = plt.subplots(len(chosen), 3, figsize=(9, 2.4 * len(chosen)), squeeze=False,
+    draw_pairs(path, [(s.images[pairs[k, 0]], s.images[pairs[k, 1]],
+                       f"image 1: ep {s.episode[pairs[k, 0]]} step {s.step[pairs[k, 0]]}",
+                       f"image 2: ep {s.episode[pairs[k, 1]]} step {s.step[pairs[k, 1]]}",
+                       f"answered {LABEL_NAMES[int(labels[k])]}, truth {LABEL_NAMES[int(truth[k])]}", texts[k])
+                      for k in chosen])
+    return True
+
+
+LABEL_NAMES = {0: "image 1", 1: "image 2", NO_PREFERENCE: "no preference"}
+
+
+def draw_pairs(path: Path, rows: list[tuple[np.ndarray, np.ndarray, str, str, str, str]]) -> None:
+    """A PNG sheet, one row per pair: image 1, image 2 (with their titles), then a verdict line and the
+    answer text. Used by the label study and ``make show-labels``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(len(rows), 3, figsize=(9, 2.4 * len(rows)), squeeze=False,
                              gridspec_kw={"width_ratios": [1, 1, 1.6]})
-    name = {0: "image 1", 1: "image 2", NO_PREFERENCE: "no preference"}
-    for row, k in zip(axes, chosen):
-        i, j = pairs[k]
-        for ax, idx, title in ((row[0], i, "image 1"), (row[1], j, "image 2")):
-            ax.imshow(s.images[idx])
-            ax.set_title(f"{title}: ep {s.episode[idx]} step {s.step[idx]}", fontsize=8)
+    for ax_row, (img1, img2, title1, title2, verdict, text) in zip(axes, rows):
+        for ax, img, title in ((ax_row[0], img1, title1), (ax_row[1], img2, title2)):
+            ax.imshow(img)
+            ax.set_title(title, fontsize=8)
             ax.axis("off")
-        row[2].axis("off")
-        text = (texts[k] or "").replace("\n", " ")
-        row[2].text(0, 0.95, f"answered {name[int(labels[k])]}, truth {name[int(truth[k])]}\n\n"
-                    + "\n".join(text[c:c + 48] for c in range(0, min(len(text), 288), 48)),
-                    fontsize=7, va="top", family="monospace")
+        ax_row[2].axis("off")
+        text = (text or "").replace("\n", " ")
+        ax_row[2].text(0, 0.95, verdict + "\n\n" + "\n".join(text[c:c + 48] for c in range(0, min(len(text), 288), 48)),
+                       fontsize=7, va="top", family="monospace")
     fig.tight_layout()
     fig.savefig(path, dpi=80)
     plt.close(fig)
-    return True
 
 
 def write_table(root: Path) -> Path | None:
