@@ -5,6 +5,10 @@ Credit as the run's clock, label rounds sent to the labeler and retried until an
 is lost), the new potential versions published and served to late joiners. The label request
 waits on a worker thread, so the loop keeps filling 𝓘 while a slow VLM answers; under ``sync`` the
 learner holds collection at the round's env step meanwhile (common/cores/learner.py).
+
+At start it renders the held-out expert trajectory once (common/phi_quality.py): every potential
+version is scored on it, and ``potential/progress_spearman`` and ``potential/heldout_accuracy`` go
+out with the round's metrics at the round's env step.
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ from common import keys
 from common.config import Config
 from common.cores.potential import TrainerCore
 from common.messages import Credit, LabelReply, LabelRequest, TransitionChunk
+from common.phi_quality import PhiQuality
 from common.runtime import EXIT_CONFIG, Every, ServiceFailure, drain, fault_point, service_main
 from common.transport import Bus
 
@@ -71,6 +76,17 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
     log.info("potential trainer: K=%d, M=%d, N=%d, reservoir %d, labeler %r, %s schedule",
              cfg.potential.label_every_steps, cfg.potential.queries_per_round, cfg.potential.query_budget,
              cfg.potential.reservoir_size, cfg.labeler.name, cfg.potential.schedule)
+    # The held-out expert trajectory Φ is scored on, rendered once (it logs how long that took); after
+    # subscribing, so the chunks of those seconds wait in the queue rather than being missed.
+    try:
+        core.phi_quality = PhiQuality.from_config(cfg)
+    except Exception as e:  # noqa: BLE001 — a diagnostic that cannot render must not stop training
+        log.error("no Φ-quality metrics this run: rendering the held-out expert trajectory of %s failed: %s: %s",
+                  cfg.env.task, type(e).__name__, e)
+    else:
+        bus.metrics(core.env_steps, {"potential/heldout_render_s": core.phi_quality.trajectory.render_s})
+        if core.version > 0:             # resumed: the restored r_ψ's quality, before its next round
+            core.score_quality()
     asking = ThreadPoolExecutor(1, thread_name_prefix="label-round")
     pending: tuple[Future, LabelRequest, float, int] | None = None    # the round waiting for its labels
 
@@ -100,12 +116,14 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
                     break
                 t1 = time.monotonic()
                 bus.publish(keys.potential(run), core.complete_round(request, reply))
+                train_s = time.monotonic() - t1 - core.quality.get("potential/heldout_score_s", 0.0)
+                # Φ quality of this version (progress ρ, held-out accuracy) at the round's env step
                 bus.metrics(at, {"labels/round_env_step": float(at), "labels/round_wait_s": t1 - t0,
-                                 "potential/train_s": time.monotonic() - t1})
+                                 "potential/train_s": train_s, **core.quality})
                 log.info("potential v%d at env step %d: %d labels, loss %.3f, train acc %.2f (label %.2fs, "
                          "train %.2fs)", core.version, at, core.dataset.count,
                          core.stats.get("potential/loss", float("nan")),
-                         core.stats.get("potential/train_accuracy", float("nan")), t1 - t0, time.monotonic() - t1)
+                         core.stats.get("potential/train_accuracy", float("nan")), t1 - t0, train_s)
                 reporting.now()
             if reporting.due():
                 report()

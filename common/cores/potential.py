@@ -9,11 +9,17 @@ the budget N. A restarted trainer reloads 𝓓 and r_ψ from the run folder.
 
 The shell (services/potential_trainer.py) asks the labeler for the request ``make_request``
 returns, on a worker thread, and hands the reply to ``complete_round``.
+
+Φ quality (common/phi_quality.py): given a held-out expert trajectory (``phi_quality``, which the
+shell renders once at start), every new version is scored on it — ρ(r_ψ, progress) and the held-out
+preference accuracy — and the values join ``stats`` (so ``report`` carries them) and ``quality``.
 """
 
 from __future__ import annotations
 
 import logging
+import math
+import time
 import uuid
 
 import numpy as np
@@ -23,6 +29,7 @@ from common.config import Config
 from common.delivery import FirstDelivery
 from common.envs import task_spec
 from common.messages import Credit, LabelReply, LabelRequest, TransitionChunk, Weights
+from common.phi_quality import ACCURACY, SPEARMAN, PhiQuality
 from common.preference import LOSSES, build_preference_model, loss_scores, preference_accuracy
 from common.replay import PreferenceDataset, Reservoir
 from common.runtime import save_atomic
@@ -33,7 +40,7 @@ log = logging.getLogger("potential_trainer")
 
 
 class TrainerCore:
-    def __init__(self, cfg: Config, incarnation: str):
+    def __init__(self, cfg: Config, incarnation: str, phi_quality: PhiQuality | None = None):
         self.cfg, self.incarnation = cfg, incarnation
         p = cfg.potential
         size = cfg.env.image_size
@@ -55,6 +62,8 @@ class TrainerCore:
         self.goal = task_spec(cfg.env.task).goal
         self.stats: dict[str, float] = {}
         self.label_counts = {0: 0, 1: 0, -1: 0, "none": 0}   # "none": the answer held no label
+        self.phi_quality = phi_quality     # the held-out expert trajectory r_ψ is scored on; None: not scored
+        self.quality: dict[str, float] = {}   # the latest version's Φ-quality metrics (and the scoring time)
         if self.ckpt.exists():
             state = torch.load(self.ckpt, map_location=self.device, weights_only=False)
             self.model.load_state_dict(state["model"])
@@ -120,7 +129,27 @@ class TrainerCore:
         self._make_weights()
         save_atomic({"model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
                      "version": self.version, "next_round_at": self.next_round_at}, self.ckpt)
+        self.score_quality()
         return self.weights
+
+    def score_quality(self) -> dict[str, float]:
+        """Score the current r_ψ on the held-out expert trajectory: ρ(Φ, progress) and the held-out
+        preference accuracy, into ``stats`` and ``quality`` (a value that is undefined — e.g. ρ of a
+        constant r_ψ — is left out rather than reported as NaN). Empty without a held-out trajectory."""
+        if self.phi_quality is None:
+            return {}
+        t0 = time.perf_counter()
+        values = self.phi_quality.score(self.model, self.device)       # r_ψ on each held-out image
+        elapsed = time.perf_counter() - t0
+        for key in (SPEARMAN, ACCURACY):
+            if not math.isfinite(values[key]):
+                self.stats.pop(key, None)
+                del values[key]
+        self.stats.update(values)
+        self.quality = {**values, "potential/heldout_score_s": elapsed}
+        log.info("r_ψ v%d on the held-out expert trajectory: progress ρ %s, held-out accuracy %s (%.3fs)",
+                 self.version, _fmt(values.get(SPEARMAN)), _fmt(values.get(ACCURACY)), elapsed)
+        return self.quality
 
     def train(self) -> None:
         """𝒩_r minibatch steps on 𝓓 (Eq. 3 or 4); −1 labels are excluded by the loss."""
@@ -160,3 +189,7 @@ class TrainerCore:
                 "labels/no_preference": float(c[-1]), "labels/no_label": float(c["none"]),
                 "potential/reservoir": float(self.reservoir.size), "potential/images_seen": float(self.reservoir.seen),
                 **self.stats}
+
+
+def _fmt(value: float | None) -> str:
+    return "undefined" if value is None else f"{value:.3f}"

@@ -1,0 +1,210 @@
+"""Φ quality, live: how well the current r_ψ orders a held-out expert trajectory (issue #11, item 4).
+
+Once, at trainer start, the task's scripted expert (common/envs.py ``expert_action``) is rolled out
+from a seed no actor uses and its images are rendered as the actors render them. After every
+potential version the trainer scores r_ψ on them and reports
+
+* ``potential/progress_spearman`` — Spearman's ρ between r_ψ(I_t) and the step index t along the
+  trajectory (its progress). Φ = λσ(r_ψ) is monotone in r_ψ, so Φ has the same ranks and the same ρ;
+  r_ψ itself is ranked (σ saturates in float32 and would make ties).
+* ``potential/heldout_accuracy`` — preference accuracy on held-out labelled pairs (I_i, I_j) of that
+  trajectory: the truth is the oracle's rule (``common.oracle.preference`` on the env's truth, pairs
+  with no preference left out), r_ψ prefers the image with the higher r_ψ. A tie counts ½: a model
+  that cannot tell two images apart is at chance, not always wrong or always right.
+
+ρ near 1 and accuracy near 1 say the labels teach a potential that rises along a successful
+trajectory; ρ near 0 and accuracy near ½ say they teach nothing (a VLM no better than a coin).
+
+The rollout runs until the expert first reaches the goal (or the episode ends), and at most
+``MAX_IMAGES`` images of it, evenly spaced in time, are kept; at most ``MAX_PAIRS`` pairs. At those
+sizes one score is a single small forward pass and a few vector operations.
+
+Pure functions and one small class; no Zenoh.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from common.oracle import NO_PREFERENCE, preference
+
+log = logging.getLogger("phi_quality")
+
+SPEARMAN = "potential/progress_spearman"
+ACCURACY = "potential/heldout_accuracy"
+MAX_IMAGES = 60
+MAX_PAIRS = 500
+HELDOUT_SEED_OFFSET = 10_000      # the held-out rollout's seed: run.seed + this (actors use run.seed·1000 + index)
+
+
+# ----------------------------------------------------------------------------- pure functions
+def average_ranks(x: Sequence[float] | np.ndarray) -> np.ndarray:
+    """1-based ranks, tied values sharing the mean of their ranks (scipy.stats.rankdata 'average')."""
+    x = np.asarray(x, np.float64).ravel()
+    order = np.argsort(x, kind="mergesort")
+    sorted_x = x[order]
+    # runs of equal values: [start, end) in sorted order
+    starts = np.flatnonzero(np.r_[True, sorted_x[1:] != sorted_x[:-1]])
+    ends = np.r_[starts[1:], len(x)]
+    ranks = np.empty(len(x), np.float64)
+    for s, e in zip(starts, ends):
+        ranks[order[s:e]] = (s + 1 + e) / 2.0       # mean of the ranks s+1 … e
+    return ranks
+
+
+def spearman(x: Sequence[float] | np.ndarray, y: Sequence[float] | np.ndarray) -> float:
+    """Spearman's ρ: the Pearson correlation of the average ranks; NaN when either side is constant
+    (or has fewer than 2 values), as scipy.stats.spearmanr returns."""
+    rx, ry = average_ranks(x), average_ranks(y)
+    if len(rx) != len(ry):
+        raise ValueError(f"spearman of {len(rx)} values against {len(ry)}")
+    if len(rx) < 2:
+        return float("nan")
+    rx, ry = rx - rx.mean(), ry - ry.mean()
+    denom = np.sqrt((rx * rx).sum() * (ry * ry).sum())
+    if denom == 0:
+        return float("nan")
+    return float(np.clip((rx * ry).sum() / denom, -1.0, 1.0))
+
+
+def truth_pairs(truths: Sequence[Mapping[str, float]], *, same_state_tol: float = 1e-3,
+                max_pairs: int = MAX_PAIRS, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Held-out labelled pairs (i, j, y), i < j: y the oracle's ground truth for (image 1 = I_i,
+    image 2 = I_j) — 0: I_i better, 1: I_j better; pairs with no preference are left out. At most
+    ``max_pairs``, drawn uniformly (seeded) from all the pairs that have a truth."""
+    n = len(truths)
+    rows = [(i, j, preference(truths[i], truths[j], same_state_tol=same_state_tol))
+            for i in range(n) for j in range(i + 1, n)]
+    rows = [r for r in rows if r[2] != NO_PREFERENCE]
+    if len(rows) > max_pairs:
+        keep = np.sort(np.random.default_rng(seed).choice(len(rows), size=max_pairs, replace=False))
+        rows = [rows[k] for k in keep]
+    if not rows:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64)
+    i, j, y = (np.asarray(c, np.int64) for c in zip(*rows))
+    return i, j, y
+
+
+def heldout_accuracy(scores: Sequence[float] | np.ndarray, i: np.ndarray, j: np.ndarray, y: np.ndarray) -> float:
+    """The fraction of pairs (i, j, y) whose preferred image under the scores (higher r_ψ) is the
+    truth's; a tie counts ½. NaN without pairs."""
+    if len(y) == 0:
+        return float("nan")
+    s = np.asarray(scores, np.float64)
+    s0, s1 = s[np.asarray(i)], s[np.asarray(j)]
+    y = np.asarray(y)
+    right = np.where(y == 0, s0 > s1, s1 > s0)
+    tie = s0 == s1
+    return float(np.where(tie, 0.5, right.astype(np.float64)).mean())
+
+
+@torch.no_grad()
+def preference_scores(model: nn.Module, images: np.ndarray, device: str = "cpu", batch: int = 256) -> np.ndarray:
+    """r_ψ(I) for each uint8 image (N, H, W, 3), in eval mode (BatchNorm of ResNet-18 uses its running
+    statistics), without gradients; the model's train/eval mode is restored afterwards."""
+    was_training = model.training
+    model.eval()
+    try:
+        out = np.empty(len(images), np.float64)
+        for k in range(0, len(images), batch):
+            x = torch.from_numpy(np.ascontiguousarray(images[k:k + batch])).to(device)
+            out[k:k + len(x)] = model(x).double().cpu().numpy()
+        return out
+    finally:
+        model.train(was_training)
+
+
+# ----------------------------------------------------------------------------- the held-out trajectory
+@dataclass
+class ExpertTrajectory:
+    images: np.ndarray               # (n, H, W, 3) uint8, I(s_t) for the kept t
+    steps: np.ndarray                # (n,) the step index t of each image (0: the reset image)
+    truths: list[dict[str, float]]   # the env's truth at each kept image
+    reached_goal: bool               # the expert succeeded before the episode ended
+    length: int                      # env steps rolled out
+    render_s: float                  # wall time of building the env and rolling it out
+
+
+def render_expert_trajectory(task: str, image_size: int, seed: int, *, shadows: bool = False,
+                             max_images: int = MAX_IMAGES) -> ExpertTrajectory:
+    """Roll the scripted expert from ``reset`` until it first reaches the goal (or the episode ends),
+    rendering every state as the actors do (TaskEnv's camera, markers hidden); keep at most
+    ``max_images`` images, evenly spaced in time, the first (reset) and last always among them."""
+    from common.envs import TaskEnv       # MuJoCo and the simulators load here, not on import
+
+    t0 = time.perf_counter()
+    images, truths = [], []
+    reached = False
+    with TaskEnv(task, image_size=image_size, seed=seed, render=True, shadows=shadows) as env:
+        obs, image, truth = env.reset()
+        images.append(image)
+        truths.append(truth)
+        for _ in range(env.spec.episode_steps):
+            step = env.step(env.expert_action(obs))
+            obs = step.obs
+            images.append(step.image)
+            truths.append(step.truth)
+            if step.success:
+                reached = True
+                break
+    length = len(images) - 1
+    keep = np.unique(np.round(np.linspace(0, length, min(max_images, length + 1))).astype(np.int64))
+    return ExpertTrajectory(images=np.stack([images[k] for k in keep]), steps=keep,
+                            truths=[truths[k] for k in keep], reached_goal=reached, length=length,
+                            render_s=time.perf_counter() - t0)
+
+
+class PhiQuality:
+    """The held-out images and their truth; ``score(model)`` the two metrics for one r_ψ."""
+
+    def __init__(self, images: np.ndarray, steps: Sequence[int], truths: Sequence[Mapping[str, float]], *,
+                 same_state_tol: float = 1e-3, max_pairs: int = MAX_PAIRS, seed: int = 0):
+        if not (len(images) == len(steps) == len(truths)):
+            raise ValueError(f"{len(images)} images, {len(steps)} steps and {len(truths)} truths")
+        self.images = np.ascontiguousarray(images)
+        self.steps = np.asarray(steps, np.int64)          # progress along the trajectory
+        self.i, self.j, self.y = truth_pairs(truths, same_state_tol=same_state_tol, max_pairs=max_pairs, seed=seed)
+        self.trajectory: ExpertTrajectory | None = None   # how it was made, when from the expert
+
+    @classmethod
+    def from_expert(cls, task: str, image_size: int, seed: int, *, shadows: bool = False,
+                    same_state_tol: float = 1e-3, max_images: int = MAX_IMAGES,
+                    max_pairs: int = MAX_PAIRS) -> PhiQuality:
+        traj = render_expert_trajectory(task, image_size, seed, shadows=shadows, max_images=max_images)
+        q = cls(traj.images, traj.steps, traj.truths, same_state_tol=same_state_tol, max_pairs=max_pairs, seed=seed)
+        q.trajectory = traj
+        log.info("held-out expert trajectory for Φ quality: %s seed %d, %d env steps (%s), %d images of %d px, "
+                 "%d labelled pairs; rendered in %.2fs", task, seed, traj.length,
+                 "reached the goal" if traj.reached_goal else "did NOT reach the goal", len(traj.images),
+                 image_size, len(q.y), traj.render_s)
+        if not traj.reached_goal:
+            log.warning("the scripted expert did not reach the goal of %s within an episode: the held-out "
+                        "trajectory's progress is not a full success", task)
+        return q
+
+    @classmethod
+    def from_config(cls, cfg) -> PhiQuality:
+        """The run's held-out trajectory: its task, image size and shadows, seed run.seed + 10,000
+        (no actor's), the labeler's same-state tolerance for the truth."""
+        return cls.from_expert(cfg.env.task, cfg.env.image_size, cfg.run.seed + HELDOUT_SEED_OFFSET,
+                               shadows=cfg.env.shadows, same_state_tol=cfg.labeler.same_state_tol)
+
+    def metrics(self, scores: Sequence[float] | np.ndarray) -> dict[str, float]:
+        """Both metrics for r_ψ's scores on the held-out images (NaN where undefined)."""
+        return {SPEARMAN: spearman(scores, self.steps),                   # ρ(r_ψ, t) = ρ(Φ, t)
+                ACCURACY: heldout_accuracy(scores, self.i, self.j, self.y)}
+
+    def score(self, model: nn.Module | Callable[[np.ndarray], np.ndarray], device: str = "cpu") -> dict[str, float]:
+        """Both metrics for a preference model r_ψ (an nn.Module, or any function images → scores)."""
+        if isinstance(model, nn.Module):
+            scores = preference_scores(model, self.images, device)
+        else:
+            scores = np.asarray(model(self.images), np.float64)
+        return self.metrics(scores)

@@ -1,0 +1,214 @@
+"""Φ quality, live (common/phi_quality.py): Spearman's ρ between r_ψ and progress along a held-out
+expert trajectory, and the held-out preference accuracy — by hand, then on a TrainerCore trained on
+real button-press renders with oracle labels of accuracy a = 1 and a = 0.5, without Zenoh."""
+
+import tempfile
+
+import numpy as np
+import pytest
+import torch
+
+from common.config import load_config
+from common.cores.actor import ChunkWriter
+from common.cores.potential import TrainerCore
+from common.messages import Credit, LabelReply, TransitionChunk, decode
+from common.oracle import NO_PREFERENCE, Oracle, OracleNoise, preference, truth_mapping
+from common.phi_quality import (ACCURACY, MAX_IMAGES, SPEARMAN, PhiQuality, average_ranks, heldout_accuracy,
+                                preference_scores, spearman, truth_pairs)
+from common.preference import build_preference_model
+
+try:
+    import scipy.stats as scipy_stats
+except ImportError:          # the hand-computed cases below still run
+    scipy_stats = None
+
+
+# ----------------------------------------------------------------------------- Spearman by hand
+def test_spearman_of_monotone_and_reversed_values():
+    t = np.arange(10)
+    assert spearman(np.exp(t), t) == pytest.approx(1.0)          # any increasing function: ρ = 1
+    assert spearman(-t ** 3, t) == pytest.approx(-1.0)           # any decreasing one: ρ = −1
+    # one swap of neighbours in 5: ρ = 1 − 6·Σd² / (n(n²−1)) = 1 − 6·2/120 = 0.9
+    assert spearman([1, 2, 4, 3, 5], [1, 2, 3, 4, 5]) == pytest.approx(0.9)
+    assert np.isnan(spearman(np.ones(5), t[:5]))                 # a constant r_ψ has no ranks: undefined
+    with pytest.raises(ValueError, match="against"):
+        spearman([1, 2], [1, 2, 3])
+
+
+def test_ties_get_average_ranks_as_scipy():
+    assert average_ranks([10, 20, 20, 30]).tolist() == [1.0, 2.5, 2.5, 4.0]
+    assert average_ranks([3, 3, 3]).tolist() == [2.0, 2.0, 2.0]
+    # ties on both sides, by hand: x ranks (1.5, 1.5, 3, 4), y ranks (1, 2.5, 2.5, 4) → ρ = 4.5 / √(4.5·4.5) ...
+    x, y = [1, 1, 2, 3], [1, 2, 2, 3]
+    rx, ry = np.array([1.5, 1.5, 3, 4]) - 2.5, np.array([1, 2.5, 2.5, 4]) - 2.5
+    assert spearman(x, y) == pytest.approx((rx * ry).sum() / np.sqrt((rx ** 2).sum() * (ry ** 2).sum()))
+    if scipy_stats is not None:
+        rng = np.random.default_rng(0)
+        for _ in range(50):
+            a, b = rng.integers(0, 5, 30), rng.integers(0, 5, 30)     # many ties
+            assert average_ranks(a) == pytest.approx(scipy_stats.rankdata(a))
+            assert spearman(a, b) == pytest.approx(scipy_stats.spearmanr(a, b).statistic, abs=1e-12)
+
+
+# ----------------------------------------------------------------------------- held-out accuracy by hand
+def _truths(obj, grip):
+    return [{"obj_to_goal": float(o), "grip_to_obj": float(g)} for o, g in zip(obj, grip)]
+
+
+def test_heldout_accuracy_of_hand_made_models():
+    # 5 images: the gripper approaches (steps 0-2, object unmoved), then the object moves to the goal
+    truths = _truths([0.5, 0.5, 0.5, 0.3, 0.1], [0.3, 0.2, 0.1, 0.1, 0.1])
+    truths.append(dict(truths[4]))                       # a 6th image in the same state as the 5th
+    images = np.arange(6, dtype=np.uint8).reshape(6, 1, 1, 1).repeat(3, -1)   # pixel value = index
+    q = PhiQuality(images, np.arange(6), truths)
+    # every pair but (4, 5) has a truth (later is better); (4, 5) is NO_PREFERENCE and left out
+    assert len(q.y) == 6 * 5 // 2 - 1 and (q.y == 1).all()
+    assert not ((q.i == 4) & (q.j == 5)).any()
+
+    def index(imgs):                                     # a "model" whose r_ψ is the image's index
+        return imgs[:, 0, 0, 0].astype(float)
+
+    assert q.score(index)[ACCURACY] == 1.0 and q.score(index)[SPEARMAN] == pytest.approx(1.0)
+    assert q.score(lambda imgs: -index(imgs))[ACCURACY] == 0.0
+    assert q.score(lambda imgs: np.zeros(len(imgs)))[ACCURACY] == 0.5     # all ties: chance, not 0
+    # a model that ranks image 0 above everything: wrong on exactly the 5 pairs (0, j)
+    top0 = q.score(lambda imgs: np.where(index(imgs) == 0, 99.0, index(imgs)))
+    assert top0[ACCURACY] == pytest.approx(1 - 5 / 14)
+    # direct: pairs (0,1) y=0 and (1,2) y=1; scores prefer 1 over 0 (wrong) and 2 over 1 (right)
+    assert heldout_accuracy([0.0, 1.0, 2.0], np.array([0, 1]), np.array([1, 2]), np.array([0, 1])) == 0.5
+    assert np.isnan(heldout_accuracy([1.0], np.zeros(0, int), np.zeros(0, int), np.zeros(0, int)))
+
+
+def test_truth_pairs_follow_the_oracle_rule_and_the_cap():
+    rng = np.random.default_rng(1)
+    truths = _truths(rng.choice([0.1, 0.2], 40), rng.uniform(0, 1, 40))
+    truths[7] = dict(truths[3])                            # one pair in the same state: no truth
+    i, j, y = truth_pairs(truths, max_pairs=10_000)
+    assert (i < j).all() and len(i) == 40 * 39 // 2 - 1
+    for a, b, label in zip(i, j, y):
+        assert label == preference(truths[a], truths[b]) != NO_PREFERENCE
+    ci, cj, cy = truth_pairs(truths, max_pairs=500, seed=3)
+    assert len(cy) == 500 and len(set(zip(ci.tolist(), cj.tolist()))) == 500      # distinct pairs, capped
+    assert (truth_pairs(truths, max_pairs=500, seed=3)[0] == ci).all()              # seeded: the same pairs
+
+
+def test_preference_scores_are_the_models_output_in_eval_mode():
+    torch.manual_seed(0)
+    net = build_preference_model(48, [5, 3, 3, 3], [4, 4, 4, 4], [3, 2, 2, 2])
+    images = np.random.default_rng(0).integers(0, 256, (7, 48, 48, 3), dtype=np.uint8)
+    net.train()
+    scores = preference_scores(net, images, batch=3)         # in batches of 3: 3 + 3 + 1
+    assert net.training                                      # its mode is given back
+    with torch.no_grad():
+        direct = net.eval()(torch.from_numpy(images)).double().numpy()
+    assert scores == pytest.approx(direct, abs=1e-6)
+
+
+# ----------------------------------------------------------------------------- on real renders, no Zenoh
+SEEDS = range(8)
+
+
+def _cfg(runs_dir, seed=0):
+    return load_config("smoke", overrides=[f"run.runs_dir={runs_dir}", "run.name=core", f"run.seed={seed}"])
+
+
+def _rollout_chunks(cfg, n_expert=3, n_random=1, steps=80):
+    """Button-press episodes as an actor sends them (a real ChunkWriter): ``n_expert`` scripted-expert
+    episodes (they reach the goal at about step 57 and stay there) and ``n_random`` of uniform random
+    actions, rendered at the run's image size from the actors' seed 0, never the held-out one."""
+    from common.envs import TaskEnv
+
+    sent: list[bytes] = []
+    w = ChunkWriter("core", "actor-0", "inc", cfg.actors.chunk_steps, 10 ** 6, 1e9, send=sent.append)
+    rng = np.random.default_rng(0)
+    with TaskEnv("button-press", image_size=cfg.env.image_size, seed=0) as env:
+        for episode in range(n_expert + n_random):
+            obs, image, truth = env.reset()
+            w.reset(image, truth)
+            for t in range(steps):
+                a = env.expert_action(obs) if episode < n_expert else rng.uniform(-1, 1, 4).astype(np.float32)
+                step = env.step(a)
+                step.truncated = t == steps - 1                 # a short episode
+                if w.add(obs, a, step) or step.truncated:
+                    w.flush(0)
+                obs = step.obs
+    return [decode(p, TransitionChunk) for p in sent]
+
+
+@pytest.fixture(scope="module")
+def renders():
+    with tempfile.TemporaryDirectory() as d:
+        cfg = _cfg(d)
+        yield _rollout_chunks(cfg), PhiQuality.from_config(cfg)
+
+
+def _smoke_run(chunks, quality, accuracy, seed, runs_dir):
+    """A smoke-sized run of the trainer core: every label round of the smoke profile (b_n = 400, 700, …
+    < 2000: 6 rounds of M = 10 pairs, 𝒩_r = 10 updates each) with oracle labels of accuracy a. The
+    untrained r_ψ's ρ, then each version's ρ and held-out accuracy, from ``report()``."""
+    torch.manual_seed(seed)                                        # r_ψ's initial weights
+    core = TrainerCore(_cfg(runs_dir, seed), "test", phi_quality=quality)
+    for c in chunks:
+        assert core.ingest(c) is None
+    untrained = quality.score(core.model)[SPEARMAN]
+    oracle = Oracle(OracleNoise(accuracy=accuracy), seed=seed)
+    history = []
+    while True:
+        core.on_credit(Credit(acked={}, env_steps=core.round_at(), updates=0))
+        if not core.due():
+            break
+        request = core.make_request()
+        labels = oracle.label_batch([(truth_mapping(a), truth_mapping(b))
+                                     for a, b in zip(request.truth0, request.truth1)])
+        core.complete_round(request, LabelReply(request_id=request.request_id, labels=labels, backend="oracle"))
+        report = core.report()
+        history.append((report[SPEARMAN], report[ACCURACY]))
+        assert core.quality[SPEARMAN] == report[SPEARMAN] and core.quality["potential/heldout_score_s"] < 1.0
+    return untrained, history
+
+
+def test_the_heldout_trajectory_is_a_successful_expert_rollout(renders):
+    _, q = renders
+    traj = q.trajectory
+    assert traj.reached_goal and 40 < traj.length < 120               # button-press: ~57 steps
+    assert len(q.images) <= MAX_IMAGES and q.images.shape[1:] == (48, 48, 3)
+    assert q.steps[0] == 0 and q.steps[-1] == traj.length and (np.diff(q.steps) > 0).all()
+    assert 100 < len(q.y) <= 500                                       # labelled pairs, capped
+
+
+def test_progress_spearman_rises_with_a_perfect_oracle_and_not_with_coin_flips(renders, tmp_path):
+    chunks, q = renders
+    perfect = [_smoke_run(chunks, q, 1.0, s, tmp_path / f"a1-{s}") for s in SEEDS]
+    coin = [_smoke_run(chunks, q, 0.5, s, tmp_path / f"a05-{s}") for s in SEEDS]
+    assert all(len(h) == 6 for _, h in perfect + coin)               # the smoke profile's 6 rounds
+    rho1 = np.array([h[-1][0] for _, h in perfect])
+    acc1 = np.array([h[-1][1] for _, h in perfect])
+    rho05 = np.array([h[-1][0] for _, h in coin])
+    acc05 = np.array([h[-1][1] for _, h in coin])
+    print("ρ a=1:", rho1.round(2), "acc", acc1.round(2), "| ρ a=0.5:", rho05.round(2), "acc", acc05.round(2))
+    # a = 1: every seed's r_ψ ranks the held-out trajectory by progress, however it started
+    assert (rho1 > 0.5).all() and (acc1 > 0.75).all()
+    assert rho1.mean() > np.mean([u for u, _ in perfect]) + 0.3           # it rose: training did it
+    # a = 0.5: the labels are coin flips and carry nothing, so the direction r_ψ takes along the
+    # trajectory is random and sign-symmetric — but one run's ρ is NOT near 0: any r_ψ, even untrained,
+    # is a smooth function of the image, and the expert's images change smoothly, so a single run's ρ
+    # spreads over about ±0.8 (when this test was written: ρ −0.79 … 0.77, sd ≈ 0.55 over these 8 seeds;
+    # the untrained r_ψ's ρ ranges as widely). The mean over 8 seeds then has sd ≈ 0.55/√8 ≈ 0.2:
+    # |mean| < 0.35 is about 1.8 sd, while labels that leaked the truth would put it near the a = 1
+    # mean (≈ 0.9). The accuracy likewise around ½ (per seed sd ≈ 0.19, of the mean ≈ 0.07: 0.15 ≈ 2 sd).
+    assert abs(rho05.mean()) < 0.35 and abs(acc05.mean() - 0.5) < 0.15
+    assert rho1.mean() - rho05.mean() > 0.5
+
+
+def test_core_reports_only_defined_values_and_nothing_without_a_trajectory(tmp_path):
+    plain = TrainerCore(_cfg(tmp_path / "plain"), "test")
+    assert plain.score_quality() == {} and SPEARMAN not in plain.report()
+    # identical held-out images: r_ψ is constant on them, so ρ is undefined (left out, not NaN) and
+    # every pair is a tie (accuracy ½)
+    truths = _truths([0.5, 0.4, 0.3], [0.1, 0.1, 0.1])
+    core = TrainerCore(_cfg(tmp_path / "flat"), "test",
+                       phi_quality=PhiQuality(np.zeros((3, 48, 48, 3), np.uint8), [0, 1, 2], truths))
+    core.stats[SPEARMAN] = 0.9                                     # a previous version's value
+    values = core.score_quality()
+    assert SPEARMAN not in values and SPEARMAN not in core.report()
+    assert values[ACCURACY] == core.report()[ACCURACY] == 0.5
