@@ -60,6 +60,10 @@ Array = Annotated[np.ndarray, PlainValidator(_array_in), PlainSerializer(_array_
 class Message(BaseModel):
     model_config = ConfigDict(extra="forbid", arbitrary_types_allowed=True, frozen=True)
     TAG: ClassVar[str]
+    # Fields added after a message type first shipped: sent only when they differ from their default, so
+    # a peer of an older build (a long-running shared labeler, say) still reads every message that does
+    # not use them — and refuses, saying which field, one that does.
+    LATER_FIELDS: ClassVar[tuple[str, ...]] = ()
 
 
 def _check_rows(n: int, **arrays: np.ndarray) -> None:
@@ -176,6 +180,7 @@ class LabelRequest(Message):
     truth1: Array
     env_step: int = Field(0, ge=0)   # the run's env step when the round was asked (its labeler metrics' step)
     order: Literal["single", "both"] = "single"   # both: the labeler asks each pair in both orders (debiasing)
+    LATER_FIELDS: ClassVar[tuple[str, ...]] = ("order",)
 
     def model_post_init(self, _: Any) -> None:
         m = self.images0.shape[0]
@@ -237,6 +242,9 @@ MESSAGE_TYPES: tuple[type[Message], ...] = (TransitionChunk, Credit, Weights, La
 
 def encode(msg: Message) -> bytes:
     body = msg.model_dump(mode="python")
+    for name in msg.LATER_FIELDS:
+        if body.get(name) == type(msg).model_fields[name].default:
+            del body[name]
     body["t"] = msg.TAG
     body["v"] = SCHEMA_VERSION
     return msgpack.packb(body, use_bin_type=True)

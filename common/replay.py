@@ -312,10 +312,10 @@ class PreferenceDataset:
         self._cat = None
 
     def add(self, i0: np.ndarray, i1: np.ndarray, y: np.ndarray, t0: np.ndarray, t1: np.ndarray,
-            answers: list[str], parsed: list[bool]) -> None:
+            answers: list[str], parsed: list[bool], env_step: int = -1) -> None:
         tmp = self.folder / f".round-{self.rounds:06d}.tmp.npz"
         np.savez(tmp, images0=i0, images1=i1, labels=y, truth0=t0, truth1=t1, answers=np.asarray(answers, dtype=str),
-                 parsed=np.asarray(parsed or [True] * len(y), bool))
+                 parsed=np.asarray(parsed or [True] * len(y), bool), env_step=np.int64(env_step))
         tmp.replace(self.folder / f"round-{self.rounds:06d}.npz")
         self._append(i0, i1, y)
         self.rounds += 1

@@ -42,7 +42,7 @@ def sheet(run_dir: Path, round_index: int | None = None, max_pairs: int = 20, ou
         t0, t1 = d["truth0"], d["truth1"]
         answers = list(d["answers"]) if "answers" in d and len(d["answers"]) else [""] * len(y)
         parsed = d["parsed"] if "parsed" in d else np.ones(len(y), bool)
-        env_step = int(d["env_step"]) if "env_step" in d else None
+        env_step = int(d["env_step"]) if "env_step" in d and int(d["env_step"]) >= 0 else None
     rows, right = [], 0
     for k in range(min(len(y), max_pairs)):
         try:

@@ -252,6 +252,28 @@ def test_label_rounds_at_b_n_on_the_learners_clock(tmp_path):
     assert again.version == 1 and again.dataset.count == 10 and again.weights.version == 1
 
 
+def test_a_debiased_round_asks_half_the_pairs_and_the_budget_counts_calls(tmp_path):
+    """labeler.order=both: M and N are VLM calls, each pair costs two (it is asked in both orders)."""
+    from common.messages import Credit
+
+    cfg = _cfg(tmp_path, "potential.channels=[4,4,4,4]", "labeler.order=both", "potential.queries_per_round=10",
+               "potential.query_budget=25", "potential.updates_per_round=1")
+    core = TrainerCore(cfg, "test")
+    for c in _chunks(cfg, 2, image_size=48):
+        core.ingest(c)
+    sizes = []
+    for step in range(400, 4000, 300):
+        core.on_credit(Credit(acked={}, env_steps=step, updates=0))
+        if core.due():
+            request = core.make_request()
+            assert request.order == "both"
+            sizes.append(len(request.images0))
+            core.complete_round(request, LabelReply(request_id=request.request_id, labels=[0] * sizes[-1],
+                                                    backend="oracle"))
+    assert sizes == [5, 5, 2]            # 10 calls, 10, then the 5 left of N = 25: 2 pairs; then none (26 > 25)
+    assert core.dataset.count == 12
+
+
 def test_no_round_at_or_past_the_budget(tmp_path):
     from common.messages import Credit
 

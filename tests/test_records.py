@@ -46,6 +46,16 @@ def test_a_label_request_without_an_env_step_still_decodes():
     assert decode(encode(_request(env_step=700)), LabelRequest).env_step == 700
 
 
+def test_a_single_order_request_is_read_by_a_labeler_of_the_build_before_order():
+    """LabelRequest.order came later: at its default it is not sent, so a shared labeler of the earlier
+    build (which forbids unknown fields) still answers; a debiased request says so to it."""
+    single = msgpack.unpackb(encode(_request()), raw=False)
+    assert "order" not in single
+    debiased = msgpack.unpackb(encode(_request().model_copy(update={"order": "both"})), raw=False)
+    assert debiased["order"] == "both"
+    assert decode(encode(_request()), LabelRequest).order == "single"
+
+
 def test_labeler_reports_each_run_at_its_latest_env_step():
     from common.config import LabelerSettings
     from common.cores.labeler import LabelerCore

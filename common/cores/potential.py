@@ -94,19 +94,28 @@ class TrainerCore:
             return round_step(self.version, self.cfg.sac.initial_exploration_steps, p.label_every_steps)
         return self.next_round_at
 
+    @property
+    def calls_per_pair(self) -> int:
+        """VLM calls a pair costs: 2 with ``labeler.order=both`` (asked in both orders), else 1. The budget
+        — M per round, N in all — is in calls, so a debiased round asks M/2 pairs."""
+        return 2 if self.cfg.labeler.order == "both" else 1
+
     def due(self) -> bool:
+        c = self.calls_per_pair
         return (self.round_at() <= self.env_steps < self.cfg.run.steps     # a round at b_n < T only
-                and self.reservoir.size >= 2 and self.dataset.count < self.cfg.potential.query_budget)
+                and self.reservoir.size >= 2 and c * (self.dataset.count + 1) <= self.cfg.potential.query_budget)
 
     def make_request(self) -> LabelRequest:
         """M pairs (σ⁰, σ¹) sampled uniformly from 𝓘, copied out of the reservoir (which goes on filling)."""
         p = self.cfg.potential
-        m = min(p.queries_per_round, p.query_budget - self.dataset.count)
+        c = self.calls_per_pair
+        m = min(p.queries_per_round, p.query_budget - c * self.dataset.count) // c      # M calls → M / c pairs
         i, j = self.reservoir.sample_pairs(m)
         r = self.reservoir
         return LabelRequest(run=self.cfg.run.name, request_id=uuid.uuid4().hex, task=self.cfg.env.task,
                             goal=self.goal, images0=r.images[i], images1=r.images[j],
-                            truth0=r.truth[i], truth1=r.truth[j], env_step=self.env_steps)
+                            truth0=r.truth[i], truth1=r.truth[j], env_step=self.env_steps,
+                            order=self.cfg.labeler.order)
 
     @staticmethod
     def reply_problem(request: LabelRequest, reply: LabelReply) -> str | None:
@@ -120,7 +129,7 @@ class TrainerCore:
     def complete_round(self, request: LabelRequest, reply: LabelReply) -> Weights:
         """𝓓 ← 𝓓 ∪ {(σ⁰, σ¹, y)} (on disk first), train r_ψ, and the new potential version to publish."""
         self.dataset.add(request.images0, request.images1, np.asarray(reply.labels, np.int8),
-                         request.truth0, request.truth1, reply.answers, reply.parsed)
+                         request.truth0, request.truth1, reply.answers, reply.parsed, env_step=request.env_step)
         for y, ok in zip(reply.labels, reply.parsed or [True] * len(reply.labels)):
             self.label_counts[y if ok else "none"] += 1
         self.train()
