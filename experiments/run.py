@@ -294,6 +294,7 @@ def run(spec: Spec, exp_dir: Path, executor, scale: float, every_s: float, stop_
     todo += elsewhere             # watched: if one ends unfinished (its runner died), it is run here
     t0, last_print = time.monotonic(), 0.0
     budget = scaled(spec.budget, scale)
+    steps_before = sum(min(_cell_progress(exp_dir, c)[0], budget) for c in todo)   # resumed cells' earlier steps
     try:
         while executor.busy() or elsewhere:
             if stop_flag[0]:
@@ -313,7 +314,7 @@ def run(spec: Spec, exp_dir: Path, executor, scale: float, every_s: float, stop_
                 progress = {c: _cell_progress(exp_dir, c) for c in todo}
                 steps = sum(min(s, budget) for s, _ in progress.values())
                 done = sum(state(spec, c, exp_dir) == "done" for c in cells)
-                rate = steps / max(now - t0, 1e-9)
+                rate = max(0, steps - steps_before) / max(now - t0, 1e-9)        # this runner's own steps
                 eta = (f"~{(len(todo) * budget - steps) / rate / 60:.0f} min left" if rate > 0
                        else "time left: after the first env steps")
                 lines = [f"[{now - t0:6.0f}s] {done}/{total} done | {steps}/{len(todo) * budget} env steps "

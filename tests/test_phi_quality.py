@@ -167,6 +167,7 @@ def _smoke_run(chunks, quality, accuracy, seed, runs_dir):
     return untrained, history
 
 
+@pytest.mark.system      # renders real rollouts (the fast suite keeps the unit tests above)
 def test_the_heldout_trajectory_is_a_successful_expert_rollout(renders):
     _, q = renders
     traj = q.trajectory
@@ -176,6 +177,7 @@ def test_the_heldout_trajectory_is_a_successful_expert_rollout(renders):
     assert 100 < len(q.y) <= 500                                       # labelled pairs, capped
 
 
+@pytest.mark.system      # 16 smoke-sized trainings on real renders: the whole suite, not the inner loop
 def test_progress_spearman_rises_with_a_perfect_oracle_and_not_with_coin_flips(renders, tmp_path):
     chunks, q = renders
     perfect = [_smoke_run(chunks, q, 1.0, s, tmp_path / f"a1-{s}") for s in SEEDS]
