@@ -26,6 +26,7 @@ from common.config import Config
 from common.cores.potential import TrainerCore
 from common.messages import Credit, LabelReply, LabelRequest, TransitionChunk
 from common.phi_quality import PhiQuality
+from common.label_log import RoundLog
 from common.runtime import EXIT_CONFIG, Every, ServiceFailure, drain, fault_point, service_main
 from common.transport import Bus
 
@@ -88,6 +89,7 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
         if core.version > 0:             # resumed: the restored r_ψ's quality, before its next round
             core.score_quality()
     asking = ThreadPoolExecutor(1, thread_name_prefix="label-round")
+    rounds = RoundLog(cfg.run_dir() / "tensorboard" / "labels")
     pending: tuple[Future, LabelRequest, float, int] | None = None    # the round waiting for its labels
 
     def ingest(chunk: TransitionChunk) -> None:
@@ -116,6 +118,7 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
                     break
                 t1 = time.monotonic()
                 bus.publish(keys.potential(run), core.complete_round(request, reply))
+                rounds.write(request, reply, at)          # the round's pairs and answers, to TensorBoard
                 train_s = time.monotonic() - t1 - core.quality.get("potential/heldout_score_s", 0.0)
                 # Φ quality of this version (progress ρ, held-out accuracy) at the round's env step
                 bus.metrics(at, {"labels/round_env_step": float(at), "labels/round_wait_s": t1 - t0,
@@ -129,6 +132,7 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
                 report()
     finally:
         asking.shutdown(wait=False, cancel_futures=True)
+        rounds.close()
         report()
         bus.close()
 
