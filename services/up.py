@@ -278,6 +278,21 @@ def main(argv: list[str] | None = None) -> int:
     return Launcher(cfg, run_dir, resolve_profile(args.profile)).run()
 
 
+def labeler_summary(lab) -> str:
+    """The labeler in a few words, as the run banner shows it."""
+    if lab.backend != "oracle":
+        what = f"{lab.backend} ({lab.model})"
+    elif lab.profile != "none":
+        what = f"oracle as the simulated VLM of {lab.profile}"
+    elif lab.stats is not None:
+        what = f"oracle calibrated to {lab.stats}"
+    else:
+        noise = [f"{k}={getattr(lab, k)}" for k in ("order_bias", "first_image_bias", "no_preference_rate")
+                 if getattr(lab, k)]
+        what = f"oracle (a={lab.accuracy}{', ' + ', '.join(noise) if noise else ''})"
+    return what + (", both orders" if lab.order == "both" else "")
+
+
 def code_version(root: Path = Path(__file__).resolve().parent.parent) -> str:
     """The git commit of the checkout the code runs from, "-dirty" if it has changes; "unknown" when
     it is not a git checkout or git cannot say (never an error)."""
@@ -309,7 +324,7 @@ class Launcher:
         stop = stop_event()
         self._write_pids()
         print(f"run {cfg.run.name}: {cfg.run.method} on {cfg.env.task}, {cfg.actors.count} actors, {cfg.run.steps} env "
-              f"steps, {cfg.env.image_size}px, labeler {cfg.labeler.backend} (a={cfg.labeler.accuracy})\n"
+              f"steps, {cfg.env.image_size}px, labeler {labeler_summary(cfg.labeler)}\n"
               f"  folder {run_dir}   logs {run_dir / 'logs'}   router {', '.join(cfg.zenoh.router_listen)}", flush=True)
         if self.router is not None:
             self.router.start(self.env)
