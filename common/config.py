@@ -94,7 +94,8 @@ def calibrated_noise(lab: "LabelerSettings", task: str):
         raise ValueError(f"{what} calibrates the oracle backend; labeler.backend is {lab.backend!r}")
     if lab.profile != "none" and lab.stats is not None:
         raise ValueError("labeler.profile and labeler.stats both set: give one")
-    hand_set = [f for f in NOISE_FIELDS if f in lab.model_fields_set]
+    # (against the defaults, not the fields set: a service reads its run's whole config back from disk)
+    hand_set = [f for f in NOISE_FIELDS if getattr(lab, f) != type(lab).model_fields[f].default]
     if hand_set:
         raise ValueError(f"{what} sets the oracle's noise; do not set labeler.{hand_set[0]} too")
     if lab.stats is not None:

@@ -33,8 +33,8 @@ import yaml
 from common import keys
 from common.config import Config, dump_config, resolve_profile
 from common.messages import Control, Credit, Metrics, RunInfo
-from common.runtime import (EXIT_CONFIG, EXIT_CRASH, EXIT_NAMES, EXIT_OK, EXIT_ROUTER_LOST, FATAL_MARK,
-                            Every, add_config_args, config_from_args, drain, setup_logging, stop_event)
+from common.runtime import (EXIT_CONFIG, EXIT_CRASH, EXIT_NAMES, EXIT_OK, EXIT_ROUTER_LOST, FATAL_MARK, Every,
+                            ServiceFailure, add_config_args, config_from_args, drain, setup_logging, stop_event)
 from common.transport import Bus, endpoint_free
 
 log = logging.getLogger("up")
@@ -328,8 +328,21 @@ class Launcher:
               f"  folder {run_dir}   logs {run_dir / 'logs'}   router {', '.join(cfg.zenoh.router_listen)}", flush=True)
         if self.router is not None:
             self.router.start(self.env)
-            time.sleep(0.5)
-        bus = Bus(cfg.zenoh, cfg.run.name, "launcher")
+            deadline = time.monotonic() + cfg.zenoh.router_timeout_s
+            while self.router.alive() and endpoint_free(cfg.zenoh.router_listen[0]) and time.monotonic() < deadline:
+                time.sleep(0.1)                 # until it listens — or ends, saying why
+            if not self.router.alive():
+                code = self.router.proc.returncode
+                print(f"error: the run's Zenoh router exited (code {code}) before it listened: "
+                      f"{self.router.failure_line()} (log {self.router.log_path})", file=sys.stderr, flush=True)
+                return EXIT_CONFIG if code == EXIT_CONFIG else EXIT_CRASH
+        try:
+            bus = Bus(cfg.zenoh, cfg.run.name, "launcher")
+        except ServiceFailure as e:           # no router to be found: say so, leave nothing running
+            print(f"error: {e}", file=sys.stderr, flush=True)
+            if self.router is not None:
+                _shutdown([self.router], grace_s=5.0)
+            return EXIT_ROUTER_LOST
         rec = Recorder(run_dir)
         bus.subscribe(keys.all_metrics(cfg.run.name), Metrics, rec.offer)
         bus.subscribe(keys.credit(cfg.run.name), Credit, self._on_credit)

@@ -121,3 +121,15 @@ def test_stats_from_a_label_study_configure_the_oracle():
     cfg = load_config("smoke", overrides=["labeler.stats=[1906,8094,0,0.594]"])
     backend = make_backend(cfg.labeler)
     assert backend._oracle("button-press").noise == table1_noise("button-press")
+
+
+def test_every_service_reads_a_calibrated_runs_config_back(tmp_path):
+    """The launcher writes the whole resolved config; each service loads it. The noise fields are in it
+    at their defaults — a check on the fields *set* refused every service of a labeler.profile run."""
+    from common.config import dump_config
+
+    for overrides in (["labeler.profile=table1"], ["labeler.stats=[1906,8094,0,0.594]", "labeler.order=both"]):
+        path = tmp_path / "config.yaml"
+        dump_config(load_config("smoke", overrides=overrides), path)
+        again = load_config("paper", files=[path])
+        assert again.labeler.profile == load_config("smoke", overrides=overrides).labeler.profile

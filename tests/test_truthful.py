@@ -23,7 +23,7 @@ from common.runtime import EXIT_CONFIG, EXIT_CRASH, EXIT_OK, EXIT_ORPHANED, EXIT
 from common.transport import Bus, LatestWeights
 from common.weights import weights_template
 from tests import fuzz
-from tests.conftest import wait_for
+from tests.conftest import free_port, wait_for
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -273,6 +273,20 @@ def test_the_launcher_command_exits_with_the_config_error_code(tmp_path):
                           timeout=120)
     assert proc.returncode == EXIT_CONFIG and "did you mean 'steps'" in proc.stderr, proc.stderr
     assert not (tmp_path / "bad").exists()
+
+
+def test_a_run_whose_router_cannot_start_says_why_at_once(tmp_path):
+    """The router ends with a config error before it listens: the launcher says so, naming the router's
+    own reason, and exits with the config code — not a traceback after waiting for it."""
+    env = dict(os.environ, PBRS_FAULT="router:start:config", MUJOCO_GL="egl")
+    t0 = time.monotonic()
+    proc = subprocess.run([sys.executable, "-m", "services.up", "--profile", "smoke", "run.name=norouter",
+                           f"run.runs_dir={tmp_path}", f"zenoh.router_listen=[tcp/127.0.0.1:{free_port()}]"],
+                          cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == EXIT_CONFIG, proc.stderr[-2000:]
+    assert "the run's Zenoh router exited (code 2) before it listened" in proc.stderr
+    assert "injected config error" in proc.stderr and "Traceback" not in proc.stderr
+    assert time.monotonic() - t0 < 25           # not the 30 s wait for a router that is gone
 
 
 def test_dry_run_prints_config_and_services_and_starts_nothing(tmp_path, capsys):
