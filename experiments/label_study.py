@@ -348,7 +348,7 @@ def write_table(root: Path) -> Path | None:
             w.writerow([key, "ours", *ours])
             if key in dict(ROWS):
                 paper = [_paper(t, key) for t in tasks]
-                lines.append(f"| ↳ paper | " + " | ".join(_fmt(key, v) for v in paper) + " |")
+                lines.append("| ↳ paper | " + " | ".join(_fmt(key, v) for v in paper) + " |")
                 w.writerow([key, "paper", *paper])
     backends = sorted({b for _, b in found.values()})
     (root / "table.md").write_text(f"# Label study ({', '.join(backends)}); the paper's Table 1 beneath each row\n\n"
