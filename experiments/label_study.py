@@ -46,6 +46,7 @@ from common.config import Config, ConfigError, load_config, resolve_profile
 from common.envs import TASKS, TaskEnv, task_spec
 from common.messages import LabelReply, LabelRequest
 from common.oracle import NO_PREFERENCE, TABLE1, preference, truth_mapping, truth_vector
+from common.runtime import ServiceFailure
 
 ROOT = Path(__file__).resolve().parent.parent
 IMAGES = 100
@@ -378,6 +379,18 @@ def start_labeler(cfg: Config, profile: str, overrides: list[str], log_path: Pat
     return proc
 
 
+def _listening(proc: subprocess.Popen, endpoint: str, timeout_s: float) -> bool:
+    """Until the labeler's router listens (True), or the labeler ends or the time is up (False)."""
+    from common.transport import endpoint_free
+
+    deadline = time.monotonic() + timeout_s
+    while proc.poll() is None and time.monotonic() < deadline:
+        if not endpoint_free(endpoint):
+            return True
+        time.sleep(0.1)
+    return proc.poll() is None and not endpoint_free(endpoint)
+
+
 def study(task: str, cfg: Config, out: Path, labeler: str, n_pairs: int | None, batch: int, timeout_s: float,
           alive=lambda: True) -> dict:
     folder = out / task
@@ -456,6 +469,11 @@ def main(argv: list[str] | None = None) -> int:
             first = cfgs[tasks[0]]
             labeler_proc = start_labeler(first, profile, [*args.overrides, f"env.task={tasks[0]}"],
                                          args.out / "labeler.log")
+            if not _listening(labeler_proc, first.zenoh.connect[0], first.zenoh.router_timeout_s):
+                lines = (args.out / "labeler.log").read_text(errors="replace").strip().splitlines()[-3:]
+                print(f"error: the labeler exited (code {labeler_proc.poll()}) before it listened: "
+                      + " | ".join(lines), file=sys.stderr)
+                return 2 if labeler_proc.poll() == 2 else 1
             for cfg in cfgs.values():
                 cfg.zenoh.connect = first.zenoh.connect
             print(f"labeler ({first.labeler.backend}) on {first.zenoh.connect[0]}, log {args.out / 'labeler.log'}",
@@ -470,6 +488,15 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted: the answers so far are kept; the same command continues", file=sys.stderr)
         return 130
+    except ServiceFailure as e:          # e.g. no router at --connect
+        print(f"error: {e}; the answers so far are kept", file=sys.stderr)
+        return 1
+    except SystemExit as e:              # the labeler ended mid-study: its own last words
+        print(e, file=sys.stderr)
+        if labeler_proc is not None and (args.out / "labeler.log").exists():
+            tail = (args.out / "labeler.log").read_text(errors="replace").strip().splitlines()[-2:]
+            print("  the labeler's log ends: " + " | ".join(tail), file=sys.stderr)
+        return 1
     finally:
         if labeler_proc is not None and labeler_proc.poll() is None:
             labeler_proc.terminate()
