@@ -374,13 +374,15 @@ def _merge(base: dict[str, Any], top: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def _read_yaml(path: Path) -> dict[str, Any]:
+def read_yaml_mapping(path: Path, error: type[Exception] = ConfigError, what: str = "config",
+                      shape: str = "top level must be a mapping") -> dict[str, Any]:
+    """A YAML file whose top level is a mapping (configs, experiment specs); ``error`` says why not."""
     try:
-        data = yaml.safe_load(path.read_text()) or {}
+        data = yaml.safe_load(Path(path).read_text()) or {}
     except (OSError, yaml.YAMLError) as e:
-        raise ConfigError(f"cannot read config {path}: {e}") from None
+        raise error(f"cannot read {what} {path}: {e}") from None
     if not isinstance(data, dict):
-        raise ConfigError(f"{path}: top level must be a mapping")
+        raise error(f"{path}: {shape}")
     return data
 
 
@@ -419,9 +421,9 @@ def load_config(profile: str | None = None, files: list[str | Path] = (), overri
         if not path.exists():
             known = sorted(p.stem for p in CONFIG_DIR.glob("*.yaml"))
             raise ConfigError(f"unknown profile {profile!r}; known: {', '.join(['paper', *known])}")
-        tree = _merge(tree, _read_yaml(path))
+        tree = _merge(tree, read_yaml_mapping(path))
     for f in files:
-        tree = _merge(tree, _read_yaml(Path(f)))
+        tree = _merge(tree, read_yaml_mapping(Path(f)))
     for item in overrides:
         key, value = parse_override(item)
         _set_path(tree, key, value)

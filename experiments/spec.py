@@ -31,7 +31,7 @@ from typing import Any
 
 import yaml
 
-from common.config import Config, ConfigError, load_config
+from common.config import Config, ConfigError, load_config, read_yaml_mapping
 from common.methods import METHODS
 
 SPEC_KEYS = {"name", "profile", "budget", "tasks", "methods", "seeds", "axes", "overrides", "labeler", "parallel",
@@ -122,12 +122,8 @@ def config_hash(cfg: Config) -> str:
 
 def load_spec(path: str | Path) -> Spec:
     path = Path(path)
-    try:
-        raw = yaml.safe_load(path.read_text()) or {}
-    except (OSError, yaml.YAMLError) as e:
-        raise SpecError(f"{path}: {e}") from None
-    if not isinstance(raw, dict):
-        raise SpecError(f"{path}: a spec is a mapping (name, profile, budget, tasks, methods, seeds, ...)")
+    raw = read_yaml_mapping(path, SpecError, "spec",
+                            "a spec is a mapping (name, profile, budget, tasks, methods, seeds, ...)")
     unknown = set(raw) - SPEC_KEYS
     if unknown:
         raise SpecError(f"{path}: unknown field(s) {', '.join(sorted(unknown))}; valid: {', '.join(sorted(SPEC_KEYS))}")
