@@ -4,8 +4,8 @@
 
 Measures, each printed as a figure:
   1. ``openai`` backend against the local stub chat-completions server (its own process on
-     127.0.0.1, answers at once): labels/s and per-request latency (sent → answered; PNG encoding runs
-     before, overlapped with the requests in flight) at concurrency 1 and 4 — the overhead
+     127.0.0.1, answers at once): labels/s and per-request latency (sent → answered; each worker
+     encodes its pair's PNGs before, beside the other workers' requests) at concurrency 1 and 4 — the overhead
      (PNG encoding, JSON, HTTP) a real server's generation time adds to;
   2. the same through the labeler service over Zenoh (M = 20 pairs per query, as the paper's
      potential trainer asks): query round-trip latency and labels/s, cold and from the cache;
@@ -118,9 +118,9 @@ def bench_openai(n: int, size: int) -> None:
             lat: list[float] = []
             ask = be._ask
 
-            async def timed(body, ask=ask, lat=lat):    # one request, sent → answered (encoding is before it)
+            def timed(body, ask=ask, lat=lat):    # one request, sent → answered (encoding is before it)
                 t = time.perf_counter()
-                a = await ask(body)
+                a = ask(body)
                 lat.append(time.perf_counter() - t)
                 return a
 

@@ -4,13 +4,15 @@
 ``{base_url}/chat/completions`` per pair, the two images as base64 PNG data URLs in their places
 in the prompt, the system prompt (Kitchen template) as a system message.
 
-Built on the official ``openai`` client (``AsyncOpenAI``, on an event loop of its own for the
-backend's life): a semaphore keeps ``concurrency`` requests in flight. Requests go through the
-client's own ``post`` (its call for an endpoint with a body as given), not
-``chat.completions.create``: the body is plain JSON already, and ``create`` walks it, base64
-images included, through its typed-params transform (~0.8 ms a request here) and more per-call
-wrapping (~1.2 ms a request in all, about what the HTTP exchange with a local server costs); the
-bytes sent are the same. Retries, timeout, headers, authentication and ``extra_body`` (the
+Built on the official ``openai`` client (``OpenAI``, shared by a pool of ``concurrency`` worker
+threads, so that many requests are in flight; each worker encodes its pair's PNGs and then asks).
+Threads rather than ``AsyncOpenAI`` on an event loop: the client costs about 0.9 ms of CPU a request
+synchronously and 1.3–1.6 ms through its asynchronous stack (measured side by side on this project's
+2-core machine against the stub server), and one event-loop thread serialises all of that work, while
+blocked threads overlap their sockets' sends and receives. Requests go through the client's own
+``post`` (its call for an endpoint with a body as given), not ``chat.completions.create``: the body
+is plain JSON already, and ``create`` walks it, base64 images included, through its typed-params
+transform (~0.8 ms a request here) and more per-call wrapping; the bytes sent are the same. Retries, timeout, headers, authentication and ``extra_body`` (the
 client's ``extra_json``) are the client's either way. Per request: the client's
 timeout (``request_timeout_s``) and its retries (``max_retries`` = ``retries``) on connection
 errors, timeouts and HTTP 408/409/429/5xx, with the client's exponential back-off and jitter
@@ -28,13 +30,14 @@ llama.cpp accept them; a hosted API may refuse unknown fields — set it false t
 
 from __future__ import annotations
 
-import asyncio
 import json
 import logging
 import os
 import random
 import threading
+import time
 import weakref
+from concurrent.futures import ThreadPoolExecutor
 from functools import partial
 
 from common.vlm.base import Answer, BackendUnavailable, Query, VLMBackend
@@ -53,7 +56,10 @@ NO_KEY = "no-key"            # the client wants a key; with none set its Authori
 ENV_HEADERS = ("OpenAI-Organization", "OpenAI-Project")   # filled by the client from its environment
 CHAT = "/chat/completions"
 BEARER = {"bearer_auth": True}   # as create sends: the api_key only (never $OPENAI_ADMIN_KEY)
-RAW = openai.AsyncAPIResponse[object] if openai is not None else None   # the reply unparsed, with retries_taken
+RAW = openai.APIResponse[object] if openai is not None else None   # the reply unparsed, with retries_taken
+
+
+_STATS_LOCK = threading.Lock()      # the workers count into one dict
 
 
 class _Retryable(Exception):
@@ -131,32 +137,23 @@ class OpenAIBackend(VLMBackend):
         for name in ("httpx", "httpx2"):   # not a log line per request (the old backend wrote none)
             if logging.getLogger(name).level == logging.NOTSET:
                 logging.getLogger(name).setLevel(logging.WARNING)
-        self._client = openai.AsyncOpenAI(
+        self._client = openai.OpenAI(
             api_key=key or NO_KEY, base_url=self.url.removesuffix(CHAT),
             timeout=settings.request_timeout_s, max_retries=settings.retries,
-            http_client=openai.DefaultAsyncHttpxClient(event_hooks={"request": [partial(_count, self.stats)]}))
-        self._gate = asyncio.Semaphore(settings.concurrency)
-        self._encoding = asyncio.Semaphore(2 * settings.concurrency)   # requests in flight + as many encoded
-        self._loop = asyncio.new_event_loop()
-        thread = threading.Thread(target=self._loop.run_forever, name="openai", daemon=True)
-        thread.start()
-        self._closer = weakref.finalize(self, _stop, self._loop, self._client, thread)   # close(), or when dropped
+            http_client=openai.DefaultHttpxClient(event_hooks={"request": [partial(_count, self.stats)]}))
+        # at most `concurrency` requests in flight: one per worker
+        self._pool = ThreadPoolExecutor(max_workers=settings.concurrency, thread_name_prefix="openai")
+        self._closer = weakref.finalize(self, _stop, self._pool, self._client)   # close(), or when dropped
         log.info("openai backend: %s, model %r, %d in flight, key from $%s (%s)", self.url, settings.model,
                  settings.concurrency, settings.api_key_env, "set" if key else "unset: no key sent")
 
     def generate(self, queries: list[Query]) -> list[Answer]:
-        return asyncio.run_coroutine_threadsafe(self._all(queries), self._loop).result()
+        return list(self._pool.map(self._one, queries))
 
-    async def _all(self, queries: list[Query]) -> list[Answer]:
-        return list(await asyncio.gather(*(self._one(q) for q in queries)))
+    def _one(self, query: Query) -> Answer:
+        return self._ask(request_body(self.settings, query))     # PNG encoding here, beside the others' requests
 
-    async def _one(self, query: Query) -> Answer:
-        async with self._encoding:       # PNG encoding off the loop, for the next pairs while these are asked
-            body = await asyncio.to_thread(request_body, self.settings, query)
-            async with self._gate:       # at most `concurrency` requests in flight
-                return await self._ask(body)
-
-    async def _ask(self, body: dict) -> Answer:
+    def _ask(self, body: dict) -> Answer:
         s = self.settings
         extra = {k: body.pop(k) for k in EXTRA_SAMPLING if k in body}
         left, attempt = s.retries, 0          # retries left for this pair, the client's and ours
@@ -165,8 +162,8 @@ class OpenAIBackend(VLMBackend):
                 options = {"max_retries": left, "headers": self._headers, "security": BEARER}
                 if extra:
                     options["extra_json"] = extra        # what create's extra_body becomes
-                raw = await self._client.post(CHAT, cast_to=RAW, body=body, options=options)
-                text, meta = answer_text(_payload(await raw.text()))
+                raw = self._client.post(CHAT, cast_to=RAW, body=body, options=options)
+                text, meta = answer_text(_payload(raw.text()))
                 return Answer(text, meta=meta)
             except openai.APIStatusError as e:      # not retryable, or the client's retries are spent
                 error = f"HTTP {e.status_code} {e.response.reason_phrase}: {e.response.text[:300].strip()}"
@@ -185,10 +182,12 @@ class OpenAIBackend(VLMBackend):
                     break
                 log.info("request failed (try %d of %d): %s", s.retries - left + 1, s.retries + 1, error)
                 left, attempt = left - 1, attempt + 1
-                self.stats["retries"] += 1
+                with _STATS_LOCK:
+                    self.stats["retries"] += 1
                 delay = min(MAX_BACKOFF_S, s.retry_backoff_s * 2 ** (attempt - 1)) * self._rng.uniform(0.5, 1.0)
-                await asyncio.sleep(delay)
-        self.stats["errors"] += 1
+                time.sleep(delay)
+        with _STATS_LOCK:
+            self.stats["errors"] += 1
         log.warning("no answer from %s for one pair: %s", self.url, error)
         return Answer(None, error=error)
 
@@ -196,24 +195,14 @@ class OpenAIBackend(VLMBackend):
         self._closer()
 
 
-async def _count(stats: dict, request) -> None:
+def _count(stats: dict, request) -> None:
     """Every request the client sends, its own retries included (they carry their number)."""
-    stats["requests"] += 1
-    if request.headers.get("x-stainless-retry-count", "0") != "0":
-        stats["retries"] += 1
+    with _STATS_LOCK:
+        stats["requests"] += 1
+        if request.headers.get("x-stainless-retry-count", "0") != "0":
+            stats["retries"] += 1
 
 
-def _stop(loop: asyncio.AbstractEventLoop, client, thread: threading.Thread) -> None:
-    if thread.is_alive():
-        asyncio.run_coroutine_threadsafe(_shutdown(client), loop)
-        thread.join(5)
-    if not thread.is_alive():
-        loop.close()
-
-
-async def _shutdown(client) -> None:
-    for task in asyncio.all_tasks():             # pairs in flight end (their generate raises)
-        if task is not asyncio.current_task():
-            task.cancel()
-    await client.close()                         # its connections
-    asyncio.get_running_loop().stop()
+def _stop(pool: ThreadPoolExecutor, client) -> None:
+    pool.shutdown(wait=False, cancel_futures=True)     # pairs not yet asked are not asked
+    client.close()                                     # its connections; a request in flight fails
