@@ -56,9 +56,10 @@ plot: $(STAMP)
 test: $(STAMP)
 	$(PY) -m pytest -q
 
-# the inner loop: everything but the whole-system runs, on every core (pytest-xdist)
+# the inner loop: everything but the whole-system runs, on every core (pytest-xdist; tests marked
+# xdist_group("envs") share one worker, so the simulators they share are built once)
 test-fast: $(STAMP)
-	PBRS_TEST_PROFILE=fast $(PY) -m pytest -q -m "not system" -n auto
+	PBRS_TEST_PROFILE=fast $(PY) -m pytest -q -m "not system" -n auto --dist loadgroup
 
 # The paper's label study (Table 1) for a labeler: TASK=<task>|all, BACKEND=oracle|vllm|openai|transformers,
 # MODEL=..., ARGS="labeler.profile=table1 env.image_size=300 ..."  → runs/label-study/<task>/report.md

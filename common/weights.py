@@ -7,10 +7,16 @@ no transport.
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
-import torch
 
 from common.messages import Weights
+
+if TYPE_CHECKING:
+    import torch
+# torch is imported where a state dict is made, not here: the transport needs only the checks, and the
+# launcher, router, labeler and ``down`` would otherwise each pay torch's import (~1.5 s of CPU) at start
 
 
 WeightsTemplate = dict[str, tuple[tuple[int, ...], str]]   # tensor name -> (shape, dtype name)
@@ -41,6 +47,8 @@ def check_weights(msg: Weights, kind: str, template: WeightsTemplate | None) -> 
 
 def state_dict_of(msg: Weights) -> dict[str, torch.Tensor]:
     """The message's tensors as a state dict a model loads (copies: the message stays intact)."""
+    import torch
+
     return {k: torch.from_numpy(np.array(v)) for k, v in msg.tensors.items()}
 
 

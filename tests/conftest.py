@@ -20,6 +20,27 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 
+@pytest.fixture(scope="session")
+def task_envs():
+    """``get(task, seed=1)``: a TaskEnv without rendering, one per (task, seed) for every test of this test
+    process that only resets and steps it (Meta-World builds MT1's 50 seeded tasks and its model per
+    construction: ~0.7 s of CPU each). A test that needs a fresh history (a seed's first resets, stepping
+    before any reset) builds its own. Tests that use it are grouped on one xdist worker
+    (``pytest.mark.xdist_group("envs")``, with ``--dist loadgroup``), so each is built once per run."""
+    from common.envs import TaskEnv
+
+    cache = {}
+
+    def get(task: str, seed: int = 1):
+        if (task, seed) not in cache:
+            cache[task, seed] = TaskEnv(task, image_size=16, seed=seed, render=False)
+        return cache[task, seed]
+
+    yield get
+    for env in cache.values():
+        env.close()
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

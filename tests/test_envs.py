@@ -15,6 +15,8 @@ KITCHEN = ["microwave", "light-switch", "top-burner"]
 ALL = METAWORLD + KITCHEN
 SIZE = 64
 
+pytestmark = pytest.mark.xdist_group("envs")     # one worker builds the shared envs (conftest task_envs)
+
 # Goal descriptions, copied by hand from the paper's goal-description table (appendix).
 PAPER_GOALS = {
     "button-press": "Press a button.",
@@ -76,11 +78,8 @@ def _rendering_env(envs, task):
 
 
 @pytest.fixture(scope="module")
-def state_envs():
-    envs = {task: TaskEnv(task, image_size=SIZE, seed=1, render=False) for task in ALL}
-    yield envs
-    for env in envs.values():
-        env.close()
+def state_envs(task_envs):
+    return {task: task_envs(task) for task in ALL}
 
 
 def _finite_truth(truth):
@@ -132,24 +131,21 @@ def test_step_checks_its_input():
 
 
 @pytest.mark.parametrize("task", ["button-press", "microwave"])
-def test_truncated_exactly_at_episode_steps_and_never_terminated(task):
-    env = TaskEnv(task, image_size=SIZE, seed=0, render=False)
-    try:
-        n = env.spec.episode_steps
-        rng = np.random.default_rng(1)
-        obs, image, _ = env.reset()
-        assert image is None
-        for t in range(1, n + 1):
-            step = env.step(rng.uniform(env.action_low, env.action_high))
-            assert step.terminated is False
-            assert step.truncated is (t == n), t
-            assert step.image is None
-        with pytest.raises(RuntimeError, match="reset"):
-            env.step(np.zeros(env.act_dim))
-        env.reset()                                     # a new episode runs its full length again
-        assert env.step(np.zeros(env.act_dim)).truncated is False
-    finally:
-        env.close()
+def test_truncated_exactly_at_episode_steps_and_never_terminated(task, task_envs):
+    env = task_envs(task)
+    n = env.spec.episode_steps
+    rng = np.random.default_rng(1)
+    obs, image, _ = env.reset()
+    assert image is None
+    for t in range(1, n + 1):
+        step = env.step(rng.uniform(env.action_low, env.action_high))
+        assert step.terminated is False
+        assert step.truncated is (t == n), t
+        assert step.image is None
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step(np.zeros(env.act_dim))
+    env.reset()                                     # a new episode runs its full length again
+    assert env.step(np.zeros(env.act_dim)).truncated is False
 
 
 def test_metaworld_object_positions_change_per_episode_and_follow_the_seed():
@@ -196,13 +192,10 @@ def test_hidden_markers_are_absent_from_the_pixels():
         hidden.close()
 
 
-def test_kitchen_hides_its_end_effector_sphere():
-    env = TaskEnv("light-switch", image_size=SIZE, seed=0, render=False)
-    try:
-        assert env.hidden_sites == ["end_effector"]
-        assert env._env.model.site("end_effector").rgba[3] == 0
-    finally:
-        env.close()
+def test_kitchen_hides_its_end_effector_sphere(task_envs):
+    env = task_envs("light-switch")
+    assert env.hidden_sites == ["end_effector"]
+    assert env._env.model.site("end_effector").rgba[3] == 0
 
 
 # ----------------------------------------------------------------------------- rewards

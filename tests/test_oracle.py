@@ -10,6 +10,8 @@ import pytest
 
 from common.oracle import NO_PREFERENCE, Oracle, OracleNoise, preference
 
+pytestmark = pytest.mark.xdist_group("envs")     # expert_truths steps the envs that conftest.py task_envs shares
+
 
 def T(obj, grip):
     return {"obj_to_goal": obj, "grip_to_obj": grip}
@@ -193,30 +195,27 @@ def test_labels_are_reproducible_and_seeded():
 
 
 @pytest.fixture(scope="module")
-def expert_truths():
+def expert_truths(task_envs):
     """Privileged truth of every frame of scripted-expert rollouts, from reset to the first goal
     state (as the paper's label-accuracy study: expert runs during which the goal is reached).
     Meta-World: metaworld.policies, two episodes; Kitchen: the scripted controller, one."""
-    from common.envs import TASKS, TaskEnv
+    from common.envs import TASKS
 
     out = {}
     for task, spec in TASKS.items():
-        env = TaskEnv(task, image_size=16, seed=0, render=False)
+        env = task_envs(task)          # shared with tests/test_envs.py (same worker: xdist group "envs")
         episodes = []
-        try:
-            for _ in range(2 if spec.family == "metaworld" else 1):
-                obs, _, truth = env.reset()
-                truths = [truth]
-                for _ in range(200):
-                    step = env.step(env.expert_action(obs))
-                    obs = step.obs
-                    truths.append(step.truth)
-                    if step.success:
-                        break
-                assert step.success, f"the scripted expert did not reach the goal of {task}"
-                episodes.append(truths)
-        finally:
-            env.close()
+        for _ in range(2 if spec.family == "metaworld" else 1):
+            obs, _, truth = env.reset()
+            truths = [truth]
+            for _ in range(200):
+                step = env.step(env.expert_action(obs))
+                obs = step.obs
+                truths.append(step.truth)
+                if step.success:
+                    break
+            assert step.success, f"the scripted expert did not reach the goal of {task}"
+            episodes.append(truths)
         out[task] = episodes
     return out
 
