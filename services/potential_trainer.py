@@ -87,7 +87,7 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
     else:
         bus.metrics(core.env_steps, {"potential/heldout_render_s": core.phi_quality.trajectory.render_s})
         if core.version > 0:             # resumed: the restored r_ψ's quality, before its next round
-            core.score_quality()
+            bus.metrics(core.env_steps, core.score_quality())
     asking = ThreadPoolExecutor(1, thread_name_prefix="label-round")
     rounds = RoundLog(cfg.run_dir() / "tensorboard" / "labels")
     pending: tuple[Future, LabelRequest, float, int] | None = None    # the round waiting for its labels

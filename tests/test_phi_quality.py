@@ -145,7 +145,7 @@ def renders():
 def _smoke_run(chunks, quality, accuracy, seed, runs_dir):
     """A smoke-sized run of the trainer core: every label round of the smoke profile (b_n = 400, 700, …
     < 2000: 6 rounds of M = 10 pairs, 𝒩_r = 10 updates each) with oracle labels of accuracy a. The
-    untrained r_ψ's ρ, then each version's ρ and held-out accuracy, from ``report()``."""
+    untrained r_ψ's ρ, then each version's ρ and held-out accuracy, from ``quality``."""
     torch.manual_seed(seed)                                        # r_ψ's initial weights
     core = TrainerCore(_cfg(runs_dir, seed), "test", phi_quality=quality)
     for c in chunks:
@@ -161,9 +161,8 @@ def _smoke_run(chunks, quality, accuracy, seed, runs_dir):
         labels = oracle.label_batch([(truth_mapping(a), truth_mapping(b))
                                      for a, b in zip(request.truth0, request.truth1)])
         core.complete_round(request, LabelReply(request_id=request.request_id, labels=labels, backend="oracle"))
-        report = core.report()
-        history.append((report[SPEARMAN], report[ACCURACY]))
-        assert core.quality[SPEARMAN] == report[SPEARMAN] and core.quality["potential/heldout_score_s"] < 1.0
+        history.append((core.quality[SPEARMAN], core.quality[ACCURACY]))
+        assert SPEARMAN not in core.report() and core.quality["potential/heldout_score_s"] < 1.0   # once per version
     return untrained, history
 
 
@@ -210,7 +209,7 @@ def test_core_reports_only_defined_values_and_nothing_without_a_trajectory(tmp_p
     truths = _truths([0.5, 0.4, 0.3], [0.1, 0.1, 0.1])
     core = TrainerCore(_cfg(tmp_path / "flat"), "test",
                        phi_quality=PhiQuality(np.zeros((3, 48, 48, 3), np.uint8), [0, 1, 2], truths))
-    core.stats[SPEARMAN] = 0.9                                     # a previous version's value
+    core.quality[SPEARMAN] = 0.9                                   # a previous version's value
     values = core.score_quality()
-    assert SPEARMAN not in values and SPEARMAN not in core.report()
-    assert values[ACCURACY] == core.report()[ACCURACY] == 0.5
+    assert SPEARMAN not in values and SPEARMAN not in core.quality and SPEARMAN not in core.report()
+    assert values[ACCURACY] == core.quality[ACCURACY] == 0.5 and ACCURACY not in core.report()

@@ -12,7 +12,7 @@ returns, on a worker thread, and hands the reply to ``complete_round``.
 
 Φ quality (common/phi_quality.py): given a held-out expert trajectory (``phi_quality``, which the
 shell renders once at start), every new version is scored on it — ρ(r_ψ, progress) and the held-out
-preference accuracy — and the values join ``stats`` (so ``report`` carries them) and ``quality``.
+preference accuracy — into ``quality``, which the shell reports once per version.
 """
 
 from __future__ import annotations
@@ -143,8 +143,10 @@ class TrainerCore:
 
     def score_quality(self) -> dict[str, float]:
         """Score the current r_ψ on the held-out expert trajectory: ρ(Φ, progress) and the held-out
-        preference accuracy, into ``stats`` and ``quality`` (a value that is undefined — e.g. ρ of a
-        constant r_ψ — is left out rather than reported as NaN). Empty without a held-out trajectory."""
+        preference accuracy, into ``quality`` (a value that is undefined — e.g. ρ of a constant r_ψ — is
+        left out rather than reported as NaN). Empty without a held-out trajectory. Not in ``report``: the
+        shell reports each version's quality once, at the env step of the round that made it, so that a
+        curve of ρ has one point per version, not a staircase of repeats."""
         if self.phi_quality is None:
             return {}
         t0 = time.perf_counter()
@@ -152,9 +154,7 @@ class TrainerCore:
         elapsed = time.perf_counter() - t0
         for key in (SPEARMAN, ACCURACY):
             if not math.isfinite(values[key]):
-                self.stats.pop(key, None)
                 del values[key]
-        self.stats.update(values)
         self.quality = {**values, "potential/heldout_score_s": elapsed}
         log.info("r_ψ v%d on the held-out expert trajectory: progress ρ %s, held-out accuracy %s (%.3fs)",
                  self.version, _fmt(values.get(SPEARMAN)), _fmt(values.get(ACCURACY)), elapsed)
