@@ -18,7 +18,7 @@ PROFILE_ARG := $(if $(PROFILE),--profile $(PROFILE)) $(if $(DRY_RUN),--dry-run)
 
 export MUJOCO_GL ?= egl
 
-.PHONY: up down router test test-fast smoke experiment plot label-study show-labels bench bench-system bench-learner bench-relabel bench-labeler labeler install clean
+.PHONY: up down router credentials test test-fast smoke experiment plot label-study show-labels bench bench-system bench-learner bench-relabel bench-labeler labeler install clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -43,6 +43,13 @@ down:
 #   make up ARGS="zenoh.start_router=false"      (zenohd -c deploy/router.json5 does the same job)
 router: $(STAMP)
 	$(PY) -m services.router --profile paper $(ARGS)
+
+# Per-role Zenoh credentials and the router's access control, for a shared network (deploy/security.md):
+#   make credentials [CREDENTIALS=credentials] [LISTEN=tcp/0.0.0.0:7447]   (again: new passwords, then restart)
+#   make up ARGS="zenoh.credentials=credentials"        zenohd -c credentials/router.json5 does the router's job
+CREDENTIALS ?= credentials
+credentials: $(STAMP)
+	$(PY) -m services.credentials --out $(CREDENTIALS) $(if $(LISTEN),--listen $(LISTEN))
 
 # An experiment (configs/experiments/<name>.yaml): every cell, resumable; its figures at the end.
 #   make experiment SPEC=configs/experiments/cpu.yaml [SCALE=0.5] [EXECUTOR=slurm] [ARGS="--partition cpu --time 24:00:00"]

@@ -40,6 +40,23 @@ class ZenohSettings(_Section):
     # routers the run's own router also connects to (a shared labeler's, on this or another machine):
     # the run keeps its own router for its traffic and reaches the labeler through it
     router_connect: list[str] = []
+    # the folder `make credentials` made (deploy/security.md); empty: no authentication (loopback).
+    # Set: every session logs in as its service's role, the router admits only those users and,
+    # with access_control, lets each role do only what common/keys.py TOPOLOGY says (common/acl.py)
+    credentials: str = ""
+    access_control: bool = True
+
+    @model_validator(mode="after")
+    def _credentials_need_a_router(self) -> "ZenohSettings":
+        if self.credentials and self.mode != "client":
+            raise ValueError("zenoh.credentials needs zenoh.mode=client: peers connect to each other past the "
+                             "router, which is where credentials and access control are checked")
+        if self.credentials and self.router_connect:
+            raise ValueError("zenoh.credentials with zenoh.router_connect is not supported: Zenoh's access control "
+                             "cannot name the router this one connects to (it learns a user name only from sessions "
+                             "it accepts); connect the run to the labeler's router instead, zenoh.start_router=false "
+                             "zenoh.connect=[<its endpoint>] (deploy/security.md)")
+        return self
 
 
 class RunSettings(_Section):

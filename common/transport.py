@@ -21,7 +21,7 @@ from typing import TypeVar
 
 import zenoh
 
-from common import keys
+from common import credentials, keys
 from common.config import ZenohSettings
 from common.messages import Control, Message, MessageRejected, Metrics, Weights, decode, encode
 from common.weights import WeightsTemplate, check_weights
@@ -31,9 +31,23 @@ log = logging.getLogger(__name__)
 M = TypeVar("M", bound=Message)
 
 
-def zenoh_config(settings: ZenohSettings, *, mode: str | None = None, listen: list[str] | None = None) -> zenoh.Config:
+def zenoh_config(settings: ZenohSettings, *, mode: str | None = None, listen: list[str] | None = None,
+                 role: str | None = None) -> zenoh.Config:
+    """A session's Zenoh config. With ``zenoh.credentials`` a client logs in as ``role`` (its service,
+    common/acl.py ROLES) and a router admits only the roles' users, with the access control
+    unless ``zenoh.access_control`` is false; a credentials file that is missing is a CredentialsError
+    naming it."""
     conf = zenoh.Config()
     mode = mode or settings.mode
+    if settings.credentials:
+        if mode == "router":
+            entries = credentials.router_settings(settings.credentials, acl=settings.access_control)
+        elif role is None:
+            raise ValueError("zenoh.credentials is set: a session needs its role to log in")
+        else:
+            entries = credentials.client_settings(settings.credentials, role)
+        for path, value in entries.items():
+            conf.insert_json5(path, json.dumps(value))
     conf.insert_json5("mode", json.dumps(mode))
     if mode != "router" and settings.connect:
         conf.insert_json5("connect/endpoints", json.dumps(settings.connect))
@@ -89,13 +103,20 @@ class Bus:
         self.incarnation = uuid.uuid4().hex[:12]
         self.settings = settings
         self.mode = mode or settings.mode      # "router": this process is the run's Zenoh router
+        conf = zenoh_config(settings, mode=self.mode, listen=listen, role=service if self.mode != "router" else None)
         try:
-            self.session = zenoh.open(zenoh_config(settings, mode=self.mode, listen=listen))
+            self.session = zenoh.open(conf)
         except zenoh.ZError as e:
             if self.mode != "client":
                 raise
+            # a router that refuses the credentials looks the same from here as no router at all
+            refused = ""
+            if settings.credentials:
+                user = credentials.role_credentials(settings.credentials, service)[0]
+                refused = (f", or it refused this session's login as {user} (zenoh.credentials={settings.credentials}: "
+                           "the router's dictionary must come from the same `make credentials`)")
             raise ServiceFailure(f"router lost: no Zenoh router at {', '.join(settings.connect)} within "
-                                 f"{settings.router_timeout_s:.0f}s of starting ({e})", EXIT_ROUTER_LOST) from None
+                                 f"{settings.router_timeout_s:.0f}s of starting{refused} ({e})", EXIT_ROUTER_LOST) from None
         self.rejected = 0
         self.last_error: str | None = None    # the error text of the last request's error reply
         self.dropped = 0          # messages a full queue had no room for (subscribe_queue)

@@ -1,14 +1,24 @@
 #!/usr/bin/env bash
 # Start one more actor on this machine and join a running run.
-#   deploy/join-actor.sh RUN ROUTER_ENDPOINT [INDEX]
+#   deploy/join-actor.sh [--credentials DIR] RUN ROUTER_ENDPOINT [INDEX]
 #   e.g. deploy/join-actor.sh button-press-s0-20261213-120000 tcp/10.0.0.5:7447 2
 # The actor fetches the run's resolved config from the launcher through the router, so image
 # size, task and network shapes always match. INDEX seeds its environment (use one not taken).
+# --credentials DIR: the run's router checks credentials (zenoh.credentials, deploy/security.md):
+# DIR is this machine's folder holding actor.json from the run's `make credentials`.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-RUN=${1:?usage: deploy/join-actor.sh RUN ROUTER_ENDPOINT [INDEX]}
-ROUTER=${2:?usage: deploy/join-actor.sh RUN ROUTER_ENDPOINT [INDEX]}
+USAGE="usage: deploy/join-actor.sh [--credentials DIR] RUN ROUTER_ENDPOINT [INDEX]"
+CREDENTIALS=""
+if [ "${1:-}" = "--credentials" ]; then
+  CREDENTIALS=${2:?$USAGE}
+  shift 2
+  [ -f "$CREDENTIALS/actor.json" ] || { echo "error: $CREDENTIALS has no actor.json (copy it from the machine that ran \`make credentials\`)" >&2; exit 2; }
+fi
+RUN=${1:?$USAGE}
+ROUTER=${2:?$USAGE}
 INDEX=${3:-$(( 100 + RANDOM % 900 ))}
 make install >/dev/null
 export MUJOCO_GL=${MUJOCO_GL:-egl}
-exec .venv/bin/python -m services.actor --join "$RUN" --router "$ROUTER" --index "$INDEX" --id "actor-$(hostname -s)-$INDEX"
+exec .venv/bin/python -m services.actor --join "$RUN" --router "$ROUTER" --index "$INDEX" --id "actor-$(hostname -s)-$INDEX" \
+  ${CREDENTIALS:+"zenoh.credentials=$CREDENTIALS"}

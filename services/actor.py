@@ -10,6 +10,7 @@ the ChunkWriter's; this shell owns the environment, Zenoh, the waits and the met
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import queue
 import threading
@@ -31,14 +32,16 @@ from common.weights import state_dict_of, weights_template
 log = logging.getLogger("actor")
 
 
-def join_config(run: str, router: str) -> Config:
-    """The resolved config of a running run, fetched from its launcher through the router."""
+def join_config(run: str, router: str, credentials: str = "") -> Config:
+    """The resolved config of a running run, fetched from its launcher through the router; logged in
+    with this machine's ``credentials`` folder (zenoh.credentials), which the run's folder (on its
+    own machine) is replaced by."""
     import tempfile
 
     from common.config import ZenohSettings, load_config
     from common.messages import RunInfo
 
-    bus = Bus(ZenohSettings(connect=[router]), "", "actor")
+    bus = Bus(ZenohSettings(connect=[router], credentials=credentials), "", "actor")
     try:
         for attempt in range(30):
             info = bus.request(keys.run_info(run), None, RunInfo, timeout_s=2.0)
@@ -52,12 +55,12 @@ def join_config(run: str, router: str) -> Config:
         bus.close()
     with tempfile.NamedTemporaryFile("w", suffix=".yaml", delete=False) as f:
         f.write(info.config_yaml)
-    return load_config("paper", [f.name], [f"zenoh.connect=[{router}]"])
+    return load_config("paper", [f.name], [f"zenoh.connect=[{router}]", f"zenoh.credentials={json.dumps(credentials)}"])
 
 
 def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
     if args.join:
-        cfg = join_config(args.join, args.router)
+        cfg = join_config(args.join, args.router, cfg.zenoh.credentials)
     torch.set_num_threads(cfg.actors.torch_threads)
     index = args.index
     actor_id = args.id or f"actor-{index}"
@@ -144,7 +147,8 @@ def _args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--index", type=int, default=0, help="actor index: seeds its environment")
     parser.add_argument("--id", default=None, help="actor id (default actor-<index>); unique within the run")
     parser.add_argument("--join", metavar="RUN", default=None,
-                        help="join a running run: take its config from its launcher through --router")
+                        help="join a running run: take its config from its launcher through --router "
+                             "(logged in with zenoh.credentials=<folder> where the run uses credentials)")
     parser.add_argument("--router", default="tcp/127.0.0.1:7447", help="router endpoint for --join")
 
 

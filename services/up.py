@@ -30,7 +30,7 @@ from pathlib import Path
 
 import yaml
 
-from common import keys
+from common import credentials, keys
 from common.config import Config, dump_config, resolve_profile
 from common.messages import Control, Credit, Metrics, RunInfo
 from common.runtime import (EXIT_CONFIG, EXIT_CRASH, EXIT_NAMES, EXIT_OK, EXIT_ROUTER_LOST, FATAL_MARK, Every,
@@ -158,6 +158,10 @@ def preflight(cfg: Config) -> list[str]:
         if busy:
             problems.append(f"router endpoint {', '.join(busy)} is in use (another run? `make down RUN=<name>` "
                             "stops one; or share a standalone router: `make router` and zenoh.start_router=false)")
+    if cfg.zenoh.credentials:        # every service this launcher starts logs in: its role's file must be there
+        kids = _children(cfg, Path("config.yaml"), Path("."))
+        roles = ["launcher"] + [k.name.split("-", 1)[0] for k in kids if k.name != "router"]
+        problems += credentials.missing(cfg.zenoh.credentials, roles, router=cfg.zenoh.start_router)
     if cfg.uses_labels and not cfg.labeler.external and cfg.labeler.backend in ("vllm", "transformers"):
         needs = {"vllm": ["vllm", "PIL"], "transformers": ["transformers", "PIL"]}[cfg.labeler.backend]
         missing = [m for m in needs if importlib.util.find_spec(m) is None]
@@ -325,7 +329,10 @@ class Launcher:
         self._write_pids()
         print(f"run {cfg.run.name}: {cfg.run.method} on {cfg.env.task}, {cfg.actors.count} actors, {cfg.run.steps} env "
               f"steps, {cfg.env.image_size}px, labeler {labeler_summary(cfg.labeler)}\n"
-              f"  folder {run_dir}   logs {run_dir / 'logs'}   router {', '.join(cfg.zenoh.router_listen)}", flush=True)
+              f"  folder {run_dir}   logs {run_dir / 'logs'}   router {', '.join(cfg.zenoh.router_listen)}"
+              + (f"   credentials {cfg.zenoh.credentials}"
+                 f"{' + access control' if cfg.zenoh.access_control else ''}" if cfg.zenoh.credentials else ""),
+              flush=True)
         if self.router is not None:
             self.router.start(self.env)
             deadline = time.monotonic() + cfg.zenoh.router_timeout_s

@@ -1,0 +1,263 @@
+"""Roles, credentials and the router's access control (common/acl.py, common/credentials.py): the
+generated block against TOPOLOGY, then real routers on loopback that refuse what it does not allow."""
+
+import json
+import stat
+import threading
+import time
+
+import pytest
+import zenoh
+
+from common import acl, credentials, keys
+from common.config import ConfigError, ZenohSettings, load_config
+from common.messages import Control, Weights, encode
+from common.runtime import ServiceFailure
+from common.transport import Bus, zenoh_config
+from tests.conftest import free_port, wait_for
+
+RUN = "r1"
+PRODUCE = {acl.PUBSUB: [("put", "ingress")], acl.QUERY: [("declare_queryable", "ingress"), ("reply", "ingress")],
+           acl.LIVELINESS: [("liveliness_token", "ingress")]}
+CONSUME = {acl.PUBSUB: [("declare_subscriber", "ingress"), ("put", "egress")],
+           acl.QUERY: [("query", "ingress"), ("reply", "egress")],
+           acl.LIVELINESS: [("declare_liveliness_subscriber", "ingress"), ("liveliness_query", "ingress"),
+                            ("liveliness_token", "egress")]}
+EVERY_PRODUCING = sorted({m for ms in PRODUCE.values() for m in ms})
+EVERY_CONSUMING = sorted({m for ms in CONSUME.values() for m in ms})
+SAMPLE = {"<run>": RUN, "<actor>": "actor-0", "<name>": "shared", "<source>": "learner", "<id>": "i1",
+          "<owner>": RUN, "<zid>": "abc"}
+
+
+def allowed(block: dict, role: str, message: str, flow: str, key: str) -> bool:
+    """What Zenoh decides for a session logged in as ``role`` (the block has allow rules only)."""
+    user = acl.username(role)
+    subjects = {s["id"] for s in block["subjects"] if user in s["usernames"]}
+    rules = {r["id"]: r for r in block["rules"]}
+    for policy in block["policies"]:
+        if subjects & set(policy["subjects"]):
+            for r in (rules[i] for i in policy["rules"]):
+                if (message in r["messages"] and flow in r["flows"]
+                        and any(zenoh.KeyExpr(k).includes(zenoh.KeyExpr(key)) for k in r["key_exprs"])):
+                    return r["permission"] == "allow"
+    return block["default_permission"] == "allow"
+
+
+def instances(template: str, service: str | None = None) -> list[str]:
+    """Concrete keys of a TOPOLOGY template: ``<service>`` as ``service``, or as each service when None."""
+    services = [service] if service else list(keys.SERVICES)
+    out = []
+    for s in services:
+        key = template.replace("<service>", s)
+        for placeholder, value in SAMPLE.items():
+            key = key.replace(placeholder, value)
+        out.append(key)
+    return out
+
+
+def roles_of(side: tuple[str, ...]) -> set[str]:
+    return {n.rstrip("?") for n in side} & set(acl.ROLES)
+
+
+# ------------------------------------------------------------------ the generated block
+
+def test_generated_block_is_what_zenoh_accepts_and_denies_by_default():
+    block = acl.access_control()
+    assert block["enabled"] is True and block["default_permission"] == "deny"
+    assert all(r["permission"] == "allow" for r in block["rules"])
+    assert {s["id"]: s["usernames"] for s in block["subjects"]} == {r: [f"pbrs-{r}"] for r in acl.ROLES}
+    assert all(k.startswith(keys.ROOT + "/") for r in block["rules"] for k in r["key_exprs"])
+    zenoh.Config().insert_json5("access_control", json.dumps(block))    # Zenoh checks every field name
+
+
+def test_producers_and_consumers_of_every_topology_row_and_nobody_else():
+    block = acl.access_control()
+    for link in keys.TOPOLOGY:
+        producers, consumers = roles_of(link.producers), roles_of(link.consumers)
+        for kind in acl.link_kinds(link):
+            for role in producers:
+                for key in instances(link.key, role):
+                    for message, flow in PRODUCE[kind]:
+                        assert allowed(block, role, message, flow, key), (role, message, flow, key)
+            for role in consumers:
+                for key in instances(link.key):
+                    for message, flow in CONSUME[kind]:
+                        assert allowed(block, role, message, flow, key), (role, message, flow, key)
+        for role in set(acl.ROLES) - producers:
+            for key in instances(link.key):
+                for message, flow in EVERY_PRODUCING:
+                    assert not allowed(block, role, message, flow, key), (role, message, flow, key)
+        for role in set(acl.ROLES) - consumers:
+            for key in instances(link.key):
+                for message, flow in EVERY_CONSUMING:
+                    assert not allowed(block, role, message, flow, key), (role, message, flow, key)
+    for role in acl.ROLES:       # a producer holds its own role's presence token only
+        for other in set(keys.SERVICES) - {role}:
+            assert not allowed(block, role, "liveliness_token", "ingress", keys.alive(RUN, other, "x"))
+        for key in ("pbrs/r1/elsewhere", "elsewhere", "@/abc/router", "pbrs/labeler/shared/other"):
+            for message, flow in EVERY_PRODUCING + EVERY_CONSUMING:
+                assert not allowed(block, role, message, flow, key), (role, message, flow, key)
+
+
+def test_the_wildcards_services_declare_are_allowed_to_their_consumers():
+    block = acl.access_control()
+    declared = [("launcher", "declare_subscriber", keys.all_metrics(RUN)),
+                ("learner", "declare_subscriber", keys.all_transitions(RUN)),
+                ("potential_trainer", "declare_subscriber", keys.all_transitions(RUN)),
+                ("launcher", "declare_liveliness_subscriber", keys.all_alive(RUN)),
+                ("launcher", "liveliness_query", keys.all_routers()),
+                *[(r, "declare_liveliness_subscriber", keys.launcher_alive(RUN)) for r in (*keys.RUN_SERVICES, "labeler")]]
+    for role, message, key in declared:
+        assert allowed(block, role, message, "ingress", key), (role, message, key)
+    # a publisher learns of such a subscriber (Zenoh's client publishers send only where one is)
+    assert allowed(block, "actor", "declare_subscriber", "egress", keys.all_metrics(RUN))
+    assert allowed(block, "actor", "declare_subscriber", "egress", keys.all_transitions(RUN))
+    assert not allowed(block, "actor", "declare_subscriber", "ingress", keys.all_metrics(RUN))
+
+
+def test_a_row_that_says_no_kind_of_use_is_an_error():
+    row = keys.Link("pbrs/<run>/x", "X", "carrier pigeon", ("actor",), ("learner",))
+    with pytest.raises(ValueError, match="carrier pigeon"):
+        acl.access_control((row,))
+
+
+# ------------------------------------------------------------------ the credentials folder
+
+@pytest.fixture(scope="module")
+def creds(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("acl") / "credentials"
+    credentials.write_credentials(folder, ["tcp/127.0.0.1:7447"])
+    return folder
+
+
+def test_credentials_are_private_one_user_per_role_and_rotate(tmp_path):
+    folder = tmp_path / "credentials"
+    written = credentials.write_credentials(folder, ["tcp/0.0.0.0:7447"])
+    assert stat.S_IMODE(folder.stat().st_mode) == 0o700
+    assert all(stat.S_IMODE(p.stat().st_mode) == 0o600 for p in written.values())
+    users = {r: credentials.role_credentials(folder, r) for r in acl.ROLES}
+    assert {u for u, _ in users.values()} == {f"pbrs-{r}" for r in acl.ROLES}
+    assert len({p for _, p in users.values()}) == len(acl.ROLES)
+    lines = (folder / credentials.DICTIONARY).read_text().splitlines()
+    assert sorted(lines) == sorted(f"{u}:{p}" for u, p in users.values())
+    conf = zenoh.Config.from_file(str(written["router_config"]))     # zenohd's drop-in parses
+    loaded, block = json.loads(conf.get_json("access_control")), acl.access_control()
+    for s in loaded["subjects"]:            # Zenoh fills in the subject fields left out (interfaces …)
+        assert {k for k, v in s.items() if v is not None} == {"id", "usernames"}
+    assert {**loaded, "subjects": [{"id": s["id"], "usernames": s["usernames"]} for s in loaded["subjects"]]} == block
+    assert json.loads(conf.get_json("transport/auth/usrpwd/dictionary_file")) == str(folder / credentials.DICTIONARY)
+    credentials.write_credentials(folder, ["tcp/0.0.0.0:7447"])     # again: new passwords for every role
+    assert all(credentials.role_credentials(folder, r)[1] != users[r][1] for r in acl.ROLES)
+    assert not list(folder.glob(".*.tmp"))
+
+
+def test_a_missing_or_readable_credentials_file_is_named(tmp_path, creds):
+    with pytest.raises(ConfigError, match="no credentials folder"):
+        credentials.role_credentials(tmp_path / "nowhere", "actor")
+    partial = tmp_path / "partial"
+    partial.mkdir()
+    (partial / "learner.json").write_text((creds / "learner.json").read_text())
+    (partial / "learner.json").chmod(0o644)
+    with pytest.raises(ConfigError, match="actor.json"):
+        credentials.role_credentials(partial, "actor")
+    with pytest.raises(ConfigError, match="chmod 600"):
+        credentials.role_credentials(partial, "learner")
+    with pytest.raises(ConfigError, match="actor.json"):
+        zenoh_config(ZenohSettings(credentials=str(partial)), role="actor")
+    with pytest.raises(ConfigError, match="dictionary.txt"):
+        zenoh_config(ZenohSettings(credentials=str(partial)), mode="router")
+    problems = credentials.missing(partial, ["launcher", "actor"], router=True)
+    assert len(problems) == 3 and all(n in " ".join(problems) for n in ("launcher.json", "actor.json", "dictionary.txt"))
+    from services.up import preflight
+
+    cfg = load_config("smoke", overrides=[f"zenoh.credentials={partial}"])
+    assert any("potential_trainer.json" in p for p in preflight(cfg))
+    assert not any("credentials" in p for p in preflight(load_config("smoke", overrides=[f"zenoh.credentials={creds}"])))
+
+
+def test_credentials_need_client_sessions_and_one_router():
+    with pytest.raises(ConfigError, match="zenoh.mode=client"):
+        load_config("smoke", overrides=["zenoh.credentials=x", "zenoh.mode=peer"])
+    with pytest.raises(ConfigError, match="router_connect"):
+        load_config("smoke", overrides=["zenoh.credentials=x", "zenoh.router_connect=[tcp/127.0.0.1:1]"])
+    assert load_config("smoke").zenoh.credentials == ""        # make up: no credentials, nothing to set up
+
+
+# ------------------------------------------------------------------ real routers on loopback
+
+@pytest.fixture()
+def secure_router(creds):
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    settings = ZenohSettings(connect=[endpoint], router_listen=[endpoint], credentials=str(creds), router_timeout_s=2)
+    router = zenoh.open(zenoh_config(settings, mode="router", listen=[endpoint]))
+    yield settings
+    router.close()
+
+
+def _client(endpoint: str, user: str | None = None, password: str | None = None) -> zenoh.Session:
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"client"')
+    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    conf.insert_json5("connect/timeout_ms", "1000")
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    if user is not None:
+        conf.insert_json5("transport/auth/usrpwd/user", json.dumps(user))
+        conf.insert_json5("transport/auth/usrpwd/password", json.dumps(password))
+    return zenoh.open(conf)
+
+
+def test_without_credentials_the_default_still_connects(zenoh_router):
+    assert zenoh_router.credentials == ""
+    bus = Bus(zenoh_router, RUN, "actor")
+    try:
+        assert bus.connected()
+    finally:
+        bus.close()
+
+
+def test_the_router_refuses_sessions_without_valid_credentials(secure_router, creds, tmp_path):
+    endpoint = secure_router.connect[0]
+    user, password = credentials.role_credentials(creds, "actor")
+    for login in ((), (user, password + "x"), ("pbrs-stranger", password)):
+        with pytest.raises(zenoh.ZError, match="Unable to connect"):    # Zenoh gives up at its connect timeout
+            _client(endpoint, *login)
+    session = _client(endpoint, user, password)
+    try:
+        assert list(session.info.routers_zid())
+    finally:
+        session.close()
+    other = tmp_path / "other"          # another `make credentials`: same users, other passwords
+    credentials.write_credentials(other, ["tcp/127.0.0.1:7447"])
+    with pytest.raises(ServiceFailure, match="refused this session's login as pbrs-actor"):
+        Bus(secure_router.model_copy(update={"credentials": str(other), "router_timeout_s": 1}), RUN, "actor")
+
+
+def test_a_role_delivers_only_what_topology_lets_it(secure_router):
+    actor = Bus(secure_router, RUN, "actor", "actor-0")
+    other_actor = Bus(secure_router, RUN, "actor", "actor-1")
+    learner = Bus(secure_router, RUN, "learner")
+    launcher = Bus(secure_router, RUN, "launcher")
+    got: dict[str, list[bytes]] = {"transitions": [], "policy": []}
+    try:
+        subs = [learner.session.declare_subscriber(keys.all_transitions(RUN), lambda s: got["transitions"].append(s)),
+                other_actor.session.declare_subscriber(keys.policy(RUN), lambda s: got["policy"].append(s))]
+        present = threading.Event()
+        launcher.watch_presence(keys.all_alive(RUN), lambda key, alive: alive and "actor-0" in key and present.set())
+        assert present.wait(3), "the launcher does not see the actor's presence token"
+        time.sleep(0.3)
+        # forbidden: an actor's policy weights to another actor, its stop to the learner
+        actor.session.put(keys.policy(RUN), encode(Weights(kind="policy", version=9, tensors={})))
+        actor.session.put(keys.control(RUN), encode(Control(command="stop", reason="forged")))
+        # allowed: its transitions to the learner (sent after the forbidden ones, on the same link)
+        actor.session.put(keys.transitions(RUN, "actor-0"), b"chunk")
+        assert wait_for(lambda: got["transitions"], timeout=3), "the actor's transitions did not reach the learner"
+        time.sleep(0.5)
+        assert got["policy"] == [] and not learner.stop.is_set()
+        # the same keys from their producers do arrive
+        launcher.publish(keys.control(RUN), Control(command="stop", reason="budget"))
+        learner.session.put(keys.policy(RUN), b"weights")
+        assert wait_for(lambda: learner.stop.is_set() and got["policy"], timeout=3)
+        del subs
+    finally:
+        for b in (actor, other_actor, learner, launcher):
+            b.close()
