@@ -11,7 +11,7 @@ import zenoh
 
 from common import acl, credentials, keys
 from common.config import ConfigError, ZenohSettings, load_config
-from common.messages import Control, Weights, encode
+from common.messages import Control, RunInfo, Weights, encode
 from common.runtime import ServiceFailure
 from common.transport import Bus, zenoh_config
 from tests.conftest import free_port, wait_for
@@ -257,6 +257,10 @@ def test_a_role_delivers_only_what_topology_lets_it(secure_router):
         launcher.publish(keys.control(RUN), Control(command="stop", reason="budget"))
         learner.session.put(keys.policy(RUN), b"weights")
         assert wait_for(lambda: learner.stop.is_set() and got["policy"], timeout=3)
+        # a query: the run's info is the launcher's to serve and an (extra) actor's to ask
+        launcher.serve_latest(keys.run_info(RUN), lambda: RunInfo(run=RUN, config_yaml="{}"))
+        assert actor.request(keys.run_info(RUN), None, RunInfo, timeout_s=2.0) is not None
+        assert learner.request(keys.run_info(RUN), None, RunInfo, timeout_s=0.5) is None
         del subs
     finally:
         for b in (actor, other_actor, learner, launcher):
