@@ -3,7 +3,9 @@
 One run is one namespace, ``pbrs/<run>/…``. The labeler lives outside any run
 (``pbrs/labeler/<name>/…``) so that several runs — seeds, tasks — can share one.
 
-TOPOLOGY is the whole wiring in one table: what flows, who puts it, who takes it.
+TOPOLOGY is the whole wiring in one table: what flows, who puts it, who takes it. With
+``zenoh.credentials`` the router lets each role do only what this table says of it (common/acl.py
+reads the access control off it: a row's ``how`` must say pub/sub, queryable or liveliness).
 """
 
 from __future__ import annotations
