@@ -116,7 +116,8 @@ class Bus:
                 refused = (f", or it refused this session's login as {user} (zenoh.credentials={settings.credentials}: "
                            "the router's dictionary must come from the same `make credentials`)")
             raise ServiceFailure(f"router lost: no Zenoh router at {', '.join(settings.connect)} within "
-                                 f"{settings.router_timeout_s:.0f}s of starting{refused} ({e})", EXIT_ROUTER_LOST) from None
+                                 f"{settings.router_timeout_s:.0f}s of starting{refused} ({e})",
+                                 EXIT_ROUTER_LOST) from None
         self.rejected = 0
         self.last_error: str | None = None    # the error text of the last request's error reply
         self.dropped = 0          # messages a full queue had no room for (subscribe_queue)
