@@ -15,6 +15,12 @@ potential version the trainer scores r_ψ on them and reports
 ρ near 1 and accuracy near 1 say the labels teach a potential that rises along a successful
 trajectory; ρ near 0 and accuracy near ½ say they teach nothing (a VLM no better than a coin).
 
+* ``potential/progress_spearman_ceiling`` — reported once: the ρ a potential that ranks the held-out
+  images exactly as the oracle's rule does would reach (each image scored by how many of the others
+  the rule prefers it to; ``truth_wins``). The expert does not make progress under the rule at every
+  step (it moves away from the handle to push it, lifts before it reaches…), so the ceiling is below
+  1 — e.g. about 0.8 on button-press — and a run's ρ is to be read against it.
+
 The rollout runs until the expert first reaches the goal (or the episode ends), and at most
 ``MAX_IMAGES`` images of it, evenly spaced in time, are kept; at most ``MAX_PAIRS`` pairs. At those
 sizes one score is a single small forward pass and a few vector operations.
@@ -39,6 +45,7 @@ log = logging.getLogger("phi_quality")
 
 SPEARMAN = "potential/progress_spearman"
 ACCURACY = "potential/heldout_accuracy"
+CEILING = "potential/progress_spearman_ceiling"
 MAX_IMAGES = 60
 MAX_PAIRS = 500
 HELDOUT_SEED_OFFSET = 10_000      # the held-out rollout's seed: run.seed + this (actors use run.seed·1000 + index)
@@ -90,6 +97,22 @@ def truth_pairs(truths: Sequence[Mapping[str, float]], *, same_state_tol: float 
         return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64)
     i, j, y = (np.asarray(c, np.int64) for c in zip(*rows))
     return i, j, y
+
+
+def truth_wins(truths: Sequence[Mapping[str, float]], *, same_state_tol: float = 1e-3) -> np.ndarray:
+    """Each image's score under the oracle's rule: the number of other images it is preferred to, minus
+    the number preferred to it (a Copeland score; the rule is pairwise, so this ranks by it exactly
+    where it is transitive and sensibly where its same-state tolerance makes it not)."""
+    n = len(truths)
+    wins = np.zeros(n, np.float64)
+    for i in range(n):
+        for j in range(i + 1, n):
+            y = preference(truths[i], truths[j], same_state_tol=same_state_tol)
+            if y != NO_PREFERENCE:
+                better, worse = (i, j) if y == 0 else (j, i)
+                wins[better] += 1
+                wins[worse] -= 1
+    return wins
 
 
 def heldout_accuracy(scores: Sequence[float] | np.ndarray, i: np.ndarray, j: np.ndarray, y: np.ndarray) -> float:
@@ -171,6 +194,7 @@ class PhiQuality:
         self.images = np.ascontiguousarray(images)
         self.steps = np.asarray(steps, np.int64)          # progress along the trajectory
         self.i, self.j, self.y = truth_pairs(truths, same_state_tol=same_state_tol, max_pairs=max_pairs, seed=seed)
+        self.ceiling = spearman(truth_wins(truths, same_state_tol=same_state_tol), self.steps)   # ρ of the rule itself
         self.trajectory: ExpertTrajectory | None = None   # how it was made, when from the expert
 
     @classmethod
@@ -181,9 +205,9 @@ class PhiQuality:
         q = cls(traj.images, traj.steps, traj.truths, same_state_tol=same_state_tol, max_pairs=max_pairs, seed=seed)
         q.trajectory = traj
         log.info("held-out expert trajectory for Φ quality: %s seed %d, %d env steps (%s), %d images of %d px, "
-                 "%d labelled pairs; rendered in %.2fs", task, seed, traj.length,
-                 "reached the goal" if traj.reached_goal else "did NOT reach the goal", len(traj.images),
-                 image_size, len(q.y), traj.render_s)
+                 "%d labelled pairs; the oracle rule's own progress ρ (the ceiling) %.2f; rendered in %.2fs", task,
+                 seed, traj.length, "reached the goal" if traj.reached_goal else "did NOT reach the goal",
+                 len(traj.images), image_size, len(q.y), q.ceiling, traj.render_s)
         if not traj.reached_goal:
             log.warning("the scripted expert did not reach the goal of %s within an episode: the held-out "
                         "trajectory's progress is not a full success", task)

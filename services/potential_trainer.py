@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import threading
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -25,7 +26,7 @@ from common import keys
 from common.config import Config
 from common.cores.potential import TrainerCore
 from common.messages import Credit, LabelReply, LabelRequest, TransitionChunk
-from common.phi_quality import PhiQuality
+from common.phi_quality import CEILING, PhiQuality
 from common.label_log import RoundLog
 from common.runtime import EXIT_CONFIG, Every, ServiceFailure, drain, fault_point, service_main
 from common.transport import Bus
@@ -85,7 +86,10 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
         log.error("no Φ-quality metrics this run: rendering the held-out expert trajectory of %s failed: %s: %s",
                   cfg.env.task, type(e).__name__, e)
     else:
-        bus.metrics(core.env_steps, {"potential/heldout_render_s": core.phi_quality.trajectory.render_s})
+        start = {"potential/heldout_render_s": core.phi_quality.trajectory.render_s}
+        if math.isfinite(core.phi_quality.ceiling):
+            start[CEILING] = core.phi_quality.ceiling      # the ρ the oracle's rule itself reaches on it
+        bus.metrics(core.env_steps, start)
         if core.version > 0:             # resumed: the restored r_ψ's quality, before its next round
             bus.metrics(core.env_steps, core.score_quality())
     asking = ThreadPoolExecutor(1, thread_name_prefix="label-round")

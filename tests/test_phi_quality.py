@@ -13,7 +13,7 @@ from common.cores.actor import ChunkWriter
 from common.cores.potential import TrainerCore
 from common.messages import Credit, LabelReply, TransitionChunk, decode
 from common.oracle import NO_PREFERENCE, Oracle, OracleNoise, preference, truth_mapping
-from common.phi_quality import (ACCURACY, MAX_IMAGES, SPEARMAN, PhiQuality, average_ranks, heldout_accuracy,
+from common.phi_quality import (ACCURACY, MAX_IMAGES, SPEARMAN, PhiQuality, average_ranks, heldout_accuracy, truth_wins,
                                 preference_scores, spearman, truth_pairs)
 from common.preference import build_preference_model
 
@@ -53,6 +53,21 @@ def test_ties_get_average_ranks_as_scipy():
 # ----------------------------------------------------------------------------- held-out accuracy by hand
 def _truths(obj, grip):
     return [{"obj_to_goal": float(o), "grip_to_obj": float(g)} for o, g in zip(obj, grip)]
+
+
+def test_the_ceiling_is_the_rules_own_progress_rho():
+    # the rule improves at every step: its ranking is the step order, the ceiling 1
+    steady = _truths([0.5, 0.5, 0.5, 0.3, 0.1], [0.3, 0.2, 0.1, 0.1, 0.1])
+    np.testing.assert_array_equal(truth_wins(steady), [-4, -2, 0, 2, 4])
+    assert PhiQuality(np.zeros((5, 8, 8, 3), np.uint8), range(5), steady).ceiling == pytest.approx(1.0)
+    # the expert backs off from the handle to push (grip 0.1 → 0.2 at step 2, object unmoved), then pushes:
+    # step 2 is worse than step 1 under the rule, so the rule's own ρ against the step index is below 1
+    backoff = _truths([0.5, 0.5, 0.5, 0.3, 0.1], [0.3, 0.1, 0.2, 0.2, 0.2])
+    wins = truth_wins(backoff)
+    np.testing.assert_array_equal(wins, [-4, 0, -2, 2, 4])       # by hand: 1 beats 0 and 2; 2 beats 0 only
+    assert PhiQuality(np.zeros((5, 8, 8, 3), np.uint8), range(5), backoff).ceiling == pytest.approx(0.9)
+    # pairs of one state (within the tolerance) are neither a win nor a loss
+    np.testing.assert_array_equal(truth_wins(_truths([0.2, 0.2], [0.1, 0.1])), [0, 0])
 
 
 def test_heldout_accuracy_of_hand_made_models():
