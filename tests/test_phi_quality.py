@@ -228,3 +228,42 @@ def test_core_reports_only_defined_values_and_nothing_without_a_trajectory(tmp_p
     values = core.score_quality()
     assert SPEARMAN not in values and SPEARMAN not in core.quality and SPEARMAN not in core.report()
     assert values[ACCURACY] == core.quality[ACCURACY] == 0.5 and ACCURACY not in core.report()
+
+
+class _Brightness(torch.nn.Module):
+    """A hand-made r_ψ: the mean pixel value (sign ±1)."""
+
+    def __init__(self, sign: float):
+        super().__init__()
+        self.sign = sign
+
+    def forward(self, images):
+        return self.sign * images.float().mean(dim=(1, 2, 3))
+
+
+def test_new_pairs_accuracy_is_r_psi_on_the_rounds_labels_before_training_on_them(tmp_path):
+    from common.cores.potential import NEW_PAIRS
+    from common.messages import LabelRequest
+
+    core = TrainerCore(_cfg(tmp_path), "test")
+    size = core.cfg.env.image_size
+    levels = np.array([10, 200, 50, 120, 90, 30], np.uint8)              # image 0 of each pair
+    others = np.array([60, 100, 20, 250, 180, 40], np.uint8)             # image 1
+    img = lambda v: np.broadcast_to(v[:, None, None, None], (len(v), size, size, 3)).copy()
+    request = LabelRequest(run="core", request_id="r", task="button-press", goal="Press a button.",
+                           images0=img(levels), images1=img(others), truth0=np.zeros((6, 2), np.float32),
+                           truth1=np.zeros((6, 2), np.float32), env_step=0)
+    brighter = np.where(others > levels, 1, 0).astype(np.int8)           # labels: the brighter image is better
+    labels = brighter.copy()
+    labels[[0, 2]] = [-1, 1 - brighter[2]]                             # one no-preference, one against the rule
+    core.score_new_pairs(request, labels)
+    assert NEW_PAIRS not in core.stats                                   # version 0: r_ψ untrained, not scored
+    core.version = 1
+    core.model = _Brightness(+1.0)
+    core.score_new_pairs(request, labels)
+    assert core.stats[NEW_PAIRS] == pytest.approx(4 / 5)                 # 5 decisive labels, the brightness model agrees with 4
+    core.model = _Brightness(-1.0)
+    core.score_new_pairs(request, labels)
+    assert core.stats[NEW_PAIRS] == pytest.approx(1 / 5)
+    core.score_new_pairs(request, np.full(6, -1, np.int8))               # no decisive label: left out, not NaN
+    assert NEW_PAIRS not in core.stats and NEW_PAIRS not in core.report()

@@ -38,6 +38,8 @@ from common.weights import tensors_of
 
 log = logging.getLogger("potential_trainer")
 
+NEW_PAIRS = "potential/new_pairs_accuracy"
+
 
 class TrainerCore:
     def __init__(self, cfg: Config, incarnation: str, phi_quality: PhiQuality | None = None):
@@ -128,7 +130,9 @@ class TrainerCore:
 
     def complete_round(self, request: LabelRequest, reply: LabelReply) -> Weights:
         """𝓓 ← 𝓓 ∪ {(σ⁰, σ¹, y)} (on disk first), train r_ψ, and the new potential version to publish."""
-        self.dataset.add(request.images0, request.images1, np.asarray(reply.labels, np.int8),
+        labels = np.asarray(reply.labels, np.int8)
+        self.score_new_pairs(request, labels)       # before r_ψ has seen them
+        self.dataset.add(request.images0, request.images1, labels,
                          request.truth0, request.truth1, reply.answers, reply.parsed, env_step=request.env_step)
         for y, ok in zip(reply.labels, reply.parsed or [True] * len(reply.labels)):
             self.label_counts[y if ok else "none"] += 1
@@ -140,6 +144,22 @@ class TrainerCore:
                      "version": self.version, "next_round_at": self.next_round_at}, self.ckpt)
         self.score_quality()
         return self.weights
+
+    @torch.no_grad()
+    def score_new_pairs(self, request: LabelRequest, labels: np.ndarray) -> None:
+        """``potential/new_pairs_accuracy``: how often the current r_ψ already prefers the image the round's
+        new labels prefer, before it trains on them — its accuracy on pairs it has never seen, drawn from
+        the same reservoir as its training pairs (with the oracle: whether r_ψ generalises at all; with a
+        VLM: whether it predicts the VLM's next answers). Near ½ while the training accuracy is high says
+        r_ψ memorises its pairs. Left out when the round has no decisive label or r_ψ is untrained."""
+        keep = labels >= 0
+        self.stats.pop(NEW_PAIRS, None)
+        if self.version == 0 or not keep.any():
+            return
+        self.model.eval()
+        s0 = self.model(torch.from_numpy(np.ascontiguousarray(request.images0[keep])).to(self.device))
+        s1 = self.model(torch.from_numpy(np.ascontiguousarray(request.images1[keep])).to(self.device))
+        self.stats[NEW_PAIRS] = preference_accuracy(s0, s1, torch.from_numpy(labels[keep].astype(np.int64)).to(self.device))
 
     def score_quality(self) -> dict[str, float]:
         """Score the current r_ψ on the held-out expert trajectory: ρ(Φ, progress) and the held-out
