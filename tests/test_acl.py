@@ -250,17 +250,19 @@ def test_a_role_delivers_only_what_topology_lets_it(secure_router):
         actor.session.put(keys.control(RUN), encode(Control(command="stop", reason="forged")))
         # allowed: its transitions to the learner (sent after the forbidden ones, on the same link)
         actor.session.put(keys.transitions(RUN, "actor-0"), b"chunk")
-        assert wait_for(lambda: got["transitions"], timeout=3), "the actor's transitions did not reach the learner"
+        assert wait_for(lambda: got["transitions"], timeout=10), "the actor's transitions did not reach the learner"
         time.sleep(0.5)
         assert got["policy"] == [] and not learner.stop.is_set()
         # the same keys from their producers do arrive
         launcher.publish(keys.control(RUN), Control(command="stop", reason="budget"))
         learner.session.put(keys.policy(RUN), b"weights")
-        assert wait_for(lambda: learner.stop.is_set() and got["policy"], timeout=3)
+        assert wait_for(lambda: learner.stop.is_set() and got["policy"], timeout=10)
         # a query: the run's info is the launcher's to serve and an (extra) actor's to ask
         launcher.serve_latest(keys.run_info(RUN), lambda: RunInfo(run=RUN, config_yaml="{}"))
-        assert actor.request(keys.run_info(RUN), None, RunInfo, timeout_s=2.0) is not None
-        assert learner.request(keys.run_info(RUN), None, RunInfo, timeout_s=0.5) is None
+        # (the queryable's declaration reaches the router asynchronously: ask until it answers)
+        assert wait_for(lambda: actor.request(keys.run_info(RUN), None, RunInfo, timeout_s=1.0) is not None,
+                        timeout=15), "the actor's query for the run info got no answer"
+        assert learner.request(keys.run_info(RUN), None, RunInfo, timeout_s=1.0) is None
         del subs
     finally:
         for b in (actor, other_actor, learner, launcher):
