@@ -217,18 +217,21 @@ def test_check_outcome_fails_a_labelled_run_without_labels():
 
 
 # ----------------------------------------------------------------------------- service exit codes
-@pytest.mark.parametrize("fault,code", [("evaluator:start", EXIT_CRASH), ("evaluator:start:config", EXIT_CONFIG)])
+# the labeler: every service's exit path is service_main's, and the (oracle) labeler starts in a fraction
+# of the time of one that imports torch and builds a simulator
+@pytest.mark.parametrize("fault,code", [("labeler:start", EXIT_CRASH), ("labeler:start:config", EXIT_CONFIG)])
 def test_a_service_that_raises_exits_non_zero_with_a_fatal_line(fault, code, tmp_path):
     env = dict(os.environ, PBRS_FAULT=fault, MUJOCO_GL="egl")
-    proc = subprocess.run([sys.executable, "-m", "services.evaluator", "--profile", "smoke",
+    proc = subprocess.run([sys.executable, "-m", "services.labeler", "--profile", "smoke",
                            f"run.runs_dir={tmp_path}"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
     assert proc.returncode == code, proc.stderr[-2000:]
     assert "FATAL" in proc.stderr and "injected" in proc.stderr
 
 
 def test_a_service_whose_launcher_never_appears_exits_orphaned(zenoh_router, tmp_path):
-    """An evaluator started by hand for a run that has no launcher stops by itself."""
-    proc = subprocess.run([sys.executable, "-m", "services.evaluator", "--profile", "smoke", "run.name=nobody",
+    """A service started by hand for a run that has no launcher stops by itself (the labeler: the same
+    Bus watch as every service's, without torch and a simulator to start)."""
+    proc = subprocess.run([sys.executable, "-m", "services.labeler", "--profile", "smoke", "run.name=nobody",
                            f"run.runs_dir={tmp_path}", f"zenoh.connect={zenoh_router.connect}",
                            "run.launcher_grace_s=1"], cwd=ROOT, capture_output=True, text=True, timeout=120,
                           env=dict(os.environ, MUJOCO_GL="egl"))
