@@ -66,6 +66,11 @@ class TaskSpec:
     # or its full 39-d vector (+ the previous frame and the goal xyz); Franka Kitchen: 59-d either way
     observation_dims: dict[str, int]
     action_dim: int           # Meta-World: 4 (end-effector xyz, gripper); Kitchen: 9 (joint velocities); in [-1, 1]
+    # what a receiver accepts from an actor (common/provenance.py): a generous bound on |state| — Meta-World's
+    # are positions in metres and quaternions, Kitchen's joint positions (rad, m) and velocities — and the
+    # dense reward's range: Meta-World v3's own reward is in [0, 10]; Kitchen's −grip_to_obj − obj_to_goal ≤ 0
+    obs_bound: float = 10.0
+    dense_reward_range: tuple[float, float] = (0.0, 10.0)
 
 
 def _metaworld(name: str, goal: str) -> TaskSpec:
@@ -73,7 +78,8 @@ def _metaworld(name: str, goal: str) -> TaskSpec:
 
 
 def _kitchen(name: str, goal: str) -> TaskSpec:
-    return TaskSpec(name, "kitchen", goal, 280, 360, {"paper": 59, "full": 59}, 9)
+    return TaskSpec(name, "kitchen", goal, 280, 360, {"paper": 59, "full": 59}, 9, obs_bound=100.0,
+                    dense_reward_range=(-20.0, 0.0))
 
 
 TASKS: dict[str, TaskSpec] = {t.name: t for t in (

@@ -152,6 +152,8 @@ class Credit(Message):
     acked: dict[str, int]       # "<actor>/<incarnation>" -> highest chunk seq fully trained on
     env_steps: int              # env steps ingested so far by the learner
     updates: int                # gradient updates so far
+    incarnation: str = ""       # the learner's start id: receivers follow one learner (common/provenance.py)
+    LATER_FIELDS: ClassVar[tuple[str, ...]] = ("incarnation",)
 
 
 class Weights(Message):
@@ -218,6 +220,8 @@ class Metrics(Message):
     env_step: int
     wall_time: float
     values: dict[str, float]
+    incarnation: str = ""       # the reporting process's start id: the launcher follows one per source
+    LATER_FIELDS: ClassVar[tuple[str, ...]] = ("incarnation",)
 
 
 class RunInfo(Message):

@@ -24,6 +24,7 @@ import zenoh
 from common import credentials, keys
 from common.config import ZenohSettings
 from common.messages import Control, Message, MessageRejected, Metrics, Weights, decode, encode
+from common.provenance import Pins
 from common.weights import WeightsTemplate, check_weights
 from common.runtime import EXIT_ORPHANED, EXIT_ROUTER_LOST, ServiceFailure, fail_process
 
@@ -213,11 +214,16 @@ class Bus:
             self._last_reject_log = now
             log.warning("%s: rejected message on %s: %s (%d rejected so far)", self.service, where, reason, n)
 
-    def _decoder(self, expected: type[M], deliver: Callable[[M], None]) -> Callable[[zenoh.Sample], None]:
+    def _decoder(self, expected: type[M], deliver: Callable[[M], None],
+                 check: Callable[[str, M], str | None] | None = None) -> Callable[[zenoh.Sample], None]:
         def on_sample(sample: zenoh.Sample) -> None:
             key = str(sample.key_expr)
             try:
-                deliver(decode(sample.payload.to_bytes(), expected))
+                msg = decode(sample.payload.to_bytes(), expected)
+                problem = check(key, msg) if check is not None else None
+                if problem is not None:
+                    raise MessageRejected(problem)
+                deliver(msg)
             except MessageRejected as e:     # malformed, or refused by the handler's own checks
                 self.reject(key, str(e))
             except Exception as e:  # noqa: BLE001 — a broken handler breaks the service: fail loudly
@@ -241,11 +247,16 @@ class Bus:
         cc = zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP
         self.session.put(key, payload, congestion_control=cc)
 
-    def subscribe(self, key: str, expected: type[M], deliver: Callable[[M], None]) -> None:
+    def subscribe(self, key: str, expected: type[M], deliver: Callable[[M], None],
+                  check: Callable[[str, M], str | None] | None = None) -> None:
+        """``deliver`` every valid message on ``key``. ``check(sample key, message)``: a reason to refuse
+        it (counted in ``rejected``, like a malformed one), or None — e.g. that a message names the key it
+        came on (common/provenance.py: Zenoh tells a subscriber nothing trustworthy of the sender)."""
         self.declared.append(("subscribe", key))
-        self._keep.append(self.session.declare_subscriber(key, self._decoder(expected, deliver)))
+        self._keep.append(self.session.declare_subscriber(key, self._decoder(expected, deliver, check)))
 
-    def subscribe_queue(self, key: str, expected: type[M], maxsize: int) -> "queue.Queue[M]":
+    def subscribe_queue(self, key: str, expected: type[M], maxsize: int,
+                        check: Callable[[str, M], str | None] | None = None) -> "queue.Queue[M]":
         """Messages into a bounded queue the service loop drains. When it is full the message is
         dropped and counted in ``dropped`` (Zenoh's thread never blocks); callers choose keys
         where that is safe — e.g. unacknowledged chunks come again."""
@@ -257,7 +268,7 @@ class Bus:
             except queue.Full:
                 with self._rejected_lock:
                     self.dropped += 1
-        self.subscribe(key, expected, put)
+        self.subscribe(key, expected, put, check)
         return q
 
     # ------------------------------------------------------------- request/reply
@@ -326,6 +337,18 @@ class Bus:
         self.declared.append(("watch", key))
         self._keep.append(self.session.liveliness().declare_subscriber(key, on_sample, history=True))
 
+    def follow(self, service: str, pins: Pins | None = None, name: Callable[[str], str] | None = None) -> Pins:
+        """``pins`` (new ones if None) released whenever a token of ``service`` in this run goes away: its
+        process is gone, so the next new incarnation under that name is its successor. ``name(instance)``:
+        the pinned name a token's instance stands for (default: the service itself)."""
+        pins = pins if pins is not None else Pins()
+
+        def on_change(key: str, alive: bool) -> None:
+            if not alive:
+                pins.left(name(key.rsplit("/", 1)[-1]) if name is not None else service)
+        self.watch_presence(keys.alive(self.run, service, "*"), on_change)
+        return pins
+
     def present(self, key: str, timeout_s: float = 2.0) -> list[str]:
         """The tokens on ``key`` alive now."""
         if ("watch", key) not in self.declared:
@@ -340,8 +363,8 @@ class Bus:
         if with_rejected:
             values = {**values, "messages/rejected": float(self.rejected)}
         self.publish(keys.metrics(self.run, self.instance),
-                     Metrics(source=self.instance, env_step=int(env_step), wall_time=time.time(), values=values),
-                     block=block)
+                     Metrics(source=self.instance, env_step=int(env_step), wall_time=time.time(), values=values,
+                             incarnation=self.incarnation), block=block)
 
     def _on_control(self, msg: Control) -> None:
         if msg.command == "stop":
@@ -358,7 +381,7 @@ class Bus:
         if self.run:
             try:
                 final = Metrics(source=self.instance, env_step=self._last_env_step, wall_time=time.time(),
-                                values={"messages/rejected": float(self.rejected)})
+                                values={"messages/rejected": float(self.rejected)}, incarnation=self.incarnation)
                 self.put(keys.metrics(self.run, self.instance), encode(final), block=True)
             except Exception:  # the router is gone: nobody to tell
                 pass
@@ -390,25 +413,48 @@ class LatestWeights:
 
     Every message is checked against the receiver's model (kind, tensor names, shapes, dtypes,
     finite values) before it is adopted; a mismatch is a counted rejection, never a crash.
-    Versions compare within one publisher incarnation: a message from another incarnation (a
-    restarted learner or trainer) is adopted as the newest, so a bogus huge version holds a
-    receiver only until the genuine publisher's next message.
-    """
 
-    def __init__(self, bus: Bus, key: str, kind: str, template: WeightsTemplate | None = None):
+    Newest-wins, from one producer: versions compare within one publisher incarnation, and the
+    receiver follows one incarnation of ``producer`` (the service that publishes on the key, TOPOLOGY)
+    at a time — the first it hears. A message of another incarnation is refused and counted while that
+    one is up, and taken (as the newest, whatever its version) once the followed producer's liveliness
+    token has gone away: a restarted learner or trainer always drops its token before its successor
+    publishes (its session closes; the successor needs seconds to start). So a forged ``version=2**62``
+    under another incarnation is refused outright, and one under the genuine incarnation (which, with
+    the access control, only the key's own consumers can read) must also be within ``max_jump``
+    versions of the one held. A version bound alone cannot be sound: a receiver that joins or comes
+    back late legitimately sees any jump; the producer's presence is what a forger cannot take away.
+    (Without credentials a forger can read the incarnation and hold a token too: see
+    common/provenance.py for what a receiver can and cannot know.) ``producer=None``: no following
+    (any incarnation is taken as the newest, the behaviour before)."""
+
+    MAX_JUMP = 1_000_000     # versions ahead of the one held, within one incarnation (π: one per ≥ 1 update)
+
+    def __init__(self, bus: Bus, key: str, kind: str, template: WeightsTemplate | None = None, *,
+                 producer: str | None = None, max_jump: int | None = None):
         self._bus, self._key, self._kind, self._template = bus, key, kind, template
         self._lock = threading.Lock()
         self._latest: Weights | None = None
         self._fresh = False
         self._taken = 0
+        self._max_jump = self.MAX_JUMP if max_jump is None else max_jump
+        self._producer = producer
+        self.pins = bus.follow(producer) if producer is not None and bus.run else None
         bus.subscribe(key, Weights, self._offer)
 
     def _offer(self, msg: Weights) -> None:
         problem = check_weights(msg, self._kind, self._template)
         if problem is not None:
             raise MessageRejected(problem)
+        if self.pins is not None:
+            problem = self.pins.admit(self._producer, msg.incarnation)
+            if problem is not None:
+                raise MessageRejected(f"{self._kind} weights v{msg.version}: {problem}")
         with self._lock:
             cur = self._latest
+            if cur is not None and msg.incarnation == cur.incarnation and msg.version > cur.version + self._max_jump:
+                raise MessageRejected(f"{self._kind} weights v{msg.version} after v{cur.version} of the same "
+                                      f"incarnation: a jump of more than {self._max_jump} versions")
             if cur is None or msg.incarnation != cur.incarnation or msg.version > cur.version:
                 self._latest, self._fresh = msg, True
 

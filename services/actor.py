@@ -23,7 +23,7 @@ from common import keys
 from common.config import Config
 from common.cores.actor import ChunkWriter
 from common.envs import TaskEnv
-from common.messages import Credit
+from common.messages import Credit, MessageRejected
 from common.runtime import Every, drain, fault_point, service_main
 from common.sac import Actor
 from common.transport import Bus, LatestWeights
@@ -75,13 +75,17 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
                          send=lambda payload: bus.put(key, payload, block=True))
     stream = f"{actor_id}/{bus.incarnation}"
     pi = Actor(env.obs_dim, env.act_dim, env.action_low, env.action_high, cfg.sac.hidden, cfg.sac.layers)
-    policy_source = LatestWeights(bus, keys.policy(run), "policy", weights_template(pi.state_dict()))
+    policy_source = LatestWeights(bus, keys.policy(run), "policy", weights_template(pi.state_dict()), producer="learner")
     policy_source.fetch()
     policy_version = 0
     credit: queue.Queue[int] = queue.Queue()          # this stream's acked seq, from Zenoh's thread
     learner_up = threading.Event()
+    learner = bus.follow("learner")      # one learner's Credit at a time (common/provenance.py)
 
     def on_credit(msg: Credit) -> None:
+        problem = learner.admit("learner", msg.incarnation)
+        if problem is not None:
+            raise MessageRejected(f"credit: {problem}")
         credit.put(msg.acked.get(stream, -1))
         learner_up.set()
 

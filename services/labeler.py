@@ -78,7 +78,8 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
     def report() -> None:
         for run, (env_step, values) in core.report(own_runs, bus.rejected, time.monotonic()).items():
             bus.publish(keys.metrics(run, "labeler"),
-                        Metrics(source="labeler", env_step=env_step, wall_time=time.time(), values=values), block=True)
+                        Metrics(source="labeler", env_step=env_step, wall_time=time.time(), values=values,
+                                incarnation=bus.incarnation), block=True)
 
     log.info("labeler %r (%s backend%s) answering on %s", cfg.labeler.name, backend.name,
              f", model {cfg.labeler.model}" if core.vlm else "", key)

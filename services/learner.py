@@ -19,6 +19,7 @@ from common import keys
 from common.config import Config
 from common.cores.learner import LearnerCore, preference_model
 from common.messages import TransitionChunk
+from common.provenance import chunk_on_its_key
 from common.runtime import Every, drain, fault_point, service_main
 from common.transport import Bus, LatestWeights
 from common.weights import weights_template
@@ -34,9 +35,10 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
     # bounded: actors have at most max_unacked_chunks in flight each (a chunk dropped here is not
     # acknowledged, so it comes again)
     chunks = bus.subscribe_queue(keys.all_transitions(run), TransitionChunk,
-                                 maxsize=4 * cfg.actors.count * cfg.actors.max_unacked_chunks + 16)
-    potential = (LatestWeights(bus, keys.potential(run), "potential", weights_template(preference_model(cfg).state_dict()))
-                 if cfg.uses_labels else None)
+                                 maxsize=4 * cfg.actors.count * cfg.actors.max_unacked_chunks + 16, check=chunk_on_its_key)
+    bus.follow("actor", core.streams, name=lambda instance: instance)   # an actor's token gone: its name is free
+    potential = (LatestWeights(bus, keys.potential(run), "potential", weights_template(preference_model(cfg).state_dict()),
+                               producer="potential_trainer") if cfg.uses_labels else None)
     bus.serve_latest(keys.policy(run), lambda: core.policy_msg)
     bus.serve_latest(keys.eval_policy(run), lambda: core.eval_msg)
     if potential is not None:

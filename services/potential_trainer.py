@@ -26,6 +26,7 @@ from common.config import Config
 from common.cores.potential import TrainerCore
 from common.messages import Credit, LabelReply, LabelRequest, TransitionChunk
 from common.phi_quality import PhiQuality
+from common.provenance import chunk_on_its_key
 from common.label_log import RoundLog
 from common.runtime import EXIT_CONFIG, Every, ServiceFailure, drain, fault_point, service_main
 from common.transport import Bus
@@ -67,7 +68,9 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
     bus = Bus(cfg.zenoh, run, "potential_trainer", stop=stop, **cfg.bus_options())
     core = TrainerCore(cfg, bus.incarnation)
     # bounded: a full queue drops the chunk, counted (𝓘 is a uniform sample anyway; the clock is the learner's)
-    chunks = bus.subscribe_queue(keys.all_transitions(run), TransitionChunk, maxsize=64)
+    chunks = bus.subscribe_queue(keys.all_transitions(run), TransitionChunk, maxsize=64, check=chunk_on_its_key)
+    bus.follow("actor", core.streams, name=lambda instance: instance)   # an actor's token gone: its name is free
+    bus.follow("learner", core.learner)                                  # the learner's gone: its successor's Credit
     bus.subscribe(keys.credit(run), Credit, core.on_credit)
     bus.serve_latest(keys.potential(run), lambda: core.weights)
     labelers: set[str] = set()

@@ -32,7 +32,8 @@ import yaml
 
 from common import credentials, keys
 from common.config import Config, dump_config, resolve_profile
-from common.messages import Control, Credit, Metrics, RunInfo
+from common.messages import Control, Credit, MessageRejected, Metrics, RunInfo
+from common.provenance import Pins, metrics_on_its_key
 from common.runtime import (EXIT_CONFIG, EXIT_CRASH, EXIT_NAMES, EXIT_OK, EXIT_ROUTER_LOST, FATAL_MARK, Every,
                             ServiceFailure, add_config_args, config_from_args, drain, setup_logging, stop_event)
 from common.transport import Bus, endpoint_free
@@ -133,6 +134,73 @@ class Recorder:
         self._file.close()
 
 
+class BudgetClock:
+    """The run's env steps, against its budget: from the learner's Credit alone, and only what it could
+    have acknowledged (never a single unauthenticated figure: common/provenance.py).
+
+    A Credit is taken only from the learner incarnation followed (``pins``: the first heard; the next
+    once the launcher restarted the learner or its token went away), and only if its ``env_steps`` fit
+    in the chunks acknowledged so far: every acknowledged chunk holds ``chunk_steps`` env steps, and
+    each stream (and each actor not yet acknowledged) may have at most ``max_unacked`` more ingested but
+    not acknowledged. A Credit claiming more is ignored and counted."""
+
+    def __init__(self, budget: int, chunk_steps: int, max_unacked: int, actors: int):
+        self.budget, self.chunk_steps, self.max_unacked, self.actors = budget, chunk_steps, max_unacked, actors
+        self.env_steps = 0
+        self.acked: dict[str, int] = {}       # stream -> highest chunk acknowledged, over the learner's Credits
+        self.pins = Pins()
+        self.ignored = 0
+
+    def capacity(self, acked: dict[str, int]) -> int:
+        """The most env steps a learner can have ingested with these acknowledgements."""
+        in_flight = (len(acked) + self.actors) * self.max_unacked
+        return (sum(a + 1 for a in acked.values() if a >= 0) + in_flight) * self.chunk_steps
+
+    def offer(self, c: Credit) -> str | None:
+        """Take the Credit's env steps (capped at the budget); the reason it is ignored, or None."""
+        problem = self.pins.admit("learner", c.incarnation)
+        if problem is None:
+            acked = dict(self.acked)
+            for stream, seq in c.acked.items():
+                acked[stream] = max(acked.get(stream, -1), seq)
+            if c.env_steps > self.capacity(acked):
+                problem = (f"credit of {c.env_steps} env steps: its {len(c.acked)} streams' acknowledged chunks "
+                           f"hold at most {self.capacity(acked)}")
+        if problem is not None:
+            self.ignored += 1
+            return problem
+        self.acked = acked
+        # the budget counts acknowledged transitions only; the learner never counts past it
+        self.env_steps = max(self.env_steps, min(c.env_steps, self.budget))
+        return None
+
+
+class MetricsGate:
+    """Which Metrics the launcher records: a source's own, on its own key (``source`` = the key's last
+    part), from the one incarnation of it followed — for a source that holds a token in the run (every
+    run service: its token comes up before its first metric); others (a labeler, outside the run) are
+    checked against the key only. Refused ones are counted, and never reach metrics.csv or the summary."""
+
+    def __init__(self) -> None:
+        self.pins = Pins()
+        self.with_token: set[str] = set()
+        self.refused = 0
+
+    def token(self, instance: str, alive: bool) -> None:
+        if alive:
+            self.with_token.add(instance)
+        else:
+            self.pins.left(instance)
+
+    def check(self, key: str, m: Metrics) -> str | None:
+        problem = metrics_on_its_key(key, m)
+        if problem is None and m.source in self.with_token:
+            problem = self.pins.admit(m.source, m.incarnation)
+        if problem is not None:
+            self.refused += 1
+        return problem
+
+
 def _children(cfg: Config, cfg_path: Path, run_dir: Path) -> list[Child]:
     base = [sys.executable, "-m"]
     conf = ["--profile", "paper", "--config", str(cfg_path)]
@@ -199,10 +267,16 @@ def _progress(rec: Recorder, env_steps: int, budget: int, t0: float, bus: Bus) -
     router = f" | ROUTER LOST {time.monotonic() - lost:.0f}s, reconnecting" if lost is not None else ""
     return (f"[{el:6.0f}s] env steps {env_steps:>7}/{budget} ({env_steps / max(el, 1e-9):5.1f}/s, actors "
             f"{rec.total('actors/env_steps_per_s'):5.1f}/s) | updates {rec.get('learner/updates', 'learner', 0):.0f} "
-            f"| labels {rec.get('labels/count', 'potential_trainer', 0):.0f} "
+            f"| labels {rec.get('labels/count', 'potential_trainer', 0):.0f}{_agreement(rec)} "
             f"| Φ v{rec.get('potential/version', 'learner', 0):.0f} "
             f"| eval return {ev_ret:.3f} success {ev_succ:.2f} "
             f"| rejected {rec.total('messages/rejected') + bus.rejected:.0f}{router}")
+
+
+def _agreement(rec: Recorder) -> str:
+    """The labels' agreement with the truth, as the trainer measured it on the pairs it asked."""
+    agree = rec.get("labels/truth_agreement", "potential_trainer")
+    return f" ({agree:.0%} agree with the truth)" if agree == agree else ""
 
 
 @dataclass(frozen=True)
@@ -320,8 +394,14 @@ class Launcher:
         self.kids = _children(cfg, self.cfg_path, run_dir)
         self.router: Child | None = self.kids[0] if cfg.zenoh.start_router else None
         self.kids = self.kids if cfg.zenoh.start_router else self.kids[1:]
-        self.env_steps = 0
+        self.budget = BudgetClock(cfg.run.steps, cfg.actors.chunk_steps, cfg.actors.max_unacked_chunks,
+                                  cfg.actors.count)
+        self.gate = MetricsGate()
         self.code_version = code_version()        # at the start: what the services run
+
+    @property
+    def env_steps(self) -> int:
+        return self.budget.env_steps
 
     def run(self) -> int:
         cfg, run_dir = self.cfg, self.run_dir
@@ -351,13 +431,11 @@ class Launcher:
                 _shutdown([self.router], grace_s=5.0)
             return EXIT_ROUTER_LOST
         rec = Recorder(run_dir)
-        bus.subscribe(keys.all_metrics(cfg.run.name), Metrics, rec.offer)
+        bus.subscribe(keys.all_metrics(cfg.run.name), Metrics, rec.offer, check=self.gate.check)
         bus.subscribe(keys.credit(cfg.run.name), Credit, self._on_credit)
         info = RunInfo(run=cfg.run.name, config_yaml=self.cfg_path.read_text())
         bus.serve_latest(keys.run_info(cfg.run.name), lambda: info)
-        bus.watch_presence(keys.all_alive(cfg.run.name),
-                           lambda key, alive: log.info("%s %s", key.split("/alive/", 1)[-1],
-                                                       "joined" if alive else "left"))
+        bus.watch_presence(keys.all_alive(cfg.run.name), self._on_presence)
         if self.router is None:
             warning = _dependent_router_warning(bus, cfg.run.name)
             if warning:
@@ -421,6 +499,7 @@ class Launcher:
                     outcome = _supervise(k, self.env, own_router=self.router is not None)
                     if outcome is not None:
                         return outcome
+                    self.restarted(k)
                     self._write_pids()
             rec.write()
             lost = bus.router_lost_since
@@ -430,8 +509,23 @@ class Launcher:
                       + (" | waiting for the final evaluation" if reached is not None else ""), flush=True)
 
     def _on_credit(self, c: Credit) -> None:
-        # the budget counts acknowledged transitions only; the learner never counts past it
-        self.env_steps = max(self.env_steps, min(c.env_steps, self.cfg.run.steps))
+        problem = self.budget.offer(c)
+        if problem is not None:
+            raise MessageRejected(problem)        # counted in the launcher's rejections
+
+    def _on_presence(self, key: str, alive: bool) -> None:
+        """``pbrs/<run>/alive/<service>/<instance>`` came or went: logged; a process gone frees its name."""
+        service, _, instance = key.split("/alive/", 1)[-1].partition("/")
+        log.info("%s/%s %s", service, instance, "joined" if alive else "left")
+        self.gate.token(instance, alive)
+        if service == "learner" and not alive:
+            self.budget.pins.left("learner")
+
+    def restarted(self, kid: Child) -> None:
+        """The launcher restarted ``kid``: its successor is a new incarnation under the same name."""
+        self.gate.pins.left(kid.name)
+        if kid.name == "learner":
+            self.budget.pins.left("learner")
 
     def _write_pids(self) -> None:
         """`<service> <pid>` per line (the launcher first): for `make down`, and for anyone who
@@ -455,6 +549,9 @@ class Launcher:
              "eval_return_discounted": rec.get("eval/return_discounted", "evaluator"),
              "eval_success_rate": rec.get("eval/success_rate", "evaluator"),
              "messages_rejected": rec.total("messages/rejected") + bus.rejected,
+             "refused_credits": self.budget.ignored, "refused_metrics": self.gate.refused,
+             # computed by the trainer from the truth of the pairs it asked, not the labeler's own figure
+             "labels_truth_agreement": rec.get("labels/truth_agreement", "potential_trainer"),
              "restarts": {k.name: k.restarts for k in self.kids if k.restarts},
              "clean_exits": {k.name: k.clean_exits for k in self.kids if k.clean_exits},
              "exit_codes": {k.name: k.proc.returncode for k in self.kids if k.proc and k is not self.router},

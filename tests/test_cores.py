@@ -19,7 +19,7 @@ from common.schedule import round_step
 class FakeStep:
     obs: np.ndarray
     reward: float = 0.0
-    dense_reward: float = -1.0
+    dense_reward: float = 1.0           # within the task's declared range (Meta-World: [0, 10])
     terminated: bool = False
     truncated: bool = False
     success: bool = False
@@ -55,7 +55,8 @@ def _chunks(cfg, n_chunks, *, image_size=0, obs_dim=18, episode_steps=10_000, wr
     steps = 0
     while len(sent) < n_chunks:
         steps += 1
-        step = FakeStep(np.full(obs_dim, steps, np.float32), image=img, truncated=steps % episode_steps == 0)
+        step = FakeStep(np.full(obs_dim, steps % 10, np.float32), image=img,   # a state within the task's bound
+                        truncated=steps % episode_steps == 0)
         if w.add(np.zeros(obs_dim, np.float32), np.zeros(4, np.float32), step):
             w.flush(policy_version=0)
         if step.truncated:

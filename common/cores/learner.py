@@ -30,10 +30,11 @@ import torch
 from common.config import Config
 from common.cores.evaluator import next_eval_step
 from common.delivery import FirstDelivery, SeqSet
-from common.envs import action_dim, observation_dim
+from common.envs import action_dim, observation_dim, task_spec
 from common.messages import Credit, TransitionChunk, Weights
 from common.methods import potential_scale
 from common.preference import Potential, build_preference_model
+from common.provenance import Pins, chunk_problem
 from common.replay import ReplayBuffer
 from common.runtime import save_atomic
 from common.sac import SAC
@@ -77,6 +78,10 @@ class LearnerCore:
         self.policy_msg: Weights | None = None        # the newest policy (served to late joiners)
         self._published_at = -1                       # sac.updates when the newest policy was made
         self.delivery = FirstDelivery()
+        self.task = task_spec(cfg.env.task)
+        # one process per actor name (common/provenance.py); the shell releases a name when its token goes
+        self.streams = Pins()
+        self.refused = {"bounds": 0, "impostor": 0}   # chunks refused whole, by why
         self.over_budget = 0                          # env steps that arrived after run.steps: dropped
         self.sync = cfg.uses_labels and cfg.potential.schedule == "sync"
         self.max_rounds = max_rounds(cfg.potential.query_budget, cfg.potential.queries_per_round)
@@ -121,13 +126,26 @@ class LearnerCore:
 
     # ------------------------------------------------------------------ inputs
     def ingest(self, chunk: TransitionChunk) -> str | None:
-        """Take a chunk (or hold it behind the gate); the reason it is refused, or None."""
+        """Take a chunk (or hold it behind the gate); the reason it is refused, or None.
+
+        Refused whole: shapes other than this run's; anything outside the task's declared bounds (a
+        sparse reward r ∉ {0, 1}, a state past the task's bound, …: common/provenance.py); a chunk
+        under an actor name whose earlier process is still up (another incarnation: an impostor, or a
+        successor whose predecessor's token has not gone yet — its re-sends come again)."""
         b = self.buffer
         if (chunk.next_image.shape[1:] != b.image_shape or chunk.obs.shape[1] != b.obs.shape[1]
                 or chunk.action.shape[1] != b.action.shape[1]):
             return (f"chunk shapes obs {chunk.obs.shape[1:]}, action {chunk.action.shape[1:]}, "
                     f"image {chunk.next_image.shape[1:]} do not match this run's "
                     f"{b.obs.shape[1:]}, {b.action.shape[1:]}, {b.image_shape}")
+        problem = chunk_problem(chunk, self.task)
+        if problem is not None:
+            self.refused["bounds"] += 1
+            return f"chunk {chunk.stream}/{chunk.seq}: {problem}"
+        problem = self.streams.admit(chunk.actor, chunk.incarnation)
+        if problem is not None:
+            self.refused["impostor"] += 1
+            return f"chunk {chunk.stream}/{chunk.seq}: {problem}"
         if not self.delivery.is_new(chunk):
             return None                 # a re-send we already have: the next Credit acknowledges it again
         if self.held:                   # behind a gate: keep the arrival order
@@ -237,7 +255,8 @@ class LearnerCore:
             changed = True
         if not (changed or force):
             return None
-        return Credit(acked=dict(self.acked), env_steps=self.env_steps, updates=self.sac.updates)
+        return Credit(acked=dict(self.acked), env_steps=self.env_steps, updates=self.sac.updates,
+                      incarnation=self.incarnation)
 
     def eval_snapshot(self) -> Weights | None:
         """The policy at evaluation step m, once collection stands at exactly m and every update owed
@@ -283,7 +302,9 @@ class LearnerCore:
                   "learner/steps_over_budget": float(self.over_budget),
                   "learner/gate_wait_s": self._waited("gate"), "learner/eval_wait_s": self._waited("eval"),
                   "learner/eval_snapshots": float(self.eval_count),
-                  "learner/held_chunks": float(len(self.held))}
+                  "learner/held_chunks": float(len(self.held)),
+                  "learner/refused_out_of_bounds": float(self.refused["bounds"]),
+                  "learner/refused_impostor": float(self.refused["impostor"])}
         values.update({f"sac/{k}": float(v) for k, v in info.items()})
         return {k: v for k, v in values.items() if v == v}     # NaN: not measured
 

@@ -28,9 +28,11 @@ import torch
 from common.config import Config
 from common.delivery import FirstDelivery
 from common.envs import task_spec
-from common.messages import Credit, LabelReply, LabelRequest, TransitionChunk, Weights
+from common.messages import Credit, LabelReply, LabelRequest, MessageRejected, TransitionChunk, Weights
+from common.oracle import preference, truth_mapping
 from common.phi_quality import ACCURACY, SPEARMAN, PhiQuality
 from common.preference import LOSSES, build_preference_model, loss_scores, preference_accuracy
+from common.provenance import Pins, chunk_problem
 from common.replay import PreferenceDataset, Reservoir
 from common.runtime import save_atomic
 from common.schedule import first_round, round_step
@@ -59,7 +61,15 @@ class TrainerCore:
         self.delivery = FirstDelivery()
         self.sync = p.schedule == "sync"
         self.next_round_at = first_round(cfg.sac.initial_exploration_steps, p.label_every_steps)   # async only
-        self.goal = task_spec(cfg.env.task).goal
+        self.task = task_spec(cfg.env.task)
+        self.goal = self.task.goal
+        self.streams = Pins()           # one process per actor name, as the learner (common/provenance.py)
+        self.learner = Pins()           # the one learner whose Credit is the clock
+        self.refused = 0                # chunks refused whole (bounds, impostors)
+        # labels/truth_agreement, computed here from the pairs this trainer asked and the truth it holds
+        # for them (not the labeler's own figure): among decisive labels y ∈ {0, 1} of pairs whose truth
+        # has a preference (common/oracle.py ``preference``), the fraction that agrees with it
+        self.truth_agree, self.truth_decisive = 0, 0
         self.stats: dict[str, float] = {}
         self.label_counts = {0: 0, 1: 0, -1: 0, "none": 0}   # "none": the answer held no label
         self.phi_quality = phi_quality     # the held-out expert trajectory r_ψ is scored on; None: not scored
@@ -77,6 +87,10 @@ class TrainerCore:
         """The chunk's images into 𝓘; the reason it is refused, or None."""
         if chunk.next_image.shape[1:] != self.reservoir.images.shape[1:]:
             return f"image shape {chunk.next_image.shape[1:]}, this run uses {self.reservoir.images.shape[1:]}"
+        problem = chunk_problem(chunk, self.task) or self.streams.admit(chunk.actor, chunk.incarnation)
+        if problem is not None:
+            self.refused += 1
+            return f"chunk {chunk.stream}/{chunk.seq}: {problem}"
         if not self.delivery.is_new(chunk):
             return None
         self.reservoir.offer(chunk.start_images, chunk.start_truth)     # 𝓘 ← 𝓘 ∪ {I}
@@ -84,6 +98,10 @@ class TrainerCore:
         return None
 
     def on_credit(self, credit: Credit) -> None:
+        """The learner's env steps: the K clock. Only the followed learner's (MessageRejected otherwise)."""
+        problem = self.learner.admit("learner", credit.incarnation)
+        if problem is not None:
+            raise MessageRejected(f"credit: {problem}")
         self.env_steps = max(self.env_steps, credit.env_steps)
 
     # ------------------------------------------------------------------ rounds
@@ -132,6 +150,7 @@ class TrainerCore:
                          request.truth0, request.truth1, reply.answers, reply.parsed, env_step=request.env_step)
         for y, ok in zip(reply.labels, reply.parsed or [True] * len(reply.labels)):
             self.label_counts[y if ok else "none"] += 1
+        self.count_truth_agreement(request, reply)
         self.train()
         self.next_round_at = self.env_steps + self.cfg.potential.label_every_steps
         self.version += 1
@@ -140,6 +159,23 @@ class TrainerCore:
                      "version": self.version, "next_round_at": self.next_round_at}, self.ckpt)
         self.score_quality()
         return self.weights
+
+    def count_truth_agreement(self, request: LabelRequest, reply: LabelReply) -> None:
+        """Add a round to labels/truth_agreement: each decisive label y against the truth's preference for
+        (σ⁰, σ¹) as this trainer asked it (``truth0``, ``truth1``; a reply of ``order=both`` says its
+        labels of the pairs in that order too)."""
+        tol = self.cfg.labeler.same_state_tol
+        parsed = reply.parsed or [True] * len(reply.labels)
+        for y, ok, t0, t1 in zip(reply.labels, parsed, request.truth0, request.truth1):
+            if not ok or y not in (0, 1):
+                continue
+            try:
+                truth = preference(truth_mapping(t0), truth_mapping(t1), same_state_tol=tol)
+            except ValueError:         # a truth that is no distance: not counted
+                continue
+            if truth in (0, 1):
+                self.truth_decisive += 1
+                self.truth_agree += int(y == truth)
 
     def score_quality(self) -> dict[str, float]:
         """Score the current r_ψ on the held-out expert trajectory: ρ(Φ, progress) and the held-out
@@ -197,6 +233,8 @@ class TrainerCore:
                 "labels/image1": float(c[0]), "labels/image2": float(c[1]),
                 "labels/no_preference": float(c[-1]), "labels/no_label": float(c["none"]),
                 "potential/reservoir": float(self.reservoir.size), "potential/images_seen": float(self.reservoir.seen),
+                "potential/refused_chunks": float(self.refused),
+                **({"labels/truth_agreement": self.truth_agree / self.truth_decisive} if self.truth_decisive else {}),
                 **self.stats}
 
 
