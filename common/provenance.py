@@ -7,6 +7,7 @@ What Zenoh (1.10, Python) tells a subscriber about a sample's sender — nothing
     ``EntityGlobalId`` (its zid and entity id) and a subscriber cannot tell;
   * ``sample.attachment`` and the payload are the sender's words too;
   * ``sample.timestamp`` is stamped by the router (its zid, not the sender's) when the sender sets none;
+  * a query's ``reply.replier_id`` (unstable) is the replying session's say-so, like ``source_info``;
   * the user name a session logged in with (``transport.auth.usrpwd``) stays in the router: it
     applies the access control with it and tells no subscriber. ``session.info`` lists only this
     session's own transports (a client's: its router).
@@ -23,9 +24,11 @@ What a receiver can check, and does here:
     ``Bus.incarnation``) at a time. Another incarnation is taken only after the pinned one has left:
     its process's liveliness token went away (a restarted service always drops its token first: its
     session closes), or its launcher restarted it. Until then it is refused and counted. Under the
-    access control an incarnation is a secret of the role's consumers (only they may subscribe to the
-    key), so an impostor of the right role cannot borrow the genuine one; without it, anyone can read
-    it and nothing here stops a copy — that is what credentials are for;
+    access control only a key's consumers may read the incarnations on it, and only its producers put,
+    so a session of a role that does not also take the key (an actor on another actor's transitions)
+    cannot borrow the genuine incarnation; without the access control anyone can read it and nothing
+    here stops a copy — that is what credentials are for. (The Zenoh session id, ``session.zid()``,
+    would add nothing: a chunk carrying it is the sender's word, like its incarnation);
   * bounds (``chunk_problem``): rewards, observations, actions, truths and images within what the task
     declares (common/envs.py ``TaskSpec``), so even a stream that passes the rest cannot put a reward
     of 1e9 into 𝓑.
