@@ -236,6 +236,8 @@ class Control(Message):
     TAG: ClassVar[str] = "control"
     command: Literal["stop"]
     reason: str = ""
+    incarnation: str = ""       # the sending launcher's start id: its liveliness token names it (common/transport.py)
+    LATER_FIELDS: ClassVar[tuple[str, ...]] = ("incarnation",)
 
 
 M = TypeVar("M", bound=Message)

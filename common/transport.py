@@ -133,13 +133,14 @@ class Bus:
         self.failure: ServiceFailure | None = None
         self.router_lost_since: float | None = None   # monotonic time the router went away, None: connected
         self._closed = threading.Event()
-        if run:
-            self.declare_token(keys.alive(run, service, self.instance))
-            self.subscribe(keys.control(run), Control, self._on_control)
         self._follow, self._grace_s = follow_launcher, launcher_grace_s
-        self._launchers: set[str] = set()
-        if follow_launcher:
-            self.watch_presence(keys.launcher_alive(follow_launcher), self._on_launcher)
+        self._launchers: set[str] = set()     # the launcher tokens up now (their keys)
+        if run:
+            # a launcher's token names its incarnation, so a stop can say which launcher sent it
+            self.declare_token(keys.alive(run, service, self.incarnation if service == "launcher" else self.instance))
+            self.subscribe(keys.control(run), Control, self._on_control)
+        if follow_launcher or run:
+            self.watch_presence(keys.launcher_alive(follow_launcher or run), self._on_launcher)
         if self.mode == "client" or follow_launcher:
             threading.Thread(target=self._watch, name=f"{service}-watch", daemon=True).start()
 
@@ -367,7 +368,13 @@ class Bus:
                              incarnation=self.incarnation), block=block)
 
     def _on_control(self, msg: Control) -> None:
+        """A stop is obeyed only from a launcher whose token is up: ``msg.incarnation`` names it, and a
+        launcher's token names its incarnation (its role's alone, with the access control). Any other
+        stop — from a session that merely puts on the control key — is refused and counted."""
         if msg.command == "stop":
+            if not msg.incarnation or keys.alive(self.run, "launcher", msg.incarnation) not in self._launchers:
+                raise MessageRejected(f"stop ({msg.reason}) from {msg.incarnation or 'no launcher'!r}, which holds "
+                                      f"no launcher token of run {self.run!r}")
             log.info("%s: stop requested (%s)", self.service, msg.reason)
             self.stop.set()
 

@@ -455,7 +455,8 @@ class Launcher:
             reason = outcome.reason
             print(f"stopping ({reason})...", flush=True)
             try:
-                bus.publish(keys.control(cfg.run.name), Control(command="stop", reason=reason))
+                bus.publish(keys.control(cfg.run.name), Control(command="stop", reason=reason,
+                                                                     incarnation=bus.incarnation))
             except Exception:  # the router is gone
                 pass
             services = [k for k in self.kids if k is not self.router]

@@ -254,7 +254,7 @@ def test_a_role_delivers_only_what_topology_lets_it(secure_router):
         time.sleep(0.5)
         assert got["policy"] == [] and not learner.stop.is_set()
         # the same keys from their producers do arrive
-        launcher.publish(keys.control(RUN), Control(command="stop", reason="budget"))
+        launcher.publish(keys.control(RUN), Control(command="stop", reason="budget", incarnation=launcher.incarnation))
         learner.session.put(keys.policy(RUN), b"weights")
         assert wait_for(lambda: learner.stop.is_set() and got["policy"], timeout=3)
         # a query: the run's info is the launcher's to serve and an (extra) actor's to ask

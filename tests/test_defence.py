@@ -59,10 +59,29 @@ def test_a_stop_from_anyone_but_the_launcher_stops_nothing(secure_router):
             trainer.session.put(keys.control(RUN), encode(Control(command="stop", reason="forged")))
         time.sleep(0.5)
         assert not learner.stop.is_set()
-        launcher.publish(keys.control(RUN), Control(command="stop", reason="budget"))
+        launcher.publish(keys.control(RUN), Control(command="stop", reason="budget", incarnation=launcher.incarnation))
         assert wait_for(learner.stop.is_set, timeout=3)
     finally:
         for b in (learner, trainer, launcher):
+            b.close()
+
+
+def test_without_credentials_a_stop_is_obeyed_only_from_a_launcher_whose_token_is_up(zenoh_router):
+    """No access control: anyone may put on the control key. A stop names the launcher that sends it,
+    and a launcher's liveliness token names its incarnation: a stop from a session that holds no such
+    token — whatever incarnation it claims — is refused and counted."""
+    learner, launcher = Bus(zenoh_router, RUN, "learner"), Bus(zenoh_router, RUN, "launcher")
+    outsider = Bus(zenoh_router, "elsewhere", "launcher")      # a launcher, but of another run: no token here
+    try:
+        assert wait_for(lambda: learner._launchers, timeout=3)
+        for claimed in ("", "made-up", outsider.incarnation):
+            outsider.publish(keys.control(RUN), Control(command="stop", reason="forged", incarnation=claimed))
+        assert wait_for(lambda: learner.rejected == 3, timeout=3), learner.rejected
+        assert not learner.stop.is_set() and not launcher.stop.is_set()
+        launcher.publish(keys.control(RUN), Control(command="stop", reason="budget", incarnation=launcher.incarnation))
+        assert wait_for(lambda: learner.stop.is_set() and launcher.stop.is_set(), timeout=3)   # (it hears its own)
+    finally:
+        for b in (learner, launcher, outsider):
             b.close()
 
 
