@@ -40,11 +40,12 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
     # room for every snapshot of the run (and a restarted learner's repeats): none is dropped
     snapshots: queue.Queue[Weights] = bus.subscribe_queue(
         key, Weights, maxsize=len(eval_steps(cfg.eval.every_steps, cfg.run.steps)) + 8)
+    learner = bus.follow("learner")      # snapshots of one learner at a time (common/provenance.py)
     newest = bus.request(key, None, Weights, timeout_s=2.0)     # a restarted evaluator: the one it may have missed
     schedule = EvalSchedule()
 
     def run_eval(w: Weights) -> None:
-        problem = check_weights(w, "policy", template)
+        problem = check_weights(w, "policy", template) or learner.admit("learner", w.incarnation)
         if problem is not None:
             bus.reject(key, problem)
             return
