@@ -18,7 +18,7 @@ the first), so they land in that run's ``metrics.csv`` and TensorBoard on the ru
 | ``labeler/calls`` | pairs the backend was asked for this run (cumulative): the label budget in VLM calls — twice the pairs served with ``labeler.order=both`` |
 | ``labeler/usable_per_call`` | decisive (0/1) labels served per call: what a budget of calls buys |
 | ``labeler/order_disagreement_fraction`` | with ``labeler.order=both``: pairs whose two orders got contradicting answers (served as no preference) |
-| ``labeler/truth_agreement`` | among decisive labels of pairs whose privileged state has a preference, the fraction that agrees with it (the paper's label accuracy); computed by the labeler service, never shown to the VLM |
+| ``labeler/truth_agreement`` | among decisive labels of pairs whose privileged state has a preference, the fraction that agrees with it (the paper's label accuracy); computed by the labeler service, never shown to the VLM (the run's summary shows the trainer's own ``labels/truth_agreement``: common/cores/potential.py) |
 """
 
 from __future__ import annotations
