@@ -38,6 +38,8 @@ Pure logic: no transport.
 from __future__ import annotations
 
 import threading
+import time
+from collections.abc import Callable
 
 import numpy as np
 
@@ -52,12 +54,18 @@ TOLERANCE = 1e-4        # float32 rounding at the edges of a range
 class Pins:
     """name → the one incarnation followed for it. ``admit`` pins the first incarnation seen and takes
     only that one, until ``left(name)`` (its token went away, or it was restarted) lets the next new
-    incarnation take its place. Thread-safe: ``left`` is called from Zenoh's liveliness callbacks."""
+    incarnation take its place. The pinned one heard again ``RETURN_S`` after it left is back (its
+    session lost the router for a while and reconnected: its token is up again) and keeps its name;
+    sooner, it is a message that was still on its way. Thread-safe: ``left`` is called from Zenoh's
+    liveliness callbacks."""
 
-    def __init__(self) -> None:
+    RETURN_S = 2.0
+
+    def __init__(self, clock: Callable[[], float] = time.monotonic) -> None:
         self._lock = threading.Lock()
+        self._clock = clock
         self._pinned: dict[str, str] = {}
-        self._released: set[str] = set()
+        self._released: dict[str, float] = {}     # name -> when its pinned incarnation left
         self.refused = 0
         self.handovers = 0
 
@@ -66,11 +74,14 @@ class Pins:
         with self._lock:
             pinned = self._pinned.get(name)
             if pinned == incarnation:
+                left = self._released.get(name)
+                if left is not None and self._clock() - left > self.RETURN_S:
+                    del self._released[name]
                 return None
             if pinned is None or name in self._released:
                 self.handovers += pinned is not None
                 self._pinned[name] = incarnation
-                self._released.discard(name)
+                self._released.pop(name, None)
                 return None
             self.refused += 1
         return (f"{name} from incarnation {incarnation!r} while {name} of incarnation {pinned!r} is still up "
@@ -80,7 +91,7 @@ class Pins:
         """The pinned incarnation of ``name`` is gone: the next new one may take its place."""
         with self._lock:
             if name in self._pinned:
-                self._released.add(name)
+                self._released[name] = self._clock()
 
     def pinned(self, name: str) -> str | None:
         with self._lock:

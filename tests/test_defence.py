@@ -285,10 +285,17 @@ def test_a_second_learner_sessions_credit_does_not_move_the_budget(secure_router
 
 
 def test_pins_follow_one_incarnation_per_name_until_it_leaves():
-    pins = Pins()
+    now = [0.0]
+    pins = Pins(clock=lambda: now[0])
     assert pins.admit("a", "1") is None and pins.admit("a", "1") is None and pins.admit("b", "9") is None
     assert pins.admit("a", "2") is not None and pins.refused == 1
     pins.left("a")
+    assert pins.admit("a", "1") is None            # still on its way when its token went: a successor may come
     assert pins.admit("a", "2") is None and pins.admit("a", "1") is not None and pins.handovers == 1
+    # the pinned one back after a while (it lost the router and reconnected): it keeps its name
+    pins.left("a")
+    now[0] = 10.0
+    assert pins.admit("a", "2") is None
+    assert pins.admit("a", "3") is not None and pins.handovers == 1
     with pytest.raises(MessageRejected):
         raise MessageRejected(pins.admit("a", "3"))
