@@ -70,7 +70,8 @@ def alive(run: str, service: str, instance: str) -> str:
 
 
 def launcher_alive(run: str) -> str:
-    """The run's launcher token: every service of the run follows it and stops when it is gone."""
+    """The run's launcher token: every service of the run follows it and stops when it is gone. Its
+    last part is the launcher's incarnation, which its stop Control names (common/transport.py)."""
     return f"{_ns(run)}/alive/launcher/*"
 
 
