@@ -89,7 +89,7 @@ class EnvSettings(_Section):
 
 
 class ActorSettings(_Section):
-    count: int = Field(2, ge=1, le=64)
+    count: int = Field(2, ge=0, le=64)            # actors the launcher starts; 0: they all join from elsewhere (--join)
     chunk_steps: int = Field(50, ge=1, le=1000)    # env steps per published chunk
     max_unacked_chunks: int = Field(2, ge=1)       # bounded lag: chunks in flight before the actor waits
     resend_after_s: float = Field(10.0, gt=0)      # unacked chunks are sent again (nothing lost if the learner restarts)
