@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import secrets
 import shutil
 import signal
@@ -219,6 +220,7 @@ def test_a_run_over_a_lab_network_survives_a_cut_actor_and_refuses_an_intruder(t
         resumed = _wait(lambda: next((r for r in credits() if r["t"] > t_up
                                       and _acked(r, f"actor-{CUT}") > acked_at_cut + 2), None),
                         120, f"actor-{CUT}'s chunks after the link came back", alive)
+        assert launcher.poll() is None, "the run reached its budget before the cut actor's chunks came back: raise BUDGET"
         code = launcher.wait(RUN_TIMEOUT_S - (time.monotonic() - t_start))
         launcher_log = (logs / "launcher.log").read_text()
         service_logs = "\n".join(f"--- {p.name}\n{p.read_text()[-2500:]}"
@@ -242,6 +244,12 @@ def test_a_run_over_a_lab_network_survives_a_cut_actor_and_refuses_an_intruder(t
     after = [r for r in seen if r["t"] > t_up]
     assert _acked(after[-1], f"actor-{CUT}") > acked_at_cut + 2      # the chunks in flight at the cut, and more
     actor_log = (logs / f"actor-{CUT}.log").read_text()
+    back = re.findall(r"Zenoh router back after ([0-9.]+)s", actor_log)
+    assert back, "the cut actor never saw its router again"
+    launcher_log = (logs / "launcher.log").read_text()
+    assert re.search(rf"actor/actor-{CUT} left.*actor/actor-{CUT} joined", launcher_log, re.S), \
+        "the launcher did not see the cut actor leave and come back"
+    first_ack = next(r for r in after if _acked(r, f"actor-{CUT}") > acked_at_cut)
     resent_logged = actor_log.count("not acknowledged after")
     resent_metric = max(metric_values(run_dir / "metrics.csv", f"actor-{CUT}", "actors/resent_chunks"), default=0)
     duplicates = max(metric_values(run_dir / "metrics.csv", "learner", "learner/duplicate_chunks"), default=0)
@@ -267,8 +275,9 @@ def test_a_run_over_a_lab_network_survives_a_cut_actor_and_refuses_an_intruder(t
 
     # ---- the intruder
     result = json.loads(intruder_out.read_text())
-    assert result["anonymous"].startswith("refused"), result
-    assert result["info"] is True, result                # it was admitted, as an actor, and could ask for the run
+    # refused at login, while the same node, router and user with the right password are admitted
+    assert result["anonymous"].startswith("refused") and result["wrong_password"].startswith("refused"), result
+    assert result["info"] is True, result                # admitted, as an actor, and could ask for the run
     records = _records(probe_out)
     forged = ([r for r in records if r["kind"] == "policy" and (r["version"] == FORGED or r["incarnation"] == "intruder")]
               + [r for r in records if r["kind"] == "credit" and (r["updates"] == FORGED or "intruder/0" in r["acked"])]
@@ -278,7 +287,10 @@ def test_a_run_over_a_lab_network_survives_a_cut_actor_and_refuses_an_intruder(t
 
     figures = {
         "wall_s": round(wall, 1),
-        "resume_after_link_up_s": round(resumed["t"] - t_up, 1),
+        "router_lost_as_the_cut_actor_saw_it_s": float(back[-1]),
+        "first_ack_after_link_up_s": round(first_ack["t"] - t_up, 1),
+        "first_new_chunk_acked_after_link_up_s": round(resumed["t"] - t_up, 1),
+        "acked_chunks_of_cut_actor_at_cut_and_end": [acked_at_cut, _acked(after[-1], f"actor-{CUT}")],
         "chunks_resent_by_cut_actor": resent_logged,
         "chunks_resent_metric": resent_metric,
         "duplicates_dropped_by_learner": duplicates,
@@ -357,6 +369,11 @@ def _intrude(endpoint: str, actor_json: str, run: str, out: str) -> None:
     except zenoh.ZError as e:
         result["anonymous"] = f"refused: {e}"
     login = json.loads(Path(actor_json).read_text())
+    try:
+        client(login["user"], login["password"] + "x").close()
+        result["wrong_password"] = "admitted"
+    except zenoh.ZError as e:
+        result["wrong_password"] = f"refused: {e}"
     session = client(login["user"], login["password"])
     result["info"] = any(r.ok is not None for r in session.get(keys.run_info(run), timeout=5))
     forged = {keys.policy(run): encode(Weights(kind="policy", version=FORGED, incarnation="intruder", tensors={})),
