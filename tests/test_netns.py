@@ -56,11 +56,10 @@ def _ip(*argv: str, check: bool = True) -> subprocess.CompletedProcess:
 class Lab:
     """The namespaces, the bridge and the processes started in them; ``close`` removes everything."""
 
-    def __init__(self, tmp: Path):
-        self.tag = secrets.token_hex(2)
+    def __init__(self):
+        self.tag = secrets.token_hex(2)       # unique names: several runs of this test may share a host
         self.ns = {n: f"pbrs-{self.tag}-{n}" for n in [*NODES, "sw"]}
-        self.dev = {n: f"pb{self.tag}{n}" for n in NODES}        # the node's end; the bridge's is ...b
-        self.tmp = tmp
+        self.dev = {n: f"pb{self.tag}{n}" for n in NODES}        # the node's end; the bridge's is <dev>b
         self.procs: list[subprocess.Popen] = []
 
     def addr(self, node: str) -> str:
@@ -161,7 +160,7 @@ def _private_copy(src: Path, dst: Path, roles: list[str]) -> Path:
 @pytest.mark.skipif(_needs_root_and_ip() is not None, reason=_needs_root_and_ip() or "")
 def test_a_run_over_a_lab_network_survives_a_cut_actor_and_refuses_an_intruder(tmp_path, capsys):
     t_start = time.monotonic()
-    lab = Lab(tmp_path)
+    lab = Lab()
     run = f"netns-{lab.tag}"
     endpoint = f"tcp/{NET}.{NODES['head']}:{PORT}"
     py = [sys.executable, "-m"]
@@ -238,6 +237,12 @@ def test_a_run_over_a_lab_network_survives_a_cut_actor_and_refuses_an_intruder(t
     assert summary["env_steps"] == BUDGET and summary["evaluated_at_budget"] is True, summary
     assert summary["messages_rejected"] == 0 and not summary["restarts"], summary
     assert summary["labels"] > 0, "the labeler on its own node answered nothing"
+    # its success and return are the real evaluator's, as its own log has them at the budget
+    evals = re.findall(r"eval at (\d+) env steps .*: discounted return ([0-9.]+), success ([0-9.]+)",
+                       (run_dir / "logs" / "evaluator.log").read_text())
+    at, ret, success = evals[-1]
+    assert int(at) == BUDGET and (round(summary["eval_return_discounted"], 3), round(summary["eval_success_rate"], 2)) \
+        == (float(ret), float(success)), (evals[-1], summary)
 
     # ---- the cut actor came back, and nothing was lost or taken twice
     seen = credits()
