@@ -59,12 +59,20 @@ def link_kinds(link: Link) -> tuple[str, ...]:
     return kinds
 
 
+def own_source(role: str) -> str:
+    """The ``<source>`` a role's metrics go out under (keys.metrics): its service's name; an actor's
+    id, which starts with ``actor-`` (``$*``: the rest of the chunk, Zenoh's sub-chunk wildcard)."""
+    return "actor-$*" if role == "actor" else role
+
+
 def key_pattern(template: str, service: str = "*") -> str:
     """A TOPOLOGY key template as a key expression for every run and name: each ``<placeholder>``
     becomes ``*``, and the placeholders at its end one ``**`` (services declare wildcards over
     a row's tail: ``pbrs/<run>/metrics/**``, ``pbrs/<run>/alive/launcher/*``). ``<service>`` becomes
-    ``service`` where one is given (a producer's own role: nobody holds another role's token)."""
-    parts = [service if p == "<service>" and service != "*" else p for p in template.split("/")]
+    ``service`` and ``<source>`` its ``own_source`` where one is given (a producer's own role: nobody
+    holds another role's token or puts metrics under another's name)."""
+    own = {"<service>": service, "<source>": own_source(service)} if service != "*" else {}
+    parts = [own.get(p, p) for p in template.split("/")]
     tail = len(parts)
     while tail > 0 and parts[tail - 1].startswith("<"):
         tail -= 1
@@ -88,9 +96,12 @@ def permissions(topology: tuple[Link, ...] = TOPOLOGY) -> dict[str, dict[tuple[s
                     continue
                 if role not in out:
                     raise ValueError(f"TOPOLOGY row {link.key} names {name!r}, which is no role ({', '.join(ROLES)})")
-                pattern = key_pattern(link.key, role if side is link.producers else "*")
                 for kind in kinds:
                     for message_flow in table[kind]:
+                        # a producer learns of every subscriber to the row (its publisher sends only
+                        # where it knows of one: pbrs/<run>/metrics/** too), and puts only as itself
+                        own = side is link.producers and message_flow != ("declare_subscriber", "egress")
+                        pattern = key_pattern(link.key, role if own else "*")
                         out[role].setdefault(message_flow, set()).add(pattern)
     return out
 

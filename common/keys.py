@@ -130,7 +130,8 @@ TOPOLOGY: tuple[Link, ...] = (
     Link("pbrs/labeler/<name>/pairs", "LabelRequest → LabelReply", "queryable (request/reply)",
          ("labeler",), ("potential_trainer",), "outside any run: several runs may share one labeler"),
     Link("pbrs/<run>/metrics/<source>", "Metrics", "pub/sub", (*RUN_SERVICES, "labeler", "launcher"), ("launcher",),
-         "the launcher writes metrics.csv and TensorBoard"),
+         "the launcher writes metrics.csv and TensorBoard; <source> is the producer's own name (an actor's id, "
+         "actor-…): the access control lets each put only under its own"),
     Link("pbrs/<run>/info", "RunInfo", "queryable", ("launcher",), ("actor?",), "an extra actor joining (--join)"),
     Link("pbrs/<run>/control", "Control", "pub/sub", ("launcher",), (*RUN_SERVICES, "launcher"),
          "stop; the launcher hears its own"),

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from common import keys
-from common.config import Config
+from common.config import Config, ConfigError
 from common.cores.actor import ChunkWriter
 from common.envs import TaskEnv
 from common.messages import Credit
@@ -64,6 +64,8 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
     torch.set_num_threads(cfg.actors.torch_threads)
     index = args.index
     actor_id = args.id or f"actor-{index}"
+    if not actor_id.startswith("actor-"):     # its metrics key: the access control lets actors put under actor-… only
+        raise ConfigError(f"--id {actor_id!r}: an actor's id starts with 'actor-'")
     run = cfg.run.name
     render = cfg.uses_labels             # sparse and dense need no images: no rendering cost
     env = TaskEnv(cfg.env.task, image_size=cfg.env.image_size, seed=cfg.run.seed * 1000 + index,
@@ -145,7 +147,7 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
 
 def _args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--index", type=int, default=0, help="actor index: seeds its environment")
-    parser.add_argument("--id", default=None, help="actor id (default actor-<index>); unique within the run")
+    parser.add_argument("--id", default=None, help="actor id, actor-… (default actor-<index>); unique within the run")
     parser.add_argument("--join", metavar="RUN", default=None,
                         help="join a running run: take its config from its launcher through --router "
                              "(logged in with zenoh.credentials=<folder> where the run uses credentials)")

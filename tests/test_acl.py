@@ -49,6 +49,8 @@ def instances(template: str, service: str | None = None) -> list[str]:
     out = []
     for s in services:
         key = template.replace("<service>", s)
+        if service:         # a producer's metrics go out under its own name (an actor's id)
+            key = key.replace("<source>", "actor-0" if s == "actor" else s)
         for placeholder, value in SAMPLE.items():
             key = key.replace(placeholder, value)
         out.append(key)
@@ -91,12 +93,14 @@ def test_producers_and_consumers_of_every_topology_row_and_nobody_else():
             for key in instances(link.key):
                 for message, flow in EVERY_CONSUMING:
                     assert not allowed(block, role, message, flow, key), (role, message, flow, key)
-    for role in acl.ROLES:       # a producer holds its own role's presence token only
+    for role in acl.ROLES:       # a producer holds its own role's presence token only, and puts metrics as itself
         for other in set(keys.SERVICES) - {role}:
             assert not allowed(block, role, "liveliness_token", "ingress", keys.alive(RUN, other, "x"))
+            assert not allowed(block, role, "put", "ingress", keys.metrics(RUN, other)), (role, other)
         for key in ("pbrs/r1/elsewhere", "elsewhere", "@/abc/router", "pbrs/labeler/shared/other"):
             for message, flow in EVERY_PRODUCING + EVERY_CONSUMING:
                 assert not allowed(block, role, message, flow, key), (role, message, flow, key)
+    assert allowed(block, "actor", "put", "ingress", keys.metrics(RUN, "actor-lab3-12"))     # any actor's id
 
 
 def test_the_wildcards_services_declare_are_allowed_to_their_consumers():

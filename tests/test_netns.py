@@ -207,7 +207,7 @@ def test_a_run_over_a_lab_network_survives_a_cut_actor_and_refuses_an_intruder(t
         lab.link(CUT, up=False)
         # the intruder, while the run goes on without the cut node
         intruder = lab.start("x", [*py, "tests.test_netns", "intrude", endpoint, str(creds / "actor.json"), run,
-                                   str(intruder_out)], logs / "intruder.log")
+                                   str(intruder_out), str(BUDGET)], logs / "intruder.log")
         assert intruder.wait(CUT_S) == 0, (logs / "intruder.log").read_text()[-3000:]
         time.sleep(max(0.0, t_down + CUT_S - time.time()))
         lab.link(CUT, up=True)
@@ -241,6 +241,7 @@ def test_a_run_over_a_lab_network_survives_a_cut_actor_and_refuses_an_intruder(t
     evals = re.findall(r"eval at (\d+) env steps .*: discounted return ([0-9.]+), success ([0-9.]+)",
                        (run_dir / "logs" / "evaluator.log").read_text())
     at, ret, success = evals[-1]
+    assert FORGED not in metric_values(run_dir / "metrics.csv", "evaluator", "eval/return_discounted")
     assert int(at) == BUDGET and (round(summary["eval_return_discounted"], 3), round(summary["eval_success_rate"], 2)) \
         == (float(ret), float(success)), (evals[-1], summary)
 
@@ -349,12 +350,14 @@ def _probe(endpoint: str, creds: str, run: str, out: str) -> None:
     session.close()
 
 
-def _intrude(endpoint: str, actor_json: str, run: str, out: str) -> None:
-    """A session without credentials, then one with an actor's that puts what only others may."""
+def _intrude(endpoint: str, actor_json: str, run: str, out: str, budget: str) -> None:
+    """A session without credentials, then one with an actor's that puts what only others may: the
+    policy, the control, the credit key and the evaluator's metrics (a success at the budget)."""
+    budget = int(budget)
     import zenoh
 
     from common import keys
-    from common.messages import Control, Credit, Weights, encode
+    from common.messages import Control, Credit, Metrics, Weights, encode
 
     def client(user: str | None = None, password: str | None = None) -> zenoh.Session:
         conf = zenoh.Config()
@@ -383,7 +386,10 @@ def _intrude(endpoint: str, actor_json: str, run: str, out: str) -> None:
     result["info"] = any(r.ok is not None for r in session.get(keys.run_info(run), timeout=5))
     forged = {keys.policy(run): encode(Weights(kind="policy", version=FORGED, incarnation="intruder", tensors={})),
               keys.control(run): encode(Control(command="stop", reason="forged by an intruder")),
-              keys.credit(run): encode(Credit(acked={"intruder/0": FORGED}, env_steps=10**9, updates=FORGED))}
+              keys.credit(run): encode(Credit(acked={"intruder/0": FORGED}, env_steps=10**9, updates=FORGED)),
+              keys.metrics(run, "evaluator"): encode(Metrics(source="evaluator", env_step=budget, wall_time=time.time(),
+                                                             values={"eval/success_rate": 1.0,
+                                                                     "eval/return_discounted": FORGED}))}
     for _ in range(5):
         for key, payload in forged.items():
             session.put(key, payload)
