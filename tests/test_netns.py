@@ -221,12 +221,13 @@ def test_a_run_over_a_lab_network_survives_a_cut_actor_and_refuses_an_intruder(t
                         120, f"actor-{CUT}'s chunks after the link came back", alive)
         assert launcher.poll() is None, "the run reached its budget before the cut actor's chunks came back: raise BUDGET"
         code = launcher.wait(RUN_TIMEOUT_S - (time.monotonic() - t_start))
-        launcher_log = (logs / "launcher.log").read_text()
-        service_logs = "\n".join(f"--- {p.name}\n{p.read_text()[-2500:]}"
-                                 for p in [*sorted((run_dir / "logs").glob("*.log")), *sorted(logs.glob("*.log"))])
-        assert code == 0, f"launcher exited {code}:\n{launcher_log[-3000:]}\n{service_logs}"
+        assert code == 0, f"launcher exited {code}"
         for node, proc in actors.items():       # the run's stop reached the joined actors, both
-            assert proc.wait(30) == 0, f"actor-{node} exited {proc.returncode}\n{service_logs}"
+            assert proc.wait(30) == 0, f"actor-{node} exited {proc.returncode}"
+    except AssertionError as e:                 # with every process's last lines
+        tails = "\n".join(f"--- {p.name}\n{p.read_text(errors='replace')[-2500:]}"
+                           for p in [*sorted((run_dir / "logs").glob("*.log")), *sorted(logs.glob("*.log"))])
+        raise AssertionError(f"{e}\n{tails}") from None
     finally:
         lab.close()
         wall = time.monotonic() - t_start
