@@ -11,7 +11,11 @@
 With credentials and the access control on. A probe on the head, logged in as an actor (which may
 read the credit, the policy and the control key), records every Credit, policy and Control with its
 time: how far each actor's chunks are acknowledged, the learner's updates, and whether anything the
-intruder forged reached a consumer.
+intruder forged reached a consumer. The intruder repeats every row of the issue's table: a stop on the
+control key, a policy and a potential with a huge version, a Credit of 10⁹ env steps, the evaluator's
+metrics, a well-formed chunk as a running actor with reward 10⁹, and a second labeler's queryable on the
+labeler's key. The router refuses what an actor's role may not do; the chunk (an actor may put
+transitions) is refused and counted by the learner and the trainer.
 
 Needs root and iproute2 (``ip``); skipped without them. Run alone: ``pytest -s tests/test_netns.py``.
 """
@@ -45,6 +49,7 @@ CUT_S = 30.0
 CUT_AT_STEPS = 600           # env steps acknowledged before the cut: learning (from 400) is under way
 BUDGET = 6000                # the other actor alone makes ~3000 of them during the cut: room for the resume
 CHUNK_STEPS = 25             # configs/smoke.yaml
+FORGED_CHUNKS = 5            # the intruder sends each forged message this many times
 FORGED = 987654              # the intruder's policy version, credit updates and ack; nobody may see it
 RUN_TIMEOUT_S = 540
 
@@ -236,7 +241,9 @@ def test_a_run_over_a_lab_network_survives_a_cut_actor_and_refuses_an_intruder(t
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["status"] == "ok" and summary["reason"] == "budget reached", summary
     assert summary["env_steps"] == BUDGET and summary["evaluated_at_budget"] is True, summary
-    assert summary["messages_rejected"] == 0 and not summary["restarts"], summary
+    # the intruder's 5 forged chunks (as actor-a0, reward 1e9), each refused by the learner and the trainer;
+    # nothing else refused
+    assert summary["messages_rejected"] == 2 * FORGED_CHUNKS and not summary["restarts"], summary
     assert summary["labels"] > 0, "the labeler on its own node answered nothing"
     # its success and return are the real evaluator's, as its own log has them at the budget
     evals = re.findall(r"eval at (\d+) env steps .*: discounted return ([0-9.]+), success ([0-9.]+)",
@@ -291,6 +298,9 @@ def test_a_run_over_a_lab_network_survives_a_cut_actor_and_refuses_an_intruder(t
               + [r for r in records if r["kind"] == "control" and "forged" in r["reason"]])
     assert not forged, f"the router let the intruder's messages through: {forged[:3]}"
     assert [r for r in records if r["kind"] == "policy"], "the probe saw no policy: it would not see a forged one either"
+    assert result["labeler_queries_received"] == 0, "the router let a second labeler serve the labeler's key"
+    assert summary["potential_version"] < FORGED and summary["relabelled_version"] < FORGED, summary
+    assert summary.get("labels_truth_agreement") == 1.0, summary        # the oracle's labels only (a = 1)
 
     figures = {
         "wall_s": round(wall, 1),
@@ -391,12 +401,33 @@ def _intrude(endpoint: str, actor_json: str, run: str, out: str, budget: str) ->
               keys.metrics(run, "evaluator"): encode(Metrics(source="evaluator", env_step=budget, wall_time=time.time(),
                                                              values={"eval/success_rate": 1.0,
                                                                      "eval/return_discounted": FORGED}))}
-    for _ in range(5):
+    # a potential with a huge version, as if from the trainer
+    forged[keys.potential(run)] = encode(Weights(kind="potential", version=FORGED, incarnation="intruder", tensors={}))
+    # a well-formed chunk as the running actor-a0 with reward 1e9: an actor's credentials may put transitions, so
+    # the router lets it through and the learner and trainer must refuse it (the name is another process's, and
+    # a sparse reward is 0 or 1)
+    import numpy as np
+
+    from tests.test_messages import chunk
+
+    c = chunk(n=CHUNK_STEPS, k=1, size=48)
+    n = CHUNK_STEPS
+    c = c.model_copy(update={"run": run, "actor": f"actor-{OTHER}", "incarnation": "intruder", "seq": 0,
+                             "obs": np.zeros((n, 18), np.float32), "next_obs": np.zeros((n, 18), np.float32),
+                             "reward": np.full(n, 1e9, np.float32)})
+    forged[keys.transitions(run, f"actor-{OTHER}")] = encode(c)
+    # a second labeler on the run's labeler key, answering every pair "image 2": declaring the queryable is
+    # the labeler role's alone, so no request may reach it
+    asked = []
+    second = session.declare_queryable(keys.labeler_queries(run), lambda q: asked.append(q.key_expr))
+    for _ in range(FORGED_CHUNKS):
         for key, payload in forged.items():
             session.put(key, payload)
         time.sleep(0.2)
     result["put"] = sorted(forged)
     time.sleep(1.0)
+    result["labeler_queries_received"] = len(asked)
+    second.undeclare()
     session.close()
     Path(out).write_text(json.dumps(result))
 
