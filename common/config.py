@@ -86,6 +86,9 @@ class EnvSettings(_Section):
     # paper: Meta-World's current 18-d frame ("Each observation is 18-dimensional"); full: its 39-d
     # vector (adds the previous frame and the goal position). Franka Kitchen: 59-d either way.
     observation: Literal["paper", "full"] = "paper"
+    # the goal in one sentence, for a task outside the paper's table (metaworld/<name>-v3): what the VLM is
+    # asked about. Empty: the paper's goal text, which a task outside its table lacks (an error).
+    goal: str = ""
 
 
 class ActorSettings(_Section):
@@ -262,12 +265,16 @@ class Config(_Section):
 
     @model_validator(mode="after")
     def _consistent(self) -> "Config":
-        from common.envs import UnknownTask, task_spec  # envs imports heavy modules lazily
+        from common.envs import MissingGoal, UnknownTask, task_spec  # envs imports heavy modules lazily
 
         try:
-            spec = task_spec(self.env.task)
-        except UnknownTask as e:
+            spec = task_spec(self.env.task, self.env.goal or None, require_goal=True)
+        except (UnknownTask, MissingGoal) as e:
             raise ValueError(str(e)) from None
+        except ValueError as e:
+            raise ValueError(f"env.goal: {e}") from None
+        if spec.name != self.env.task:       # metaworld/button-press-v3 is the paper's button-press
+            object.__setattr__(self.env, "task", spec.name)
         # The paper's per-family and per-method values, wherever the user did not set the field.
         if spec.family == "kitchen":
             _default(self.env, "image_size", 360)          # Table 2
@@ -308,6 +315,13 @@ class Config(_Section):
                        f"{'(external) ' if self.labeler.external else ''}is not used")
         if self.uses_labels and task_spec(self.env.task).family == "kitchen" and self.potential.model == "cnn":
             out.append("potential.model=cnn on a Franka Kitchen task: the paper uses resnet18 there (Table 2)")
+        from common.envs import oracle_check_status
+
+        spec = task_spec(self.env.task, self.env.goal or None)
+        status = oracle_check_status(spec)
+        if status in ("failed", "not checked"):
+            out.append(f"env.task={self.env.task}: its oracle rule {spec.truth_rule} {status} the expert check "
+                       "(make tasks; make tasks-check): oracle labels and the progress metrics may not order its progress")
         if self.labeler.backend != "oracle" and vlm_family(self.labeler.model) is None:
             out.append(f"labeler.model={self.labeler.model}: no sampling defaults known for this model "
                        "(configs/vlm/); using the paper's Qwen3-VL table")

@@ -38,7 +38,7 @@ from __future__ import annotations
 import atexit
 import os
 import weakref
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -54,11 +54,28 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 OBSERVATIONS = ("paper", "full")
 
 
+# The ground-truth rules the oracle's privileged state can follow. Every task names one
+# (``TaskSpec.truth_rule``); ``truth`` gives two distances, ``obj_to_goal`` (decides first) and
+# ``grip_to_obj`` (the gripper to the object: Meta-World's tcp to the first object's position,
+# Kitchen's end effector to the handle or knob). A rule name that is not here is an error.
+TRUTH_RULES: dict[str, str] = {
+    "mw-axis-x": "|object x - goal x| (the env's own success test for window-open, door-open)",
+    "mw-axis-y": "|goal y - object y| (button-press: the button's travel, the env's obj_to_target)",
+    "mw-axis-z": "|goal z - object z|",
+    "mw-distance": "||object - goal|| (3-d: drawer-open's handle to its open position)",
+    "mw-reported": "the distance the Meta-World env reports itself, info['obj_to_target']",
+    "kitchen-joints": "||q - q_goal|| over the task's joints (gymnasium_robotics' goal test)",
+}
+RULES_BY_FAMILY = {"metaworld": ("mw-reported", "mw-distance", "mw-axis-x", "mw-axis-y", "mw-axis-z"),
+                   "kitchen": ("kitchen-joints",)}
+FAMILIES = tuple(RULES_BY_FAMILY)
+
+
 @dataclass(frozen=True)
 class TaskSpec:
-    name: str                 # e.g. "button-press"
+    name: str                 # e.g. "button-press", or "metaworld/reach-v3" (any Meta-World v3 task)
     family: str               # "metaworld" | "kitchen"
-    goal: str                 # the paper's goal description (appendix table), verbatim
+    goal: str | None          # the paper's goal description (appendix table), verbatim; or env.goal; None: not given
     episode_steps: int        # 500 Meta-World, 280 Kitchen (Sec. Environments)
     default_image_size: int   # 300 Meta-World, 360 Kitchen (hyperparameter table, GPU default)
     # the state the policy sees, per env.observation: Meta-World's current 18-d frame ("Each
@@ -66,25 +83,84 @@ class TaskSpec:
     # or its full 39-d vector (+ the previous frame and the goal xyz); Franka Kitchen: 59-d either way
     observation_dims: dict[str, int]
     action_dim: int           # Meta-World: 4 (end-effector xyz, gripper); Kitchen: 9 (joint velocities); in [-1, 1]
+    truth_rule: str = ""      # one of TRUTH_RULES, for this family: how the oracle's obj_to_goal is measured
+    env_name: str = ""        # the simulator's own name: Meta-World "button-press-v3"; Kitchen "microwave"
+
+    def __post_init__(self) -> None:
+        if self.family not in RULES_BY_FAMILY:
+            raise ValueError(f"task {self.name!r}: unknown family {self.family!r}; families: {', '.join(FAMILIES)}")
+        if self.truth_rule not in RULES_BY_FAMILY[self.family]:
+            raise ValueError(f"task {self.name!r}: truth_rule {self.truth_rule!r} is not a {self.family} rule; "
+                             f"one of {', '.join(RULES_BY_FAMILY[self.family])}")
 
 
-def _metaworld(name: str, goal: str) -> TaskSpec:
-    return TaskSpec(name, "metaworld", goal, 500, 300, {"paper": 18, "full": 39}, 4)
+def _metaworld(name: str, goal: str | None, rule: str, env_name: str | None = None) -> TaskSpec:
+    return TaskSpec(name, "metaworld", goal, 500, 300, {"paper": 18, "full": 39}, 4,
+                    truth_rule=rule, env_name=env_name or f"{name}-v3")
 
 
 def _kitchen(name: str, goal: str) -> TaskSpec:
-    return TaskSpec(name, "kitchen", goal, 280, 360, {"paper": 59, "full": 59}, 9)
+    return TaskSpec(name, "kitchen", goal, 280, 360, {"paper": 59, "full": 59}, 9,
+                    truth_rule="kitchen-joints", env_name=name)
 
 
 TASKS: dict[str, TaskSpec] = {t.name: t for t in (
-    _metaworld("button-press", "Press a button."),
-    _metaworld("window-open", "Push and open a window."),
-    _metaworld("drawer-open", "Open a drawer."),
-    _metaworld("door-open", "Open a door with a revolving joint."),
+    _metaworld("button-press", "Press a button.", "mw-axis-y"),
+    _metaworld("window-open", "Push and open a window.", "mw-axis-x"),
+    _metaworld("drawer-open", "Open a drawer.", "mw-distance"),
+    _metaworld("door-open", "Open a door with a revolving joint.", "mw-axis-x"),
     _kitchen("microwave", "Open the microwave door."),
     _kitchen("light-switch", "Flip the switch on the panel to turn on the stove light."),
     _kitchen("top-burner", "Turn the oven knob that activates the top left burner."),
 )}
+
+# Every Meta-World v3 task (metaworld.env_dict.ALL_V3_ENVIRONMENTS; tests/test_tasks.py checks the
+# list against the installed Meta-World), named ``metaworld/<name>-v3``.
+METAWORLD_V3 = (
+    "assembly", "basketball", "bin-picking", "box-close", "button-press-topdown",
+    "button-press-topdown-wall", "button-press", "button-press-wall", "coffee-button", "coffee-pull",
+    "coffee-push", "dial-turn", "disassemble", "door-close", "door-lock", "door-open", "door-unlock",
+    "hand-insert", "drawer-close", "drawer-open", "faucet-open", "faucet-close", "hammer",
+    "handle-press-side", "handle-press", "handle-pull-side", "handle-pull", "lever-pull",
+    "pick-place-wall", "pick-out-of-hole", "pick-place", "plate-slide", "plate-slide-side",
+    "plate-slide-back", "plate-slide-back-side", "peg-insert-side", "peg-unplug-side", "soccer",
+    "stick-push", "stick-pull", "push", "push-wall", "push-back", "reach", "reach-wall",
+    "shelf-place", "sweep-into", "sweep", "window-open", "window-close",
+)
+METAWORLD_PREFIX = "metaworld/"
+# The oracle's rule for a Meta-World task outside the paper's four: the one the expert check
+# (``python -m experiments.oracle_check``) chose and stored in common/metaworld_oracle_check.json,
+# or, for a task it has not checked, the env's own reported distance ("mw-reported").
+ORACLE_CHECK_TABLE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "metaworld_oracle_check.json")
+GENERIC_METAWORLD_RULE = "mw-reported"
+
+
+def oracle_check_table() -> dict[str, dict[str, Any]]:
+    """The stored expert-check rows, by Meta-World env name ("reach-v3"); {} when none is stored."""
+    import json
+
+    try:
+        with open(ORACLE_CHECK_TABLE) as f:
+            return json.load(f)["tasks"]
+    except FileNotFoundError:
+        return {}
+
+
+def oracle_check_status(spec: TaskSpec) -> str:
+    """"paper" (one of the seven: tests/test_oracle.py), or the stored expert check of a Meta-World
+    task: "passed", "failed", "not checked"."""
+    if spec.name in TASKS:
+        return "paper"
+    row = oracle_check_table().get(spec.env_name)
+    if not row or "error" in row:
+        return "not checked"
+    return "passed" if row.get("passed") else "failed"
+
+
+def naming_help() -> str:
+    return (f"valid tasks: the paper's {', '.join(TASKS)}; or any Meta-World v3 task as "
+            f"{METAWORLD_PREFIX}<name>-v3 (e.g. {METAWORLD_PREFIX}reach-v3, with env.goal=\"<the goal "
+            f"in one sentence>\"; `make tasks` lists them all)")
 
 
 def observation_dim(task: str, observation: str = "paper") -> int:
@@ -99,14 +175,52 @@ def action_dim(task: str) -> int:
 
 
 class UnknownTask(ValueError):
-    """A task name that is not one of the paper's seven."""
+    """A task name that is neither one of the paper's seven nor a Meta-World v3 task."""
 
 
-def task_spec(name: str) -> TaskSpec:
-    try:
-        return TASKS[name]
-    except (KeyError, TypeError):
-        raise UnknownTask(f"unknown task {name!r}; valid tasks: {', '.join(TASKS)}") from None
+class MissingGoal(ValueError):
+    """A task with no goal text in the paper's table, and none given (env.goal)."""
+
+
+def _metaworld_name(name: str) -> str | None:
+    """"metaworld/reach-v3" -> "reach"; None when ``name`` is not a Meta-World v3 task."""
+    if not name.startswith(METAWORLD_PREFIX) or not name.endswith("-v3"):
+        return None
+    base = name[len(METAWORLD_PREFIX):-len("-v3")]
+    return base if base in METAWORLD_V3 else None
+
+
+def task_spec(name: str, goal: str | None = None, *, require_goal: bool = False) -> TaskSpec:
+    """The task ``name``: one of the paper's seven (``TASKS``) or ``metaworld/<name>-v3``.
+
+    ``goal`` replaces the goal text (a task outside the paper's table has none of its own);
+    ``require_goal``: a task left without goal text is an error (``MissingGoal``) — a run needs one,
+    its labeler asks the VLM about it. ``metaworld/<one of the paper's four>-v3`` is that task itself."""
+    if goal is not None and (not isinstance(goal, str) or not goal.strip()):
+        raise ValueError(f"env.goal must be a sentence, got {goal!r}")
+    if not isinstance(name, str):
+        raise UnknownTask(f"unknown task {name!r}; {naming_help()}")
+    spec = TASKS.get(name)
+    if spec is None:
+        base = _metaworld_name(name)
+        if base is None:
+            hint = ""
+            if name.startswith(METAWORLD_PREFIX):
+                rest = name[len(METAWORLD_PREFIX):]
+                hint = (f" (no Meta-World v3 task {rest!r})" if rest.endswith("-v3")
+                        else f" (Meta-World tasks are named {METAWORLD_PREFIX}<name>-v3)")
+            raise UnknownTask(f"unknown task {name!r}{hint}; {naming_help()}")
+        spec = TASKS.get(base)
+        if spec is None:
+            row = oracle_check_table().get(f"{base}-v3")
+            rule = row["rule"] if row and row.get("rule") else GENERIC_METAWORLD_RULE
+            spec = _metaworld(name, None, rule, env_name=f"{base}-v3")
+    if goal is not None:
+        spec = replace(spec, goal=goal.strip())
+    if require_goal and not spec.goal:
+        raise MissingGoal(f"task {name!r} has no goal text in the paper's table: give one, "
+                          f"env.goal=\"<what the robot should achieve, in one sentence>\"")
+    return spec
 
 
 # ----------------------------------------------------------------------------- step record
@@ -178,12 +292,16 @@ class _MetaWorld:
     """Meta-World v3 through ``Meta-World/MT1``: each reset draws one of MT1's 50 seeded object
     positions (its RandomTaskSelectWrapper), so positions change every episode, reproducibly."""
 
-    def __init__(self, spec: TaskSpec, seed: int):
+    def __init__(self, spec: TaskSpec, seed: int, all_rules: bool = False):
         import gymnasium as gym
         import metaworld  # noqa: F401 — registers Meta-World/MT1
         import mujoco
 
-        self.env = gym.make("Meta-World/MT1", env_name=f"{spec.name}-v3", seed=seed,
+        if spec.truth_rule not in RULES_BY_FAMILY["metaworld"]:
+            raise ValueError(f"task {spec.name!r}: {spec.truth_rule!r} is not a Meta-World truth rule")
+        self.rule = spec.truth_rule
+        self.track_reported = all_rules or self.rule == "mw-reported"
+        self.env = gym.make("Meta-World/MT1", env_name=spec.env_name, seed=seed,
                             disable_env_checker=True)
         self.u = self.env.unwrapped
         self.model, self.data = self.u.model, self.u.data
@@ -195,29 +313,78 @@ class _MetaWorld:
         self.model.cam_quat[cam] = q
         self.camera: Any = _MW_CAMERA
         self.name = spec.name
+        self.reported: float | None = None     # info["obj_to_target"] of the current state
         self.obs_dim, self.act_dim = 39, 4
         self.action_low = np.asarray(self.env.action_space.low, np.float32)
         self.action_high = np.asarray(self.env.action_space.high, np.float32)
-        self.expert = MetaWorldExpert(spec.name, self.action_low, self.action_high)
+        self._expert: MetaWorldExpert | None = None    # made on first use (some tasks have none)
+        self.env_name = spec.env_name
 
-    def reset(self) -> np.ndarray:
-        obs, _ = self.env.reset()
+    @property
+    def expert(self) -> MetaWorldExpert:
+        if self._expert is None:
+            self._expert = MetaWorldExpert(self.env_name, self.action_low, self.action_high)
+        return self._expert
+
+    def reset(self, seed: int | None = None) -> np.ndarray:
+        if seed is not None:
+            # MT1's task sampler draws the object positions from the env's generator BEFORE it passes
+            # the seed on: seed the generator first, so that reset(seed=s) always gives the same episode.
+            from gymnasium.utils import seeding
+
+            self.u._np_random, _ = seeding.np_random(int(seed))
+        obs, _ = self.env.reset(seed=seed)
+        self.reported = self._reported_now(obs) if self.track_reported else None
         return obs
+
+    def _reported_now(self, obs: np.ndarray) -> float:
+        """info["obj_to_target"] of the state just reset into, from the env's own evaluate_state (as
+        a step computes it); attributes that compute_reward sets on the way are put back."""
+        u = self.u
+        saved = dict(vars(u))
+        try:
+            _, info = u.evaluate_state(np.asarray(obs, np.float64), np.zeros(self.act_dim, np.float32))
+        finally:
+            vars(u).clear()
+            vars(u).update(saved)
+        return float(info["obj_to_target"])
 
     def step(self, action: np.ndarray):
         obs, reward, _terminated, _truncated, info = self.env.step(action)
+        if self.track_reported:
+            self.reported = float(info["obj_to_target"])
         return obs, float(reward), bool(info["success"])
+
+    def candidates(self) -> dict[str, float]:
+        """obj_to_goal under every Meta-World rule, for the current state (the expert check's input)."""
+        u = self.u
+        obj = np.asarray(u._get_pos_objects(), np.float64)[:3]     # the first object (some tasks have two)
+        target = np.asarray(u._target_pos, np.float64)[:3]
+        out = {"mw-axis-x": abs(obj[0] - target[0]), "mw-axis-y": abs(target[1] - obj[1]),
+               "mw-axis-z": abs(target[2] - obj[2]), "mw-distance": float(np.linalg.norm(obj - target))}
+        if self.reported is not None:
+            out["mw-reported"] = self.reported
+        return {k: float(v) for k, v in out.items()}
 
     def truth(self) -> dict[str, float]:
         u = self.u
-        obj = np.asarray(u._get_pos_objects(), np.float64)
-        target = np.asarray(u._target_pos, np.float64)
-        if self.name == "button-press":        # the button's travel along y (env's obj_to_target)
+        obj = np.asarray(u._get_pos_objects(), np.float64)[:3]
+        target = np.asarray(u._target_pos, np.float64)[:3]
+        rule = self.rule
+        if rule == "mw-axis-y":          # button-press: the button's travel along y (env's obj_to_target)
             obj_to_goal = abs(target[1] - obj[1])
-        elif self.name in ("window-open", "door-open"):  # along x, as the env's success test
+        elif rule == "mw-axis-x":        # window-open, door-open: along x, as the env's success test
             obj_to_goal = abs(obj[0] - target[0])
-        else:                                   # drawer-open: handle to its open position
+        elif rule == "mw-axis-z":
+            obj_to_goal = abs(target[2] - obj[2])
+        elif rule == "mw-distance":      # drawer-open: handle to its open position
             obj_to_goal = float(np.linalg.norm(obj - target))
+        elif rule == "mw-reported":
+            if self.reported is None:
+                raise RuntimeError("the env's reported distance is read from a reset or a step: call reset() first")
+            obj_to_goal = self.reported
+        else:                            # __init__ refused it already; never a guess
+            raise ValueError(f"unknown Meta-World truth rule {rule!r}")
         grip_to_obj = float(np.linalg.norm(np.asarray(u.tcp_center) - obj))
         return {"obj_to_goal": float(obj_to_goal), "grip_to_obj": grip_to_obj}
 
@@ -243,7 +410,8 @@ class _Kitchen:
     """FrankaKitchen-v1 with one task. Its own termination is switched off
     (``terminate_on_tasks_completed=False``); the goal test is recomputed here from ``qpos``."""
 
-    def __init__(self, spec: TaskSpec, seed: int):
+    def __init__(self, spec: TaskSpec, seed: int, all_rules: bool = False):
+        del all_rules     # one rule only
         try:
             import gymnasium as gym
             import gymnasium_robotics
@@ -254,6 +422,9 @@ class _Kitchen:
         import mujoco
 
         gym.register_envs(gymnasium_robotics)
+        if spec.name not in _KITCHEN or spec.truth_rule != "kitchen-joints":
+            raise ValueError(f"no Franka Kitchen task {spec.name!r} with rule {spec.truth_rule!r}; "
+                             f"Kitchen tasks: {', '.join(_KITCHEN)} (rule kitchen-joints)")
         rk_name, idx, goal, site, _joint = _KITCHEN[spec.name]
         # The paper's goal values must be the ones gymnasium_robotics tests against.
         assert np.allclose(kitchen_env.OBS_ELEMENT_INDICES[rk_name], idx)
@@ -279,8 +450,10 @@ class _Kitchen:
         self.action_low = np.asarray(self.env.action_space.low, np.float32)
         self.action_high = np.asarray(self.env.action_space.high, np.float32)
 
-    def reset(self) -> np.ndarray:
-        obs, _ = self.env.reset(seed=self.seed)   # seeds the observation noise once
+    def reset(self, seed: int | None = None) -> np.ndarray:
+        if seed is not None:
+            self.seed = int(seed)
+        obs, _ = self.env.reset(seed=self.seed)   # seeds the observation noise once (per seed given)
         self.seed = None
         self.expert.reset()
         return obs["observation"]
@@ -302,6 +475,9 @@ class _Kitchen:
         del obs  # the scripted controller reads the simulator state
         return self.expert.action()
 
+    def candidates(self) -> dict[str, float]:
+        return {"kitchen-joints": self._obj_to_goal()}
+
     def close(self) -> None:
         self.env.close()
 
@@ -309,18 +485,28 @@ class _Kitchen:
 # ----------------------------------------------------------------------------- TaskEnv
 
 
+_BACKENDS = {"metaworld": _MetaWorld, "kitchen": _Kitchen}
+
+
 class TaskEnv:
-    """One of the paper's seven tasks, stepped with the paper's episode structure."""
+    """One task (the paper's seven, or any Meta-World v3 task), stepped with the paper's episode
+    structure. ``common.gym_env.PBRSEnv`` is the same as a ``gymnasium.Env``."""
 
     def __init__(self, task: str, *, image_size: int, seed: int, render: bool = True,
                  hide_markers: bool = True, shadows: bool = False, antialias: bool = False,
-                 observation: str = "paper"):
-        self.spec = task_spec(task)
-        self.obs_dim = observation_dim(task, observation)
+                 observation: str = "paper", goal: str | None = None, step_images: bool = True,
+                 all_truth_rules: bool = False):
+        self.spec = task_spec(task, goal)
+        if observation not in OBSERVATIONS:
+            raise ValueError(f"observation {observation!r}; one of {', '.join(OBSERVATIONS)}")
+        self.obs_dim = self.spec.observation_dims[observation]
         if render and (not isinstance(image_size, (int, np.integer)) or image_size < 1):
             raise ValueError(f"image_size must be a positive int, got {image_size!r}")
-        backend = _MetaWorld if self.spec.family == "metaworld" else _Kitchen
-        self._env = backend(self.spec, int(seed))
+        backend = _BACKENDS.get(self.spec.family)
+        if backend is None:
+            raise ValueError(f"task {task!r}: no environment for family {self.spec.family!r}")
+        self.step_images = bool(step_images)    # False: reset/step give image None; render() still draws
+        self._env = backend(self.spec, int(seed), all_rules=all_truth_rules)
         self.act_dim = self._env.act_dim
         self._raw: np.ndarray | None = None      # the environment's own last observation (the expert reads it)
         self.action_low, self.action_high = self._env.action_low, self._env.action_high
@@ -348,10 +534,11 @@ class TaskEnv:
         return self._renderer.render().copy()
 
     def _image(self) -> np.ndarray | None:
-        return self.render() if self._renderer is not None else None
+        return self.render() if self._renderer is not None and self.step_images else None
 
-    def reset(self) -> tuple[np.ndarray, np.ndarray | None, dict[str, float]]:
-        obs = self._env.reset()
+    def reset(self, seed: int | None = None) -> tuple[np.ndarray, np.ndarray | None, dict[str, float]]:
+        """A new episode; ``seed`` (optional) makes it reproducible: the same seed, the same episode."""
+        obs = self._env.reset(seed=seed)
         self._t = 0
         return self._obs(obs), self._image(), self._env.truth()
 
@@ -367,6 +554,11 @@ class TaskEnv:
         return Step(obs=self._obs(obs), reward=1.0 if success else 0.0, dense_reward=float(dense),
                     terminated=False, truncated=self._t >= self.spec.episode_steps,
                     success=bool(success), image=self._image(), truth=self._env.truth())
+
+    def truth_candidates(self) -> dict[str, float]:
+        """obj_to_goal of the current state under every rule of the family (Meta-World's
+        ``mw-reported`` only when made with ``all_truth_rules=True`` or under that rule)."""
+        return self._env.candidates()
 
     def expert_action(self, obs: np.ndarray) -> np.ndarray:
         """Scripted expert: Meta-World's ``Sawyer…V3Policy`` (from the env's full 39-d observation of

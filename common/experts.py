@@ -19,21 +19,22 @@ import numpy as np
 
 # ----------------------------------------------------------------------------- Meta-World
 
-MW_POLICIES = {
-    "button-press": "SawyerButtonPressV3Policy",
-    "window-open": "SawyerWindowOpenV3Policy",
-    "drawer-open": "SawyerDrawerOpenV3Policy",
-    "door-open": "SawyerDoorOpenV3Policy",
-}
+class NoExpert(LookupError):
+    """A task without a scripted expert."""
 
 
 class MetaWorldExpert:
-    """Meta-World's scripted ``Sawyer…V3Policy`` for ``task``, its action clipped to the env's bounds."""
+    """Meta-World's scripted ``Sawyer…V3Policy`` for ``task`` (its env name, "button-press-v3";
+    "button-press" means the same), from ``metaworld.policies.ENV_POLICY_MAP``; its action clipped
+    to the env's bounds."""
 
     def __init__(self, task: str, action_low: np.ndarray, action_high: np.ndarray):
-        import metaworld.policies as policies
+        from metaworld.policies import ENV_POLICY_MAP
 
-        self.policy = getattr(policies, MW_POLICIES[task])()
+        env_name = task if task.endswith("-v3") else f"{task}-v3"
+        if env_name not in ENV_POLICY_MAP:
+            raise NoExpert(f"Meta-World has no scripted policy for {env_name!r}")
+        self.policy = ENV_POLICY_MAP[env_name]()
         self.action_low, self.action_high = action_low, action_high
 
     def action(self, obs: np.ndarray) -> np.ndarray:

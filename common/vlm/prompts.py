@@ -171,9 +171,12 @@ class PromptLibrary:
     def template_for(self, task: str) -> Template:
         if self.choice != "auto":
             return get_template(self.choice)
-        from common.envs import TASKS
+        from common.envs import UnknownTask, task_spec
 
-        spec = TASKS.get(task)
+        try:
+            spec = task_spec(task)          # the paper's seven, or metaworld/<name>-v3
+        except UnknownTask:
+            spec = None
         if spec is None:
             if task not in self._warned:
                 self._warned.add(task)

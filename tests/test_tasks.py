@@ -1,0 +1,269 @@
+"""Tasks by name (metaworld/<name>-v3 + env.goal), ground-truth rules named per task (no fallback),
+the expert check that picks a Meta-World task's rule, `make tasks`, and PBRSEnv (gymnasium.Env)."""
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import numpy as np
+import pytest
+
+from common.envs import (METAWORLD_V3, RULES_BY_FAMILY, TASKS, TRUTH_RULES, MissingGoal, TaskEnv, TaskSpec,
+                         UnknownTask, oracle_check_table, task_spec)
+
+pytestmark = pytest.mark.xdist_group("envs")
+
+# Outside the paper's four, with a scripted expert that reaches the goal in < 60 steps (fast).
+FAST_GENERIC = ["reach-v3", "button-press-topdown-v3", "faucet-open-v3"]
+
+
+# ----------------------------------------------------------------------------- table, rules, names
+
+
+def test_metaworld_list_is_the_installed_metaworlds_and_each_has_an_expert():
+    from metaworld.env_dict import ALL_V3_ENVIRONMENTS
+    from metaworld.policies import ENV_POLICY_MAP
+
+    assert sorted(f"{n}-v3" for n in METAWORLD_V3) == sorted(ALL_V3_ENVIRONMENTS)
+    assert set(ENV_POLICY_MAP) == set(ALL_V3_ENVIRONMENTS)
+
+
+def test_every_task_names_its_ground_truth_rule():
+    expected = {"button-press": "mw-axis-y", "window-open": "mw-axis-x", "drawer-open": "mw-distance",
+                "door-open": "mw-axis-x", "microwave": "kitchen-joints", "light-switch": "kitchen-joints",
+                "top-burner": "kitchen-joints"}
+    assert {n: s.truth_rule for n, s in TASKS.items()} == expected
+    for base in METAWORLD_V3:
+        spec = task_spec(f"metaworld/{base}-v3")
+        assert spec.truth_rule in RULES_BY_FAMILY["metaworld"] and spec.truth_rule in TRUTH_RULES
+        assert spec.env_name == f"{base}-v3" and spec.family == "metaworld"
+
+
+def test_an_unknown_rule_or_family_is_an_error_not_a_guess():
+    with pytest.raises(ValueError, match="truth_rule"):
+        TaskSpec("x", "metaworld", "g", 500, 300, {"paper": 18, "full": 39}, 4, truth_rule="kitchen-joints")
+    with pytest.raises(ValueError, match="truth_rule"):
+        TaskSpec("x", "metaworld", "g", 500, 300, {"paper": 18, "full": 39}, 4)       # none named
+    with pytest.raises(ValueError, match="family"):
+        TaskSpec("x", "fetch", "g", 50, 300, {"paper": 10, "full": 10}, 4, truth_rule="mw-distance")
+    env = TaskEnv("button-press", image_size=16, seed=0, render=False)
+    try:
+        env.reset()
+        env._env.rule = "made-up"
+        with pytest.raises(ValueError, match="made-up"):
+            env._env.truth()
+    finally:
+        env.close()
+
+
+def test_unknown_names_stop_with_the_choices_and_how_to_name_metaworld():
+    for bad in ("kettle", "metaworld/reach", "metaworld/kettle-v3", "fetch/reach-v1", 3):
+        with pytest.raises(UnknownTask) as info:
+            task_spec(bad)
+        message = str(info.value)
+        assert repr(bad) in message and "metaworld/<name>-v3" in message and "env.goal" in message
+        assert all(name in message for name in TASKS)
+    assert "no Meta-World v3 task 'kettle-v3'" in str(pytest.raises(UnknownTask, task_spec, "metaworld/kettle-v3").value)
+
+
+def test_a_task_outside_the_papers_table_needs_a_goal():
+    from common.config import ConfigError, load_config
+
+    assert task_spec("metaworld/reach-v3").goal is None
+    with pytest.raises(MissingGoal, match='env.goal="'):
+        task_spec("metaworld/reach-v3", require_goal=True)
+    assert task_spec("metaworld/reach-v3", "Reach the goal.", require_goal=True).goal == "Reach the goal."
+    with pytest.raises(ValueError, match="sentence"):
+        task_spec("metaworld/reach-v3", "  ")
+    with pytest.raises(ConfigError, match="env.goal"):
+        load_config(overrides=["env.task=metaworld/reach-v3"])
+    cfg = load_config(overrides=["env.task=metaworld/reach-v3", "env.goal=Reach the goal."])
+    assert cfg.env.task == "metaworld/reach-v3" and cfg.env.goal == "Reach the goal."
+    # the paper's four by their Meta-World names are the paper's tasks
+    assert task_spec("metaworld/door-open-v3") is TASKS["door-open"]
+    assert load_config(overrides=["env.task=metaworld/door-open-v3"]).env.task == "door-open"
+    with pytest.raises(ConfigError, match="metaworld/<name>-v3"):
+        load_config(overrides=["env.task=kettle"])
+
+
+# ----------------------------------------------------------------------------- a generic Meta-World task
+
+
+def test_generic_metaworld_task_has_the_papers_episode_structure():
+    env = TaskEnv("metaworld/reach-v3", image_size=16, seed=0, render=False)
+    try:
+        assert (env.obs_dim, env.act_dim, env.spec.episode_steps) == (18, 4, 500)
+        u = env._env.u
+        obs, _, truth = env.reset()
+        before = dict(vars(u))
+        _, info = u.evaluate_state(u._last_stable_obs, np.zeros(4, np.float32))
+        assert truth["obj_to_goal"] == pytest.approx(float(info["obj_to_target"]))   # reported, at reset too
+        assert vars(u).keys() == before.keys()
+        rng = np.random.default_rng(0)
+        successes = 0
+        for t in range(1, 501):
+            action = env.expert_action(obs) if t < 100 else rng.uniform(-1, 1, 4)
+            step = env.step(action)
+            obs = step.obs
+            _, info = u.evaluate_state(u._last_stable_obs, np.clip(np.asarray(action, np.float32), -1, 1))
+            assert step.success == bool(info["success"]) and step.reward == float(step.success)
+            assert step.truth["obj_to_goal"] == pytest.approx(float(info["obj_to_target"]))
+            assert step.terminated is False and step.truncated is (t == 500)
+            successes += step.success
+        assert successes > 0
+    finally:
+        env.close()
+
+
+def test_vectorised_agreement_is_the_oracles_rule():
+    from common.oracle import NO_PREFERENCE, preference
+    from common.tasks import later_frame_agreement
+
+    rng = np.random.default_rng(3)
+    obj = np.round(rng.uniform(0, 0.01, 60), 4)          # many ties within the tolerance
+    grip = np.round(rng.uniform(0, 0.01, 60), 4)
+    got = later_frame_agreement(obj, grip)
+    want = {"object_pairs": 0, "object_later": 0, "decided_pairs": 0, "decided_later": 0}
+    for i in range(60):
+        for j in range(i + 1, 60):
+            y = preference({"obj_to_goal": obj[i], "grip_to_obj": grip[i]},
+                           {"obj_to_goal": obj[j], "grip_to_obj": grip[j]})
+            if y != NO_PREFERENCE:
+                want["decided_pairs"] += 1
+                want["decided_later"] += y == 1
+                if abs(obj[i] - obj[j]) > 1e-3:
+                    want["object_pairs"] += 1
+                    want["object_later"] += y == 1
+    assert got == want and got["object_pairs"] > 100
+
+
+@pytest.mark.parametrize("env_name", FAST_GENERIC)
+def test_expert_check_on_tasks_outside_the_papers_four(env_name):
+    """The task builds, renders with every marker hidden, its expert reaches the goal, and the oracle
+    prefers the later expert frame in >= 90 % of the pairs whose object state differs; the stored
+    table (common/metaworld_oracle_check.json) holds the rule this check picks."""
+    from common.tasks import PASS_AGREEMENT, check_task
+
+    row = check_task(env_name)
+    assert row["renders_markers_hidden"] and row["expert_successes"] == "2/2", row
+    assert row["passed"], row
+    best = row["rules"][row["rule"]]
+    assert best["object_agreement"] >= PASS_AGREEMENT and best["object_pairs"] >= 100
+    stored = oracle_check_table()[env_name]
+    assert stored["rule"] == row["rule"] and stored["passed"]
+    assert task_spec(f"metaworld/{env_name}").truth_rule == row["rule"]
+
+
+def test_a_degenerate_reported_distance_is_passed_over_by_the_check():
+    """door-open's env reports obj_to_target = 0 always; the check orders rules and must not pick it."""
+    from common.tasks import check_task
+
+    row = check_task("door-open-v3", episodes=1)
+    assert row["rules"]["mw-reported"]["object_pairs"] == 0
+    assert row["rule"] != "mw-reported" and row["passed"], row
+
+
+def test_stored_table_rows_are_consistent():
+    table = oracle_check_table()
+    assert table, "common/metaworld_oracle_check.json: make tasks-check writes it"
+    for name, row in table.items():
+        assert name.endswith("-v3") and name[:-3] in METAWORLD_V3
+        if "error" in row:
+            continue
+        assert row["rule"] in RULES_BY_FAMILY["metaworld"]
+        best = row["rules"][row["rule"]]
+        if row["passed"]:
+            assert best["object_agreement"] >= 0.9 and best["object_pairs"] >= 100
+
+
+def test_make_tasks_lists_every_task(capsys):
+    from common.tasks import main
+
+    assert main([]) == 0
+    out = capsys.readouterr().out
+    for name in TASKS:
+        assert name in out
+    for base in METAWORLD_V3:
+        if base not in TASKS:
+            assert f"metaworld/{base}-v3" in out
+    assert "needs env.goal" in out and "Press a button." in out
+
+
+def test_config_warns_when_the_oracle_rule_is_unchecked_or_failed(monkeypatch):
+    import common.envs as envs
+    from common.config import load_config
+
+    monkeypatch.setattr(envs, "oracle_check_table", lambda: {"reach-v3": {"rule": "mw-reported", "passed": False}})
+    cfg = load_config(overrides=["env.task=metaworld/reach-v3", "env.goal=Reach the goal."])
+    assert any("failed the expert check" in w for w in cfg.warnings())
+    monkeypatch.setattr(envs, "oracle_check_table", lambda: {})
+    assert any("not checked" in w for w in cfg.warnings())
+    assert not any("expert check" in w for w in load_config().warnings())
+
+
+# ----------------------------------------------------------------------------- gymnasium.Env
+
+
+@pytest.mark.parametrize("task", ["metaworld/reach-v3", "microwave"])
+def test_pbrs_env_passes_gymnasiums_env_checker(task):
+    from gymnasium.utils.env_checker import check_env
+
+    from common.gym_env import PBRSEnv
+
+    env = PBRSEnv(task, goal="Reach the goal." if "/" in task else None, render_mode="rgb_array", image_size=32)
+    try:
+        check_env(env, skip_render_check=False)
+        obs, info = env.reset(seed=1)
+        assert env.observation_space.contains(obs) and set(info) >= {"truth", "success", "goal"}
+        frame = env.render()
+        assert frame.shape == (32, 32, 3) and frame.dtype == np.uint8 and frame.std() > 5
+        obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
+        assert reward in (0.0, 1.0) and terminated is False and truncated is False and "dense_reward" in info
+    finally:
+        env.close()
+
+
+@pytest.mark.parametrize("task", ["drawer-open", "light-switch"])
+def test_reset_with_a_seed_is_reproducible(task):
+    from common.gym_env import PBRSEnv
+
+    def episode(env, seed, n=15):
+        obs, info = env.reset(seed=seed)
+        out = [obs]
+        for _ in range(n):
+            out.append(env.step(env.expert_action(out[-1]))[0])
+        return np.stack(out), info["truth"]
+
+    a, b = PBRSEnv(task), PBRSEnv(task)       # two envs made alike: the same episode from the same seed
+    try:
+        first, truth = episode(a, 5)
+        episode(a, None)                                       # an unseeded episode between
+        again, truth_again = episode(a, 5)
+        other_env, _ = episode(b, 5)
+        np.testing.assert_array_equal(first, again)
+        np.testing.assert_array_equal(first, other_env)
+        assert truth == truth_again
+        different, _ = episode(a, 6)
+        assert not np.array_equal(first, different)
+    finally:
+        a.close()
+        b.close()
+
+
+def test_pbrs_env_with_standard_wrappers():
+    import gymnasium as gym
+
+    import common.gym_env  # noqa: F401 — registers PBRS/Task-v0
+
+    env = gym.wrappers.RecordEpisodeStatistics(
+        gym.make("PBRS/Task-v0", task="button-press", render_mode="rgb_array", image_size=32, image_in_info=True))
+    try:
+        obs, info = env.reset(seed=0)
+        assert info["image"].shape == (32, 32, 3) and info["goal"] == "Press a button."
+        for t in range(500):
+            obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
+            if truncated:
+                break
+        assert t == 499 and not terminated and info["episode"]["l"] == 500
+    finally:
+        env.close()
