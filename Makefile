@@ -18,7 +18,7 @@ PROFILE_ARG := $(if $(PROFILE),--profile $(PROFILE)) $(if $(DRY_RUN),--dry-run)
 
 export MUJOCO_GL ?= egl
 
-.PHONY: up down router credentials test test-fast smoke experiment plot label-study show-labels bench bench-system bench-learner bench-relabel bench-labeler labeler install clean
+.PHONY: tasks tasks-check up down router credentials test test-fast smoke experiment plot label-study show-labels bench bench-system bench-learner bench-relabel bench-labeler labeler install clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -59,6 +59,15 @@ experiment: $(STAMP)
 
 plot: $(STAMP)
 	$(PY) -m experiments.report runs/$(EXP)
+
+# Every task: family, goal text (or "needs env.goal"), its oracle rule and whether it passed the expert check.
+tasks: $(STAMP)
+	@$(PY) -m common.tasks
+
+# The expert check of every Meta-World v3 task outside the paper's four (or TASKS="reach-v3 push-v3"):
+# picks each task's oracle rule and writes common/metaworld_oracle_check.json (a few minutes on a CPU)
+tasks-check: $(STAMP)
+	$(PY) -m common.tasks --check $(TASKS)
 
 test: $(STAMP)
 	$(PY) -m pytest -q

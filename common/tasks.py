@@ -175,9 +175,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.check is None:
         rows = listing()
         width = max(len(r[0]) for r in rows)
-        print(f"{'task':{width}}  {'family':9}  {'oracle rule: expert check':44}  goal")
+        print(f"{'task':{width}}  {'family':9}  {'oracle rule: expert check':54}  goal")
         for task, family, goal, check in rows:
-            print(f"{task:{width}}  {family:9}  {check:44}  {goal}")
+            print(f"{task:{width}}  {family:9}  {check:54}  {goal}")
         print(f"\n{len(rows)} tasks. A task outside the paper's table needs env.goal=\"<the goal in one sentence>\". "
               f"Expert check: make tasks-check ({os.path.relpath(ORACLE_CHECK_TABLE)}; default rule "
               f"{GENERIC_METAWORLD_RULE} where none is stored).")

@@ -267,3 +267,11 @@ def test_pbrs_env_with_standard_wrappers():
         assert t == 499 and not terminated and info["episode"]["l"] == 500
     finally:
         env.close()
+
+
+def test_a_generic_metaworld_task_gets_the_metaworld_prompt_without_a_warning(caplog):
+    from common.vlm.prompts import PromptLibrary, get_template
+
+    with caplog.at_level("WARNING", logger="labeler.prompts"):
+        template = PromptLibrary().template_for("metaworld/reach-v3")
+    assert template == get_template("metaworld") and not caplog.records
