@@ -86,7 +86,7 @@ class EnvSettings(_Section):
     # paper: Meta-World's current 18-d frame ("Each observation is 18-dimensional"); full: its 39-d
     # vector (adds the previous frame and the goal position). Franka Kitchen: 59-d either way.
     observation: Literal["paper", "full"] = "paper"
-    # the goal in one sentence, for a task outside the paper's table (metaworld/<name>-v3): what the VLM is
+    # the goal in one sentence, for a task outside the paper's table (metaworld-<name>-v3): what the VLM is
     # asked about. Empty: the paper's goal text, which a task outside its table lacks (an error).
     goal: str = ""
 
@@ -273,7 +273,7 @@ class Config(_Section):
             raise ValueError(str(e)) from None
         except ValueError as e:
             raise ValueError(f"env.goal: {e}") from None
-        if spec.name != self.env.task:       # metaworld/button-press-v3 is the paper's button-press
+        if spec.name != self.env.task:       # metaworld-button-press-v3 is the paper's button-press
             object.__setattr__(self.env, "task", spec.name)
         # The paper's per-family and per-method values, wherever the user did not set the field.
         if spec.family == "kitchen":

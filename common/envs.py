@@ -73,7 +73,7 @@ FAMILIES = tuple(RULES_BY_FAMILY)
 
 @dataclass(frozen=True)
 class TaskSpec:
-    name: str                 # e.g. "button-press", or "metaworld/reach-v3" (any Meta-World v3 task)
+    name: str                 # e.g. "button-press", or "metaworld-reach-v3" (any Meta-World v3 task)
     family: str               # "metaworld" | "kitchen"
     goal: str | None          # the paper's goal description (appendix table), verbatim; or env.goal; None: not given
     episode_steps: int        # 500 Meta-World, 280 Kitchen (Sec. Environments)
@@ -115,7 +115,7 @@ TASKS: dict[str, TaskSpec] = {t.name: t for t in (
 )}
 
 # Every Meta-World v3 task (metaworld.env_dict.ALL_V3_ENVIRONMENTS; tests/test_tasks.py checks the
-# list against the installed Meta-World), named ``metaworld/<name>-v3``.
+# list against the installed Meta-World), named ``metaworld-<name>-v3`` (``metaworld/<name>-v3`` reads the same).
 METAWORLD_V3 = (
     "assembly", "basketball", "bin-picking", "box-close", "button-press-topdown",
     "button-press-topdown-wall", "button-press", "button-press-wall", "coffee-button", "coffee-pull",
@@ -127,7 +127,8 @@ METAWORLD_V3 = (
     "stick-push", "stick-pull", "push", "push-wall", "push-back", "reach", "reach-wall",
     "shelf-place", "sweep-into", "sweep", "window-open", "window-close",
 )
-METAWORLD_PREFIX = "metaworld/"
+METAWORLD_PREFIX = "metaworld-"          # the name: it is safe in run names, folders and key expressions
+METAWORLD_ALIAS_PREFIX = "metaworld/"    # accepted as well, and read as metaworld-<name>-v3
 # The oracle's rule for a Meta-World task outside the paper's four: the one the expert check
 # (``python -m experiments.oracle_check``) chose and stored in common/metaworld_oracle_check.json,
 # or, for a task it has not checked, the env's own reported distance ("mw-reported").
@@ -182,20 +183,30 @@ class MissingGoal(ValueError):
     """A task with no goal text in the paper's table, and none given (env.goal)."""
 
 
+def _metaworld_rest(name: str) -> str | None:
+    """"metaworld-reach-v3" (or "metaworld/reach-v3") -> "reach-v3"; None without the prefix."""
+    for prefix in (METAWORLD_PREFIX, METAWORLD_ALIAS_PREFIX):
+        if name.startswith(prefix):
+            return name[len(prefix):]
+    return None
+
+
 def _metaworld_name(name: str) -> str | None:
-    """"metaworld/reach-v3" -> "reach"; None when ``name`` is not a Meta-World v3 task."""
-    if not name.startswith(METAWORLD_PREFIX) or not name.endswith("-v3"):
+    """"metaworld-reach-v3" -> "reach"; None when ``name`` is not a Meta-World v3 task."""
+    rest = _metaworld_rest(name)
+    if rest is None or not rest.endswith("-v3"):
         return None
-    base = name[len(METAWORLD_PREFIX):-len("-v3")]
+    base = rest[:-len("-v3")]
     return base if base in METAWORLD_V3 else None
 
 
 def task_spec(name: str, goal: str | None = None, *, require_goal: bool = False) -> TaskSpec:
-    """The task ``name``: one of the paper's seven (``TASKS``) or ``metaworld/<name>-v3``.
+    """The task ``name``: one of the paper's seven (``TASKS``) or ``metaworld-<name>-v3`` (also
+    written ``metaworld/<name>-v3``; the spec's name is the first form).
 
     ``goal`` replaces the goal text (a task outside the paper's table has none of its own);
     ``require_goal``: a task left without goal text is an error (``MissingGoal``) — a run needs one,
-    its labeler asks the VLM about it. ``metaworld/<one of the paper's four>-v3`` is that task itself."""
+    its labeler asks the VLM about it. ``metaworld-<one of the paper's four>-v3`` is that task itself."""
     if goal is not None and (not isinstance(goal, str) or not goal.strip()):
         raise ValueError(f"env.goal must be a sentence, got {goal!r}")
     if not isinstance(name, str):
@@ -205,8 +216,8 @@ def task_spec(name: str, goal: str | None = None, *, require_goal: bool = False)
         base = _metaworld_name(name)
         if base is None:
             hint = ""
-            if name.startswith(METAWORLD_PREFIX):
-                rest = name[len(METAWORLD_PREFIX):]
+            rest = _metaworld_rest(name)
+            if rest is not None:
                 hint = (f" (no Meta-World v3 task {rest!r})" if rest.endswith("-v3")
                         else f" (Meta-World tasks are named {METAWORLD_PREFIX}<name>-v3)")
             raise UnknownTask(f"unknown task {name!r}{hint}; {naming_help()}")
@@ -214,7 +225,7 @@ def task_spec(name: str, goal: str | None = None, *, require_goal: bool = False)
         if spec is None:
             row = oracle_check_table().get(f"{base}-v3")
             rule = row["rule"] if row and row.get("rule") else GENERIC_METAWORLD_RULE
-            spec = _metaworld(name, None, rule, env_name=f"{base}-v3")
+            spec = _metaworld(METAWORLD_PREFIX + f"{base}-v3", None, rule, env_name=f"{base}-v3")
     if goal is not None:
         spec = replace(spec, goal=goal.strip())
     if require_goal and not spec.goal:

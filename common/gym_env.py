@@ -1,7 +1,7 @@
 """``PBRSEnv``: a task of this project as a standard ``gymnasium.Env``.
 
     from common.gym_env import PBRSEnv
-    env = PBRSEnv("metaworld/reach-v3", goal="Reach the red goal.", render_mode="rgb_array")
+    env = PBRSEnv("metaworld-reach-v3", goal="Reach the red goal.", render_mode="rgb_array")
     obs, info = env.reset(seed=0)                  # the same seed, the same episode
     obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
     frame = env.render()                           # (image_size, image_size, 3) uint8, markers hidden

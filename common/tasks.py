@@ -6,7 +6,7 @@
     python -m common.tasks --check reach-v3 push-v3      # ... of these only (the table's other rows stay)
 
 Naming: the paper's seven by name (``button-press`` … ``top-burner``); any Meta-World v3 task as
-``metaworld/<name>-v3`` (``metaworld/button-press-v3`` is the paper's ``button-press``). A task
+``metaworld-<name>-v3`` (``metaworld-button-press-v3`` is the paper's ``button-press``). A task
 outside the paper's goal table needs ``env.goal="…"``.
 
 The expert check (``check_task``): Meta-World's scripted policy for the task

@@ -1,4 +1,4 @@
-"""Tasks by name (metaworld/<name>-v3 + env.goal), ground-truth rules named per task (no fallback),
+"""Tasks by name (metaworld-<name>-v3 + env.goal), ground-truth rules named per task (no fallback),
 the expert check that picks a Meta-World task's rule, `make tasks`, and PBRSEnv (gymnasium.Env)."""
 
 import os
@@ -34,7 +34,7 @@ def test_every_task_names_its_ground_truth_rule():
                 "top-burner": "kitchen-joints"}
     assert {n: s.truth_rule for n, s in TASKS.items()} == expected
     for base in METAWORLD_V3:
-        spec = task_spec(f"metaworld/{base}-v3")
+        spec = task_spec(f"metaworld-{base}-v3")
         assert spec.truth_rule in RULES_BY_FAMILY["metaworld"] and spec.truth_rule in TRUTH_RULES
         assert spec.env_name == f"{base}-v3" and spec.family == "metaworld"
 
@@ -57,32 +57,36 @@ def test_an_unknown_rule_or_family_is_an_error_not_a_guess():
 
 
 def test_unknown_names_stop_with_the_choices_and_how_to_name_metaworld():
-    for bad in ("kettle", "metaworld/reach", "metaworld/kettle-v3", "fetch/reach-v1", 3):
+    for bad in ("kettle", "metaworld-reach", "metaworld-kettle-v3", "metaworld/kettle-v3", "fetch/reach-v1", 3):
         with pytest.raises(UnknownTask) as info:
             task_spec(bad)
         message = str(info.value)
-        assert repr(bad) in message and "metaworld/<name>-v3" in message and "env.goal" in message
+        assert repr(bad) in message and "metaworld-<name>-v3" in message and "env.goal" in message
         assert all(name in message for name in TASKS)
-    assert "no Meta-World v3 task 'kettle-v3'" in str(pytest.raises(UnknownTask, task_spec, "metaworld/kettle-v3").value)
+    assert "no Meta-World v3 task 'kettle-v3'" in str(pytest.raises(UnknownTask, task_spec, "metaworld-kettle-v3").value)
 
 
 def test_a_task_outside_the_papers_table_needs_a_goal():
     from common.config import ConfigError, load_config
 
-    assert task_spec("metaworld/reach-v3").goal is None
+    assert task_spec("metaworld-reach-v3").goal is None
     with pytest.raises(MissingGoal, match='env.goal="'):
-        task_spec("metaworld/reach-v3", require_goal=True)
-    assert task_spec("metaworld/reach-v3", "Reach the goal.", require_goal=True).goal == "Reach the goal."
+        task_spec("metaworld-reach-v3", require_goal=True)
+    assert task_spec("metaworld-reach-v3", "Reach the goal.", require_goal=True).goal == "Reach the goal."
     with pytest.raises(ValueError, match="sentence"):
-        task_spec("metaworld/reach-v3", "  ")
+        task_spec("metaworld-reach-v3", "  ")
     with pytest.raises(ConfigError, match="env.goal"):
-        load_config(overrides=["env.task=metaworld/reach-v3"])
-    cfg = load_config(overrides=["env.task=metaworld/reach-v3", "env.goal=Reach the goal."])
-    assert cfg.env.task == "metaworld/reach-v3" and cfg.env.goal == "Reach the goal."
+        load_config(overrides=["env.task=metaworld-reach-v3"])
+    cfg = load_config(overrides=["env.task=metaworld-reach-v3", "env.goal=Reach the goal."])
+    assert cfg.env.task == "metaworld-reach-v3" and cfg.env.goal == "Reach the goal."
+    # "metaworld/<name>-v3" reads as metaworld-<name>-v3, the name a run (its folder, its run name) carries
+    assert task_spec("metaworld/reach-v3").name == "metaworld-reach-v3"
+    assert load_config(overrides=["env.task=metaworld/reach-v3", "env.goal=Reach it."]).env.task == "metaworld-reach-v3"
     # the paper's four by their Meta-World names are the paper's tasks
     assert task_spec("metaworld/door-open-v3") is TASKS["door-open"]
-    assert load_config(overrides=["env.task=metaworld/door-open-v3"]).env.task == "door-open"
-    with pytest.raises(ConfigError, match="metaworld/<name>-v3"):
+    assert task_spec("metaworld-door-open-v3") is TASKS["door-open"]
+    assert load_config(overrides=["env.task=metaworld-door-open-v3"]).env.task == "door-open"
+    with pytest.raises(ConfigError, match="metaworld-<name>-v3"):
         load_config(overrides=["env.task=kettle"])
 
 
@@ -90,7 +94,7 @@ def test_a_task_outside_the_papers_table_needs_a_goal():
 
 
 def test_generic_metaworld_task_has_the_papers_episode_structure():
-    env = TaskEnv("metaworld/reach-v3", image_size=16, seed=0, render=False)
+    env = TaskEnv("metaworld-reach-v3", image_size=16, seed=0, render=False)
     try:
         assert (env.obs_dim, env.act_dim, env.spec.episode_steps) == (18, 4, 500)
         u = env._env.u
@@ -151,7 +155,7 @@ def test_expert_check_on_tasks_outside_the_papers_four(env_name):
     assert best["object_agreement"] >= PASS_AGREEMENT and best["object_pairs"] >= 100
     stored = oracle_check_table()[env_name]
     assert stored["rule"] == row["rule"] and stored["passed"]
-    assert task_spec(f"metaworld/{env_name}").truth_rule == row["rule"]
+    assert task_spec(f"metaworld-{env_name}").truth_rule == row["rule"]
 
 
 def test_a_degenerate_reported_distance_is_passed_over_by_the_check():
@@ -185,7 +189,7 @@ def test_make_tasks_lists_every_task(capsys):
         assert name in out
     for base in METAWORLD_V3:
         if base not in TASKS:
-            assert f"metaworld/{base}-v3" in out
+            assert f"metaworld-{base}-v3" in out
     assert "needs env.goal" in out and "Press a button." in out
 
 
@@ -194,7 +198,7 @@ def test_config_warns_when_the_oracle_rule_is_unchecked_or_failed(monkeypatch):
     from common.config import load_config
 
     monkeypatch.setattr(envs, "oracle_check_table", lambda: {"reach-v3": {"rule": "mw-reported", "passed": False}})
-    cfg = load_config(overrides=["env.task=metaworld/reach-v3", "env.goal=Reach the goal."])
+    cfg = load_config(overrides=["env.task=metaworld-reach-v3", "env.goal=Reach the goal."])
     assert any("failed the expert check" in w for w in cfg.warnings())
     monkeypatch.setattr(envs, "oracle_check_table", lambda: {})
     assert any("not checked" in w for w in cfg.warnings())
@@ -204,13 +208,13 @@ def test_config_warns_when_the_oracle_rule_is_unchecked_or_failed(monkeypatch):
 # ----------------------------------------------------------------------------- gymnasium.Env
 
 
-@pytest.mark.parametrize("task", ["metaworld/reach-v3", "microwave"])
+@pytest.mark.parametrize("task", ["metaworld-reach-v3", "microwave"])
 def test_pbrs_env_passes_gymnasiums_env_checker(task):
     from gymnasium.utils.env_checker import check_env
 
     from common.gym_env import PBRSEnv
 
-    env = PBRSEnv(task, goal="Reach the goal." if "/" in task else None, render_mode="rgb_array", image_size=32)
+    env = PBRSEnv(task, goal="Reach the goal." if task.startswith("metaworld") else None, render_mode="rgb_array", image_size=32)
     try:
         check_env(env, skip_render_check=False)
         obs, info = env.reset(seed=1)
@@ -273,5 +277,5 @@ def test_a_generic_metaworld_task_gets_the_metaworld_prompt_without_a_warning(ca
     from common.vlm.prompts import PromptLibrary, get_template
 
     with caplog.at_level("WARNING", logger="labeler.prompts"):
-        template = PromptLibrary().template_for("metaworld/reach-v3")
+        template = PromptLibrary().template_for("metaworld-reach-v3")
     assert template == get_template("metaworld") and not caplog.records
