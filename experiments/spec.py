@@ -133,7 +133,7 @@ def load_spec(path: str | Path) -> Spec:
     seeds = raw["seeds"]
     seeds = list(range(seeds)) if isinstance(seeds, int) else list(seeds)
     spec = Spec(name=str(raw.get("name") or path.stem), profile=str(raw.get("profile", "paper")),
-                budget=int(raw["budget"]), tasks=list(_as_list(raw["tasks"])), methods=list(_as_list(raw["methods"])),
+                budget=int(raw["budget"]), tasks=[_task_name(t) for t in _as_list(raw["tasks"])], methods=list(_as_list(raw["methods"])),
                 seeds=[int(s) for s in seeds], axes={k: list(_as_list(v)) for k, v in (raw.get("axes") or {}).items()},
                 overrides=dict(raw.get("overrides") or {}), labeler=dict(raw.get("labeler") or {"backend": "oracle"}),
                 parallel=raw.get("parallel"), slurm=dict(raw.get("slurm") or {}), notes=str(raw.get("notes", "")),
@@ -158,6 +158,17 @@ def check(spec: Spec) -> None:
             spec.config(cell, 1.0)
         except ConfigError as e:
             raise SpecError(f"cell {cell.label()}: {e}") from None
+
+
+def _task_name(task: Any) -> Any:
+    """A task as a run names it: metaworld/<name>-v3 is metaworld-<name>-v3 (a cell's folder is
+    <task>/<method>/...). An unknown name is left for ``check`` to report."""
+    from common.envs import UnknownTask, task_spec
+
+    try:
+        return task_spec(task).name
+    except UnknownTask:
+        return task
 
 
 def _as_list(v: Any) -> list:

@@ -279,3 +279,14 @@ def test_a_generic_metaworld_task_gets_the_metaworld_prompt_without_a_warning(ca
     with caplog.at_level("WARNING", logger="labeler.prompts"):
         template = PromptLibrary().template_for("metaworld-reach-v3")
     assert template == get_template("metaworld") and not caplog.records
+
+
+def test_an_experiment_names_a_metaworld_cell_folder_without_a_slash(tmp_path):
+    from experiments.spec import load_spec
+
+    path = tmp_path / "mw.yaml"
+    path.write_text("budget: 1000\ntasks: [metaworld/reach-v3, button-press]\nmethods: [sparse]\nseeds: 1\n"
+                    "profile: cpu\noverrides: {env.goal: Reach the red target.}\n")
+    spec = load_spec(path)
+    assert spec.tasks == ["metaworld-reach-v3", "button-press"]
+    assert [str(c.path) for c in spec.cells()] == ["metaworld-reach-v3/sparse/seed-0", "button-press/sparse/seed-0"]
