@@ -1,4 +1,11 @@
-"""The seven tasks of the paper behind one small interface: ``TaskEnv``.
+"""The seven tasks of the paper, and any Meta-World v3 task, behind one small interface: ``TaskEnv``
+(``common.gym_env.PBRSEnv`` is the same as a ``gymnasium.Env``).
+
+Naming: the paper's seven by name (``TASKS``); any Meta-World v3 task as ``metaworld-<name>-v3``
+(``metaworld/<name>-v3`` reads the same; ``METAWORLD_V3``), which needs a goal text (``env.goal``)
+unless it is one of the paper's four. Every task names its oracle's ground-truth rule
+(``TaskSpec.truth_rule``, one of ``TRUTH_RULES``); a Meta-World task outside the paper's four takes
+the rule the expert check stored (``common.tasks``, ``common/metaworld_oracle_check.json``).
 
 Meta-World v3 (button-press, window-open, drawer-open, door-open) and Franka Kitchen
 (microwave, light-switch, top-burner = the top-left knob) with the paper's episode structure
