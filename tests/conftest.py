@@ -41,6 +41,24 @@ def task_envs():
         env.close()
 
 
+def raw_client(endpoint: str, user: str | None = None, password: str | None = None, *, timeout_ms: int = 1000):
+    """A bare Zenoh client session to ``endpoint`` (no Bus, no role), logged in as ``user`` when given: what an
+    outsider on the network can open. Raises zenoh.ZError when the router refuses it."""
+    import json
+
+    import zenoh
+
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"client"')
+    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    conf.insert_json5("connect/timeout_ms", str(timeout_ms))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    if user is not None:
+        conf.insert_json5("transport/auth/usrpwd/user", json.dumps(user))
+        conf.insert_json5("transport/auth/usrpwd/password", json.dumps(password))
+    return zenoh.open(conf)
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

@@ -14,7 +14,7 @@ from common.config import ConfigError, ZenohSettings, load_config
 from common.messages import Control, RunInfo, Weights, encode
 from common.runtime import ServiceFailure
 from common.transport import Bus, zenoh_config
-from tests.conftest import free_port, wait_for
+from tests.conftest import free_port, raw_client, wait_for
 
 RUN = "r1"
 PRODUCE = {acl.PUBSUB: [("put", "ingress")], acl.QUERY: [("declare_queryable", "ingress"), ("reply", "ingress")],
@@ -199,15 +199,7 @@ def secure_router(creds):
 
 
 def _client(endpoint: str, user: str | None = None, password: str | None = None) -> zenoh.Session:
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"client"')
-    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
-    conf.insert_json5("connect/timeout_ms", "1000")
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    if user is not None:
-        conf.insert_json5("transport/auth/usrpwd/user", json.dumps(user))
-        conf.insert_json5("transport/auth/usrpwd/password", json.dumps(password))
-    return zenoh.open(conf)
+    return raw_client(endpoint, user, password)
 
 
 def test_without_credentials_the_default_still_connects(zenoh_router):

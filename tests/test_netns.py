@@ -36,7 +36,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.conftest import metric_values
+from tests.conftest import metric_values, raw_client
 
 ROOT = Path(__file__).resolve().parent.parent
 pytestmark = pytest.mark.system
@@ -371,15 +371,7 @@ def _intrude(endpoint: str, actor_json: str, run: str, out: str, budget: str) ->
     from common.messages import Control, Credit, Metrics, Weights, encode
 
     def client(user: str | None = None, password: str | None = None) -> zenoh.Session:
-        conf = zenoh.Config()
-        conf.insert_json5("mode", '"client"')
-        conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
-        conf.insert_json5("connect/timeout_ms", "3000")
-        conf.insert_json5("scouting/multicast/enabled", "false")
-        if user is not None:
-            conf.insert_json5("transport/auth/usrpwd/user", json.dumps(user))
-            conf.insert_json5("transport/auth/usrpwd/password", json.dumps(password))
-        return zenoh.open(conf)
+        return raw_client(endpoint, user, password, timeout_ms=3000)
 
     result: dict = {}
     try:
