@@ -142,7 +142,13 @@ class BudgetClock:
     once the launcher restarted the learner or its token went away), and only if its ``env_steps`` fit
     in the chunks acknowledged so far: every acknowledged chunk holds ``chunk_steps`` env steps, and
     each stream (and each actor not yet acknowledged) may have at most ``max_unacked`` more ingested but
-    not acknowledged. A Credit claiming more is ignored and counted."""
+    not acknowledged. A Credit claiming more is ignored and counted.
+
+    A learner that resumes from its checkpoint (restarted by this launcher, or a whole run resumed by a
+    new launcher, as an experiment cell is) starts from the env steps it had reached, which streams no
+    longer in its acknowledgements delivered: the first Credit of each learner incarnation is its
+    starting point (``base``: what it claims beyond the acknowledgements), and from then on it may grow
+    only as its acknowledged chunks do."""
 
     def __init__(self, budget: int, chunk_steps: int, max_unacked: int, actors: int):
         self.budget, self.chunk_steps, self.max_unacked, self.actors = budget, chunk_steps, max_unacked, actors
@@ -150,6 +156,7 @@ class BudgetClock:
         self.acked: dict[str, int] = {}       # stream -> highest chunk acknowledged, over the learner's Credits
         self.pins = Pins()
         self.ignored = 0
+        self.base, self.base_incarnation = 0, None   # env steps the followed learner resumed with, beyond its acks
 
     def capacity(self, acked: dict[str, int]) -> int:
         """The most env steps a learner can have ingested with these acknowledgements."""
@@ -163,9 +170,12 @@ class BudgetClock:
             acked = dict(self.acked)
             for stream, seq in c.acked.items():
                 acked[stream] = max(acked.get(stream, -1), seq)
-            if c.env_steps > self.capacity(acked):
+            if c.incarnation != self.base_incarnation:      # this learner's first Credit: where it resumed
+                self.base, self.base_incarnation = max(0, c.env_steps - self.capacity(acked)), c.incarnation
+            if c.env_steps > self.base + self.capacity(acked):
                 problem = (f"credit of {c.env_steps} env steps: its {len(c.acked)} streams' acknowledged chunks "
-                           f"hold at most {self.capacity(acked)}")
+                           f"hold at most {self.capacity(acked)}"
+                           + (f" beyond the {self.base} it resumed with" if self.base else ""))
         if problem is not None:
             self.ignored += 1
             return problem

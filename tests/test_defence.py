@@ -225,6 +225,15 @@ def test_the_budget_counts_only_what_the_learners_acknowledged_chunks_can_hold()
     assert clock.env_steps == 300
     assert clock.offer(Credit(acked={"actor-0/b": 19}, env_steps=1200, updates=5, incarnation="L2")) is None
     assert clock.env_steps == 1000                         # capped at the budget
+    # a whole run resumed by a new launcher: the learner restored 600 env steps whose streams are gone; its
+    # first Credit is its starting point, and after it only what new acknowledgements hold
+    clock = BudgetClock(budget=2000, chunk_steps=50, max_unacked=2, actors=1)
+    assert clock.offer(Credit(acked={}, env_steps=600, updates=50, incarnation="L3")) is None
+    assert clock.offer(Credit(acked={"actor-0/c": 1}, env_steps=700, updates=60, incarnation="L3")) is None
+    assert clock.env_steps == 700
+    assert "beyond the 500 it resumed with" in clock.offer(
+        Credit(acked={"actor-0/c": 2}, env_steps=10**6, updates=60, incarnation="L3"))
+    assert clock.env_steps == 700
 
 
 def test_forged_metrics_never_reach_the_summary(tmp_path):
