@@ -4,6 +4,8 @@
     profile: paper                   # the config profile every cell starts from
     budget: 1000000                  # run.steps of every cell (× --scale)
     tasks: [button-press, door-open]
+    goals:                           # optional: env.goal per task — required for a task outside the paper's table
+      metaworld-coffee-button-v3: "Press the button on the coffee machine."
     methods: [sparse, dense, rl-vlm-f, vlm-pbrs]
     seeds: 5                         # a count (0..n-1) or a list
     axes:                            # optional: any config field → values; cells are their product
@@ -34,8 +36,8 @@ import yaml
 from common.config import Config, ConfigError, load_config, read_yaml_mapping
 from common.methods import METHODS
 
-SPEC_KEYS = {"name", "profile", "budget", "tasks", "methods", "seeds", "axes", "overrides", "labeler", "parallel",
-             "slurm", "notes"}
+SPEC_KEYS = {"name", "profile", "budget", "tasks", "goals", "methods", "seeds", "axes", "overrides", "labeler",
+             "parallel", "slurm", "notes"}
 
 
 class SpecError(ValueError):
@@ -70,6 +72,7 @@ class Spec:
     methods: list[str]
     seeds: list[int]
     axes: dict[str, list[Any]] = field(default_factory=dict)
+    goals: dict[str, str] = field(default_factory=dict)   # task -> env.goal of its cells
     overrides: dict[str, Any] = field(default_factory=dict)
     labeler: dict[str, Any] = field(default_factory=lambda: {"backend": "oracle"})
     parallel: int | None = None
@@ -91,6 +94,8 @@ class Spec:
         """The ``section.field=value`` overrides that make ``cell``'s config (from the profile)."""
         out = [f"{k}={_yaml(v)}" for k, v in self.overrides.items()]
         out += [f"labeler.{k}={_yaml(v)}" for k, v in self.labeler.items()]
+        if cell.task in self.goals:
+            out.append(f"env.goal={self.goals[cell.task]}")
         out += [f"env.task={cell.task}", f"run.method={cell.method}", f"run.seed={cell.seed}",
                 f"run.steps={scaled(self.budget, scale)}"]
         out += [f"{k}={_yaml(v)}" for k, v in cell.axes]
@@ -132,9 +137,13 @@ def load_spec(path: str | Path) -> Spec:
             raise SpecError(f"{path}: {need} is missing")
     seeds = raw["seeds"]
     seeds = list(range(seeds)) if isinstance(seeds, int) else list(seeds)
+    goals = raw.get("goals") or {}
+    if not isinstance(goals, dict) or not all(isinstance(g, str) and g.strip() for g in goals.values()):
+        raise SpecError(f"{path}: goals is a mapping task -> goal sentence (non-empty text)")
     spec = Spec(name=str(raw.get("name") or path.stem), profile=str(raw.get("profile", "paper")),
                 budget=int(raw["budget"]), tasks=[_task_name(t) for t in _as_list(raw["tasks"])], methods=list(_as_list(raw["methods"])),
                 seeds=[int(s) for s in seeds], axes={k: list(_as_list(v)) for k, v in (raw.get("axes") or {}).items()},
+                goals={_task_name(t): g.strip() for t, g in goals.items()},
                 overrides=dict(raw.get("overrides") or {}), labeler=dict(raw.get("labeler") or {"backend": "oracle"}),
                 parallel=raw.get("parallel"), slurm=dict(raw.get("slurm") or {}), notes=str(raw.get("notes", "")),
                 source=str(path))
@@ -153,6 +162,11 @@ def check(spec: Spec) -> None:
     for key, values in spec.axes.items():
         if not values:
             raise SpecError(f"axes.{key}: no values")
+    stray = sorted(set(spec.goals) - set(spec.tasks))
+    if stray:
+        raise SpecError(f"goals: {', '.join(stray)} not among the spec's tasks ({', '.join(spec.tasks)})")
+    if any(k.startswith("env.goal") for k in [*spec.axes, *spec.overrides]) and spec.goals:
+        raise SpecError("env.goal is set both in goals and in axes/overrides: give it once")
     for cell in spec.cells():
         try:
             spec.config(cell, 1.0)

@@ -51,10 +51,21 @@ def test_cells_are_the_product_and_name_their_folders(tmp_path):
     ({"tasks": ["no-such-task"]}, "no-such-task"),
     ({"seeds": [1, 1]}, "repeat"),
     ({"budgett": 5}, "unknown field"),
+    ({"tasks": ["metaworld-reach-v3"]}, "env.goal"),                       # outside the paper's table: no goal text
+    ({"goals": {"door-open": "Open the door."}}, "not among the spec's tasks"),
+    ({"goals": {"button-press": ""}}, "goal sentence"),
 ])
 def test_a_bad_spec_is_refused_naming_the_field(tmp_path, fields, match):
     with pytest.raises(SpecError, match=match):
         load_spec(_spec(tmp_path, **fields))
+
+
+def test_goals_give_each_task_its_cells_env_goal(tmp_path):
+    spec = load_spec(_spec(tmp_path, tasks=["button-press", "metaworld/reach-v3"],
+                           goals={"metaworld/reach-v3": "Move the gripper to the goal. "}))
+    assert spec.goals == {"metaworld-reach-v3": "Move the gripper to the goal."}
+    by_task = {c.task: spec.config(c, 1.0).env.goal for c in spec.cells()}
+    assert by_task == {"button-press": "", "metaworld-reach-v3": "Move the gripper to the goal."}
 
 
 def test_every_shipped_spec_loads():
