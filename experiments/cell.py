@@ -171,7 +171,7 @@ def _attempt(spec: Spec, cell: Cell, scale: float, folder: Path, info_path: Path
     info_path.write_text(json.dumps(info, indent=2))
     cfg_path = folder / "cell.yaml"          # the cell's whole config; the launcher copies it to config.yaml
     dump_config(cfg, cfg_path)
-    cmd = [sys.executable, "-m", "services.up", "--profile", "paper", "--config", str(cfg_path)]
+    cmd = [sys.executable, "-m", "services.up", "--profile", spec.profile, "--config", str(cfg_path)]
     proc = subprocess.Popen(cmd, cwd=ROOT, env=dict(os.environ, PYTHONUNBUFFERED="1"), preexec_fn=die_with_parent)
     asked_to_stop = []
 

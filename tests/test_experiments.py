@@ -112,6 +112,7 @@ def test_tiny_experiment_killed_and_resumed(tmp_path):
     for f in folders:
         s = json.loads((f / "summary.json").read_text())
         assert s["status"] == "ok" and s["env_steps"] == 600, (f, s)
+        assert s["profile"] == spec.profile == "smoke"       # the summary names the profile the cell was made from
     for f in done_before:
         assert _attempts(f) == 1, f                         # a finished cell is not run again
     resumed = [f for f in pbrs if f not in done_before]
