@@ -89,6 +89,20 @@ class EnvSettings(_Section):
     # the goal in one sentence, for a task outside the paper's table (metaworld-<name>-v3): what the VLM is
     # asked about. Empty: the paper's goal text, which a task outside its table lacks (an error).
     goal: str = ""
+    # episode length: 0 is the task's own (500 Meta-World, 280 Kitchen, 50 Fetch); a user's env must give it
+    episode_steps: int = Field(0, ge=0)
+    camera: str = ""            # a camera of the MuJoCo model by name; empty: the family's fixed one (common/envs.py)
+    obs_bound: float = Field(0.0, ge=0)   # |state| an actor may send (common/provenance.py); 0: the task table's
+    # --- a user's own Gymnasium env (env.task=user; common/user_env.py, README "Bring your own task") ---
+    id: str = ""                # a registered Gymnasium id (module:Id-v0 imports the module registering it)
+    entry_point: str = ""       # or module:Class
+    kwargs: dict[str, Any] = {}  # passed to gymnasium.make / the class
+    success: str = ""           # module:function, success(env, obs, info) -> bool (empty: info["is_success"/"success"])
+    truth: str = ""             # module:function, truth(env, obs, info) -> (obj_to_goal, grip_to_obj); empty: no oracle
+    # the policy's state and action sizes: `make up` measures a user's env once before any service starts and
+    # writes them here (given ones must match); 0: not measured yet. Other tasks: from the task table
+    observation_dim: int = Field(0, ge=0)
+    action_dim: int = Field(0, ge=0)
 
 
 class ActorSettings(_Section):
@@ -268,11 +282,23 @@ class Config(_Section):
         from common.envs import MissingGoal, UnknownTask, task_spec  # envs imports heavy modules lazily
 
         try:
-            spec = task_spec(self.env.task, self.env.goal or None, require_goal=True)
+            if self.env.id or self.env.entry_point:
+                if "task" not in self.env.model_fields_set:     # env.id alone: the task is the user's own
+                    object.__setattr__(self.env, "task", "user")
+            else:
+                task_spec(self.env.task, self.env.goal or None, require_goal=True)
+            spec = self.task_spec()
         except (UnknownTask, MissingGoal) as e:
             raise ValueError(str(e)) from None
         except ValueError as e:
-            raise ValueError(f"env.goal: {e}") from None
+            raise ValueError(f"env: {e}") from None
+        if not spec.goal:
+            raise ValueError(f"task {spec.name!r} needs its goal in one sentence: env.goal=\"<what the robot "
+                             "should achieve>\" (the VLM is asked about it)")
+        if spec.truth_rule == "none" and self.uses_labels and self.labeler.backend == "oracle":
+            raise ValueError(f"labeler.backend=oracle needs the env's ground truth and {spec.user.what} has no "
+                             "env.truth=module:function (truth(env, obs, info) -> (obj_to_goal, grip_to_obj)); "
+                             "give one, or label with a VLM (labeler.backend=openai|vllm|transformers)")
         if spec.name != self.env.task:       # metaworld-button-press-v3 is the paper's button-press
             object.__setattr__(self.env, "task", spec.name)
         # The paper's per-family and per-method values, wherever the user did not set the field.
@@ -305,19 +331,24 @@ class Config(_Section):
                 raise ValueError(problem)
         return self
 
+    def task_spec(self):
+        """The run's task (``common.envs.spec_of``): the task table's, with env.episode_steps, env.camera,
+        env.obs_bound; a user's env from its settings. Services build their env and read sizes from it."""
+        from common.envs import spec_of
+
+        return spec_of(self.env)
+
     def warnings(self) -> list[str]:
         """Combinations that run but are probably not what the user meant (the launcher prints them)."""
         out = []
-        from common.envs import task_spec
-
         if not self.uses_labels and (self.labeler.backend != "oracle" or self.labeler.external):
             out.append(f"run.method={self.run.method} learns no r_ψ: labeler.backend={self.labeler.backend} "
                        f"{'(external) ' if self.labeler.external else ''}is not used")
-        if self.uses_labels and task_spec(self.env.task).family == "kitchen" and self.potential.model == "cnn":
+        spec = self.task_spec()
+        if self.uses_labels and spec.family == "kitchen" and self.potential.model == "cnn":
             out.append("potential.model=cnn on a Franka Kitchen task: the paper uses resnet18 there (Table 2)")
         from common.envs import oracle_check_status
 
-        spec = task_spec(self.env.task, self.env.goal or None)
         status = oracle_check_status(spec)
         if status in ("failed", "not checked"):
             out.append(f"env.task={self.env.task}: its oracle rule {spec.truth_rule} {status} the expert check "
@@ -355,7 +386,9 @@ class Config(_Section):
         return Path(self.run.folder) if self.run.folder else Path(self.run.runs_dir) / self.run.name
 
 
-VLM_BY_FAMILY = {"metaworld": "AIDC-AI/Ovis2-16B", "kitchen": "Qwen/Qwen3-VL-8B-Instruct"}   # the paper's
+# the paper's; Fetch and a user's env (not in the paper): the newer, general one
+VLM_BY_FAMILY = {"metaworld": "AIDC-AI/Ovis2-16B", "kitchen": "Qwen/Qwen3-VL-8B-Instruct",
+                 "fetch": "Qwen/Qwen3-VL-8B-Instruct", "user": "Qwen/Qwen3-VL-8B-Instruct"}
 
 
 def vlm_family(model: str) -> dict[str, Any] | None:

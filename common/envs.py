@@ -72,16 +72,24 @@ TRUTH_RULES: dict[str, str] = {
     "mw-distance": "||object - goal|| (3-d: drawer-open's handle to its open position)",
     "mw-reported": "the distance the Meta-World env reports itself, info['obj_to_target']",
     "kitchen-joints": "||q - q_goal|| over the task's joints (gymnasium_robotics' goal test)",
+    "goal-distance": "||achieved_goal - desired_goal|| (a GoalEnv's own success distance: the object to its "
+                     "goal), grip_to_obj the gripper to the object",
+    "goal-distance-gripper": "||achieved_goal - desired_goal|| where the gripper IS the achieved goal "
+                             "(FetchReach): grip_to_obj 0, there is no object",
+    "user-hook": "the user's own truth hook, env.truth=module:function -> (obj_to_goal, grip_to_obj)",
+    "none": "no ground truth (a user env without env.truth): the oracle backend refuses; VLM labelers work",
 }
 RULES_BY_FAMILY = {"metaworld": ("mw-reported", "mw-distance", "mw-axis-x", "mw-axis-y", "mw-axis-z"),
-                   "kitchen": ("kitchen-joints",)}
+                   "kitchen": ("kitchen-joints",),
+                   "fetch": ("goal-distance", "goal-distance-gripper"),
+                   "user": ("user-hook", "none")}
 FAMILIES = tuple(RULES_BY_FAMILY)
 
 
 @dataclass(frozen=True)
 class TaskSpec:
-    name: str                 # e.g. "button-press", or "metaworld-reach-v3" (any Meta-World v3 task)
-    family: str               # "metaworld" | "kitchen"
+    name: str                 # e.g. "button-press", "metaworld-reach-v3", "fetch-push-v4", "user"
+    family: str               # "metaworld" | "kitchen" | "fetch" | "user" (RULES_BY_FAMILY)
     goal: str | None          # the paper's goal description (appendix table), verbatim; or env.goal; None: not given
     episode_steps: int        # 500 Meta-World, 280 Kitchen (Sec. Environments)
     default_image_size: int   # 300 Meta-World, 360 Kitchen (hyperparameter table, GPU default)
@@ -96,7 +104,9 @@ class TaskSpec:
     obs_bound: float = 10.0
     dense_reward_range: tuple[float, float] = (0.0, 10.0)
     truth_rule: str = ""      # one of TRUTH_RULES, for this family: how the oracle's obj_to_goal is measured
-    env_name: str = ""        # the simulator's own name: Meta-World "button-press-v3"; Kitchen "microwave"
+    env_name: str = ""        # the simulator's own name: Meta-World "button-press-v3"; Kitchen "microwave"; Fetch "FetchPush-v4"
+    camera: str = ""          # env.camera: a camera of the MuJoCo model by name, replacing the family's fixed one
+    user: Any = None          # family "user": its common.user_env.UserEnv (entry, hooks); None otherwise
 
     def __post_init__(self) -> None:
         if self.family not in RULES_BY_FAMILY:
@@ -104,6 +114,9 @@ class TaskSpec:
         if self.truth_rule not in RULES_BY_FAMILY[self.family]:
             raise ValueError(f"task {self.name!r}: truth_rule {self.truth_rule!r} is not a {self.family} rule; "
                              f"one of {', '.join(RULES_BY_FAMILY[self.family])}")
+        if (self.family == "user") != (self.user is not None):
+            raise ValueError(f"task {self.name!r}: a {self.family} task "
+                             + ("needs its UserEnv (common.user_env)" if self.family == "user" else "has no UserEnv"))
 
 
 def _metaworld(name: str, goal: str | None, rule: str, env_name: str | None = None) -> TaskSpec:
@@ -125,6 +138,43 @@ TASKS: dict[str, TaskSpec] = {t.name: t for t in (
     _kitchen("light-switch", "Flip the switch on the panel to turn on the stove light."),
     _kitchen("top-burner", "Turn the oven knob that activates the top left burner."),
 )}
+
+# Gymnasium-Robotics' Fetch GoalEnvs, named fetch-<name>-v4 (lower case, as Meta-World's; the Gymnasium id,
+# "FetchPush-v4", reads the same): name -> (Gymnasium id, observation ⊕ desired_goal size, rule). The
+# policy sees ``observation`` ⊕ ``desired_goal`` (the goal is drawn anew each episode and is hidden
+# from the images: without it the state could not say where to go); ``achieved_goal`` is already in
+# ``observation`` (the gripper, Reach; the object, the others). 4-d action (gripper xyz, fingers).
+FETCH = {
+    "reach": ("FetchReach-v4", 10 + 3, "goal-distance-gripper"),
+    "push": ("FetchPush-v4", 25 + 3, "goal-distance"),
+    "slide": ("FetchSlide-v4", 25 + 3, "goal-distance"),
+    "pick-and-place": ("FetchPickAndPlace-v4", 25 + 3, "goal-distance"),
+}
+FETCH_PREFIX = "fetch-"
+FETCH_EPISODE_STEPS = 50     # Gymnasium-Robotics' own max_episode_steps for every Fetch task
+USER_TASK = "user"           # a user's own env (env.id / env.entry_point): "user" or "user-<label>"
+
+
+def _fetch(base: str, goal: str | None = None) -> TaskSpec:
+    gym_id, obs_dim, rule = FETCH[base]
+    return TaskSpec(f"{FETCH_PREFIX}{base}-v4", "fetch", goal, FETCH_EPISODE_STEPS, 300,
+                    {"paper": obs_dim, "full": obs_dim}, 4, obs_bound=100.0, dense_reward_range=(-100.0, 0.0),
+                    truth_rule=rule, env_name=gym_id)
+
+
+def _fetch_name(name: str) -> str | None:
+    """"fetch-push-v4" or "FetchPush-v4" -> "push"; None when ``name`` is neither."""
+    for base, (gym_id, _, _) in FETCH.items():
+        if name in (f"{FETCH_PREFIX}{base}-v4", gym_id):
+            return base
+    return None
+
+
+def is_user_task(name: object) -> bool:
+    """``name`` names a user's own env ("user", "user-<label>"): its spec comes from the config
+    (``common.user_env.user_task_spec``), not from this table."""
+    return isinstance(name, str) and (name == USER_TASK or name.startswith(USER_TASK + "-"))
+
 
 # Every Meta-World v3 task (metaworld.env_dict.ALL_V3_ENVIRONMENTS; tests/test_tasks.py checks the
 # list against the installed Meta-World), named ``metaworld-<name>-v3`` (``metaworld/<name>-v3`` reads the same).
@@ -160,10 +210,13 @@ def oracle_check_table() -> dict[str, dict[str, Any]]:
 
 
 def oracle_check_status(spec: TaskSpec) -> str:
-    """"paper" (one of the seven: tests/test_oracle.py), or the stored expert check of a Meta-World
-    task: "passed", "failed", "not checked"."""
+    """"paper" (one of the seven: tests/test_oracle.py), "scripted" (a Fetch task: its scripted
+    controller's check is tests/test_oracle.py), "user" (a user's own hook), or the stored expert
+    check of a Meta-World task: "passed", "failed", "not checked"."""
     if spec.name in TASKS:
         return "paper"
+    if spec.family in ("fetch", "user"):
+        return {"fetch": "scripted", "user": "user"}[spec.family]
     row = oracle_check_table().get(spec.env_name)
     if not row or "error" in row:
         return "not checked"
@@ -173,18 +226,33 @@ def oracle_check_status(spec: TaskSpec) -> str:
 def naming_help() -> str:
     return (f"valid tasks: the paper's {', '.join(TASKS)}; or any Meta-World v3 task as "
             f"{METAWORLD_PREFIX}<name>-v3 (e.g. {METAWORLD_PREFIX}reach-v3, with env.goal=\"<the goal "
-            f"in one sentence>\"; `make tasks` lists them all)")
+            f"in one sentence>\"); a Gymnasium-Robotics Fetch task as {FETCH_PREFIX}<name>-v4 "
+            f"({', '.join(FETCH)}; with env.goal); or your own Gymnasium env: env.task={USER_TASK} with "
+            f"env.id=<registered id> or env.entry_point=module:Class, env.goal and hooks (README, "
+            f"\"Bring your own task\"); `make tasks` lists them all")
 
 
-def observation_dim(task: str, observation: str = "paper") -> int:
-    """The state the policy sees, from the task table alone (no env is built)."""
+def _sizes_known(spec: TaskSpec) -> TaskSpec:
+    if spec.family == "user" and (min(spec.observation_dims.values()) < 1 or spec.action_dim < 1):
+        raise ValueError(f"task {spec.name!r}: env.observation_dim / env.action_dim are not known. `make up` "
+                         "(services.up) builds a user's env once before any service starts and writes its sizes "
+                         "into the run's config (runs/<run>/config.yaml); a service started otherwise needs "
+                         "them given: env.observation_dim=<n> env.action_dim=<n>")
+    return spec
+
+
+def observation_dim(task: "str | TaskSpec", observation: str = "paper") -> int:
+    """The state the policy sees, from the task table alone (no env is built); a user's env: from
+    its spec (the run's config, where the launcher wrote what it measured)."""
     if observation not in OBSERVATIONS:
         raise ValueError(f"observation {observation!r}; one of {', '.join(OBSERVATIONS)}")
-    return task_spec(task).observation_dims[observation]
+    spec = task if isinstance(task, TaskSpec) else task_spec(task)
+    return _sizes_known(spec).observation_dims[observation]
 
 
-def action_dim(task: str) -> int:
-    return task_spec(task).action_dim
+def action_dim(task: "str | TaskSpec") -> int:
+    spec = task if isinstance(task, TaskSpec) else task_spec(task)
+    return _sizes_known(spec).action_dim
 
 
 class UnknownTask(ValueError):
@@ -223,7 +291,13 @@ def task_spec(name: str, goal: str | None = None, *, require_goal: bool = False)
         raise ValueError(f"env.goal must be a sentence, got {goal!r}")
     if not isinstance(name, str):
         raise UnknownTask(f"unknown task {name!r}; {naming_help()}")
+    if is_user_task(name):
+        raise UnknownTask(f"task {name!r} is a user's own env: its spec comes from the config (env.id or "
+                          "env.entry_point, env.goal, env.episode_steps, hooks) — common.envs.spec_of(cfg.env)")
     spec = TASKS.get(name)
+    fetch = _fetch_name(name) if spec is None else None
+    if fetch is not None:
+        spec = _fetch(fetch)
     if spec is None:
         base = _metaworld_name(name)
         if base is None:
@@ -243,6 +317,34 @@ def task_spec(name: str, goal: str | None = None, *, require_goal: bool = False)
     if require_goal and not spec.goal:
         raise MissingGoal(f"task {name!r} has no goal text in the paper's table: give one, "
                           f"env.goal=\"<what the robot should achieve, in one sentence>\"")
+    return spec
+
+
+USER_ONLY = ("id", "entry_point", "success", "truth")     # env settings that only a user's env reads
+
+
+def spec_of(env: Any) -> TaskSpec:
+    """The task of a run's ``env`` settings (``common.config.EnvSettings``): ``task_spec`` of its name and
+    goal, with ``env.episode_steps``, ``env.camera`` and ``env.obs_bound`` where set; a user's own env
+    (``env.task=user``, ``env.id`` / ``env.entry_point``) from those settings (``common.user_env``)."""
+    if is_user_task(env.task) or env.id or env.entry_point:
+        from common.user_env import user_task_spec
+
+        return user_task_spec(env)
+    given = [f"env.{k}" for k in USER_ONLY if getattr(env, k)] + [f"env.{k}" for k in ("kwargs",) if env.kwargs]
+    if given:
+        raise ValueError(f"{', '.join(given)}: only a user's own env reads them (env.task={USER_TASK} with env.id or "
+                         f"env.entry_point), not {env.task!r}")
+    spec = task_spec(env.task, env.goal or None)
+    if env.episode_steps:
+        if spec.family == "metaworld" and env.episode_steps > 500:
+            raise ValueError(f"env.episode_steps={env.episode_steps}: a Meta-World episode is at most 500 steps "
+                             "(its max_path_length)")
+        spec = replace(spec, episode_steps=int(env.episode_steps))
+    if env.camera:
+        spec = replace(spec, camera=env.camera)
+    if env.obs_bound:
+        spec = replace(spec, obs_bound=float(env.obs_bound))
     return spec
 
 
@@ -505,21 +607,124 @@ class _Kitchen:
         self.env.close()
 
 
+# ----------------------------------------------------------------------------- Gymnasium-Robotics Fetch
+
+
+FETCH_CAMERA = {"distance": 1.1, "azimuth": 160.0, "elevation": -40.0, "lookat": (1.3, 0.75, 0.42)}
+
+
+class _Fetch:
+    """A Fetch GoalEnv (``FetchPush-v4`` …). Sparse reward from ``info["is_success"]`` (its own test:
+    ||achieved_goal − desired_goal|| < 0.05); dense reward −||achieved_goal − desired_goal|| (the
+    ``Fetch…Dense-v4`` reward). Its TimeLimit is ``episode_steps`` (50 by default, as Gymnasium-Robotics';
+    ``env.episode_steps``), and it never terminates. Camera (``FETCH_CAMERA``): a free camera nearer
+    than the env's own (its ``DEFAULT_CAMERA_CONFIG`` at distance 2.5 leaves the table a sixth of the
+    picture): 1.1 m from the table top's centre, azimuth 160°, elevation −40° — the whole table top (every
+    object and goal position), the gripper and the arm's last links. The goal marker (site ``target0``,
+    red) and the object's centre site are hidden with the others."""
+
+    def __init__(self, spec: TaskSpec, seed: int, all_rules: bool = False):
+        del all_rules    # one rule per task
+        import gymnasium as gym
+        import gymnasium_robotics
+        import mujoco
+
+        from common.experts import FetchExpert
+
+        gym.register_envs(gymnasium_robotics)
+        base = _fetch_name(spec.env_name)
+        if base is None or spec.truth_rule != FETCH[base][2]:
+            raise ValueError(f"no Fetch task {spec.env_name!r} with rule {spec.truth_rule!r}; Fetch tasks: "
+                             + ", ".join(f"{FETCH_PREFIX}{b}-v4 ({r})" for b, (_, _, r) in FETCH.items()))
+        self.rule = spec.truth_rule
+        self.env = gym.make(spec.env_name, max_episode_steps=spec.episode_steps, disable_env_checker=True)
+        self.u = self.env.unwrapped
+        if bool(self.u.has_object) != (self.rule == "goal-distance"):
+            raise ValueError(f"{spec.env_name}: rule {self.rule!r} does not fit an env with"
+                             f"{'' if self.u.has_object else 'out'} an object")
+        self.model, self.data = self.u.model, self.u.data
+        cam = mujoco.MjvCamera()
+        mujoco.mjv_defaultFreeCamera(self.model, cam)
+        cam.distance, cam.azimuth, cam.elevation = FETCH_CAMERA["distance"], FETCH_CAMERA["azimuth"], FETCH_CAMERA["elevation"]
+        cam.lookat[:] = FETCH_CAMERA["lookat"]
+        self.camera: Any = cam
+        self.seed: int | None = seed
+        self.obs_dim, self.act_dim = FETCH[base][1], 4
+        self.action_low = np.asarray(self.env.action_space.low, np.float32)
+        self.action_high = np.asarray(self.env.action_space.high, np.float32)
+        self.expert = FetchExpert(base)
+        self.goal_obs: dict[str, np.ndarray] = {}     # the env's own observation dict of the current state
+
+    def _flat(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        self.goal_obs = obs
+        return np.concatenate([obs["observation"], obs["desired_goal"]])
+
+    def reset(self, seed: int | None = None) -> np.ndarray:
+        if seed is not None:
+            self.seed = int(seed)
+        obs, _ = self.env.reset(seed=self.seed)    # seeds the env's generator once (per seed given)
+        self.seed = None
+        self.expert.reset()
+        return self._flat(obs)
+
+    def _obj_to_goal(self) -> float:
+        return float(np.linalg.norm(self.goal_obs["achieved_goal"] - self.goal_obs["desired_goal"]))
+
+    def step(self, action: np.ndarray):
+        obs, _reward, _terminated, _truncated, info = self.env.step(np.asarray(action, np.float32))
+        flat = self._flat(obs)
+        return flat, -self._obj_to_goal(), bool(info["is_success"])
+
+    def truth(self) -> dict[str, float]:
+        o = self.goal_obs["observation"]
+        if self.rule == "goal-distance":             # observation[0:3] the gripper, [3:6] the object
+            grip = float(np.linalg.norm(o[0:3] - o[3:6]))
+        elif self.rule == "goal-distance-gripper":   # Reach: the gripper is the achieved goal; no object
+            grip = 0.0
+        else:                                        # __init__ refused it already; never a guess
+            raise ValueError(f"unknown Fetch truth rule {self.rule!r}")
+        return {"obj_to_goal": self._obj_to_goal(), "grip_to_obj": grip}
+
+    def candidates(self) -> dict[str, float]:
+        return {self.rule: self._obj_to_goal()}
+
+    def expert_action(self, obs: np.ndarray) -> np.ndarray:
+        del obs     # the controller reads the env's own observation dict
+        return self.expert.action(self.goal_obs)
+
+    def close(self) -> None:
+        self.env.close()
+
+
 # ----------------------------------------------------------------------------- TaskEnv
 
 
-_BACKENDS = {"metaworld": _MetaWorld, "kitchen": _Kitchen}
+def _user_backend(spec: TaskSpec, seed: int, all_rules: bool = False):
+    from common.user_env import UserBackend
+
+    return UserBackend(spec, seed, all_rules)
+
+
+_BACKENDS = {"metaworld": _MetaWorld, "kitchen": _Kitchen, "fetch": _Fetch, "user": _user_backend}
 
 
 class TaskEnv:
-    """One task (the paper's seven, or any Meta-World v3 task), stepped with the paper's episode
-    structure. ``common.gym_env.PBRSEnv`` is the same as a ``gymnasium.Env``."""
+    """One task (the paper's seven, any Meta-World v3 task, a Fetch task, a user's own env), stepped
+    with the paper's episode structure. ``common.gym_env.PBRSEnv`` is the same as a ``gymnasium.Env``.
 
-    def __init__(self, task: str, *, image_size: int, seed: int, render: bool = True,
+    ``task``: a name (``task_spec``) or a ``TaskSpec`` (``spec_of(cfg.env)``: a run's task, with its
+    episode length and camera; the only way to a user's env)."""
+
+    def __init__(self, task: "str | TaskSpec", *, image_size: int, seed: int, render: bool = True,
                  hide_markers: bool = True, shadows: bool = False, antialias: bool = False,
                  observation: str = "paper", goal: str | None = None, step_images: bool = True,
                  all_truth_rules: bool = False):
-        self.spec = task_spec(task, goal)
+        if isinstance(task, TaskSpec):
+            if goal is not None and (not isinstance(goal, str) or not goal.strip()):
+                raise ValueError(f"env.goal must be a sentence, got {goal!r}")
+            self.spec = task if goal is None else replace(task, goal=goal.strip())
+        else:
+            self.spec = task_spec(task, goal)
         if observation not in OBSERVATIONS:
             raise ValueError(f"observation {observation!r}; one of {', '.join(OBSERVATIONS)}")
         self.obs_dim = self.spec.observation_dims[observation]
@@ -527,16 +732,32 @@ class TaskEnv:
             raise ValueError(f"image_size must be a positive int, got {image_size!r}")
         backend = _BACKENDS.get(self.spec.family)
         if backend is None:
-            raise ValueError(f"task {task!r}: no environment for family {self.spec.family!r}")
+            raise ValueError(f"task {self.spec.name!r}: no environment for family {self.spec.family!r}")
         self.step_images = bool(step_images)    # False: reset/step give image None; render() still draws
         self._env = backend(self.spec, int(seed), all_rules=all_truth_rules)
         self.act_dim = self._env.act_dim
+        if self.spec.family == "user":          # its sizes are measured here; the config's must agree
+            for what, declared, real in (("observation_dim", self.obs_dim, self._env.obs_dim),
+                                         ("action_dim", self.spec.action_dim, self._env.act_dim)):
+                if declared and declared != real:
+                    self._env.close()
+                    raise ValueError(f"env.{what}={declared}, but {self.spec.user.what} has {real}")
+            self.obs_dim = self._env.obs_dim
         self._raw: np.ndarray | None = None      # the environment's own last observation (the expert reads it)
         self.action_low, self.action_high = self._env.action_low, self._env.action_high
         self.image_size = int(image_size)
-        self.hidden_sites = _hide_visible_sites(self._env.model) if hide_markers else []
+        model = self._env.model                 # None: a user's env that draws itself (its render())
+        if self.spec.camera and self.spec.family != "user":    # a user's env checked its camera itself
+            names = [model.camera(i).name for i in range(model.ncam)]
+            if self.spec.camera not in names:
+                self._env.close()
+                raise ValueError(f"env.camera={self.spec.camera!r}: {self.spec.name} has no such camera; "
+                                 f"its cameras: {', '.join(names) or 'none'}")
+            self._env.camera = self.spec.camera
+        self.hidden_sites = _hide_visible_sites(model) if hide_markers and model is not None else []
         self._renderer = None
-        if render:
+        self._self_drawn = render and model is None
+        if render and model is not None:
             import mujoco
 
             self._renderer = _make_renderer(self._env.model, self.image_size, antialias)
@@ -551,13 +772,15 @@ class TaskEnv:
 
     def render(self) -> np.ndarray:
         """RGB image of the current state, (image_size, image_size, 3) uint8."""
+        if self._self_drawn:
+            return self._env.render(self.image_size)
         if self._renderer is None:
             raise RuntimeError("this TaskEnv was made with render=False")
         self._renderer.update_scene(self._env.data, camera=self._env.camera)
         return self._renderer.render().copy()
 
     def _image(self) -> np.ndarray | None:
-        return self.render() if self._renderer is not None and self.step_images else None
+        return self.render() if (self._renderer is not None or self._self_drawn) and self.step_images else None
 
     def reset(self, seed: int | None = None) -> tuple[np.ndarray, np.ndarray | None, dict[str, float]]:
         """A new episode; ``seed`` (optional) makes it reproducible: the same seed, the same episode."""

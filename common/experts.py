@@ -1,4 +1,4 @@
-"""The scripted experts of the seven tasks: pure controller logic, no environment of their own.
+"""The scripted experts of the seven tasks and the Fetch tasks: pure controller logic, no environment of their own.
 
 ``common.envs.TaskEnv.expert_action`` runs them (the oracle tests' expert rollouts, demos):
 
@@ -230,3 +230,85 @@ class KitchenExpert:
             angle = min(-qk + 0.2, 0.95)
             a, _ = self._cartesian(knob + depth * self.Y, _roty(angle) @ self.R0, self.CLOSE)
         return a
+
+
+# ----------------------------------------------------------------------------- Gymnasium-Robotics Fetch
+
+
+class FetchExpert:
+    """A scripted controller for the Fetch tasks, from the GoalEnv's own observation dict
+    (``observation[0:3]`` the gripper, ``[3:6]`` the object; ``desired_goal``). A Fetch action moves the
+    gripper by up to 5 cm per step along each axis (action[:3] × 0.05) and opens (+1) or closes (−1)
+    the fingers (action[3]). It is stateful (a phase per episode): ``reset()`` with the env.
+
+      * reach: straight to the goal;
+      * push, slide: up, over the point behind the object (on its far side from the goal), down to
+        the object's height, then through it toward the goal (the fingers are blocked in these tasks).
+        Rising first moves the gripper away from the object, so some gripper-decided pairs of its
+        approach prefer the earlier frame (push: 0.88 of decided pairs, 1.0 of object pairs);
+      * pick-and-place: above the object with the fingers open, down, close, then to the goal.
+    """
+
+    GAIN = 10.0          # action per metre of error (saturates at 10 cm)
+    BEHIND = 0.06        # m behind the object's centre where a push starts
+    ABOVE = 0.06         # m above the object while moving over it
+
+    def __init__(self, task: str):
+        if task not in ("reach", "push", "slide", "pick-and-place"):
+            raise NoExpert(f"no scripted Fetch controller for {task!r}")
+        self.task = task
+        self.phase = 0
+        self.closing = 0
+
+    def reset(self) -> None:
+        self.phase, self.closing = 0, 0
+
+    def _toward(self, grip: np.ndarray, target: np.ndarray, fingers: float) -> np.ndarray:
+        return np.clip(np.append(self.GAIN * (target - grip), fingers), -1.0, 1.0).astype(np.float32)
+
+    def action(self, obs: dict) -> np.ndarray:
+        o, goal = np.asarray(obs["observation"], np.float64), np.asarray(obs["desired_goal"], np.float64)
+        grip = o[0:3]
+        if self.task == "reach":
+            return self._toward(grip, goal, 0.0)
+        obj = o[3:6]
+        if self.task == "pick-and-place":
+            if self.phase == 0:                           # over the object, fingers open
+                target = obj + [0.0, 0.0, self.ABOVE]
+                if np.linalg.norm(grip[:2] - obj[:2]) < 0.01:
+                    self.phase = 1
+                return self._toward(grip, target, 1.0)
+            if self.phase == 1:                           # down to it
+                if abs(grip[2] - obj[2]) < 0.01:
+                    self.phase = 2
+                return self._toward(grip, obj, 1.0)
+            if self.phase == 2:                           # close the fingers for a few steps
+                self.closing += 1
+                if self.closing >= 4:
+                    self.phase = 3
+                return self._toward(grip, obj, -1.0)
+            return self._toward(grip, goal, -1.0)         # carry it to the goal
+        # push, slide
+        to_goal = goal[:2] - obj[:2]
+        direction = to_goal / max(float(np.linalg.norm(to_goal)), 1e-6)
+        behind = np.append(obj[:2] - self.BEHIND * direction, obj[2])
+        if self.phase == 0:                               # up first: never sweep through the object
+            if grip[2] > obj[2] + self.ABOVE - 0.01:
+                self.phase = 1
+            return self._toward(grip, np.append(grip[:2], obj[2] + self.ABOVE), 0.0)
+        if self.phase == 1:                               # over the point behind the object
+            if np.linalg.norm(grip[:2] - behind[:2]) < 0.015:
+                self.phase = 2
+            return self._toward(grip, behind + [0.0, 0.0, self.ABOVE], 0.0)
+        if self.phase == 2:                               # down beside it
+            if abs(grip[2] - obj[2]) < 0.01:
+                self.phase = 3
+            return self._toward(grip, behind, 0.0)
+        # push: keep the gripper's offset behind the object and move it so the object ends on the goal
+        rel = obj[:2] - grip[:2]
+        ahead = float(np.dot(rel, direction))             # how far the object is ahead of the gripper
+        lateral = rel - ahead * direction
+        if ahead < 0.01 or np.linalg.norm(lateral) > 0.03:  # slipped off the line: start over from behind
+            self.phase = 0
+        target = np.append(goal[:2] - ahead * direction + lateral, obj[2])
+        return self._toward(grip, target, 0.0)

@@ -27,20 +27,20 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from common.envs import TaskEnv, task_spec
+from common.envs import TaskEnv, TaskSpec, task_spec
 
-_FPS = {"metaworld": 80, "kitchen": 10}    # the wrapped envs' own render_fps
+_FPS = {"metaworld": 80, "kitchen": 10, "fetch": 25, "user": 30}    # the wrapped envs' own render_fps (user: a guess)
 
 
 class PBRSEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 80}
 
-    def __init__(self, task: str, *, goal: str | None = None, render_mode: str | None = None,
+    def __init__(self, task: "str | TaskSpec", *, goal: str | None = None, render_mode: str | None = None,
                  image_size: int | None = None, observation: str = "paper", hide_markers: bool = True,
                  shadows: bool = False, image_in_info: bool = False, seed: int = 0):
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode {render_mode!r}; one of None, 'rgb_array'")
-        spec = task_spec(task, goal)
+        spec = task if isinstance(task, TaskSpec) else task_spec(task, goal)   # a TaskSpec: spec_of(cfg.env)
         self.render_mode = render_mode
         self.image_in_info = bool(image_in_info)
         size = spec.default_image_size if image_size is None else image_size

@@ -155,7 +155,7 @@ class ExpertTrajectory:
     render_s: float                  # wall time of building the env and rolling it out
 
 
-def render_expert_trajectory(task: str, image_size: int, seed: int, *, shadows: bool = False,
+def render_expert_trajectory(task, image_size: int, seed: int, *, shadows: bool = False,
                              max_images: int = MAX_IMAGES) -> ExpertTrajectory:
     """Roll the scripted expert from ``reset`` until it first reaches the goal (or the episode ends),
     rendering every state as the actors do (TaskEnv's camera, markers hidden); keep at most
@@ -198,10 +198,12 @@ class PhiQuality:
         self.trajectory: ExpertTrajectory | None = None   # how it was made, when from the expert
 
     @classmethod
-    def from_expert(cls, task: str, image_size: int, seed: int, *, shadows: bool = False,
+    def from_expert(cls, task, image_size: int, seed: int, *, shadows: bool = False,
                     same_state_tol: float = 1e-3, max_images: int = MAX_IMAGES,
                     max_pairs: int = MAX_PAIRS) -> PhiQuality:
+        """``task``: a name or a ``TaskSpec`` (a run's, ``cfg.task_spec()``)."""
         traj = render_expert_trajectory(task, image_size, seed, shadows=shadows, max_images=max_images)
+        task = getattr(task, "name", task)
         q = cls(traj.images, traj.steps, traj.truths, same_state_tol=same_state_tol, max_pairs=max_pairs, seed=seed)
         q.trajectory = traj
         log.info("held-out expert trajectory for Φ quality: %s seed %d, %d env steps (%s), %d images of %d px, "
@@ -217,7 +219,7 @@ class PhiQuality:
     def from_config(cls, cfg) -> PhiQuality:
         """The run's held-out trajectory: its task, image size and shadows, seed run.seed + 10,000
         (no actor's), the labeler's same-state tolerance for the truth."""
-        return cls.from_expert(cfg.env.task, cfg.env.image_size, cfg.run.seed + HELDOUT_SEED_OFFSET,
+        return cls.from_expert(cfg.task_spec(), cfg.env.image_size, cfg.run.seed + HELDOUT_SEED_OFFSET,
                                shadows=cfg.env.shadows, same_state_tol=cfg.labeler.same_state_tol)
 
     def metrics(self, scores: Sequence[float] | np.ndarray) -> dict[str, float]:

@@ -68,7 +68,7 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
         raise ConfigError(f"--id {actor_id!r}: an actor's id starts with 'actor-'")
     run = cfg.run.name
     render = cfg.uses_labels             # sparse and dense need no images: no rendering cost
-    env = TaskEnv(cfg.env.task, image_size=cfg.env.image_size, seed=cfg.run.seed * 1000 + index,
+    env = TaskEnv(cfg.task_spec(), image_size=cfg.env.image_size, seed=cfg.run.seed * 1000 + index,
                   render=render, shadows=cfg.env.shadows, observation=cfg.env.observation)
     bus = Bus(cfg.zenoh, run, "actor", actor_id, stop=stop, **cfg.bus_options())
     key = keys.transitions(run, actor_id)

@@ -31,7 +31,7 @@ log = logging.getLogger("evaluator")
 def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
     torch.set_num_threads(1)
     run = cfg.run.name
-    env = TaskEnv(cfg.env.task, image_size=16, seed=cfg.run.seed + 10_007, render=False,
+    env = TaskEnv(cfg.task_spec(), image_size=16, seed=cfg.run.seed + 10_007, render=False,
                   observation=cfg.env.observation)
     bus = Bus(cfg.zenoh, run, "evaluator", stop=stop, **cfg.bus_options())
     pi = Actor(env.obs_dim, env.act_dim, env.action_low, env.action_high, cfg.sac.hidden, cfg.sac.layers)

@@ -30,7 +30,7 @@ import torch
 from common.config import Config
 from common.cores.evaluator import next_eval_step
 from common.delivery import FirstDelivery, SeqSet
-from common.envs import action_dim, observation_dim, task_spec
+from common.envs import action_dim, observation_dim
 from common.messages import Credit, TransitionChunk, Weights
 from common.methods import potential_scale
 from common.preference import Potential, build_preference_model
@@ -63,7 +63,8 @@ class LearnerCore:
         s = cfg.sac
         self.device = cfg.resolved_device()
         # state and action sizes from the task table alone (actions are in [-1, 1] for every task)
-        obs_dim, act_dim = observation_dim(cfg.env.task, cfg.env.observation), action_dim(cfg.env.task)
+        self.task = cfg.task_spec()       # a user's env: the sizes the launcher measured (the run's config)
+        obs_dim, act_dim = observation_dim(self.task, cfg.env.observation), action_dim(self.task)
         size = cfg.env.image_size if cfg.uses_labels else 0      # sparse/dense keep no images
         self.buffer = ReplayBuffer(s.replay_capacity, obs_dim, act_dim, (size, size, 3), s.gamma, cfg.run.seed,
                                    reward_mode=cfg.method.reward_mode)
@@ -78,7 +79,6 @@ class LearnerCore:
         self.policy_msg: Weights | None = None        # the newest policy (served to late joiners)
         self._published_at = -1                       # sac.updates when the newest policy was made
         self.delivery = FirstDelivery()
-        self.task = task_spec(cfg.env.task)
         # one process per actor name (common/provenance.py); the shell releases a name when its token goes
         self.streams = Pins()
         self.refused = {"bounds": 0, "impostor": 0}   # chunks refused whole, by why

@@ -27,7 +27,6 @@ import torch
 
 from common.config import Config
 from common.delivery import FirstDelivery
-from common.envs import task_spec
 from common.messages import Credit, LabelReply, LabelRequest, MessageRejected, TransitionChunk, Weights
 from common.oracle import preference, truth_mapping
 from common.phi_quality import ACCURACY, SPEARMAN, PhiQuality
@@ -63,7 +62,7 @@ class TrainerCore:
         self.delivery = FirstDelivery()
         self.sync = p.schedule == "sync"
         self.next_round_at = first_round(cfg.sac.initial_exploration_steps, p.label_every_steps)   # async only
-        self.task = task_spec(cfg.env.task, cfg.env.goal or None)     # env.goal: a task outside the paper's table
+        self.task = cfg.task_spec()       # with env.goal: a task outside the paper's table
         self.goal = self.task.goal
         self.streams = Pins()           # one process per actor name, as the learner (common/provenance.py)
         self.learner = Pins()           # the one learner whose Credit is the clock

@@ -25,7 +25,8 @@ import yaml
 
 PROMPT_DIR = Path(__file__).resolve().parent.parent.parent / "configs" / "prompts"
 GOAL, IMAGE1, IMAGE2 = "{goal}", "{image1}", "{image2}"
-FAMILY_TEMPLATE = {"metaworld": "metaworld", "kitchen": "kitchen"}
+# Fetch and a user's env (not in the paper): the generic single-stage template
+FAMILY_TEMPLATE = {"metaworld": "metaworld", "kitchen": "kitchen", "fetch": "metaworld", "user": "metaworld"}
 FALLBACK_TEMPLATE = "metaworld"     # for a task this build does not know (the generic single-stage one)
 
 log = logging.getLogger("labeler.prompts")
@@ -171,10 +172,12 @@ class PromptLibrary:
     def template_for(self, task: str) -> Template:
         if self.choice != "auto":
             return get_template(self.choice)
-        from common.envs import UnknownTask, task_spec
+        from common.envs import UnknownTask, is_user_task, task_spec
 
+        if is_user_task(task):              # a user's own env: its spec lives in its run's config
+            return get_template(FAMILY_TEMPLATE["user"])
         try:
-            spec = task_spec(task)          # the paper's seven, or metaworld/<name>-v3
+            spec = task_spec(task)          # the paper's seven, metaworld-<name>-v3, fetch-<name>-v4
         except UnknownTask:
             spec = None
         if spec is None:

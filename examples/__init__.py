@@ -1,0 +1,1 @@
+"""Worked examples (README, "Bring your own task")."""
