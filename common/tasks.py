@@ -6,8 +6,10 @@
     python -m common.tasks --check reach-v3 push-v3      # ... of these only (the table's other rows stay)
 
 Naming: the paper's seven by name (``button-press`` … ``top-burner``); any Meta-World v3 task as
-``metaworld-<name>-v3`` (``metaworld-button-press-v3`` is the paper's ``button-press``). A task
-outside the paper's goal table needs ``env.goal="…"``.
+``metaworld-<name>-v3`` (``metaworld-button-press-v3`` is the paper's ``button-press``); the
+Gymnasium-Robotics Fetch tasks as ``fetch-<name>-v4`` (reach, push, slide, pick-and-place; the
+Gymnasium id ``FetchPush-v4`` reads the same); a user's own env as ``user`` with ``env.id`` or
+``env.entry_point`` (common/user_env.py). A task outside the paper's goal table needs ``env.goal="…"``.
 
 The expert check (``check_task``): Meta-World's scripted policy for the task
 (``metaworld.policies.ENV_POLICY_MAP``) runs ``episodes`` seeded episodes to its first goal state;
@@ -34,8 +36,8 @@ from typing import Any
 
 import numpy as np
 
-from common.envs import (GENERIC_METAWORLD_RULE, METAWORLD_PREFIX, METAWORLD_V3, ORACLE_CHECK_TABLE,
-                         RULES_BY_FAMILY, TASKS, oracle_check_table, task_spec)
+from common.envs import (FETCH, FETCH_PREFIX, GENERIC_METAWORLD_RULE, METAWORLD_PREFIX, METAWORLD_V3,
+                         ORACLE_CHECK_TABLE, RULES_BY_FAMILY, TASKS, USER_TASK, oracle_check_table, task_spec)
 
 PASS_AGREEMENT = 0.90
 MIN_OBJECT_PAIRS = 100
@@ -148,6 +150,12 @@ def listing() -> list[tuple[str, str, str, str]]:
     paper_mw = {spec.env_name for spec in TASKS.values() if spec.family == "metaworld"}
     for name, spec in TASKS.items():
         out.append((name, spec.family, spec.goal, f"{spec.truth_rule}: paper task, tests/test_oracle.py"))
+    for base in FETCH:
+        spec = task_spec(f"{FETCH_PREFIX}{base}-v4")
+        out.append((spec.name, spec.family, "needs env.goal",
+                    f"{spec.truth_rule}: scripted, tests/test_oracle.py"))
+    out.append((USER_TASK, "user", "needs env.goal; env.id=<id> | env.entry_point=module:Class, env.episode_steps",
+                "user-hook (env.truth=module:function) or none"))
     for base in sorted(METAWORLD_V3):
         env_name = f"{base}-v3"
         if env_name in paper_mw:
@@ -176,6 +184,7 @@ def main(argv: list[str] | None = None) -> int:
         rows = listing()
         width = max(len(r[0]) for r in rows)
         print(f"{'task':{width}}  {'family':9}  {'oracle rule: expert check':54}  goal")
+        rows = sorted(rows, key=lambda r: ("metaworld", "kitchen", "fetch", "user").index(r[1]) if r[0] not in TASKS else -1)
         for task, family, goal, check in rows:
             print(f"{task:{width}}  {family:9}  {check:54}  {goal}")
         print(f"\n{len(rows)} tasks. A task outside the paper's table needs env.goal=\"<the goal in one sentence>\". "

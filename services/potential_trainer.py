@@ -25,6 +25,7 @@ import torch
 from common import keys
 from common.config import Config
 from common.cores.potential import TrainerCore
+from common.experts import NoExpert
 from common.messages import Credit, LabelReply, LabelRequest, TransitionChunk
 from common.phi_quality import CEILING, PhiQuality
 from common.provenance import chunk_on_its_key
@@ -85,10 +86,12 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
     # subscribing, so the chunks of those seconds wait in the queue rather than being missed.
     try:
         core.phi_quality = PhiQuality.from_config(cfg)
+    except NoExpert as e:      # a user's own env: no scripted expert to score Φ on
+        log.info("no Φ-quality metrics this run: %s", e)
     except Exception as e:  # noqa: BLE001 — a diagnostic that cannot render must not stop training
         log.error("no Φ-quality metrics this run: rendering the held-out expert trajectory of %s failed: %s: %s",
                   cfg.env.task, type(e).__name__, e)
-    else:
+    if core.phi_quality is not None:
         start = {"potential/heldout_render_s": core.phi_quality.trajectory.render_s}
         if math.isfinite(core.phi_quality.ceiling):
             start[CEILING] = core.phi_quality.ceiling      # the ρ the oracle's rule itself reaches on it

@@ -341,6 +341,10 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     setup_logging("up")
     cfg = config_from_args(args)            # an invalid config exits 2 here, before anything starts
+    problem = _check_user_env(cfg)          # a user's own env: built and its hooks called once, here
+    if problem:
+        print(f"error: {problem}", file=sys.stderr)
+        return EXIT_CONFIG
     if cfg.run.name == "default":
         cfg.run.name = f"{cfg.env.task}-s{cfg.run.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
     run_dir = cfg.run_dir()
@@ -364,6 +368,22 @@ def main(argv: list[str] | None = None) -> int:
             print(f"error: {p}", file=sys.stderr)
         return EXIT_CONFIG
     return Launcher(cfg, run_dir, resolve_profile(args.profile)).run()
+
+
+def _check_user_env(cfg: Config) -> str | None:
+    """A user's own env (env.task=user; common/user_env.py) before any service starts: built once, reset,
+    stepped through its success and truth hooks, rendered; its observation and action sizes written
+    into ``cfg`` (so into the run's config.yaml, which the learner reads them from). The problem, naming
+    the env or the hook, or None (also for every other task: nothing to check)."""
+    from common.user_env import check_user_task
+
+    try:
+        line = check_user_task(cfg)
+    except Exception as e:  # noqa: BLE001 — the user's code: any error stops the run before it starts
+        return str(e) if type(e).__name__ == "UserEnvError" else f"env.task={cfg.env.task}: {type(e).__name__}: {e}"
+    if line:
+        print(line, flush=True)
+    return None
 
 
 def labeler_summary(lab) -> str:

@@ -260,3 +260,43 @@ def test_oracle_prefers_the_later_expert_frame(expert_truths, task):
     # Counting the pairs the gripper decides too, the scripted approach paths are not monotone
     # in gripper distance (Meta-World's policies first line up, then move in), so less is asked.
     assert decided_agreement >= 0.8, (task, decided_agreement)
+
+
+# ----------------------------------------------------------------------------- Fetch (Gymnasium-Robotics)
+
+
+def _fetch_scripted_truths(task, episodes=10, render=False):
+    """The truth of every frame of ``episodes`` seeded runs of the Fetch scripted controller
+    (common.experts.FetchExpert), each to its first goal state or the 50-step end; how many reached it."""
+    from common.envs import TaskEnv
+
+    out, reached = [], 0
+    with TaskEnv(task, image_size=16, seed=0, render=render, goal="(oracle test)") as env:
+        for ep in range(episodes):
+            obs, _, truth = env.reset(seed=ep)
+            truths = [truth]
+            for _ in range(env.spec.episode_steps):
+                step = env.step(env.expert_action(obs))
+                obs = step.obs
+                truths.append(step.truth)
+                if step.success:
+                    reached += 1
+                    break
+            out.append(truths)
+    return out, reached
+
+
+@pytest.mark.xdist_group("envs")
+@pytest.mark.parametrize("task, decided_floor", [("fetch-reach-v4", 0.9), ("fetch-pick-and-place-v4", 0.9),
+                                                 ("fetch-push-v4", 0.85)])
+def test_oracle_prefers_the_later_scripted_frame_on_fetch(task, decided_floor):
+    """The oracle's rule on Fetch (||achieved − desired goal||, then the gripper to the object) prefers
+    the later frame of a scripted run: on Reach and PickAndPlace in >= 90 % of the decided pairs (measured
+    1.00 and 1.00 over 10 episodes). Push's controller rises off the table before it moves behind the
+    block, so a share of its approach's gripper-decided pairs point backwards: 0.88 of decided pairs,
+    1.00 of the pairs the block's progress decides (floor 0.85 there, >= 0.95 on the object)."""
+    episodes, reached = _fetch_scripted_truths(task)
+    assert reached >= 8, f"the scripted controller reached the goal of {task} in {reached} of 10 episodes"
+    object_agreement, decided_agreement, object_pairs = _later_frame_agreement(episodes)
+    assert object_pairs >= 50 and object_agreement >= 0.95, (task, object_agreement, object_pairs)
+    assert decided_agreement >= decided_floor, (task, decided_agreement)

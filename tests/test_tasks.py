@@ -45,7 +45,11 @@ def test_an_unknown_rule_or_family_is_an_error_not_a_guess():
     with pytest.raises(ValueError, match="truth_rule"):
         TaskSpec("x", "metaworld", "g", 500, 300, {"paper": 18, "full": 39}, 4)       # none named
     with pytest.raises(ValueError, match="family"):
+        TaskSpec("x", "gazebo", "g", 50, 300, {"paper": 10, "full": 10}, 4, truth_rule="mw-distance")
+    with pytest.raises(ValueError, match="truth_rule"):
         TaskSpec("x", "fetch", "g", 50, 300, {"paper": 10, "full": 10}, 4, truth_rule="mw-distance")
+    with pytest.raises(ValueError, match="UserEnv"):
+        TaskSpec("user", "user", "g", 50, 300, {"paper": 6, "full": 6}, 2, truth_rule="user-hook")   # no UserEnv
     env = TaskEnv("button-press", image_size=16, seed=0, render=False)
     try:
         env.reset()
@@ -191,6 +195,12 @@ def test_make_tasks_lists_every_task(capsys):
         if base not in TASKS:
             assert f"metaworld-{base}-v3" in out
     assert "needs env.goal" in out and "Press a button." in out
+    for name in ("fetch-reach-v4", "fetch-push-v4", "fetch-slide-v4", "fetch-pick-and-place-v4"):
+        assert name in out
+    family = {line.split()[0]: line.split()[1] for line in out.splitlines()[1:] if len(line.split()) > 2}
+    assert (family["drawer-open"], family["microwave"], family["metaworld-reach-v3"], family["fetch-push-v4"],
+            family["user"]) == ("metaworld", "kitchen", "metaworld", "fetch", "user")
+    assert "env.entry_point" in out and "user-hook" in out
 
 
 def test_config_warns_when_the_oracle_rule_is_unchecked_or_failed(monkeypatch):
@@ -208,13 +218,24 @@ def test_config_warns_when_the_oracle_rule_is_unchecked_or_failed(monkeypatch):
 # ----------------------------------------------------------------------------- gymnasium.Env
 
 
-@pytest.mark.parametrize("task", ["metaworld-reach-v3", "microwave"])
+USER_EXAMPLE = ["env.entry_point=examples.point_reach:PointReachEnv", "env.episode_steps=100", "env.camera=top",
+                "env.goal=Move the blue ball onto the green pad.", "env.success=examples.point_reach:success",
+                "env.truth=examples.point_reach:truth"]
+
+
+@pytest.mark.parametrize("task", ["metaworld-reach-v3", "microwave", "fetch-push-v4", "user"])
 def test_pbrs_env_passes_gymnasiums_env_checker(task):
+    """One task of each family: metaworld, kitchen, fetch, user (the worked example)."""
     from gymnasium.utils.env_checker import check_env
 
     from common.gym_env import PBRSEnv
 
-    env = PBRSEnv(task, goal="Reach the goal." if task.startswith("metaworld") else None, render_mode="rgb_array", image_size=32)
+    if task == "user":
+        from common.config import load_config
+
+        task = load_config("smoke", overrides=USER_EXAMPLE).task_spec()
+    goal = "Reach the goal." if isinstance(task, str) and task.startswith(("metaworld", "fetch")) else None
+    env = PBRSEnv(task, goal=goal, render_mode="rgb_array", image_size=32)
     try:
         check_env(env, skip_render_check=False)
         obs, info = env.reset(seed=1)
@@ -290,3 +311,71 @@ def test_an_experiment_names_a_metaworld_cell_folder_without_a_slash(tmp_path):
     spec = load_spec(path)
     assert spec.tasks == ["metaworld-reach-v3", "button-press"]
     assert [str(c.path) for c in spec.cells()] == ["metaworld-reach-v3/sparse/seed-0", "button-press/sparse/seed-0"]
+
+
+# ----------------------------------------------------------------------------- Fetch (Gymnasium-Robotics)
+
+
+def test_fetch_tasks_are_named_like_metaworlds_and_their_sizes_come_from_the_table(monkeypatch):
+    import gymnasium as gym
+
+    from common.envs import action_dim, observation_dim
+
+    def no_env(*a, **k):
+        raise AssertionError("the task table must not build an env")
+
+    monkeypatch.setattr(gym, "make", no_env)
+    for name, gym_id, obs, rule in (("fetch-reach-v4", "FetchReach-v4", 13, "goal-distance-gripper"),
+                                    ("fetch-push-v4", "FetchPush-v4", 28, "goal-distance"),
+                                    ("fetch-slide-v4", "FetchSlide-v4", 28, "goal-distance"),
+                                    ("fetch-pick-and-place-v4", "FetchPickAndPlace-v4", 28, "goal-distance")):
+        spec = task_spec(name)
+        assert task_spec(gym_id).name == name and "/" not in name     # the Gymnasium id reads the same
+        assert (spec.family, spec.env_name, spec.truth_rule, spec.episode_steps) == ("fetch", gym_id, rule, 50)
+        assert observation_dim(name) == observation_dim(name, "full") == obs and action_dim(name) == 4
+        assert spec.goal is None and spec.truth_rule in TRUTH_RULES
+    from common.config import ConfigError, load_config
+
+    with pytest.raises(ConfigError, match="env.goal"):
+        load_config("smoke", overrides=["env.task=fetch-push-v4"])
+    cfg = load_config("smoke", overrides=["env.task=FetchPush-v4", "env.goal=Push the block to the goal.",
+                                          "env.episode_steps=30"])
+    assert cfg.env.task == "fetch-push-v4" and cfg.task_spec().episode_steps == 30
+    with pytest.raises(ConfigError, match="at most 500"):
+        load_config("smoke", overrides=["env.task=metaworld-reach-v3", "env.goal=Reach.", "env.episode_steps=501"])
+
+
+@pytest.mark.xdist_group("envs")
+def test_fetch_episode_structure_truth_and_hidden_goal_marker():
+    """Sparse reward from info["is_success"], never terminated, truncated at env.episode_steps (50 by
+    default), truth from the GoalEnv's own goals, the red goal marker absent from the pixels."""
+    from dataclasses import replace
+
+    from common.envs import TaskEnv
+
+    spec = replace(task_spec("fetch-push-v4", "Push the block to the goal."), episode_steps=12)
+    with TaskEnv(spec, image_size=64, seed=0) as env, \
+            TaskEnv(spec, image_size=64, seed=0, hide_markers=False) as shown:
+        assert set(env.hidden_sites) == {"target0", "object0"}
+        obs, image, truth = env.reset(seed=2)
+        shown.reset(seed=2)
+        shown._env.u._render_callback()                 # the env's own: puts its marker at the goal
+        g = env._env.goal_obs
+        assert obs.shape == (28,) and np.allclose(obs[-3:], g["desired_goal"])
+        assert truth["obj_to_goal"] == pytest.approx(np.linalg.norm(g["achieved_goal"] - g["desired_goal"]))
+        assert truth["grip_to_obj"] == pytest.approx(np.linalg.norm(g["observation"][:3] - g["observation"][3:6]))
+
+        def red(im):
+            return int(((im[..., 0] > 180) & (im[..., 1] < 60) & (im[..., 2] < 60)).sum())
+
+        assert red(image) == 0 and red(shown.render()) > 0
+        for t in range(12):
+            step = env.step(env.expert_action(obs))
+            obs = step.obs
+            success = bool(env._env.u._is_success(env._env.goal_obs["achieved_goal"], env._env.goal_obs["desired_goal"]))
+            assert step.reward == float(success) and step.success == success and step.terminated is False
+            assert step.dense_reward == pytest.approx(-step.truth["obj_to_goal"])
+            assert step.truncated == (t == 11)
+    with TaskEnv("fetch-reach-v4", image_size=16, seed=0, render=False) as reach:
+        _, _, truth = reach.reset(seed=0)
+        assert truth["grip_to_obj"] == 0.0 and reach.spec.episode_steps == 50     # the gripper IS the goal's
