@@ -150,3 +150,37 @@ def test_dense_method_runs_without_labeler_trainer_or_images(tmp_path):
         steps = [int(r["env_step"]) for r in csv.DictReader(f)
                  if r["source"] == "evaluator" and r["metric"] == "eval/return_discounted"]
     assert steps == [500, 1000, 1010], steps
+
+
+# ----------------------------------------------------------------------------- new task families, end to end
+
+
+WORKED_EXAMPLE = ["env.entry_point=examples.point_reach:PointReachEnv", "env.episode_steps=100", "env.camera=top",
+                  "env.goal=Move the blue ball onto the green pad.", "env.success=examples.point_reach:success",
+                  "env.truth=examples.point_reach:truth"]
+
+
+@pytest.mark.parametrize("name, task_args", [
+    ("fetch", ["env.task=fetch-push-v4", "env.goal=Push the black block to the goal on the table."]),
+    ("example", WORKED_EXAMPLE),                  # README "Bring your own task": examples/point_reach.py
+])
+def test_new_family_runs_a_smoke_make_up_with_the_oracle(tmp_path, name, task_args):
+    """A Fetch task and the worked example of a user's own env: a smoke-sized run, every service, the
+    oracle labeler; it ends ok, labels agree with the truth, Φ is trained and adopted, it is evaluated."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    cmd = [sys.executable, "-m", "services.up", "--profile", "smoke", f"run.name={name}", f"run.runs_dir={tmp_path}",
+           "run.steps=1000", f"zenoh.connect=[{endpoint}]", f"zenoh.router_listen=[{endpoint}]",
+           f"labeler.name=system-{name}", *task_args]
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600,
+                          env=dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl")))
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    summary = json.loads((tmp_path / name / "summary.json").read_text())
+    assert summary["status"] == "ok" and summary["env_steps"] == 1000, summary
+    assert summary["labels"] > 0 and summary["labels_truth_agreement"] == 1.0, summary
+    assert summary["relabelled_version"] >= 1 and summary["evaluations"] > 0, summary
+    if name == "example":      # the launcher measured the user env's sizes and wrote them into the run's config
+        import yaml
+
+        env = yaml.safe_load((tmp_path / name / "config.yaml").read_text())["env"]
+        assert (env["task"], env["observation_dim"], env["action_dim"]) == ("user", 6, 2)
+        assert "user env env.entry_point=examples.point_reach:PointReachEnv: observation 6, action 2" in proc.stdout
