@@ -1,9 +1,14 @@
-"""The seven tasks of the paper, and any Meta-World v3 task, behind one small interface: ``TaskEnv``
-(``common.gym_env.PBRSEnv`` is the same as a ``gymnasium.Env``).
+"""The seven tasks of the paper, any Meta-World v3 task, the Gymnasium-Robotics Fetch tasks and a
+user's own Gymnasium env, behind one small interface: ``TaskEnv`` (``common.gym_env.PBRSEnv`` is the
+same as a ``gymnasium.Env``).
 
 Naming: the paper's seven by name (``TASKS``); any Meta-World v3 task as ``metaworld-<name>-v3``
 (``metaworld/<name>-v3`` reads the same; ``METAWORLD_V3``), which needs a goal text (``env.goal``)
-unless it is one of the paper's four. Every task names its oracle's ground-truth rule
+unless it is one of the paper's four; a Fetch task as ``fetch-<name>-v4`` (``FETCH``; the Gymnasium id
+``FetchPush-v4`` reads the same), with ``env.goal``; a user's own env as ``user`` (``env.id`` or
+``env.entry_point`` and hooks: ``common.user_env``), whose spec comes from the config, never from
+this table (``spec_of(cfg.env)`` gives any run's task). Names hold no '/': they are safe in run
+names, folders and key expressions. Every task names its oracle's ground-truth rule
 (``TaskSpec.truth_rule``, one of ``TRUTH_RULES``); a Meta-World task outside the paper's four takes
 the rule the expert check stored (``common.tasks``, ``common/metaworld_oracle_check.json``).
 
