@@ -376,6 +376,10 @@ def test_fetch_episode_structure_truth_and_hidden_goal_marker():
             assert step.reward == float(success) and step.success == success and step.terminated is False
             assert step.dense_reward == pytest.approx(-step.truth["obj_to_goal"])
             assert step.truncated == (t == 11)
+            # within the bounds a receiver accepts (common/provenance.py chunk_problem: the task table's)
+            low, high = spec.dense_reward_range
+            assert np.abs(obs).max() < spec.obs_bound and low <= step.dense_reward <= high
+            assert 0 <= min(step.truth.values()) and max(step.truth.values()) < spec.obs_bound
     with TaskEnv("fetch-reach-v4", image_size=16, seed=0, render=False) as reach:
         _, _, truth = reach.reset(seed=0)
         assert truth["grip_to_obj"] == 0.0 and reach.spec.episode_steps == 50     # the gripper IS the goal's

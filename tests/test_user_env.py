@@ -131,3 +131,15 @@ def test_the_worked_example_renders_its_pad_without_its_marker():
         red = (image[..., 0] > 200) & (image[..., 1] < 60) & (image[..., 2] < 60)
         green = (image[..., 1] > 150) & (image[..., 0] < 100)
         assert not red.any() and green.sum() > 5 and truth["grip_to_obj"] == 0.0
+
+
+def test_env_kwargs_reach_the_constructor_and_a_user_task_gets_the_generic_prompt(caplog):
+    from common.vlm.prompts import FAMILY_TEMPLATE, PromptLibrary, get_template
+
+    cfg = config(EXAMPLE + ["env.kwargs={size: 64}"])
+    assert cfg.env.kwargs == {"size": 64}
+    with TaskEnv(cfg.task_spec(), image_size=48, seed=0, render=False) as env:
+        assert env._env.env.size == 64
+    with caplog.at_level("WARNING"):
+        assert PromptLibrary().template_for("user") is get_template(FAMILY_TEMPLATE["user"])
+    assert not caplog.records
