@@ -279,13 +279,13 @@ class Config(_Section):
 
     @model_validator(mode="after")
     def _consistent(self) -> "Config":
-        from common.envs import MissingGoal, UnknownTask, task_spec  # envs imports heavy modules lazily
+        from common.envs import MissingGoal, UnknownTask, is_user_task, task_spec  # envs imports heavy modules lazily
 
         try:
             if self.env.id or self.env.entry_point:
                 if "task" not in self.env.model_fields_set:     # env.id alone: the task is the user's own
                     object.__setattr__(self.env, "task", "user")
-            else:
+            elif not is_user_task(self.env.task):
                 task_spec(self.env.task, self.env.goal or None, require_goal=True)
             spec = self.task_spec()
         except (UnknownTask, MissingGoal) as e:

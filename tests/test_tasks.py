@@ -68,6 +68,9 @@ def test_unknown_names_stop_with_the_choices_and_how_to_name_metaworld():
         assert repr(bad) in message and "metaworld-<name>-v3" in message and "env.goal" in message
         assert all(name in message for name in TASKS)
     assert "no Meta-World v3 task 'kettle-v3'" in str(pytest.raises(UnknownTask, task_spec, "metaworld-kettle-v3").value)
+    message = str(pytest.raises(UnknownTask, task_spec, "kettle").value)
+    assert "fetch-<name>-v4" in message and "env.entry_point=module:Class" in message   # and how to bring one's own
+    assert "spec_of" in str(pytest.raises(UnknownTask, task_spec, "user").value)       # a user env is the config's
 
 
 def test_a_task_outside_the_papers_table_needs_a_goal():

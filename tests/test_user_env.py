@@ -45,6 +45,8 @@ def test_a_user_env_is_named_user_and_needs_its_episode_length_and_goal():
     with pytest.raises(ConfigError, match="only a user's own env"):
         config(["env.truth=examples.point_reach:truth"])
     assert config(EXAMPLE + ["env.task=user-ball"]).task_spec().name == "user-ball"
+    with pytest.raises(ConfigError, match="exactly one of env.id"):
+        config(["env.task=user", "env.goal=Do it.", "env.episode_steps=10"])
 
 
 def test_without_truth_the_oracle_refuses_and_a_vlm_backend_still_works():
