@@ -244,8 +244,8 @@ class FetchExpert:
       * reach: straight to the goal;
       * push, slide: up, over the point behind the object (on its far side from the goal), down to
         the object's height, then through it toward the goal (the fingers are blocked in these tasks).
-        Rising first moves the gripper away from the object, so some gripper-decided pairs of its
-        approach prefer the earlier frame (push: 0.88 of decided pairs, 1.0 of object pairs);
+        Rising first (at full speed, a couple of steps) moves the gripper away from the object, so a
+        few gripper-decided pairs of its approach prefer the earlier frame;
       * pick-and-place: above the object with the fingers open, down, close, then to the goal.
     """
 
@@ -295,7 +295,7 @@ class FetchExpert:
         if self.phase == 0:                               # up first: never sweep through the object
             if grip[2] > obj[2] + self.ABOVE - 0.01:
                 self.phase = 1
-            return self._toward(grip, np.append(grip[:2], obj[2] + self.ABOVE), 0.0)
+            return np.array([0.0, 0.0, 1.0, 0.0], np.float32)      # at full speed: few frames moving away
         if self.phase == 1:                               # over the point behind the object
             if np.linalg.norm(grip[:2] - behind[:2]) < 0.015:
                 self.phase = 2

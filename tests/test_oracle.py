@@ -287,14 +287,14 @@ def _fetch_scripted_truths(task, episodes=10, render=False):
 
 
 @pytest.mark.xdist_group("envs")
-@pytest.mark.parametrize("task, decided_floor", [("fetch-reach-v4", 0.9), ("fetch-pick-and-place-v4", 0.9),
-                                                 ("fetch-push-v4", 0.85)])
-def test_oracle_prefers_the_later_scripted_frame_on_fetch(task, decided_floor):
+@pytest.mark.parametrize("task", ["fetch-reach-v4", "fetch-push-v4", "fetch-pick-and-place-v4"])
+def test_oracle_prefers_the_later_scripted_frame_on_fetch(task):
     """The oracle's rule on Fetch (||achieved − desired goal||, then the gripper to the object) prefers
-    the later frame of a scripted run: on Reach and PickAndPlace in >= 90 % of the decided pairs (measured
-    1.00 and 1.00 over 10 episodes). Push's controller rises off the table before it moves behind the
-    block, so a share of its approach's gripper-decided pairs point backwards: 0.88 of decided pairs,
-    1.00 of the pairs the block's progress decides (floor 0.85 there, >= 0.95 on the object)."""
+    the later frame of a scripted run (common.experts.FetchExpert, 10 seeded episodes to the goal) in
+    >= 90 % of the decided pairs — measured 1.00 (Reach), 0.92 (Push: its controller first rises off
+    the table, moving away from the block for a couple of frames), 1.00 (PickAndPlace) — and in >= 95 %
+    of the pairs the block's progress decides (1.00 on all three)."""
+    decided_floor = 0.9
     episodes, reached = _fetch_scripted_truths(task)
     assert reached >= 8, f"the scripted controller reached the goal of {task} in {reached} of 10 episodes"
     object_agreement, decided_agreement, object_pairs = _later_frame_agreement(episodes)
