@@ -198,6 +198,7 @@ class UserBackend:
             raise UserEnvError(f"{self.what}: making the env failed: {type(e).__name__}: {e}") from e
         if not isinstance(self.env, gym.Env):
             raise UserEnvError(f"{self.what}: made a {type(self.env).__name__}, not a gymnasium.Env")
+        self.episode_steps, self.t = spec.episode_steps, 0
         self.obs_space = self.env.observation_space
         try:
             self.obs_dim = int(gym.spaces.flatdim(self.obs_space))
@@ -247,14 +248,15 @@ class UserBackend:
         if seed is not None:
             self.seed = int(seed)
         obs, info = self.env.reset(seed=self.seed)      # seeds the env's generator once (per seed given)
-        self.seed = None
+        self.seed, self.t = None, 0
         self.last = (obs, info)
         return self._flat(obs)
 
     def step(self, action: np.ndarray):
         a = self.env_low + (np.asarray(action, np.float64) + 1.0) * 0.5 * (self.env_high - self.env_low)
         obs, reward, terminated, truncated, info = self.env.step(a.astype(self.env.action_space.dtype).reshape(self.act_shape))
-        if terminated or truncated:
+        self.t += 1
+        if terminated or (truncated and self.t < self.episode_steps):    # its TimeLimit at ours is ours
             raise UserEnvError(f"{self.what} ended its episode itself (terminated={bool(terminated)}, "
                                f"truncated={bool(truncated)}): a task's episodes never end early (they are truncated "
                                "at env.episode_steps); make the env go on, or wrap it")

@@ -145,3 +145,21 @@ def test_env_kwargs_reach_the_constructor_and_a_user_task_gets_the_generic_promp
     with caplog.at_level("WARNING"):
         assert PromptLibrary().template_for("user") is get_template(FAMILY_TEMPLATE["user"])
     assert not caplog.records
+
+
+def test_a_registered_id_wrapped_as_a_user_env_reads_success_from_info():
+    """env.id (module:Id-v0 imports the registering module): Gymnasium-Robotics' FetchReach as a user's
+    env — a Dict observation flattened in key order (achieved_goal 3, desired_goal 3, observation 10),
+    success from its info["is_success"], no truth hook: a VLM labeler only."""
+    args = ["env.id=gymnasium_robotics:FetchReach-v4", "env.episode_steps=10", "env.goal=Reach the goal.",
+            "labeler.backend=openai"]
+    cfg = config(args)
+    line = check_user_task(cfg)
+    assert (cfg.env.observation_dim, cfg.env.action_dim) == (16, 4) and "truth none (no oracle)" in line
+    with TaskEnv(cfg.task_spec(), image_size=48, seed=0) as env:
+        assert "target0" in env.hidden_sites
+        obs, image, truth = env.reset(seed=0)
+        assert truth == {"obj_to_goal": 0.0, "grip_to_obj": 0.0}          # rule none: no preference anywhere
+        for t in range(10):
+            step = env.step(np.zeros(4, np.float32))
+            assert step.reward in (0.0, 1.0) and step.truncated == (t == 9)
