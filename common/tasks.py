@@ -143,6 +143,14 @@ def write_table(rows: dict[str, dict[str, Any]], path: str = ORACLE_CHECK_TABLE)
     os.replace(tmp, path)
 
 
+# The Fetch scripted controller's check (common.experts.FetchExpert, 10 seeded episodes; the share of decided
+# frame pairs the oracle labels "the later frame is better"): tests/test_oracle.py asserts the passed ones.
+FETCH_CHECK = {"reach": "passed (1.000 decided, tests/test_oracle.py)",
+               "push": "passed (0.924 decided, tests/test_oracle.py)",
+               "slide": "FAILED (0.879 decided; the puck slides past)",
+               "pick-and-place": "passed (1.000 decided, tests/test_oracle.py)"}
+
+
 def listing() -> list[tuple[str, str, str, str]]:
     """(task, family, goal text or "needs env.goal", oracle rule and check) for every task."""
     table = oracle_check_table()
@@ -152,8 +160,7 @@ def listing() -> list[tuple[str, str, str, str]]:
         out.append((name, spec.family, spec.goal, f"{spec.truth_rule}: paper task, tests/test_oracle.py"))
     for base in FETCH:
         spec = task_spec(f"{FETCH_PREFIX}{base}-v4")
-        out.append((spec.name, spec.family, "needs env.goal",
-                    f"{spec.truth_rule}: scripted, tests/test_oracle.py"))
+        out.append((spec.name, spec.family, "needs env.goal", f"{spec.truth_rule}: {FETCH_CHECK[base]}"))
     out.append((USER_TASK, "user", "needs env.goal; env.id=<id> | env.entry_point=module:Class, env.episode_steps",
                 "user-hook (env.truth=module:function) or none"))
     for base in sorted(METAWORLD_V3):
