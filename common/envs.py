@@ -155,6 +155,7 @@ FETCH = {
     "slide": ("FetchSlide-v4", 25 + 3, "goal-distance"),
     "pick-and-place": ("FetchPickAndPlace-v4", 25 + 3, "goal-distance"),
 }
+FETCH_SCRIPTED_PASSED = ("reach", "push", "pick-and-place")   # the oracle check on the scripted controller (slide fails)
 FETCH_PREFIX = "fetch-"
 FETCH_EPISODE_STEPS = 50     # Gymnasium-Robotics' own max_episode_steps for every Fetch task
 USER_TASK = "user"           # a user's own env (env.id / env.entry_point): "user" or "user-<label>"
@@ -220,8 +221,10 @@ def oracle_check_status(spec: TaskSpec) -> str:
     check of a Meta-World task: "passed", "failed", "not checked"."""
     if spec.name in TASKS:
         return "paper"
-    if spec.family in ("fetch", "user"):
-        return {"fetch": "scripted", "user": "user"}[spec.family]
+    if spec.family == "user":
+        return "user"
+    if spec.family == "fetch":        # common/tasks.py FETCH_CHECK: the scripted controller's figures
+        return "scripted" if _fetch_name(spec.env_name) in FETCH_SCRIPTED_PASSED else "failed"
     row = oracle_check_table().get(spec.env_name)
     if not row or "error" in row:
         return "not checked"

@@ -344,6 +344,9 @@ def test_fetch_tasks_are_named_like_metaworlds_and_their_sizes_come_from_the_tab
     cfg = load_config("smoke", overrides=["env.task=FetchPush-v4", "env.goal=Push the block to the goal.",
                                           "env.episode_steps=30"])
     assert cfg.env.task == "fetch-push-v4" and cfg.task_spec().episode_steps == 30
+    assert not any("expert check" in w for w in cfg.warnings())
+    slide = load_config("smoke", overrides=["env.task=fetch-slide-v4", "env.goal=Slide the puck to the goal."])
+    assert any("fetch-slide-v4" in w and "failed" in w for w in slide.warnings())
     with pytest.raises(ConfigError, match="at most 500"):
         load_config("smoke", overrides=["env.task=metaworld-reach-v3", "env.goal=Reach.", "env.episode_steps=501"])
 
