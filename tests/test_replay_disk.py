@@ -1,0 +1,150 @@
+"""Disk-backed replay: the same samples as the in-memory one, bit for bit — after the ring wraps,
+across a close/reopen, and after a crash that threw away everything since the last commit."""
+
+import numpy as np
+import pytest
+
+from common.replay import ReplayBuffer, Transitions
+
+IMG = (6, 6, 3)
+OBS, ACT = 5, 2
+
+
+def potential(offset: float):
+    """A Φ that depends on every pixel of each image alone (so batching cannot change a bit of it)."""
+    return lambda images: images.reshape(len(images), -1).astype(np.float32).mean(1) / 255 + offset
+
+
+class Streams:
+    """Chunks of two interleaved actor streams with short episodes, some terminated, some truncated."""
+
+    def __init__(self, seed: int):
+        self.rng = np.random.default_rng(seed)
+        self.state = {"a": [0, 0, True], "b": [0, 0, True]}     # episode, steps left, next row opens one
+
+    def chunk(self) -> tuple[str, Transitions]:
+        rng = self.rng
+        stream = "ab"[int(rng.integers(2))]
+        st = self.state[stream]
+        n = int(rng.integers(1, 8))
+        episode, start, term, trunc = (np.zeros(n, np.int64), np.zeros(n, bool), np.zeros(n, bool), np.zeros(n, bool))
+        starts = 0
+        for i in range(n):
+            if st[2]:
+                st[1], st[2] = int(rng.integers(1, 9)), False
+                start[i] = True
+                starts += 1
+            episode[i] = st[0]
+            st[1] -= 1
+            if st[1] == 0:
+                (term if rng.random() < 0.3 else trunc)[i] = True
+                st[0], st[2] = st[0] + 1, True
+        return stream, Transitions(
+            rng.normal(size=(n, OBS)).astype(np.float32), rng.uniform(-1, 1, (n, ACT)).astype(np.float32),
+            (rng.random(n) < 0.2).astype(np.float32), rng.normal(size=(n, OBS)).astype(np.float32), term, trunc,
+            episode, start, rng.integers(0, 256, (n, *IMG), dtype=np.uint8),
+            rng.integers(0, 256, (starts, *IMG), dtype=np.uint8), rng.normal(size=n).astype(np.float32))
+
+
+def memory_buffer(capacity=50):
+    return ReplayBuffer(capacity, OBS, ACT, IMG, gamma=0.9, seed=3)
+
+
+def disk_buffer(folder, capacity=50, slack=20):
+    return ReplayBuffer(capacity, OBS, ACT, IMG, gamma=0.9, seed=3, folder=folder, slack=slack)
+
+
+def assert_same(mem: ReplayBuffer, disk: ReplayBuffer, batch: int = 64) -> None:
+    assert (mem.size, mem.inserted, mem.version) == (disk.size, disk.inserted, disk.version)
+    for a, b in zip(mem.potentials(mem.live_slots()), disk.potentials(disk.live_slots())):
+        assert a.tobytes() == b.tobytes()
+    bm, bd = mem.sample(batch), disk.sample(batch)
+    for name, a, b in zip(bm._fields, bm, bd):
+        assert a.dtype == b.dtype and a.tobytes() == b.tobytes(), name
+    np.testing.assert_array_equal(mem.episode_id[mem.last_sampled], disk.episode_id[disk.last_sampled])
+
+
+def add(buf: ReplayBuffer, stream: str, rows: Transitions) -> None:
+    if buf.needs_commit(len(rows.obs)):
+        buf.commit({})
+    buf.add(stream, rows)
+
+
+def test_disk_gives_the_same_samples_as_memory_through_wraps_relabels_reopen_and_a_crash(tmp_path):
+    streams = Streams(0)
+    mem, disk = memory_buffer(), disk_buffer(tmp_path)
+    version = 0
+
+    def step(n_chunks: int, relabel_every: int = 0, also=None):
+        nonlocal version
+        for c in range(n_chunks):
+            stream, rows = streams.chunk()
+            for buf in (mem, disk, *(also or ())):
+                add(buf, stream, rows)
+            if relabel_every and c % relabel_every == 0 and not mem.relabel_pending:
+                version += 1
+                for buf in (mem, disk):
+                    buf.begin_relabel(version, potential(version / 10))
+            for buf in (mem, disk):
+                if buf.relabel_pending and buf.relabel_step(7) and buf is disk:
+                    disk.commit({})           # a completed relabel is committed before the next begins
+            assert_same(mem, disk)
+
+    step(40, relabel_every=9)                 # ~160 rows into 50 slots: wrapped, relabelled while wrapping
+    assert mem.inserted > 2 * mem.capacity and mem.relabels >= 2
+    while mem.relabel_pending:
+        for buf in (mem, disk):
+            buf.relabel_step(7)
+    disk.commit({"note": "mine"})
+    disk.close()
+    disk = disk_buffer(tmp_path)              # a close and reopen
+    assert disk.extra == {"note": "mine"}
+    disk.restore_potential(version, potential(version / 10))
+    assert_same(mem, disk)
+    step(30, relabel_every=7)
+    while mem.relabel_pending:
+        for buf in (mem, disk):
+            if buf.relabel_step(7) and buf is disk:
+                disk.commit({})
+    disk.commit({"at": disk.inserted})
+    # a crash: rows (and a relabel) after the commit are lost, and the reopened buffer is the committed one
+    for _ in range(2):                        # at most 14 rows: within the slack
+        disk.add(*streams.chunk())
+    disk.begin_relabel(version + 1, potential(9.0))
+    disk.relabel_step(1000)
+    assert disk.version == version + 1
+    disk.close()
+    del disk
+    disk = disk_buffer(tmp_path)
+    assert disk.extra["at"] == disk.inserted == mem.inserted and disk.version == version
+    disk.restore_potential(version, potential(version / 10))
+    streams = Streams(1)                      # what comes after the crash (both buffers get it)
+    assert_same(mem, disk)
+    step(40, relabel_every=11)
+    assert len(disk._pool) > 16, "the first-image pool grew (into a new file) along the way"
+
+
+def test_commits_are_needed_within_the_slack(tmp_path):
+    disk = disk_buffer(tmp_path, capacity=10, slack=5)
+    stream, rows = Streams(2).chunk()
+    rows = Transitions(*(x[:1] if x is not None and len(x) and x is not rows.start_images else x for x in rows))
+    for _ in range(5):
+        disk.add(stream, rows._replace(episode_start=np.zeros(1, bool)))
+    assert disk.needs_commit(1)
+    with pytest.raises(RuntimeError, match="commit first"):
+        disk.add(stream, rows._replace(episode_start=np.zeros(1, bool)))
+
+
+def test_reopen_with_other_settings_is_refused(tmp_path):
+    disk = disk_buffer(tmp_path)
+    disk.commit({})
+    disk.close()
+    with pytest.raises(ValueError, match="remove that folder"):
+        disk_buffer(tmp_path, capacity=60)
+
+
+def test_disk_buffer_keeps_the_large_arrays_in_files(tmp_path):
+    disk = disk_buffer(tmp_path)
+    names = {p.name for p in tmp_path.glob("*.npy")}
+    assert {"next_image.npy", "obs.npy", "next_obs.npy", "action.npy", "phi-0.npy", "phi-1.npy"} <= names
+    assert isinstance(disk.next_image.base, np.memmap) or disk.next_image.base is not None
