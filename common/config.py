@@ -243,6 +243,11 @@ class SACSettings(_Section):
     updates_per_step: float = Field(1.0, gt=0)      # replay ratio 𝒩_π / T
     policy_publish_every: int = Field(250, ge=1)    # gradient updates between policy broadcasts
     relabel_batch: int = Field(1024, ge=1)          # images per Φ-recompute slice between updates
+    # where the replay's arrays live. disk: memory-mapped files in <run folder>/replay/ (resident
+    # memory is the page cache's share; a restarted learner reopens it with everything it had
+    # acknowledged) — what the paper profile needs: Table 3's 200k transitions at 300 px are 54 GB of
+    # images. memory: plain arrays, lost at a restart; for small runs (configs/smoke.yaml).
+    replay_storage: Literal["memory", "disk"] = "disk"
     torch_threads: int = Field(1, ge=1)
 
 

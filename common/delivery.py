@@ -34,6 +34,15 @@ class SeqSet:
             self._ahead.remove(self.low)
         return True
 
+    def state(self) -> tuple[int, list[int]]:
+        return self.low, sorted(self._ahead)
+
+    @classmethod
+    def from_state(cls, state: tuple[int, list[int]]) -> "SeqSet":
+        s = cls()
+        s.low, s._ahead = state[0], set(state[1])
+        return s
+
 
 class FirstDelivery:
     """Chunks arrive at least once (actors re-send what was not acknowledged): keep only the first."""
@@ -41,6 +50,10 @@ class FirstDelivery:
     def __init__(self) -> None:
         self._taken: dict[str, SeqSet] = {}
         self.duplicates = 0
+
+    def restore(self, taken: dict[str, SeqSet]) -> None:
+        """Start from chunks taken before a restart (those in a reopened replay)."""
+        self._taken = taken
 
     def is_new(self, chunk: TransitionChunk) -> bool:
         if not self._taken.setdefault(chunk.stream, SeqSet()).add(chunk.seq, chunk.first_unacked):

@@ -165,6 +165,11 @@ class ReplayBuffer:
         return self._phi[self._phi_index]
 
     @property
+    def next_episode_id(self) -> int:
+        """Episode ids below it are taken (by transitions in the buffer or evicted from it)."""
+        return self._next_episode_id
+
+    @property
     def tail(self) -> int:
         """Slot of the oldest live transition."""
         return (self.pos - self.size) % self.slots

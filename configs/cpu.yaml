@@ -9,6 +9,7 @@ actors:
   count: 2
 sac:
   replay_capacity: 100000      # paper: 200,000 (Table 3); 84 px images: ~2.1 GB
+  replay_storage: disk         # memory-mapped in the run folder; a restarted learner keeps its replay
   batch_size: 256              # paper: 512 (Table 3)
   initial_exploration_steps: 2000   # paper: 10,000 (Table 3)
   relabel_batch: 512

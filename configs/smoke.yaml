@@ -11,6 +11,7 @@ sac:
   hidden: 64
   layers: 2
   replay_capacity: 1500        # smaller than the run, so the ring wraps and relabels wrap too
+  replay_storage: memory       # paper profile: disk (common/config.py); the restart tests ask for disk
   batch_size: 64
   initial_exploration_steps: 400
   updates_per_step: 0.5

@@ -54,9 +54,9 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
 
     reporting, updates_report = Every(cfg.run.report_every_s), core.sac.updates
     info: dict[str, float] = {}
-    log.info("learner (%s) on %s: replay %d × %dpx, batch %d, %.2f updates per env step", cfg.run.method,
-             core.device, cfg.sac.replay_capacity, core.buffer.image_shape[0], cfg.sac.batch_size,
-             cfg.sac.updates_per_step)
+    log.info("learner (%s) on %s: replay %d × %dpx (%s), batch %d, %.2f updates per env step", cfg.run.method,
+             core.device, cfg.sac.replay_capacity, core.buffer.image_shape[0],
+             core.buffer.folder or "in memory", cfg.sac.batch_size, cfg.sac.updates_per_step)
     try:
         while not bus.should_stop():
             fault_point("learner", "loop")
@@ -89,6 +89,7 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
         report(info, float("nan"))   # final figures, so the summary sees the last updates
         if core.env_steps:
             core.checkpoint()
+        core.buffer.close()
         log.info("stopping: %d env steps, %d updates, %d relabels", core.env_steps,
                  core.sac.updates, core.buffer.relabels)
         bus.close()

@@ -148,3 +148,82 @@ def test_disk_buffer_keeps_the_large_arrays_in_files(tmp_path):
     names = {p.name for p in tmp_path.glob("*.npy")}
     assert {"next_image.npy", "obs.npy", "next_obs.npy", "action.npy", "phi-0.npy", "phi-1.npy"} <= names
     assert isinstance(disk.next_image.base, np.memmap) or disk.next_image.base is not None
+
+
+# ----------------------------------------------------------------------------- the learner around it
+def _core_cfg(tmp_path, *overrides):
+    from common.config import load_config
+
+    return load_config("smoke", overrides=[f"run.runs_dir={tmp_path}", "run.name=disk", "sac.replay_storage=disk",
+                                           "sac.initial_exploration_steps=0", "sac.batch_size=8", *overrides])
+
+
+def _live_obs(core) -> np.ndarray:
+    return core.buffer.obs[core.buffer.live_slots()]
+
+
+def test_a_killed_learner_reopens_every_acknowledged_transition_and_takes_the_rest_again(tmp_path):
+    from common.cores.learner import LearnerCore, preference_model
+    from common.messages import Weights
+    from common.weights import tensors_of
+    from tests.test_cores import _chunks
+
+    cfg = _core_cfg(tmp_path, "sac.updates_per_step=1", "potential.channels=[4,4,4,4]")
+    chunks = _chunks(cfg, 6, image_size=48, episode_steps=40)
+    core = LearnerCore(cfg, "before")
+    w = Weights(kind="potential", version=1, tensors=tensors_of(preference_model(cfg).state_dict()))
+    core.on_potential(w)
+    while core.relabel_slice() is None:
+        pass
+    for c in chunks[:4]:
+        assert core.ingest(c) is None
+    while core.can_update():
+        core.update()
+    credit = core.credit()
+    stream = chunks[0].stream
+    assert credit.acked == {stream: 3} and core.buffer.version == 1
+    for c in chunks[4:]:                    # taken, never acknowledged: the actor still holds them
+        core.ingest(c)
+    phi_before = core.buffer.potentials(core.buffer.live_slots()[:100])
+    updates_before = core.sac.updates
+    del core                                # SIGKILL: no checkpoint, no close
+
+    again = LearnerCore(cfg, "after")
+    assert again.resumed and again.buffer.size == again.env_steps == 100 == again.restored_size
+    assert again.acked == {stream: 3} and again.buffer.version == 1
+    assert again.updates_owed == updates_before      # SAC had no checkpoint: its updates are owed again
+    np.testing.assert_array_equal(_live_obs(again), np.concatenate([c.obs for c in chunks[:4]]))
+    for a, b in zip(phi_before, again.buffer.potentials(again.buffer.live_slots())):
+        assert a.tobytes() == b.tobytes()
+    again.on_potential(w)                   # the trainer's newest is the version 𝓑 holds: no relabel
+    assert not again.buffer.relabel_pending
+    for c in chunks:                        # the actor re-sends what was not acknowledged (and more, late)
+        assert again.ingest(c) is None
+    assert again.delivery.duplicates == 4 and again.env_steps == again.buffer.size == 150
+    np.testing.assert_array_equal(_live_obs(again), np.concatenate([c.obs for c in chunks]))
+    again.update()
+    sampled = again.buffer.episode_id[again.buffer.last_sampled]
+    assert (sampled < again._restored_episodes).any(), "it trains on transitions from before the restart"
+    assert 0 < again.report({}, 0.0)["replay/sampled_restored"] <= 1
+
+
+def test_a_chunk_partly_in_the_replay_at_the_kill_gets_only_its_rest_taken(tmp_path):
+    from common.cores.learner import LearnerCore
+    from tests.test_cores import _chunks
+
+    cfg = _core_cfg(tmp_path, "run.method=dense", "eval.every_steps=60")
+    chunks = _chunks(cfg, 4)
+    core = LearnerCore(cfg, "before")
+    for c in chunks:                        # 60 taken (10 rows of chunk 2), the rest held for the evaluation
+        core.ingest(c)
+    assert core.env_steps == 60 and core.partial == {(chunks[2].stream, 2): 10}
+    core.commit()
+    del core
+    again = LearnerCore(cfg, "after")
+    assert again.env_steps == again.buffer.size == 60 and again.partial == {(chunks[2].stream, 2): 10}
+    for c in chunks:
+        again.ingest(c)
+    while again.can_update():
+        again.update()
+    assert again.eval_snapshot() is not None and again.env_steps == again.buffer.size == 100
+    np.testing.assert_array_equal(_live_obs(again), np.concatenate([c.obs for c in chunks]))

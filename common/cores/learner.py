@@ -8,6 +8,8 @@ Algorithm 2, lines 7–10, with Algorithm 1's relabel step:
   - a chunk is acknowledged (Credit) once its updates are done, which holds the actors back;
   - under the ``sync`` schedule, collection may not pass round n's env step b_n until potential
     version n is relabelled over the whole buffer (the gate): chunks past it are held;
+  - disk-backed replay (``sac.replay_storage``): a chunk is acknowledged only once a replay commit
+    holds it, so a restarted learner reopens 𝓑 with every acknowledged transition (see ``commit``);
   - at each evaluation step m (every multiple of ``eval.every_steps`` and the budget) collection
     stops at exactly m until the updates owed for the steps up to m are done; then ``eval_snapshot``
     hands out the policy at m for the evaluator, and collection goes on.
@@ -52,8 +54,12 @@ def preference_model(cfg: Config) -> torch.nn.Module:
 
 def potential_from_weights(w: Weights, cfg: Config, device: str) -> Potential:
     """VLM-PBRS: Φ = λσ(r_ψ) (Eq. 5); RL-VLM-F: the learned reward σ(r_ψ) itself (common/methods.py)."""
+    return potential_from_state(state_dict_of(w), cfg, device)
+
+
+def potential_from_state(state: dict, cfg: Config, device: str) -> Potential:
     model = preference_model(cfg)
-    model.load_state_dict(state_dict_of(w))
+    model.load_state_dict(state)
     return Potential(model, potential_scale(cfg.run.method, cfg.potential.lam), device)
 
 
@@ -65,8 +71,12 @@ class LearnerCore:
         # state and action sizes from the task table alone (actions are in [-1, 1] for every task)
         obs_dim, act_dim = observation_dim(cfg.env.task, cfg.env.observation), action_dim(cfg.env.task)
         size = cfg.env.image_size if cfg.uses_labels else 0      # sparse/dense keep no images
+        # disk: memory-mapped in the run folder, reopened after a restart; the slack holds a chunk's
+        # rows at least (one add), more only spaces the commits forced by inserts
+        store = cfg.run_dir() / "replay" if s.replay_storage == "disk" else None
         self.buffer = ReplayBuffer(s.replay_capacity, obs_dim, act_dim, (size, size, 3), s.gamma, cfg.run.seed,
-                                   reward_mode=cfg.method.reward_mode)
+                                   reward_mode=cfg.method.reward_mode, folder=store,
+                                   slack=max(1024, 4 * cfg.actors.chunk_steps) if store else 0)
         self.sac = SAC(obs_dim, act_dim, -np.ones(act_dim, np.float32), np.ones(act_dim, np.float32),
                        hidden=s.hidden, layers=s.layers, actor_lr=s.actor_lr,
                        critic_lr=s.critic_lr, alpha_lr=s.alpha_lr, init_temperature=s.init_temperature,
@@ -93,6 +103,11 @@ class LearnerCore:
         # (stream, seq, sender's first unacked, updates needed before ack)
         self.pending: deque[tuple[str, int, int, int]] = deque()
         self.trained: dict[str, SeqSet] = {}          # per stream: chunks trained on; acks are its contiguous prefix
+        self.partial: dict[tuple[str, int], int] = {}  # (stream, seq) -> rows in 𝓑 of a chunk partly held
+        self.commits, self.commit_s = 0, 0.0          # replay commits (disk-backed), and their time
+        self.restored_size, self._restored_episodes = 0, 0   # 𝓑 as reopened: its size, episode ids below this
+        self._sampled_restored = float("nan")         # share of the last batch from before the restart
+        self._relabel_state: tuple[int, dict] | None = None   # the potential being relabelled in: version, weights
         self.relabel_started = 0.0
         self.ckpt: Path = cfg.run_dir() / "checkpoints" / "learner.pt"
         self.next_checkpoint = cfg.run.checkpoint_every_steps
@@ -104,19 +119,69 @@ class LearnerCore:
 
     # ------------------------------------------------------------------ state
     def _restore(self) -> bool:
-        if not self.ckpt.exists():
+        state = torch.load(self.ckpt, map_location=self.device, weights_only=False) if self.ckpt.exists() else None
+        if state is not None:
+            self.sac.load_state_dict(state["sac"])
+            self.env_steps, self.policy_version = state["env_steps"], state["policy_version"]
+        saved = self.buffer.extra          # the learner's side of the last replay commit (disk-backed)
+        if saved is not None:
+            self._restore_replay(saved)
+        if state is None and saved is None:
             return False
-        state = torch.load(self.ckpt, map_location=self.device, weights_only=False)
-        self.sac.load_state_dict(state["sac"])
-        self.env_steps, self.policy_version = state["env_steps"], state["policy_version"]
         self.next_checkpoint = self.env_steps + self.cfg.run.checkpoint_every_steps
-        log.info("resumed from %s: %d env steps, %d updates, policy v%d (replay starts empty)",
-                 self.ckpt, self.env_steps, self.sac.updates, self.policy_version)
+        log.info("resumed from %s: %d env steps, %d updates (%.0f owed), policy v%d, %s", self.ckpt, self.env_steps,
+                 self.sac.updates, self.updates_owed, self.policy_version,
+                 f"replay reopened: {self.buffer.size} transitions, Φ v{self.buffer.version}" if saved is not None
+                 else "replay starts empty (sac.replay_storage=memory)")
         return True
 
+    def _restore_replay(self, saved: dict) -> None:
+        """Counters, credit and dedupe state as of the last replay commit (never older than the SAC checkpoint).
+
+        SAC updates done after the checkpoint are lost with the process: they are owed again, so the
+        replay ratio holds and the pending chunks are acknowledged after as many updates as before."""
+        self.env_steps, self.over_budget = saved["env_steps"], saved["over_budget"]
+        self.updates_owed = saved["updates_owed"] + max(0, saved["updates"] - self.sac.updates)
+        self.policy_version = max(self.policy_version, saved["policy_version"])
+        self.trained = {stream: SeqSet.from_state(st) for stream, st in saved["trained"].items()}
+        self.acked = dict(saved["acked"])
+        self.pending = deque(tuple(p) for p in saved["pending"])
+        self.partial = dict(saved["partial"])
+        # taken: what 𝓑 holds (trained, pending, partly in); held chunks were never acknowledged and come again
+        taken = {stream: SeqSet.from_state(st) for stream, st in saved["trained"].items()}
+        for stream, seq, floor, _ in self.pending:
+            taken.setdefault(stream, SeqSet()).add(seq, floor)
+        self.delivery.restore(taken)
+        if self.buffer.version > 0:     # Φ for the transitions still to come: the stored version's potential
+            p = torch.load(self._potential_file(self.buffer.version), map_location=self.device, weights_only=False)
+            self.buffer.restore_potential(p["version"], potential_from_state(p["state_dict"], self.cfg, self.device))
+        self.restored_size, self._restored_episodes = self.buffer.size, self.buffer.next_episode_id
+
+    def _potential_file(self, version: int) -> Path:
+        return self.buffer.folder / f"potential-v{version}.pt"
+
+    def commit(self, durable: bool = False) -> None:
+        """Disk-backed replay: write 𝓑's bookkeeping with this learner's credit and dedupe state, atomically.
+
+        Called before every Credit that acknowledges more (so an acknowledged chunk is always in a
+        commit), before inserts would outrun the buffer's slack, after a relabel completes, and at each
+        checkpoint (``durable``: flushed to the disk, before the SAC state is saved). A restart reopens
+        exactly this; chunks taken after it were not acknowledged, so actors send them again."""
+        if self.buffer.folder is None:
+            return
+        t0 = time.perf_counter()
+        self.buffer.commit({"env_steps": self.env_steps, "updates": self.sac.updates, "updates_owed": self.updates_owed,
+                            "policy_version": self.policy_version, "over_budget": self.over_budget,
+                            "trained": {stream: st.state() for stream, st in self.trained.items()},
+                            "acked": dict(self.acked), "pending": list(self.pending), "partial": dict(self.partial)},
+                           durable=durable)
+        self.commits += 1
+        self.commit_s += time.perf_counter() - t0
+
     def checkpoint(self) -> None:
+        self.commit(durable=True)       # the replay first: it is never older than the SAC state
         save_atomic({"sac": self.sac.state_dict(), "env_steps": self.env_steps,
-                     "policy_version": self.policy_version}, self.ckpt)
+                     "policy_version": self.policy_version, "replay_inserted": self.buffer.inserted}, self.ckpt)
 
     def checkpoint_due(self) -> bool:
         if self.env_steps < self.next_checkpoint:
@@ -146,8 +211,14 @@ class LearnerCore:
         if problem is not None:
             self.refused["impostor"] += 1
             return f"chunk {chunk.stream}/{chunk.seq}: {problem}"
+        if self.buffer.folder is not None and chunk.steps > self.buffer.slack:
+            self.refused["bounds"] += 1
+            return f"chunk {chunk.stream}/{chunk.seq}: {chunk.steps} rows, more than actors.chunk_steps allows"
         if not self.delivery.is_new(chunk):
             return None                 # a re-send we already have: the next Credit acknowledges it again
+        done = self.partial.get((chunk.stream, chunk.seq), 0)
+        if done:                        # partly in 𝓑 before a restart (its rest was held): the rest
+            chunk = chunk.rows(done)
         if self.held:                   # behind a gate: keep the arrival order
             self._hold(chunk)
             return None
@@ -177,16 +248,21 @@ class LearnerCore:
         if room <= 0:
             return chunk
         head = chunk.rows(0, room)      # the budget holds even with no launcher to stop the run
+        if self.buffer.needs_commit(head.steps):
+            self.commit()
         self.buffer.add(chunk.stream, head)
         n = head.steps
         learning_from = self.cfg.sac.initial_exploration_steps
         learning_steps = max(0, self.env_steps + n - max(learning_from, self.env_steps))
         self.env_steps += n
         self.updates_owed += learning_steps * self.cfg.sac.updates_per_step   # replay ratio 𝒩_π per env step
+        key = (chunk.stream, chunk.seq)
         if head is not chunk and self.env_steps < budget:
+            self.partial[key] = self.partial.get(key, 0) + n
             return chunk.rows(room)     # the rest waits; the chunk is acknowledged once it is in
         if head is not chunk:
             self.over_budget += chunk.steps - n
+        self.partial.pop(key, None)
         self.pending.append((chunk.stream, chunk.seq, chunk.first_unacked, self.sac.updates + int(self.updates_owed)))
         return None
 
@@ -209,8 +285,12 @@ class LearnerCore:
                 return
 
     def on_potential(self, w: Weights) -> None:
+        if w.version == self.buffer.version > 0 and not self.buffer.relabel_pending:
+            log.info("potential v%d received: the reopened replay holds its Φ already", w.version)
+            return
         fn = potential_from_weights(w, self.cfg, self.device)
         self.buffer.begin_relabel(w.version, fn)
+        self._relabel_state = (w.version, state_dict_of(w))
         self.relabel_started = self._clock()
         log.info("potential v%d received: recomputing Φ over %d stored transitions", w.version, self.buffer.size)
 
@@ -225,6 +305,9 @@ class LearnerCore:
     def update(self) -> dict[str, float]:
         """One SAC gradient update on a batch from 𝓑; its losses and temperature."""
         b = self.buffer.sample(self.cfg.sac.batch_size)
+        if self._restored_episodes:         # how much of the batch predates the restart
+            ids = self.buffer.episode_id[self.buffer.last_sampled]
+            self._sampled_restored = float((ids < self._restored_episodes).mean())
         t = lambda a: torch.from_numpy(a).to(self.device, non_blocking=True)  # noqa: E731
         info = self.sac.update(t(b.obs), t(b.action), t(b.reward), t(b.next_obs), t(b.terminated))
         self.updates_owed -= 1
@@ -236,6 +319,13 @@ class LearnerCore:
         if not self.buffer.relabel_step(self.cfg.sac.relabel_batch):
             return None
         took = self._clock() - self.relabel_started
+        if self.buffer.folder is not None:      # the potential of the new Φ beside them, then a commit naming it
+            version, state = self._relabel_state
+            save_atomic({"version": version, "state_dict": state}, self._potential_file(version))
+            self.commit()
+            for f in self.buffer.folder.glob("potential-v*.pt"):
+                if f != self._potential_file(version):
+                    f.unlink(missing_ok=True)
         log.info("relabelled %d transitions with potential v%d in %.2fs", self.buffer.size, self.buffer.version, took)
         done = self.env_steps, {"potential/relabelled_version": float(self.buffer.version),
                                 "potential/relabel_s": took, "potential/relabelled": float(self.buffer.size)}
@@ -255,6 +345,8 @@ class LearnerCore:
             changed = True
         if not (changed or force):
             return None
+        if changed:
+            self.commit()     # acknowledged only once a replay commit holds it (disk-backed)
         return Credit(acked=dict(self.acked), env_steps=self.env_steps, updates=self.sac.updates,
                       incarnation=self.incarnation)
 
@@ -304,7 +396,10 @@ class LearnerCore:
                   "learner/eval_snapshots": float(self.eval_count),
                   "learner/held_chunks": float(len(self.held)),
                   "learner/refused_out_of_bounds": float(self.refused["bounds"]),
-                  "learner/refused_impostor": float(self.refused["impostor"])}
+                  "learner/refused_impostor": float(self.refused["impostor"]),
+                  "replay/restored": float(self.restored_size), "replay/sampled_restored": self._sampled_restored,
+                  "replay/commits": float(self.commits),
+                  "replay/commit_ms": 1e3 * self.commit_s / self.commits if self.commits else float("nan")}
         values.update({f"sac/{k}": float(v) for k, v in info.items()})
         return {k: v for k, v in values.items() if v == v}     # NaN: not measured
 
