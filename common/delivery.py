@@ -38,7 +38,7 @@ class SeqSet:
         return self.low, sorted(self._ahead)
 
     @classmethod
-    def from_state(cls, state: tuple[int, list[int]]) -> "SeqSet":
+    def from_state(cls, state: tuple[int, list[int]]) -> SeqSet:
         s = cls()
         s.low, s._ahead = state[0], set(state[1])
         return s

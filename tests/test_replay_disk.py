@@ -126,13 +126,16 @@ def test_disk_gives_the_same_samples_as_memory_through_wraps_relabels_reopen_and
 
 def test_commits_are_needed_within_the_slack(tmp_path):
     disk = disk_buffer(tmp_path, capacity=10, slack=5)
-    stream, rows = Streams(2).chunk()
-    rows = Transitions(*(x[:1] if x is not None and len(x) and x is not rows.start_images else x for x in rows))
+    row = Transitions(np.zeros((1, OBS), np.float32), np.zeros((1, ACT), np.float32), np.zeros(1, np.float32),
+                      np.zeros((1, OBS), np.float32), np.zeros(1, bool), np.zeros(1, bool), np.zeros(1, np.int64),
+                      np.zeros(1, bool), np.zeros((1, *IMG), np.uint8), np.zeros((0, *IMG), np.uint8))
     for _ in range(5):
-        disk.add(stream, rows._replace(episode_start=np.zeros(1, bool)))
+        disk.add("a", row)
     assert disk.needs_commit(1)
     with pytest.raises(RuntimeError, match="commit first"):
-        disk.add(stream, rows._replace(episode_start=np.zeros(1, bool)))
+        disk.add("a", row)
+    disk.commit({})
+    disk.add("a", row)
 
 
 def test_reopen_with_other_settings_is_refused(tmp_path):
