@@ -393,7 +393,10 @@ class ReplayBuffer:
             return np.full(shape, fill, dtype) if fill else np.zeros(shape, dtype)
         self.folder.mkdir(parents=True, exist_ok=True)
         path = self.folder / f"{name}.npy"
-        if path.exists() and not new and (self.folder / META).exists():
+        reopen = not new and (self.folder / META).exists()
+        if reopen and not path.exists():
+            raise ValueError(f"the replay in {self.folder} has no {path.name}: remove that folder to start empty")
+        if reopen:
             mm = np.lib.format.open_memmap(path, mode="r+")
             if mm.shape != shape or mm.dtype != np.dtype(dtype):
                 raise ValueError(f"{path}: {mm.dtype}{mm.shape}, expected {np.dtype(dtype)}{shape}")

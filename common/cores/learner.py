@@ -153,7 +153,7 @@ class LearnerCore:
             taken.setdefault(stream, SeqSet()).add(seq, floor)
         self.delivery.restore(taken)
         if self.buffer.version > 0:     # Φ for the transitions still to come: the stored version's potential
-            p = torch.load(self._potential_file(self.buffer.version), map_location=self.device, weights_only=False)
+            p = torch.load(self._potential_file(self.buffer.version), map_location=self.device, weights_only=True)
             self.buffer.restore_potential(p["version"], potential_from_state(p["state_dict"], self.cfg, self.device))
         self.restored_size, self._restored_episodes = self.buffer.size, self.buffer.next_episode_id
 
