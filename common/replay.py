@@ -234,7 +234,9 @@ class ReplayBuffer:
     def _evict(self, j: int) -> None:
         """Slot j (the oldest transition) leaves the buffer."""
         eid, s = int(self.episode_id[j]), int(self.succ[j])
-        job_phi = None if self._job is None else self._job.phi[j]
+        job, k = self._job, self.inserted - self.size           # k: slot j's insertion number
+        # its Φ under a relabel in progress, if already computed (else the relabel's end computes it)
+        job_phi = job.phi[j] if job is not None and (k < job.cursor or k >= job.end) else None
         if s >= 0:
             # the successor becomes the episode's first live transition: keep the image of its s
             self._pool_put(eid, self.next_image[j], self.phi_raw[j], job_phi)

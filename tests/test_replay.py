@@ -164,3 +164,18 @@ def test_unknown_reward_mode_rejected():
 def test_buffer_without_images_costs_no_image_memory():
     buf = ReplayBuffer(1000, 39, 4, (0, 0, 3), gamma=0.99, reward_mode="sparse")
     assert buf.next_image.nbytes == 0
+
+
+def test_an_episode_head_evicted_before_the_relabel_reached_it_gets_the_new_phi():
+    buf = ReplayBuffer(6, 3, 2, IMG, gamma=0.99)
+    buf.begin_relabel(1, value_potential(0.0))
+    buf.relabel_step(10)
+    feed(buf, "a", 0, 10, [11, 12, 13, 14, 15, 16], first=True)
+    buf.begin_relabel(2, value_potential(0.5))
+    feed(buf, "a", 0, 10, [17, 18], first=False)          # evicts 11 and 12 before the relabel read them
+    while not buf.relabel_step(2):
+        pass
+    live = buf.live_slots()
+    phi_s, phi_next = buf.potentials(live)
+    np.testing.assert_allclose(phi_s, np.arange(12, 18) / 1000 + 0.5, rtol=1e-6)   # Φ(s) of 13 is Φ_v2(image 12)
+    np.testing.assert_allclose(phi_next, np.arange(13, 19) / 1000 + 0.5, rtol=1e-6)
