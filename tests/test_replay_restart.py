@@ -1,6 +1,7 @@
 """A learner killed with SIGKILL mid-run (disk-backed replay): the restarted learner reopens its
 replay with at least every transition it had acknowledged and trains on them."""
 
+import csv
 import json
 import math
 import os
@@ -73,6 +74,13 @@ def test_sigkilled_learner_resumes_with_every_acknowledged_transition(tmp_path):
     # the restarted learner trains on transitions from before the kill (episode ids it reopened)
     shares = [v for v in _metric(metrics, "learner", "replay/sampled_restored") if not math.isnan(v)]
     assert shares and max(shares) > 0, shares
+    # the replay ratio held across the kill (the updates lost with the process were owed again), and the
+    # evaluation curve went on at every step: configs/smoke.yaml's 400 exploration steps, 0.5 updates per step
+    assert max(_metric(metrics, "learner", "learner/updates")) >= 0.5 * (2000 - 400) - 1
+    with open(metrics) as f:
+        evaluated = {int(r["env_step"]) for r in csv.DictReader(f)
+                     if r["source"] == "evaluator" and r["metric"] == "eval/return_discounted"}
+    assert evaluated >= {500, 1000, 1500, 2000}, evaluated
     sizes = _metric(metrics, "learner", "replay/size")
     assert max(sizes) >= 2000 * 0.9, sizes[-3:]
     assert "replay reopened" in (run_dir / "logs" / "learner.log").read_text(errors="replace")

@@ -104,7 +104,8 @@ class LearnerCore:
         self.pending: deque[tuple[str, int, int, int]] = deque()
         self.trained: dict[str, SeqSet] = {}          # per stream: chunks trained on; acks are its contiguous prefix
         self.partial: dict[tuple[str, int], int] = {}  # (stream, seq) -> rows in 𝓑 of a chunk partly held
-        self.commits, self.commit_s = 0, 0.0          # replay commits (disk-backed), and their time
+        self.commits = {False: 0, True: 0}            # replay commits (disk-backed): plain, durable (checkpoints)
+        self.commit_s = {False: 0.0, True: 0.0}       # ... and their time
         self.restored_size, self._restored_episodes = 0, 0   # 𝓑 as reopened: its size, episode ids below this
         self._sampled_restored = float("nan")         # share of the last batch from before the restart
         self._relabel_state: tuple[int, dict] | None = None   # the potential being relabelled in: version, weights
@@ -175,8 +176,8 @@ class LearnerCore:
                             "trained": {stream: st.state() for stream, st in self.trained.items()},
                             "acked": dict(self.acked), "pending": list(self.pending), "partial": dict(self.partial)},
                            durable=durable)
-        self.commits += 1
-        self.commit_s += time.perf_counter() - t0
+        self.commits[durable] += 1
+        self.commit_s[durable] += time.perf_counter() - t0
 
     def checkpoint(self) -> None:
         self.commit(durable=True)       # the replay first: it is never older than the SAC state
@@ -398,10 +399,15 @@ class LearnerCore:
                   "learner/refused_out_of_bounds": float(self.refused["bounds"]),
                   "learner/refused_impostor": float(self.refused["impostor"]),
                   "replay/restored": float(self.restored_size), "replay/sampled_restored": self._sampled_restored,
-                  "replay/commits": float(self.commits),
-                  "replay/commit_ms": 1e3 * self.commit_s / self.commits if self.commits else float("nan")}
+                  "replay/commits": float(self.commits[False] + self.commits[True]),
+                  "replay/commit_ms": self._commit_ms(False), "replay/checkpoint_commit_ms": self._commit_ms(True)}
         values.update({f"sac/{k}": float(v) for k, v in info.items()})
         return {k: v for k, v in values.items() if v == v}     # NaN: not measured
+
+    def _commit_ms(self, durable: bool) -> float:
+        """Mean time of a plain commit, or of a durable one (at checkpoints); NaN before the first."""
+        n = self.commits[durable]
+        return 1e3 * self.commit_s[durable] / n if n else float("nan")
 
     def _waited(self, by: str) -> float:
         """Seconds collection stood held by ``by`` ("gate" or "eval"), the current hold included."""
