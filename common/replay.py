@@ -138,7 +138,7 @@ class ReplayBuffer:
         # The image of s of each episode's first live transition (its reset image, or the s' image of
         # its evicted predecessor) lives in the pool, one entry per episode: a fresh entry each time it
         # changes, and (disk-backed) a replaced entry is reused only after the next commit.
-        self._pool_gen = 0 if meta is None else meta["pool_gen"]
+        self._pool_gen = self._pool_gen_committed = 0 if meta is None else meta["pool_gen"]
         self._pool = self._array(self._pool_name(self._pool_gen), (0 if meta is None else meta["pool_rows"], *image_shape),
                                  np.uint8)
         self._pool_phi = np.zeros(len(self._pool), np.float32)
@@ -444,13 +444,15 @@ class ReplayBuffer:
             heapq.heappush(self._free, p)
         self._freed.clear()
         self._committed = (self.inserted, self._phi_index)
-        self._remove_stale_pools()
+        if self._pool_gen != self._pool_gen_committed:
+            self._remove_stale_pools()
 
     def needs_commit(self, rows: int) -> bool:
         """Whether ``rows`` more insertions need a commit first (disk-backed: at most ``slack`` between commits)."""
         return self.folder is not None and self.inserted + rows - self._committed[0] > self.slack
 
     def _remove_stale_pools(self) -> None:
+        self._pool_gen_committed = self._pool_gen
         for f in self.folder.glob("first-images-*.npy"):
             if f.name != f"{self._pool_name(self._pool_gen)}.npy":
                 f.unlink(missing_ok=True)
