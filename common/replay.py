@@ -155,6 +155,7 @@ class ReplayBuffer:
         self._job: _Relabel | None = None
         self._fn: PotentialFn | None = None
         self._rng = np.random.default_rng(seed)
+        self.last_sampled = np.zeros(0, np.int64)   # the slots of the last sample
         self._committed = (0, 0)  # (insertions, current phi array) at the last commit
         self.extra: dict | None = None   # what the caller committed beside the buffer (None: a new store)
         if meta is not None:

@@ -126,6 +126,10 @@ class LearnerCore:
             self.env_steps, self.policy_version = state["env_steps"], state["policy_version"]
         saved = self.buffer.extra          # the learner's side of the last replay commit (disk-backed)
         if saved is not None:
+            if state is not None and self.buffer.inserted < state.get("replay_inserted", 0):
+                log.warning("the replay in %s is older than %s (%d transitions inserted, the checkpoint saw %d): "
+                            "they come from different runs?", self.buffer.folder, self.ckpt, self.buffer.inserted,
+                            state["replay_inserted"])
             self._restore_replay(saved)
         if state is None and saved is None:
             return False
