@@ -30,6 +30,7 @@ oldest committed slot, pool entries reused only after a commit, a relabel writin
 from __future__ import annotations
 
 import heapq
+import logging
 import os
 import pickle
 from collections.abc import Callable
@@ -40,6 +41,8 @@ from typing import NamedTuple
 import numpy as np
 
 from common.pbrs import shaped_reward
+
+log = logging.getLogger("replay")
 
 PotentialFn = Callable[[np.ndarray], np.ndarray]   # uint8 images (n, H, W, 3) -> Φ (n,) float32
 
@@ -84,6 +87,14 @@ class _Relabel:
 META = "meta.pkl"
 
 
+def boot_id() -> str:
+    """This machine's boot (Linux): a commit not flushed to the disk is trusted only within the boot that wrote it."""
+    try:
+        return Path("/proc/sys/kernel/random/boot_id").read_text().strip()
+    except OSError:
+        return ""
+
+
 class ReplayBuffer:
     def __init__(self, capacity: int, obs_dim: int, act_dim: int, image_shape: tuple[int, int, int],
                  gamma: float, seed: int = 0, reward_mode: str = "pbrs", folder: Path | None = None,
@@ -111,6 +122,13 @@ class ReplayBuffer:
         self.slack = slack if folder is not None else 0
         self.slots = n = capacity + self.slack          # physical slots; insertion k lives in slot k % slots
         meta = self._read_meta()
+        if meta is not None and not meta["durable"] and meta["boot"] != boot_id():
+            # written by another boot (or machine) and never flushed: its newest slots may not be on the
+            # disk. Start empty (the learner still resumes SAC from its checkpoint).
+            log.warning("the replay in %s was committed in another boot and not flushed to the disk: starting "
+                        "it empty", self.folder)
+            (self.folder / META).unlink()
+            meta = None
         self._maps: dict[str, np.memmap] = {}
         self.layout = {"capacity": capacity, "slots": n, "obs_dim": obs_dim, "act_dim": act_dim,
                        "image_shape": self.image_shape, "reward_mode": reward_mode}
@@ -421,7 +439,9 @@ class ReplayBuffer:
 
         After a crash the buffer reopens exactly as of the last commit: slots and pool entries written
         since are not counted (their contents may be anything). ``durable``: also flush the mappings
-        and fsync, so that even a machine crash keeps this commit (a killed process never needs it)."""
+        and fsync, so that even a machine crash keeps this commit (a killed process never needs it). A
+        commit that was not is reopened only in the boot that wrote it: after a machine crash the
+        buffer starts empty."""
         if self.folder is None:
             return
         if durable:
@@ -433,7 +453,8 @@ class ReplayBuffer:
                 "version": self.version, "relabels": self.relabels, "phi_index": self._phi_index,
                 "next_episode_id": self._next_episode_id, "episode_ids": dict(self._episode_ids),
                 "pool_gen": self._pool_gen, "pool_rows": len(self._pool), "pool_eids": eids, "pool_refs": refs,
-                "pool_phi": self._pool_phi[refs], "rng": self._rng.bit_generator.state, "extra": extra}
+                "pool_phi": self._pool_phi[refs], "rng": self._rng.bit_generator.state, "extra": extra,
+                "durable": durable, "boot": boot_id()}
         tmp = self.folder / (META + ".tmp")
         with open(tmp, "wb") as f:
             pickle.dump(meta, f, protocol=pickle.HIGHEST_PROTOCOL)
@@ -441,6 +462,12 @@ class ReplayBuffer:
                 f.flush()
                 os.fsync(f.fileno())
         tmp.replace(self.folder / META)
+        if durable:                           # the rename itself, too
+            fd = os.open(self.folder, os.O_RDONLY)
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
         for p in self._freed:
             heapq.heappush(self._free, p)
         self._freed.clear()

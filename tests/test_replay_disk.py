@@ -230,3 +230,26 @@ def test_a_chunk_partly_in_the_replay_at_the_kill_gets_only_its_rest_taken(tmp_p
         again.update()
     assert again.eval_snapshot() is not None and again.env_steps == again.buffer.size == 100
     np.testing.assert_array_equal(_live_obs(again), np.concatenate([c.obs for c in chunks]))
+
+
+def test_after_a_machine_crash_only_a_flushed_commit_is_reopened(tmp_path, monkeypatch):
+    import common.replay
+
+    streams = Streams(3)
+    disk = disk_buffer(tmp_path)
+    for _ in range(4):
+        add(disk, *streams.chunk())
+    n = disk.size
+    disk.commit({"flushed": True}, durable=True)
+    disk.close()
+    monkeypatch.setattr(common.replay, "boot_id", lambda: "another boot")
+    disk = disk_buffer(tmp_path)              # flushed to the disk: kept across a reboot
+    assert disk.size == n and disk.extra == {"flushed": True}
+    add(disk, *streams.chunk())
+    disk.commit({"flushed": False})
+    disk.close()
+    monkeypatch.setattr(common.replay, "boot_id", lambda: "a third boot")
+    disk = disk_buffer(tmp_path)              # only in the page cache of a boot that is gone: starts empty
+    assert disk.size == 0 and disk.extra is None
+    add(disk, *streams.chunk())
+    assert disk.size > 0
