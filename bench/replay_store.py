@@ -14,7 +14,7 @@
    dropped (fsync + posix_fadvise DONTNEED; fincore says what is left), it is reopened from its
    commit, and the first updates after that are timed (cold) against the warm rate.
 
-The files go under --folder (default: a temporary folder beside the system's temp dir), removed after.
+The store's files go in a temporary folder under --folder (default: the system's temp dir), removed after.
 """
 
 from __future__ import annotations
