@@ -95,6 +95,54 @@ def boot_id() -> str:
         return ""
 
 
+def store_bytes(slots: int, obs_dim: int, act_dim: int, image_shape: tuple[int, ...]) -> int:
+    """Bytes of the per-transition arrays of a store with ``slots`` slots (the first-image pool comes on top:
+    one image per live episode, small beside these)."""
+    per_slot = 4 * (2 * obs_dim + act_dim) + 4 + 4 + 1 + 1 + int(np.prod(image_shape)) + 8 + 2 * 4
+    return slots * per_slot
+
+
+def disk_problem(folder: Path, slots: int, obs_dim: int, act_dim: int, image_shape: tuple[int, ...]) -> str | None:
+    """Why a new store of this size cannot go in ``folder`` (its files are sparse: a disk that fills up
+    later kills the writer with SIGBUS, so the whole size must be free at the start), or None."""
+    import shutil
+
+    need = store_bytes(slots, obs_dim, act_dim, image_shape)
+    probe = Path(folder)
+    while not probe.exists():
+        probe = probe.parent
+    free = shutil.disk_usage(probe).free
+    if need <= free:
+        return None
+    return (f"the replay on disk needs {need / 1e9:.1f} GB in {folder} and {free / 1e9:.1f} GB are free: free space, "
+            f"put the run elsewhere (run.runs_dir), lower sac.replay_capacity or env.image_size, or use "
+            f"sac.replay_storage=memory")
+
+
+def store_settings(cfg) -> dict:
+    """The learner's replay as ``cfg`` (a ``common.config.Config``) makes it: ReplayBuffer's size arguments;
+    ``folder`` None unless disk-backed (``sac.replay_storage=disk``: memory-mapped in the run folder,
+    reopened after a restart). The slack holds a chunk's rows at least (one add); more only spaces
+    the commits that inserts force."""
+    from common.envs import action_dim, observation_dim
+
+    task, s = cfg.task_spec(), cfg.sac
+    size = cfg.env.image_size if cfg.uses_labels else 0      # sparse/dense keep no images
+    disk = s.replay_storage == "disk"
+    return {"capacity": s.replay_capacity, "obs_dim": observation_dim(task, cfg.env.observation),
+            "act_dim": action_dim(task), "image_shape": (size, size, 3),
+            "folder": cfg.run_dir() / "replay" if disk else None,
+            "slack": max(1024, 4 * cfg.actors.chunk_steps) if disk else 0}
+
+
+def store_problem(cfg) -> str | None:
+    """Why this run's replay cannot be made on disk (not enough free space for a new store), or None."""
+    st = store_settings(cfg)
+    if st["folder"] is None or (Path(st["folder"]) / META).exists():
+        return None
+    return disk_problem(st["folder"], st["capacity"] + st["slack"], st["obs_dim"], st["act_dim"], st["image_shape"])
+
+
 class ReplayBuffer:
     def __init__(self, capacity: int, obs_dim: int, act_dim: int, image_shape: tuple[int, int, int],
                  gamma: float, seed: int = 0, reward_mode: str = "pbrs", folder: Path | None = None,
@@ -135,6 +183,10 @@ class ReplayBuffer:
         if meta is not None and meta["layout"] != self.layout:
             raise ValueError(f"the replay in {self.folder} was made for {meta['layout']}, this run's config wants "
                              f"{self.layout}: use the same settings, or remove that folder to start empty")
+        if self.folder is not None and meta is None:
+            problem = disk_problem(self.folder, n, obs_dim, act_dim, self.image_shape)
+            if problem:
+                raise ValueError(problem)
         # written once per insertion (memory-mapped when disk-backed)
         self.obs = self._array("obs", (n, obs_dim), np.float32)
         self.next_obs = self._array("next_obs", (n, obs_dim), np.float32)

@@ -34,6 +34,7 @@ from common import credentials, keys
 from common.config import Config, dump_config, resolve_profile
 from common.messages import Control, Credit, MessageRejected, Metrics, RunInfo
 from common.provenance import Pins, metrics_on_its_key
+from common.replay import store_problem
 from common.runtime import (EXIT_CONFIG, EXIT_CRASH, EXIT_NAMES, EXIT_OK, EXIT_ROUTER_LOST, FATAL_MARK, Every,
                             ServiceFailure, add_config_args, config_from_args, drain, setup_logging, stop_event)
 from common.transport import Bus, endpoint_free
@@ -240,6 +241,9 @@ def preflight(cfg: Config) -> list[str]:
         kids = _children(cfg, Path("config.yaml"), Path("."))
         roles = ["launcher"] + [k.name.split("-", 1)[0] for k in kids if k.name != "router"]
         problems += credentials.missing(cfg.zenoh.credentials, roles, router=cfg.zenoh.start_router)
+    problem = store_problem(cfg)     # the replay's files are sparse: a disk that fills up later is a SIGBUS
+    if problem:
+        problems.append(problem)
     if cfg.uses_labels and not cfg.labeler.external and cfg.labeler.backend in ("vllm", "transformers"):
         needs = {"vllm": ["vllm", "PIL"], "transformers": ["transformers", "PIL"]}[cfg.labeler.backend]
         missing = [m for m in needs if importlib.util.find_spec(m) is None]

@@ -253,3 +253,30 @@ def test_after_a_machine_crash_only_a_flushed_commit_is_reopened(tmp_path, monke
     assert disk.size == 0 and disk.extra is None
     add(disk, *streams.chunk())
     assert disk.size > 0
+
+
+def test_a_store_larger_than_the_free_disk_is_refused_before_the_run_starts(tmp_path, monkeypatch):
+    """Its files are sparse, so a disk that fills up later would kill the learner with SIGBUS mid-run:
+    the whole size must be free at the start — the launcher's preflight says so, and so does the buffer."""
+    import shutil
+
+    from common.config import load_config
+    from common.replay import store_bytes, store_settings
+    from services.up import preflight
+
+    cfg = load_config("smoke", overrides=["sac.replay_storage=disk", f"run.runs_dir={tmp_path}", "run.name=big",
+                                          "sac.replay_capacity=200000", "env.image_size=300"])
+    st = store_settings(cfg)
+    need = store_bytes(st["capacity"] + st["slack"], st["obs_dim"], st["act_dim"], st["image_shape"])
+    assert need > 54e9                               # the paper's 200k images of 300 × 300 × 3
+    real = shutil.disk_usage
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: real(p)._replace(free=need - 1))
+    problems = preflight(cfg)
+    assert any("replay on disk needs" in p and "sac.replay_storage=memory" in p for p in problems), problems
+    with pytest.raises(ValueError, match="replay on disk needs"):
+        ReplayBuffer(st["capacity"], st["obs_dim"], st["act_dim"], st["image_shape"], 0.99, folder=st["folder"],
+                     slack=st["slack"])
+    assert not (st["folder"] / "next_image.npy").exists()           # refused before any file was made
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: real(p)._replace(free=need))
+    assert not any("replay on disk" in p for p in preflight(cfg))
+    assert not any("replay on disk" in p for p in preflight(load_config("smoke", overrides=[f"run.runs_dir={tmp_path}"])))

@@ -32,12 +32,11 @@ import torch
 from common.config import Config
 from common.cores.evaluator import next_eval_step
 from common.delivery import FirstDelivery, SeqSet
-from common.envs import action_dim, observation_dim
 from common.messages import Credit, TransitionChunk, Weights
 from common.methods import potential_scale
 from common.preference import Potential, build_preference_model
 from common.provenance import Pins, chunk_problem
-from common.replay import ReplayBuffer
+from common.replay import ReplayBuffer, store_settings
 from common.runtime import save_atomic
 from common.sac import SAC
 from common.schedule import max_rounds, round_step
@@ -68,16 +67,11 @@ class LearnerCore:
         self.cfg, self.incarnation, self._clock = cfg, incarnation, clock
         s = cfg.sac
         self.device = cfg.resolved_device()
-        # state and action sizes from the task table alone (actions are in [-1, 1] for every task)
         self.task = cfg.task_spec()       # a user's env: the sizes the launcher measured (the run's config)
-        obs_dim, act_dim = observation_dim(self.task, cfg.env.observation), action_dim(self.task)
-        size = cfg.env.image_size if cfg.uses_labels else 0      # sparse/dense keep no images
-        # disk: memory-mapped in the run folder, reopened after a restart; the slack holds a chunk's
-        # rows at least (one add), more only spaces the commits forced by inserts
-        store = cfg.run_dir() / "replay" if s.replay_storage == "disk" else None
-        self.buffer = ReplayBuffer(s.replay_capacity, obs_dim, act_dim, (size, size, 3), s.gamma, cfg.run.seed,
-                                   reward_mode=cfg.method.reward_mode, folder=store,
-                                   slack=max(1024, 4 * cfg.actors.chunk_steps) if store else 0)
+        st = store_settings(cfg)          # state and action sizes from the task table (actions in [-1, 1])
+        obs_dim, act_dim, store = st["obs_dim"], st["act_dim"], st["folder"]
+        self.buffer = ReplayBuffer(st["capacity"], obs_dim, act_dim, st["image_shape"], s.gamma, cfg.run.seed,
+                                   reward_mode=cfg.method.reward_mode, folder=store, slack=st["slack"])
         self.sac = SAC(obs_dim, act_dim, -np.ones(act_dim, np.float32), np.ones(act_dim, np.float32),
                        hidden=s.hidden, layers=s.layers, actor_lr=s.actor_lr,
                        critic_lr=s.critic_lr, alpha_lr=s.alpha_lr, init_temperature=s.init_temperature,
