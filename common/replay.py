@@ -401,11 +401,17 @@ class ReplayBuffer:
         job.cursor = max(hi, lo)
         if job.cursor < job.end:
             return False
-        # first images not computed under the new version yet (in episode order: same batches everywhere)
+        # first images not computed under the new version yet (in episode order: same batches everywhere),
+        # in slices as well: what is left of this call's max_images, the rest on the next calls
         missing = [p for _, p in sorted(self._pool_of.items()) if p not in job.first]
+        budget = max_images - (hi - lo)
         if missing:
-            phis = job.fn(self._pool[np.asarray(missing)])
-            job.first.update(zip(missing, map(float, phis)))
+            if budget <= 0:
+                return False
+            take = missing[:budget]
+            job.first.update(zip(take, map(float, job.fn(self._pool[np.asarray(take)]))))
+            if len(missing) > budget:
+                return False
         for p in self._pool_of.values():
             self._pool_phi[p] = job.first[p]
         self._phi_index = 1 - self._phi_index                # job.phi is now the current array

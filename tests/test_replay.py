@@ -179,3 +179,23 @@ def test_an_episode_head_evicted_before_the_relabel_reached_it_gets_the_new_phi(
     phi_s, phi_next = buf.potentials(live)
     np.testing.assert_allclose(phi_s, np.arange(12, 18) / 1000 + 0.5, rtol=1e-6)   # Φ(s) of 13 is Φ_v2(image 12)
     np.testing.assert_allclose(phi_next, np.arange(13, 19) / 1000 + 0.5, rtol=1e-6)
+
+
+def test_no_relabel_step_evaluates_more_than_its_slice_first_images_included():
+    """Φ over the episodes' first images is sliced too: at paper scale a relabel's end must not stall
+    SAC on hundreds of first images in one batch."""
+    buf = ReplayBuffer(40, 3, 2, IMG, gamma=0.99)
+    for ep in range(10):                                  # 10 episodes of 3: 10 reset images in the pool
+        feed(buf, f"s{ep}", 0, 100 + ep, [10 * ep + 1, 10 * ep + 2, 10 * ep + 3], first=True, last_truncated=True)
+    sizes = []
+    phi = value_potential(0.25)
+    buf.begin_relabel(1, lambda images: sizes.append(len(images)) or phi(images))
+    steps = 1
+    while not buf.relabel_step(4):
+        steps += 1
+    assert max(sizes) <= 4 and sum(sizes) == 30 + 10, sizes      # every s' image and every first image once
+    assert steps == 10
+    idx = np.arange(buf.size)
+    phi_s, _ = buf.potentials(idx)
+    firsts = buf.prev[idx] < 0
+    np.testing.assert_allclose(phi_s[firsts], np.arange(100, 110) / 1000 + 0.25, rtol=1e-6)
