@@ -140,6 +140,7 @@ class _Workspace:
         self.adh = [e(B, hidden) for _ in range(2)]             # actor gradient ping-pong
         self.dout = e(B, 2 * act_dim)
         self.da = e(B, act_dim)
+        self.gather = [e(B, hidden) for _ in range(3)]          # one critic's rows (ManualUpdate._action_grad_of_min)
 
 
 # ---------------------------------------------------------------------------------- manual update
@@ -165,6 +166,9 @@ class ManualUpdate:
         self._ab_grad = [torch.zeros_like(b) for b in self._ab]
         self._workspaces: dict[int, _Workspace] = {}
         self.adam_cache: dict[str, dict] = {"critic": {}, "actor": {}, "alpha": {}}
+        # actor step: backpropagate each row through its min critic only (half the work; data-dependent
+        # row counts, so not on CUDA, where a host sync per step and CUDA graphs forbid them)
+        self.split_min = sac.device.type == "cpu"
 
     def optimizer_state_replaced(self) -> None:
         """Forget the cached Adam state lists (after the optimisers' load_state_dict)."""
@@ -271,6 +275,31 @@ class ManualUpdate:
             ws.da.addmm_(g[i], WaT[i])
         return ws.da
 
+    def _action_grad_of_min(self, ws: _Workspace, argmin: torch.Tensor, dq: float) -> torch.Tensor:
+        """dL/d(action) for L = dq * sum_b min_i Q_i(s_b, a_b), critic frozen, into ws.da (B, act_dim).
+
+        Row b's gradient flows through critic argmin_b only, so each critic backpropagates just
+        its own rows (gathered): half the matmul work of backpropagating a zero-padded dq through
+        both (``_critic_backward(weight_grads=False)``, the same numbers).  Row counts depend on
+        the data (a host sync), so this runs where that is free: on the CPU.
+        """
+        qv, L, H = self._qv, len(self._qv.W) - 1, self.sac.hidden
+        for i in range(self.qf.n):
+            rows = torch.nonzero(argmin == i).view(-1)
+            m = rows.numel()
+            if m == 0:
+                continue
+            h, g, g2 = ws.gather[0][:m], ws.gather[1][:m], ws.gather[2][:m]
+            torch.index_select(ws.ch[L - 1][i], 0, rows, out=h)
+            torch.mul(qv.WT[L][i].expand(m, H), dq, out=g)   # d(dq * q)/dh_{L-1}, before the ReLU mask
+            _relu_backward_(g, h)
+            for k in range(L - 1, 0, -1):
+                torch.mm(g, qv.WT[k][i], out=g2)
+                torch.index_select(ws.ch[k - 1][i], 0, rows, out=h)
+                g, g2 = _relu_backward_(g2, h), g
+            ws.da.index_copy_(0, rows, torch.mm(g, qv.WaT[i]))
+        return ws.da
+
     @torch.no_grad()
     def update(self, obs, action, reward, next_obs, terminated, do_actor: bool) -> LazyMetrics:
         """The step of ``SAC._update_autograd`` with the backward pass written out (module doc)."""
@@ -316,8 +345,11 @@ class ManualUpdate:
             q_pi = self._critic_forward(ws, self._qv, ws.z)  # the critic as just updated
             q_min, argmin = q_pi.min(dim=0, keepdim=True)  # (1, B, 1): gradient goes to the argmin
             actor_loss = (alpha * log_prob - q_min.view(-1)).mean()
-            ws.dq.zero_().scatter_(0, argmin, -1.0 / B)
-            d_action = self._critic_backward(ws, ws.z, ws.dq, weight_grads=False)
+            if self.split_min:
+                d_action = self._action_grad_of_min(ws, argmin.view(-1), -1.0 / B)
+            else:
+                ws.dq.zero_().scatter_(0, argmin, -1.0 / B)
+                d_action = self._critic_backward(ws, ws.z, ws.dq, weight_grads=False)
             d_log_prob = (alpha / B).expand(B)
             self._actor_backward(ws, B, d_action, d_log_prob, [x[B:] for x in saved])
             for p, g in zip(self._aW + self._ab, self._aW_grad + self._ab_grad):

@@ -403,3 +403,36 @@ def test_manual_matches_autograd_on_cuda():
     for pa, pb in zip(a.actor.parameters(), b.actor.parameters()):
         torch.testing.assert_close(pa.grad, pb.grad, rtol=1e-3, atol=1e-6)
     assert a.actor.act(np.zeros(OBS, np.float32), True).shape == (ACT,)
+
+
+def test_min_critic_split_backward_matches_masked_backward():
+    """The actor step's d/d(action) through each row's min critic only (CPU) equals backpropagating
+    the zero-padded dq through both critics (the CUDA path), with rows going to both critics."""
+    a, b = make_sac("manual", seed=7), make_sac("manual", seed=7)
+    assert a._manual.split_min  # on the CPU
+    b._manual.split_min = False
+    obs = batch(seed=20)[0]
+    with torch.no_grad():  # shift critic 2 so that neither critic is the min on every row
+        pi = a.actor.sample(obs)[0]
+        q = a.qf(obs, pi)
+        shift = (q[0] - q[1]).median()
+        for sac in (a, b):
+            sac.qf.biases[-1][1].add_(shift)
+            sac.qf_target.biases[-1][1].add_(shift)
+    counts = []
+    split = a._manual._action_grad_of_min
+
+    def counting(ws, argmin, dq):
+        counts.append(int((argmin == 0).sum()))
+        return split(ws, argmin, dq)
+
+    a._manual._action_grad_of_min = counting
+    for s in range(3):
+        data = batch(seed=20 + s)
+        ma, mb = dict(a.update(*data)), dict(b.update(*data))
+        assert ma.keys() == mb.keys()
+        for k in ma:
+            assert ma[k] == pytest.approx(mb[k], rel=1e-5, abs=1e-6), k
+        for pa, pb in zip(a.actor.parameters(), b.actor.parameters()):
+            torch.testing.assert_close(pa.grad, pb.grad, rtol=1e-4, atol=1e-7)
+    assert len(counts) == 3 and all(0 < c < 64 for c in counts), counts  # both critics got rows
