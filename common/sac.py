@@ -28,6 +28,11 @@ Two implementations of the same step, chosen by ``SAC(impl=...)``:
   where the probe fails SAC logs a warning and uses the reference.  ``tests/test_sac.py`` checks
   the two against each other.
 
+On CUDA, ``SAC(cuda_graphs=True)`` (the default) captures the manual step as CUDA graphs
+(:class:`common.sac_fast.GraphedUpdate`: SAC at batch 512 on a GPU is launch-bound), checked at
+start-up against the reference from a snapshot; where capture or the check fails it warns once and
+runs the eager fast path.  Not yet run on a GPU (2026-12-15); ``bench/gpu.sh`` exercises it.
+
 Both use the twin critics as ONE module (:class:`TwinQ`, weights with a leading critic axis of
 size 2, one ``baddbmm`` per layer for both Q-nets), fused Adam (one kernel per optimiser; foreach
 where fused is unavailable) and one ``torch._foreach_lerp_`` for the Polyak update.
@@ -258,7 +263,7 @@ class SAC:
                  init_temperature: float = 0.1, gamma: float = 0.99, tau: float = 0.005,
                  target_update_every: int = 2, actor_update_every: int = 1,
                  target_entropy: float | None = None, device: str | torch.device = "cpu", seed: int = 0,
-                 impl: str = "manual"):
+                 impl: str = "manual", cuda_graphs: bool = True):
         if target_update_every < 1 or actor_update_every < 1:
             raise ValueError("target_update_every and actor_update_every must be >= 1")
         if impl not in ("manual", "autograd"):
@@ -294,11 +299,14 @@ class SAC:
         self._q_target_params = list(self.qf_target.parameters())
         self.updates = 0
         self._manual = None  # the fast path's state (a common.sac_fast.ManualUpdate), if it runs
+        self._graphed = None  # the fast path captured as CUDA graphs (common.sac_fast.GraphedUpdate), on CUDA
         if impl == "manual":
             from common import sac_fast  # it imports this module, so not at the top
 
             if sac_fast.probe(self.device) is None:
                 self._manual = sac_fast.ManualUpdate(self)
+                if cuda_graphs and self.device.type == "cuda":
+                    self._graphed = sac_fast.GraphedUpdate(self, self._manual)
             else:
                 self.impl = "autograd"
 
@@ -319,6 +327,13 @@ class SAC:
         if terminated.dtype != reward.dtype:  # a bool/uint8 done flag from a replay buffer
             terminated = terminated.to(reward.dtype)
         do_actor = self.updates % self.actor_update_every == 0
+        if self._graphed is not None:
+            do_target = (self.updates + 1) % self.target_update_every == 0
+            metrics = self._graphed.update(obs, action, reward, next_obs, terminated, do_actor, do_target)
+            if metrics is not None:  # Polyak included
+                self.updates += 1
+                return metrics
+            self._graphed = None  # capture or its start-up check failed (warned): eager from now on
         if self._manual is not None:
             metrics = self._manual.update(obs, action, reward, next_obs, terminated, do_actor)
         else:
@@ -401,5 +416,7 @@ class SAC:
         self.alpha_optimizer.load_state_dict(d["alpha_optimizer"])
         if self._manual is not None:
             self._manual.optimizer_state_replaced()  # the optimisers' state tensors were replaced
+        if self._graphed is not None:
+            self._graphed.invalidate()  # graphs hold the old state tensors' addresses: re-capture
         self.updates = int(d["updates"])
         self.generator.set_state(d["generator"])

@@ -303,6 +303,13 @@ class ManualUpdate:
     @torch.no_grad()
     def update(self, obs, action, reward, next_obs, terminated, do_actor: bool) -> LazyMetrics:
         """The step of ``SAC._update_autograd`` with the backward pass written out (module doc)."""
+        rows = 2 * obs.shape[0] if do_actor else obs.shape[0]
+        return LazyMetrics(*self.step(obs, action, reward, next_obs, terminated, do_actor,
+                                      self.sac._noise(rows, obs)))
+
+    @torch.no_grad()
+    def step(self, obs, action, reward, next_obs, terminated, do_actor: bool, eps: torch.Tensor):
+        """The update with the policy noise given (rows [:B] for s', [B:] for s): (keys, values)."""
         sac = self.sac
         B, O = obs.shape[0], sac.obs_dim
         ws = self._workspace(B, obs)
@@ -313,7 +320,7 @@ class ManualUpdate:
         ws.ax[:B].copy_(next_obs)
         if do_actor:
             ws.ax[B:].copy_(obs)
-        acts, log_probs, saved = self._actor_forward(ws, rows, sac._noise(rows, obs))
+        acts, log_probs, saved = self._actor_forward(ws, rows, eps)
 
         # ---- critic target (no gradients)
         ws.z[:, :O].copy_(next_obs)
@@ -363,4 +370,169 @@ class ManualUpdate:
             _adam_step(sac.alpha_optimizer, self.adam_cache["alpha"])
             keys += ["actor_loss", "alpha_loss", "log_prob"]
             vals += [actor_loss, alpha_loss, log_prob.mean()]
-        return LazyMetrics(keys, vals)
+        return keys, vals
+
+
+# ------------------------------------------------------------------------------------ CUDA graphs
+class GraphedUpdate:
+    """The manual update on CUDA, captured as CUDA graphs and replayed (``SAC(cuda_graphs=True)``).
+
+    SAC at batch 512 on a GPU is launch-bound (~150 small kernels a step), so the whole step —
+    both critic passes, the actor step, the three fused Adam steps and, where due, the Polyak
+    update — is captured once per batch size and kind of step ((actor step?, Polyak?), at most
+    four graphs) and replayed on static input buffers.  The policy noise is drawn outside the
+    graph from ``sac.generator`` into a static buffer, so the noise stream is the eager one.
+
+    Start-up check, on the first update of a batch size: from a snapshot of every parameter,
+    optimiser state, counter and the generator, ``checks`` graph steps and ``checks`` reference
+    (autograd) steps on that batch must agree (metrics rel 1e-3 / abs 1e-4; parameter changes
+    within 5% of their norm); the snapshot is then restored, so the run's numbers do not see the
+    check.  A capture error or a mismatch logs one warning and ``update`` returns None: SAC then
+    runs the eager fast path.  Not verified on a GPU when written (2026-12-15: no GPU was
+    available); ``bench/gpu.sh`` exercises it.
+    """
+
+    def __init__(self, sac: SAC, manual: ManualUpdate, checks: int = 4):
+        self.sac, self.manual, self.checks = sac, manual, checks
+        self.B: int | None = None
+        self.graphs: dict[tuple[bool, bool], tuple[torch.cuda.CUDAGraph, list[str], torch.Tensor]] = {}
+        self.failed: str | None = None
+
+    def invalidate(self) -> None:
+        """Drop the graphs (the optimisers' state tensors were replaced): re-capture on next use."""
+        self.graphs, self.B = {}, None
+
+    # -------------------------------------------------------------------------- state snapshot
+    def _state_tensors(self) -> list[tuple[torch.Tensor, torch.Tensor | None]]:
+        s = self.sac
+        out = [(p, p.detach().clone()) for p in
+               [*s.actor.parameters(), *s.qf.parameters(), *s.qf_target.parameters(), s.log_alpha]]
+        for opt in (s.actor_optimizer, s.critic_optimizer, s.alpha_optimizer):
+            for p in opt.param_groups[0]["params"]:
+                for v in opt.state.get(p, {}).values():
+                    if isinstance(v, torch.Tensor):
+                        out.append((v, v.clone()))
+        return out
+
+    def _snapshot(self):
+        s = self.sac
+        return self._state_tensors(), s.updates, s.generator.get_state()
+
+    @torch.no_grad()
+    def _restore(self, snap) -> None:
+        tensors, updates, gen = snap
+        kept = {id(t) for t, _ in tensors}
+        for t, v in tensors:
+            t.copy_(v)
+        s = self.sac
+        for opt in (s.actor_optimizer, s.critic_optimizer, s.alpha_optimizer):  # state created since:
+            for p in opt.param_groups[0]["params"]:                        # zeros = a fresh Adam state
+                for v in opt.state.get(p, {}).values():
+                    if isinstance(v, torch.Tensor) and id(v) not in kept:
+                        v.zero_()
+        s.updates = updates
+        s.generator.set_state(gen)
+
+    # ------------------------------------------------------------------------------- capture
+    def _kinds(self) -> list[tuple[bool, bool]]:
+        s = self.sac
+        return sorted({(u % s.actor_update_every == 0, (u + 1) % s.target_update_every == 0)
+                       for u in range(s.actor_update_every * s.target_update_every)})
+
+    def _capture(self, B: int, like: torch.Tensor) -> None:
+        s = self.sac
+        e = functools.partial(torch.empty, device=s.device, dtype=like.dtype)
+        self.inputs = [e(B, s.obs_dim), e(B, s.act_dim), e(B), e(B, s.obs_dim), e(B)]
+        self.eps = e(2 * B, s.act_dim)
+        for t in self.inputs + [self.eps]:
+            t.zero_()
+
+        def body(do_actor: bool, do_target: bool):
+            rows = 2 * B if do_actor else B
+            keys, vals = self.manual.step(*self.inputs, do_actor, self.eps[:rows])
+            out = torch.stack([v.reshape(()).float() for v in vals])
+            if do_target:
+                torch._foreach_lerp_(s._q_target_params, s._q_params, s.tau)
+            return keys, out
+
+        side = torch.cuda.Stream(device=s.device)
+        side.wait_stream(torch.cuda.current_stream(s.device))
+        with torch.cuda.stream(side):  # warm-up: workspace, Adam state, cuBLAS handles
+            for kind in self._kinds():
+                body(*kind)
+        torch.cuda.current_stream(s.device).wait_stream(side)
+        graphs = {}
+        for kind in self._kinds():
+            g = torch.cuda.CUDAGraph()
+            with torch.cuda.graph(g):
+                keys, out = body(*kind)
+            graphs[kind] = (g, keys, out)
+        self.graphs, self.B = graphs, B
+
+    def _replay(self, batch, do_actor: bool, do_target: bool) -> LazyMetrics:
+        g, keys, out = self.graphs[(do_actor, do_target)]
+        for dst, src in zip(self.inputs, batch):
+            dst.copy_(src, non_blocking=True)
+        rows = 2 * self.B if do_actor else self.B
+        torch.randn(rows, self.sac.act_dim, generator=self.sac.generator, out=self.eps[:rows])
+        g.replay()
+        vals = out.clone()  # the next replay overwrites ``out``
+        return LazyMetrics(keys, list(vals.unbind()))
+
+    def _check(self, batch) -> str | None:
+        """Graph steps vs reference steps from the same snapshot; None when they agree."""
+        s = self.sac
+        snap = self._snapshot()
+        start = [p.detach().clone() for p in s.actor.parameters()] + [p.detach().clone() for p in s.qf.parameters()]
+        runs = []
+        for graphed in (True, False):
+            self._restore(snap)
+            metrics = []
+            for _ in range(self.checks):
+                do_actor = s.updates % s.actor_update_every == 0
+                do_target = (s.updates + 1) % s.target_update_every == 0
+                if graphed:
+                    m = self._replay(batch, do_actor, do_target)
+                else:
+                    m = s._update_autograd(*batch, do_actor)
+                    if do_target:
+                        s.update_target()
+                s.updates += 1
+                metrics.append(dict(m))
+            params = [p.detach().clone() for p in s.actor.parameters()] + [p.detach().clone() for p in s.qf.parameters()]
+            runs.append((metrics, params))
+        self._restore(snap)
+        (mg, pg), (mr, pr) = runs
+        for i, (a, b) in enumerate(zip(mg, mr)):
+            for k in b:
+                if not abs(a[k] - b[k]) <= 1e-4 + 1e-3 * abs(b[k]):
+                    return f"step {i + 1}: {k} = {a[k]:.6g} (graph) vs {b[k]:.6g} (reference)"
+        for j, (a, b, p0) in enumerate(zip(pg, pr, start)):
+            moved = float((b - p0).norm())
+            if float((a - b).norm()) > 0.05 * moved + 1e-7:
+                return f"parameter {j}: graph and reference moved it differently (|diff| {float((a - b).norm()):.3g}, " \
+                       f"|reference move| {moved:.3g})"
+        return None
+
+    def update(self, obs, action, reward, next_obs, terminated, do_actor: bool,
+               do_target: bool) -> LazyMetrics | None:
+        """One graphed step (Polyak included when ``do_target``); None where graphs are unusable."""
+        if self.failed is not None:
+            return None
+        B = obs.shape[0]
+        batch = (obs, action, reward, next_obs, terminated)
+        if B != self.B:
+            snap = self._snapshot()  # the warm-up steps of the capture move the weights: undone below
+            try:
+                self._capture(B, obs)
+                self._restore(snap)
+                problem = self._check(batch)
+            except Exception as e:  # noqa: BLE001 — any failure means: run eagerly
+                problem = f"{type(e).__name__}: {e}"
+                self._restore(snap)
+            if problem is not None:
+                self.failed = problem
+                self.graphs, self.B = {}, None
+                log.warning("SAC CUDA graphs disabled (%s); using the eager fast path", problem)
+                return None
+        return self._replay(batch, do_actor, do_target)

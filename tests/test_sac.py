@@ -436,3 +436,39 @@ def test_min_critic_split_backward_matches_masked_backward():
         for pa, pb in zip(a.actor.parameters(), b.actor.parameters()):
             torch.testing.assert_close(pa.grad, pb.grad, rtol=1e-4, atol=1e-7)
     assert len(counts) == 3 and all(0 < c < 64 for c in counts), counts  # both critics got rows
+
+
+def test_graph_snapshot_restore_undoes_updates_bit_for_bit():
+    """GraphedUpdate's snapshot/restore (device-agnostic, so testable here): steps taken after a
+    snapshot — including the first, which creates Adam's state — are undone exactly, so the
+    start-up check and the capture's warm-up leave the run's numbers alone."""
+    ref, a = make_sac("manual", seed=2), make_sac("manual", seed=2)
+    assert a._graphed is None  # CUDA only
+    g = sac_fast.GraphedUpdate(a, a._manual)
+    assert g._kinds() == [(True, False), (True, True)]  # actor every step, Polyak every 2nd
+    snap = g._snapshot()
+    for s in range(3):
+        a.update(*batch(seed=40 + s))
+    g._restore(snap)
+    assert a.updates == 0
+    for s in range(3):
+        assert dict(a.update(*batch(seed=50 + s))) == dict(ref.update(*batch(seed=50 + s)))
+    for pa, pr in zip([*a.actor.parameters(), *a.qf.parameters(), *a.qf_target.parameters()],
+                      [*ref.actor.parameters(), *ref.qf.parameters(), *ref.qf_target.parameters()]):
+        assert torch.equal(pa, pr)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+def test_cuda_graphs_match_eager_fast_path():
+    a = make_sac("manual", seed=3, device="cuda")
+    b = make_sac("manual", seed=3, device="cuda", cuda_graphs=False)
+    assert a._graphed is not None and b._graphed is None
+    for s in range(6):
+        data = [x.cuda() for x in batch(seed=60 + s)]
+        ma, mb = dict(a.update(*data)), dict(b.update(*data))
+        assert a._graphed is not None and a._graphed.failed is None  # captured and checked
+        for k in mb:
+            assert ma[k] == pytest.approx(mb[k], rel=1e-4, abs=1e-5), k
+    for pa, pb in zip([*a.actor.parameters(), *a.qf_target.parameters()],
+                      [*b.actor.parameters(), *b.qf_target.parameters()]):
+        torch.testing.assert_close(pa, pb, rtol=1e-3, atol=1e-5)
