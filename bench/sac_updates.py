@@ -1,6 +1,6 @@
 """SAC gradient updates/s, side by side in one process.
 
-    python bench/sac_updates.py [--threads 2] [--batch 512] [--seconds 20] [--rounds 10]
+    python bench/sac_updates.py [--threads 2] [--batch 512] [--seconds 20] [--rounds 10] [--device cuda]
 
 Contenders, all at obs_dim 39, act_dim 4 (Meta-World), 3x256 ReLU networks, the same batch size
 and the same torch thread count, on random transitions in a preallocated buffer:
@@ -12,13 +12,18 @@ and the same torch thread count, on random transitions in a preallocated buffer:
   plain          a straightforward torch SAC update, written below: two separate nn.Sequential
                  critics, autograd through the critics' weights in the actor step, default Adam,
                  Polyak with a python loop over parameters (CleanRL style)
+  ours-eager     (CUDA only) common.sac.SAC without CUDA graphs (``cuda_graphs=False``); on CUDA
+                 ``ours`` replays the update as CUDA graphs
   sb3            Stable-Baselines3 SAC ``train(gradient_steps=...)`` at net_arch [256, 256, 256]
                  (its own replay-buffer sampling included), if stable_baselines3 is importable
 
 The contenders alternate in ``--rounds`` short rounds (interleaved, so that machine noise falls
 on all of them alike); each round runs one contender for ``--seconds / --rounds`` seconds.  The
 report gives the median updates/s over rounds and the ratios ours / plain and ours / SB3, both
-as a ratio of medians and as the median of the per-round ratios.
+as a ratio of medians and as the median of the per-round ratios.  On CUDA every timed chunk
+ends with a device synchronisation.  ``--clock cpu`` (with ``--threads 1``) times by the thread's
+CPU time instead of the wall clock: on a shared machine, time the process is descheduled then
+counts for no contender.
 """
 
 from __future__ import annotations
@@ -70,13 +75,14 @@ class PlainActor(nn.Module):
 class PlainSAC:
     """The textbook update with no speed tricks (the baseline the design's target talks about)."""
 
-    def __init__(self, gamma=0.99, tau=0.005, target_update_every=2, lr=3e-4, init_temperature=0.1):
-        self.actor = PlainActor()
-        self.q1, self.q2 = _mlp(OBS_DIM + ACT_DIM, 1), _mlp(OBS_DIM + ACT_DIM, 1)
+    def __init__(self, gamma=0.99, tau=0.005, target_update_every=2, lr=3e-4, init_temperature=0.1, device="cpu"):
+        self.actor = PlainActor().to(device)
+        self.q1, self.q2 = _mlp(OBS_DIM + ACT_DIM, 1).to(device), _mlp(OBS_DIM + ACT_DIM, 1).to(device)
         self.q1_target, self.q2_target = copy.deepcopy(self.q1), copy.deepcopy(self.q2)
         self.q_optimizer = torch.optim.Adam(list(self.q1.parameters()) + list(self.q2.parameters()), lr=lr)
         self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=lr)
-        self.log_alpha = torch.tensor(np.log(init_temperature), dtype=torch.float32, requires_grad=True)
+        self.log_alpha = torch.tensor(np.log(init_temperature), dtype=torch.float32, device=device,
+                                      requires_grad=True)
         self.alpha_optimizer = torch.optim.Adam([self.log_alpha], lr=lr)
         self.gamma, self.tau, self.target_update_every = gamma, tau, target_update_every
         self.target_entropy = -float(ACT_DIM)
@@ -119,7 +125,7 @@ class PlainSAC:
 class Buffer:
     """Random transitions, preallocated; sample() draws a batch of indices like a replay buffer."""
 
-    def __init__(self, size: int, seed: int = 0):
+    def __init__(self, size: int, seed: int = 0, device: str = "cpu"):
         g = torch.Generator().manual_seed(seed)
         self.size = size
         self.obs = torch.randn(size, OBS_DIM, generator=g)
@@ -128,10 +134,12 @@ class Buffer:
         self.reward = torch.randn(size, generator=g)
         self.terminated = (torch.rand(size, generator=g) < 0.01).float()
         self.g = torch.Generator().manual_seed(seed + 1)
+        self.device = torch.device(device)
+        self.dev = [t.to(self.device) for t in (self.obs, self.action, self.reward, self.next_obs, self.terminated)]
 
     def sample(self, batch: int):
-        idx = torch.randint(0, self.size, (batch,), generator=self.g)
-        return self.obs[idx], self.action[idx], self.reward[idx], self.next_obs[idx], self.terminated[idx]
+        idx = torch.randint(0, self.size, (batch,), generator=self.g).to(self.device)
+        return tuple(t[idx] for t in self.dev)
 
 
 def make_torch_contender(agent, buf: Buffer, batch: int):
@@ -141,7 +149,7 @@ def make_torch_contender(agent, buf: Buffer, batch: int):
     return run
 
 
-def make_sb3_contender(buf: Buffer, batch: int):
+def make_sb3_contender(buf: Buffer, batch: int, device: str = "cpu"):
     """SB3 SAC with the paper's settings, its replay buffer filled from the same random data."""
     import gymnasium as gym
     from stable_baselines3 import SAC as SB3SAC
@@ -159,7 +167,7 @@ def make_sb3_contender(buf: Buffer, batch: int):
 
     model = SB3SAC("MlpPolicy", _Env(), learning_rate=3e-4, buffer_size=buf.size, learning_starts=0,
                    batch_size=batch, tau=0.005, gamma=0.99, ent_coef="auto_0.1", target_update_interval=2,
-                   policy_kwargs=dict(net_arch=[HIDDEN] * LAYERS), device="cpu", seed=0, verbose=0)
+                   policy_kwargs=dict(net_arch=[HIDDEN] * LAYERS), device=device, seed=0, verbose=0)
     model.set_logger(configure(None, []))
     rb = model.replay_buffer
     rb.observations[:, 0] = buf.obs.numpy()
@@ -182,63 +190,87 @@ def main(argv=None) -> int:
     ap.add_argument("--seconds", type=float, default=20.0, help="measured seconds per contender, all rounds")
     ap.add_argument("--rounds", type=int, default=10)
     ap.add_argument("--buffer", type=int, default=100_000, help="transitions in the random buffer")
-    ap.add_argument("--contenders", default="ours,ours-autograd,plain,sb3",
-                    help="comma-separated subset of ours,ours-autograd,plain,sb3")
+    ap.add_argument("--contenders", default=None,
+                    help="comma-separated subset of ours,ours-eager,ours-autograd,plain,sb3 (default: all "
+                         "but ours-eager on the CPU, all on CUDA)")
+    ap.add_argument("--device", default="cpu", help="cpu or cuda (every contender on it)")
+    ap.add_argument("--clock", default="wall", choices=["wall", "cpu"],
+                    help="wall clock, or this thread's CPU time (only with --threads 1 on the CPU)")
     ap.add_argument("--matmul-precision", default="highest", choices=["highest", "high", "medium"],
                     help="torch.set_float32_matmul_precision for ALL contenders; 'medium' lets oneDNN run "
                          "fp32 matmuls in bf16 (AMX/AVX512-BF16 CPUs): faster, ~3 significant digits")
     args = ap.parse_args(argv)
+    cuda = torch.device(args.device).type == "cuda"
+    if cuda and not torch.cuda.is_available():
+        ap.error("--device cuda: torch sees no CUDA device")
+    if args.clock == "cpu" and (cuda or args.threads != 1):
+        ap.error("--clock cpu measures one CPU thread: use it with --threads 1 on the CPU")
+    clock = time.thread_time if args.clock == "cpu" else time.perf_counter
+    sync = torch.cuda.synchronize if cuda else (lambda: None)
 
     torch.set_num_threads(args.threads)
     torch.set_float32_matmul_precision(args.matmul_precision)
     torch.manual_seed(0)
-    buf = Buffer(args.buffer)
+    buf = Buffer(args.buffer, device=args.device)
     low, high = -np.ones(ACT_DIM, np.float32), np.ones(ACT_DIM, np.float32)
-    wanted = [c.strip() for c in args.contenders.split(",") if c.strip()]
-    runs = {}
+    default = "ours,ours-eager,ours-autograd,plain,sb3" if cuda else "ours,ours-autograd,plain,sb3"
+    wanted = [c.strip() for c in (args.contenders or default).split(",") if c.strip()]
+    ours_kw = dict(hidden=HIDDEN, layers=LAYERS, device=args.device)
+    runs, agents = {}, {}
     for name in wanted:
         if name == "ours":
-            runs[name] = make_torch_contender(SAC(OBS_DIM, ACT_DIM, low, high, hidden=HIDDEN, layers=LAYERS),
+            agents[name] = SAC(OBS_DIM, ACT_DIM, low, high, **ours_kw)
+            runs[name] = make_torch_contender(agents[name], buf, args.batch)
+        elif name == "ours-eager":
+            runs[name] = make_torch_contender(SAC(OBS_DIM, ACT_DIM, low, high, cuda_graphs=False, **ours_kw),
                                               buf, args.batch)
         elif name == "ours-autograd":
-            runs[name] = make_torch_contender(
-                SAC(OBS_DIM, ACT_DIM, low, high, hidden=HIDDEN, layers=LAYERS, impl="autograd"), buf, args.batch)
+            runs[name] = make_torch_contender(SAC(OBS_DIM, ACT_DIM, low, high, impl="autograd", **ours_kw),
+                                              buf, args.batch)
         elif name == "plain":
-            runs[name] = make_torch_contender(PlainSAC(), buf, args.batch)
+            runs[name] = make_torch_contender(PlainSAC(device=args.device), buf, args.batch)
         elif name == "sb3":
             try:
                 import stable_baselines3  # noqa: F401
             except ImportError:
                 print("sb3: skipped, stable_baselines3 is not importable (pip install stable-baselines3)")
                 continue
-            runs[name] = make_sb3_contender(buf, args.batch)
+            runs[name] = make_sb3_contender(buf, args.batch, args.device)
         else:
             ap.error(f"unknown contender {name!r}")
 
-    print(f"torch {torch.__version__}, threads {args.threads}, batch {args.batch}, "
-          f"fp32 matmul precision {args.matmul_precision}, "
+    where = torch.cuda.get_device_name() if cuda else f"CPU, threads {args.threads}"
+    print(f"torch {torch.__version__}, {where}, batch {args.batch}, "
+          f"fp32 matmul precision {args.matmul_precision}, {args.clock} clock, "
           f"obs {OBS_DIM}, act {ACT_DIM}, nets {LAYERS}x{HIDDEN}, {args.rounds} rounds x "
           f"{args.seconds / args.rounds:.1f} s per contender")
     chunk = {}
     for name, run in runs.items():  # warm up, and size a chunk to ~0.2 s so timing overhead is nil
         torch.set_num_threads(args.threads)
-        run(3)
-        t = time.perf_counter()
-        run(3)
-        per = (time.perf_counter() - t) / 3
+        run(5)
+        sync()
+        t = clock()
+        run(5)
+        sync()
+        per = (clock() - t) / 5
         chunk[name] = max(1, int(0.2 / max(per, 1e-6)))
-
+    if cuda and "ours" in runs:
+        g = agents["ours"]._graphed
+        print("ours: CUDA graphs " + ("on (start-up check passed)" if g is not None and g.graphs else
+                                     "OFF, eager fallback (see the warning above)"))
     rates: dict[str, list[float]] = {name: [] for name in runs}
     per_round = args.seconds / args.rounds
     for r in range(args.rounds):
         order = list(runs) if r % 2 == 0 else list(reversed(list(runs)))
         for name in order:
             torch.set_num_threads(args.threads)  # SB3 or anything else must not change it
-            n, t0 = 0, time.perf_counter()
+            sync()
+            n, t0 = 0, clock()
             while True:
                 runs[name](chunk[name])
+                sync()
                 n += chunk[name]
-                dt = time.perf_counter() - t0
+                dt = clock() - t0
                 if dt >= per_round:
                     break
             rates[name].append(n / dt)
@@ -247,7 +279,7 @@ def main(argv=None) -> int:
     for name, v in rates.items():
         print(f"{name:<15}{statistics.median(v):>13.1f}{max(v):>8.1f}   " + " ".join(f"{x:.1f}" for x in v))
     if "ours" in rates:
-        for other in ("plain", "sb3", "ours-autograd"):
+        for other in ("plain", "sb3", "ours-eager", "ours-autograd"):
             if other in rates:
                 ratio_of_medians = statistics.median(rates["ours"]) / statistics.median(rates[other])
                 paired = statistics.median(a / b for a, b in zip(rates["ours"], rates[other]))
