@@ -193,19 +193,84 @@ def build_preference_model(image_size: int, kernels: Sequence[int], channels: Se
 
 
 class Potential:
-    """Φ(s) = λσ(r_ψ(I(s))) over uint8 images, evaluated in batches without gradients (Eq. 5).
+    """Φ(s) = λσ(r_ψ(I(s))) over uint8 images (N, H, W, 3), evaluated in batches without gradients (Eq. 5).
 
     Terminal states are zeroed by the caller (the replay buffer knows which they are).
-    With lam = 1 it is RL-VLM-F's learned reward σ(r_ψ(I(s'))) instead."""
+    With lam = 1 it is RL-VLM-F's learned reward σ(r_ψ(I(s'))) instead.
 
-    def __init__(self, model: nn.Module, lam: float, device: str = "cpu", batch: int = 1024):
-        self.model = model.to(device).eval()
-        self.lam, self.device, self.batch = lam, device, batch
+    ``images`` may be any uint8 array, a memory-mapped replay slice included. On the CPU each batch
+    is a view of it (no copy: the model's one pass converts uint8 NHWC to float). On CUDA the
+    images stream through two pinned host buffers and two device buffers of ``chunk`` images:
+    while the GPU runs chunk j, the host copies chunk j+1 from ``images`` into pinned memory
+    and a copy stream sends it to the device (non_blocking), so the copies overlap the forward
+    passes; the model runs channels_last (cuDNN's fast layout for the NHWC images) and Φ comes
+    back in one transfer per call. ``chunk`` is smaller than a relabel slice (config
+    ``sac.relabel_batch``) so that one slice already overlaps copy and compute.
+    """
 
-    @torch.no_grad()
+    def __init__(self, model: nn.Module, lam: float, device: str | torch.device = "cpu", batch: int = 1024,
+                 chunk: int = 256):
+        self.device = torch.device(device)
+        self.model = model.to(self.device).eval()
+        self.lam, self.batch = lam, batch
+        self.chunk = min(chunk, batch)
+        self._cuda = self.device.type == "cuda"
+        if self._cuda:
+            self.model.to(memory_format=torch.channels_last)
+        self._staging: tuple | None = None  # CUDA: (pinned host buffers, their numpy views, device buffers, stream)
+
     def __call__(self, images: np.ndarray) -> np.ndarray:
+        if len(images) == 0:
+            return np.empty(0, np.float32)
+        scores = self._scores_cuda(images) if self._cuda else self._scores_cpu(images)
+        return potential(scores, self.lam)  # Φ = λσ(r_ψ), Eq. 5
+
+    @torch.inference_mode()
+    def _scores_cpu(self, images: np.ndarray) -> np.ndarray:
         out = np.empty(len(images), np.float32)
         for i in range(0, len(images), self.batch):
-            x = torch.from_numpy(np.ascontiguousarray(images[i:i + self.batch])).to(self.device)
-            out[i:i + len(x)] = potential(self.model(x).float().cpu().numpy(), self.lam)  # Φ = λσ(r_ψ), Eq. 5
+            x = torch.from_numpy(np.ascontiguousarray(images[i:i + self.batch]))  # a view when contiguous
+            out[i:i + len(x)] = self.model(x).float().numpy()
         return out
+
+    def _buffers(self, shape: tuple[int, ...]):
+        if self._staging is None or self._staging[0][0].shape[1:] != shape:
+            pinned = [torch.empty((self.chunk, *shape), dtype=torch.uint8, pin_memory=True) for _ in range(2)]
+            dev = [torch.empty((self.chunk, *shape), dtype=torch.uint8, device=self.device) for _ in range(2)]
+            self._staging = (pinned, [p.numpy() for p in pinned], dev, torch.cuda.Stream(self.device))
+        return self._staging
+
+    @torch.inference_mode()
+    def _scores_cuda(self, images: np.ndarray) -> np.ndarray:
+        n, b = len(images), self.chunk
+        pinned, pinned_np, dev, copy_stream = self._buffers(tuple(images.shape[1:]))
+        compute = torch.cuda.current_stream(self.device)
+        out = torch.empty(n, device=self.device)
+        copied: list = [None, None]    # event: buffer k's host-to-device copy is done
+        computed: list = [None, None]  # event: the forward pass reading device buffer k is done
+
+        def stage(j: int) -> None:     # chunk j: images -> pinned[k] (host) -> dev[k] (copy stream)
+            k, lo = j % 2, j * b
+            m = min(b, n - lo)
+            if copied[k] is not None:
+                copied[k].synchronize()   # pinned[k]'s previous chunk has left the host
+            np.copyto(pinned_np[k][:m], images[lo:lo + m])
+            with torch.cuda.stream(copy_stream):
+                if computed[k] is not None:
+                    copy_stream.wait_event(computed[k])  # dev[k]'s previous chunk has been read
+                dev[k][:m].copy_(pinned[k][:m], non_blocking=True)
+                copied[k] = torch.cuda.Event()
+                copied[k].record(copy_stream)
+
+        chunks = -(-n // b)
+        stage(0)
+        for j in range(chunks):
+            k, lo = j % 2, j * b
+            m = min(b, n - lo)
+            compute.wait_event(copied[k])
+            out[lo:lo + m] = self.model(dev[k][:m]).float()  # queued: the host goes on to stage j + 1
+            computed[k] = torch.cuda.Event()
+            computed[k].record(compute)
+            if j + 1 < chunks:
+                stage(j + 1)
+        return out.cpu().numpy()

@@ -133,3 +133,34 @@ def test_the_loss_sees_the_sigmoid_output_and_phi_is_lambda_sigma():
     with torch.no_grad():
         raw = net(torch.from_numpy(images)).numpy()
     assert np.allclose(Potential(net, lam=0.9)(images), 0.9 / (1 + np.exp(-raw)), atol=1e-6)   # Eq. 5
+
+
+def _phi_reference(net, images, lam):
+    with torch.no_grad():
+        return lam / (1 + np.exp(-net(torch.from_numpy(np.ascontiguousarray(images))).numpy()))
+
+
+def test_potential_batches_a_memory_mapped_store_without_changing_phi(tmp_path):
+    """Batches of 4 over 11 images read from a np.memmap (a disk-backed replay's store) give the
+    one-batch Φ; an empty slice gives an empty result."""
+    net = PreferenceCNN(48, channels=(8, 8, 16, 16))
+    images = np.random.default_rng(1).integers(0, 256, (11, 48, 48, 3), dtype=np.uint8)
+    store = np.memmap(tmp_path / "images.u8", np.uint8, "w+", shape=images.shape)
+    store[:] = images
+    store.flush()
+    pot = Potential(net, lam=0.7, batch=4)
+    np.testing.assert_allclose(pot(store), _phi_reference(net, images, 0.7), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(pot(store[3:10]), _phi_reference(net, images[3:10], 0.7), rtol=1e-5, atol=1e-6)
+    assert pot(store[:0]).shape == (0,)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+def test_potential_on_cuda_streams_the_same_phi():
+    """The double-buffered CUDA path (pinned chunks of 3, copy stream) equals the CPU Φ, also when the
+    image count is not a multiple of the chunk and across calls reusing the buffers."""
+    net = PreferenceCNN(48, channels=(8, 8, 16, 16))
+    images = np.random.default_rng(2).integers(0, 256, (10, 48, 48, 3), dtype=np.uint8)
+    ref = _phi_reference(net, images, 0.9)
+    pot = Potential(net, lam=0.9, device="cuda", batch=8, chunk=3)
+    for sl in (slice(0, 10), slice(2, 9), slice(0, 1)):
+        np.testing.assert_allclose(pot(images[sl]), ref[sl], rtol=1e-3, atol=1e-4)
