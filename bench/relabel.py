@@ -13,7 +13,7 @@ pinned double buffers, copies overlapping compute) read from a memory-mapped uin
 ``--store`` distinct images, cycled when ``--images`` is larger (so the file is page-cached: the
 case of a disk-backed replay whose working set the page cache holds).  Where fewer than
 200,000 images were relabelled, the time of 200,000 is extrapolated from the measured rate
-and printed as such.
+and printed as such (also when ``--max-seconds`` stopped it early).
 """
 
 from __future__ import annotations
@@ -95,7 +95,7 @@ def paper_scale(a) -> None:
         pot(store[: a.chunk])  # warm-up (pinned buffers, cuDNN autotune)
         t0 = time.perf_counter()
         done = 0
-        while done < a.images:
+        while done < a.images and time.perf_counter() - t0 < a.max_seconds:
             lo = done % store_n
             m = min(a.slice, store_n - lo, a.images - done)
             pot(store[lo:lo + m])  # one slice, as the learner's relabel_step between updates
@@ -126,6 +126,8 @@ def main() -> None:
     ap.add_argument("--chunk", type=int, default=256, help="--paper: Potential's CUDA chunk / raw forward batch")
     ap.add_argument("--seconds", type=float, default=5.0, help="--paper: seconds of raw forward per model")
     ap.add_argument("--models", default="cnn,resnet18", help="--paper: subset of cnn,resnet18")
+    ap.add_argument("--max-seconds", type=float, default=float("inf"),
+                    help="--paper: stop a full relabel after this long (and extrapolate to 200k)")
     ap.add_argument("--tmp", default="/tmp", help="--paper: folder for the memory-mapped file")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
