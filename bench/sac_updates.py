@@ -12,6 +12,9 @@ and the same torch thread count, on random transitions in a preallocated buffer:
   plain          a straightforward torch SAC update, written below: two separate nn.Sequential
                  critics, autograd through the critics' weights in the actor step, default Adam,
                  Polyak with a python loop over parameters (CleanRL style)
+  ours-masked    (CPU) ours with the actor step's d/d(action) backpropagated through both critics
+                 with a zero-padded dq (ours up to 2026-12-14, and ours on CUDA) instead of each
+                 row through its min critic only
   ours-eager     (CUDA only) common.sac.SAC without CUDA graphs (``cuda_graphs=False``); on CUDA
                  ``ours`` replays the update as CUDA graphs
   sb3            Stable-Baselines3 SAC ``train(gradient_steps=...)`` at net_arch [256, 256, 256]
@@ -191,7 +194,7 @@ def main(argv=None) -> int:
     ap.add_argument("--rounds", type=int, default=10)
     ap.add_argument("--buffer", type=int, default=100_000, help="transitions in the random buffer")
     ap.add_argument("--contenders", default=None,
-                    help="comma-separated subset of ours,ours-eager,ours-autograd,plain,sb3 (default: all "
+                    help="comma-separated subset of ours,ours-masked,ours-eager,ours-autograd,plain,sb3 (default: all "
                          "but ours-eager on the CPU, all on CUDA)")
     ap.add_argument("--device", default="cpu", help="cpu or cuda (every contender on it)")
     ap.add_argument("--clock", default="wall", choices=["wall", "cpu"],
@@ -220,6 +223,11 @@ def main(argv=None) -> int:
     for name in wanted:
         if name == "ours":
             agents[name] = SAC(OBS_DIM, ACT_DIM, low, high, **ours_kw)
+            runs[name] = make_torch_contender(agents[name], buf, args.batch)
+        elif name == "ours-masked":
+            agents[name] = SAC(OBS_DIM, ACT_DIM, low, high, **ours_kw)
+            if agents[name]._manual is not None:
+                agents[name]._manual.split_min = False
             runs[name] = make_torch_contender(agents[name], buf, args.batch)
         elif name == "ours-eager":
             runs[name] = make_torch_contender(SAC(OBS_DIM, ACT_DIM, low, high, cuda_graphs=False, **ours_kw),
@@ -279,7 +287,7 @@ def main(argv=None) -> int:
     for name, v in rates.items():
         print(f"{name:<15}{statistics.median(v):>13.1f}{max(v):>8.1f}   " + " ".join(f"{x:.1f}" for x in v))
     if "ours" in rates:
-        for other in ("plain", "sb3", "ours-eager", "ours-autograd"):
+        for other in ("plain", "sb3", "ours-masked", "ours-eager", "ours-autograd"):
             if other in rates:
                 ratio_of_medians = statistics.median(rates["ours"]) / statistics.median(rates[other])
                 paired = statistics.median(a / b for a, b in zip(rates["ours"], rates[other]))
