@@ -8,7 +8,12 @@ It computes exactly the gradients SAC needs: critic weight gradients in the crit
 d/d(action) through the critic in the actor step (the critic is frozen), no input gradient of any
 first layer.  The actor's weights do not change before the actor step, so a' ~ pi(.|s') (target)
 and a~ ~ pi(.|s) (actor loss) come from one forward pass over the 2B rows cat(s', s).
+In the actor step, where only each row's min critic carries a gradient, the CPU path
+backpropagates each row through that critic alone (``_action_grad_of_min``: half the work).
 ``tests/test_sac.py`` checks it against the reference.
+
+On CUDA, :class:`GraphedUpdate` captures the whole step as CUDA graphs (checked against the
+reference at start-up, eager fallback); written without a GPU, not yet run on one.
 
 It calls private torch APIs (:data:`PRIVATE_API`): the fused Adam kernel directly
 (``_adam_step``) and aten's in-place ReLU backward (``_relu_backward_``).  :func:`probe` checks
