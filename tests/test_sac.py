@@ -472,3 +472,38 @@ def test_cuda_graphs_match_eager_fast_path():
     for pa, pb in zip([*a.actor.parameters(), *a.qf_target.parameters()],
                       [*b.actor.parameters(), *b.qf_target.parameters()]):
         torch.testing.assert_close(pa, pb, rtol=1e-3, atol=1e-5)
+
+
+def test_graph_start_up_check_accepts_the_same_step_and_rejects_a_wrong_one():
+    """GraphedUpdate._check (the CUDA graphs' start-up check) with the replay stood in for by the
+    eager fast path (the graph's contents) on the CPU: it agrees with the reference and leaves the
+    state as it found it; a step that forgets the Polyak update or the actor's Adam step is caught."""
+    sac = make_sac("manual", seed=4, tau=0.5)
+    g = sac_fast.GraphedUpdate(sac, sac._manual)
+    data = batch(seed=70)
+
+    def eager_replay(b, do_actor, do_target, forget=None):
+        rows = 2 * len(b[0]) if do_actor else len(b[0])
+        eps = torch.randn(rows, sac.act_dim, generator=sac.generator)
+        if forget == "actor":
+            saved = [p.detach().clone() for p in sac.actor.parameters()]
+        m = LazyMetrics(*sac._manual.step(*b, do_actor, eps))
+        if forget == "actor":
+            with torch.no_grad():
+                for p, s in zip(sac.actor.parameters(), saved):
+                    p.copy_(s)
+        if do_target and forget != "polyak":
+            sac.update_target()
+        return m
+
+    before = snapshot([*sac.actor.parameters(), *sac.qf.parameters(), *sac.qf_target.parameters()])
+    g._replay = eager_replay
+    assert g._check(data) is None
+    after = snapshot([*sac.actor.parameters(), *sac.qf.parameters(), *sac.qf_target.parameters()])
+    assert all(torch.equal(a, b) for a, b in zip(before, after)) and sac.updates == 0
+    for forget in ("actor", "polyak"):  # caught by a metric (target_q of later steps) or a parameter
+        g._replay = lambda b, da, dt, forget=forget: eager_replay(b, da, dt, forget=forget)
+        problem = g._check(data)
+        assert problem is not None and ("step" in problem or "parameter" in problem), forget
+    assert all(torch.equal(a, b) for a, b in zip(before, snapshot(
+        [*sac.actor.parameters(), *sac.qf.parameters(), *sac.qf_target.parameters()])))
