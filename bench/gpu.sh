@@ -89,7 +89,7 @@ else
   step "EGL render fps" 60 "$PY" bench/gpu_check.py render --seconds 2
   RUN=gpu-check-cpu-$STAMP
   step "PROFILE=paper run, reduced to 400 steps" 150 "$PY" -m services.up --profile paper run.name=$RUN \
-      run.steps=400 actors.count=1 sac.initial_exploration_steps=200 sac.replay_capacity=2000 \
+      run.steps=400 actors.count=1 sac.initial_exploration_steps=200 sac.replay_capacity=2000 sac.batch_size=128 \
       potential.label_every_steps=200 potential.reservoir_size=1000 eval.every_steps=400 eval.episodes=1
 fi
 if [ -f "runs/$RUN/summary.json" ]; then
