@@ -403,3 +403,107 @@ def test_manual_matches_autograd_on_cuda():
     for pa, pb in zip(a.actor.parameters(), b.actor.parameters()):
         torch.testing.assert_close(pa.grad, pb.grad, rtol=1e-3, atol=1e-6)
     assert a.actor.act(np.zeros(OBS, np.float32), True).shape == (ACT,)
+
+
+def test_min_critic_split_backward_matches_masked_backward():
+    """The actor step's d/d(action) through each row's min critic only (CPU) equals backpropagating
+    the zero-padded dq through both critics (the CUDA path), with rows going to both critics."""
+    a, b = make_sac("manual", seed=7), make_sac("manual", seed=7)
+    assert a._manual.split_min  # on the CPU
+    b._manual.split_min = False
+    obs = batch(seed=20)[0]
+    with torch.no_grad():  # shift critic 2 so that neither critic is the min on every row
+        pi = a.actor.sample(obs)[0]
+        q = a.qf(obs, pi)
+        shift = (q[0] - q[1]).median()
+        for sac in (a, b):
+            sac.qf.biases[-1][1].add_(shift)
+            sac.qf_target.biases[-1][1].add_(shift)
+    counts = []
+    split = a._manual._action_grad_of_min
+
+    def counting(ws, argmin, dq):
+        counts.append(int((argmin == 0).sum()))
+        return split(ws, argmin, dq)
+
+    a._manual._action_grad_of_min = counting
+    for s in range(3):
+        data = batch(seed=20 + s)
+        ma, mb = dict(a.update(*data)), dict(b.update(*data))
+        assert ma.keys() == mb.keys()
+        for k in ma:
+            assert ma[k] == pytest.approx(mb[k], rel=1e-5, abs=1e-6), k
+        for pa, pb in zip(a.actor.parameters(), b.actor.parameters()):
+            torch.testing.assert_close(pa.grad, pb.grad, rtol=1e-4, atol=1e-7)
+    assert len(counts) == 3 and all(0 < c < 64 for c in counts), counts  # both critics got rows
+
+
+def test_graph_snapshot_restore_undoes_updates_bit_for_bit():
+    """GraphedUpdate's snapshot/restore (device-agnostic, so testable here): steps taken after a
+    snapshot — including the first, which creates Adam's state — are undone exactly, so the
+    start-up check and the capture's warm-up leave the run's numbers alone."""
+    ref, a = make_sac("manual", seed=2), make_sac("manual", seed=2)
+    assert a._graphed is None  # CUDA only
+    g = sac_fast.GraphedUpdate(a, a._manual)
+    assert g._kinds() == [(True, False), (True, True)]  # actor every step, Polyak every 2nd
+    snap = g._snapshot()
+    for s in range(3):
+        a.update(*batch(seed=40 + s))
+    g._restore(snap)
+    assert a.updates == 0
+    for s in range(3):
+        assert dict(a.update(*batch(seed=50 + s))) == dict(ref.update(*batch(seed=50 + s)))
+    for pa, pr in zip([*a.actor.parameters(), *a.qf.parameters(), *a.qf_target.parameters()],
+                      [*ref.actor.parameters(), *ref.qf.parameters(), *ref.qf_target.parameters()]):
+        assert torch.equal(pa, pr)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+def test_cuda_graphs_match_eager_fast_path():
+    a = make_sac("manual", seed=3, device="cuda")
+    b = make_sac("manual", seed=3, device="cuda", cuda_graphs=False)
+    assert a._graphed is not None and b._graphed is None
+    for s in range(6):
+        data = [x.cuda() for x in batch(seed=60 + s)]
+        ma, mb = dict(a.update(*data)), dict(b.update(*data))
+        assert a._graphed is not None and a._graphed.failed is None  # captured and checked
+        for k in mb:
+            assert ma[k] == pytest.approx(mb[k], rel=1e-4, abs=1e-5), k
+    for pa, pb in zip([*a.actor.parameters(), *a.qf_target.parameters()],
+                      [*b.actor.parameters(), *b.qf_target.parameters()]):
+        torch.testing.assert_close(pa, pb, rtol=1e-3, atol=1e-5)
+
+
+def test_graph_start_up_check_accepts_the_same_step_and_rejects_a_wrong_one():
+    """GraphedUpdate._check (the CUDA graphs' start-up check) with the replay stood in for by the
+    eager fast path (the graph's contents) on the CPU: it agrees with the reference and leaves the
+    state as it found it; a step that forgets the Polyak update or the actor's Adam step is caught."""
+    sac = make_sac("manual", seed=4, tau=0.5)
+    g = sac_fast.GraphedUpdate(sac, sac._manual)
+    data = batch(seed=70)
+
+    def eager_replay(b, do_actor, do_target, forget=None):
+        rows = 2 * len(b[0]) if do_actor else len(b[0])
+        eps = torch.randn(rows, sac.act_dim, generator=sac.generator)
+        if forget == "actor":
+            saved = [p.detach().clone() for p in sac.actor.parameters()]
+        m = LazyMetrics(*sac._manual.step(*b, do_actor, eps))
+        if forget == "actor":
+            with torch.no_grad():
+                for p, s in zip(sac.actor.parameters(), saved):
+                    p.copy_(s)
+        if do_target and forget != "polyak":
+            sac.update_target()
+        return m
+
+    before = snapshot([*sac.actor.parameters(), *sac.qf.parameters(), *sac.qf_target.parameters()])
+    g._replay = eager_replay
+    assert g._check(data) is None
+    after = snapshot([*sac.actor.parameters(), *sac.qf.parameters(), *sac.qf_target.parameters()])
+    assert all(torch.equal(a, b) for a, b in zip(before, after)) and sac.updates == 0
+    for forget in ("actor", "polyak"):  # caught by a metric (target_q of later steps) or a parameter
+        g._replay = lambda b, da, dt, forget=forget: eager_replay(b, da, dt, forget=forget)
+        problem = g._check(data)
+        assert problem is not None and ("step" in problem or "parameter" in problem), forget
+    assert all(torch.equal(a, b) for a, b in zip(before, snapshot(
+        [*sac.actor.parameters(), *sac.qf.parameters(), *sac.qf_target.parameters()])))
