@@ -97,6 +97,21 @@ class ActorSettings(_Section):
     max_unacked_chunks: int = Field(2, ge=1)       # bounded lag: chunks in flight before the actor waits
     resend_after_s: float = Field(10.0, gt=0)      # unacked chunks are sent again (nothing lost if the learner restarts)
     torch_threads: int = Field(1, ge=1)
+    # environments one actor process steps in lockstep, one batched policy forward per step, each its own
+    # stream; actor k's environment i is seeded as single-env actor k·n + i would be (common/cores/actor.py)
+    envs_per_actor: int = Field(1, ge=1, le=64)
+
+    @property
+    def envs(self) -> int:
+        """Environments the launcher's actors step, all together: count × envs_per_actor."""
+        return self.count * self.envs_per_actor
+
+    @model_validator(mode="after")
+    def _seeds_fit(self) -> ActorSettings:
+        if self.envs > 1000:      # common/cores/actor.py env_seeds: run.seed · 1000 + the environment's index
+            raise ValueError(f"actors.count × actors.envs_per_actor = {self.envs} environments: at most 1000 "
+                             "(their seeds are run.seed · 1000 + index)")
+        return self
 
 
 NOISE_FIELDS = ("accuracy", "order_bias", "no_preference_rate", "first_image_bias")

@@ -84,7 +84,7 @@ class TransitionChunk(Message):
     run: str
     actor: str                  # stable actor id, e.g. "actor-0"
     incarnation: str            # random per process start: a restarted actor is a new stream
-    seq: int = Field(ge=0)      # chunk number within this incarnation, from 0
+    seq: int = Field(ge=0)      # chunk number within this stream, from 0
     first_unacked: int = Field(0, ge=0)   # the sender's oldest chunk not yet acknowledged (all below it were)
     policy_version: int = Field(ge=0)
     obs: Array                  # (n, obs_dim) float32
@@ -95,12 +95,14 @@ class TransitionChunk(Message):
     terminated: Array           # (n,) bool
     truncated: Array            # (n,) bool
     success: Array              # (n,) bool
-    episode: Array              # (n,) int64 episode index within this incarnation
+    episode: Array              # (n,) int64 episode index within this stream
     episode_start: Array        # (n,) bool
     next_image: Array           # (n, H, W, 3) uint8, image of s'
     start_images: Array         # (k, H, W, 3) uint8, k = episode_start.sum()
     next_truth: Array           # (n, 2) float32 [obj_to_goal, grip_to_obj] of s' (oracle only)
     start_truth: Array          # (k, 2) float32, the same for each start image
+    env: int = Field(0, ge=0, lt=1000)    # which of the actor process's environments (actors.envs_per_actor)
+    LATER_FIELDS: ClassVar[tuple[str, ...]] = ("env",)
 
     def model_post_init(self, _: Any) -> None:
         n = self.obs.shape[0]
@@ -141,15 +143,23 @@ class TransitionChunk(Message):
 
     @property
     def stream(self) -> str:
-        """One actor process's sequence of chunks: ``<actor>/<incarnation>``."""
-        return f"{self.actor}/{self.incarnation}"
+        """One environment's sequence of chunks: ``stream_name(actor, incarnation, env)``."""
+        return stream_name(self.actor, self.incarnation, self.env)
+
+
+def stream_name(actor: str, incarnation: str, env: int = 0) -> str:
+    """The stream of environment ``env`` of one actor process: ``<actor>/<incarnation>`` for its first
+    (the only one of a single-env actor), ``<actor>/<incarnation>/<env>`` for the others. Seqs, episode
+    numbers, acknowledgements and re-sends are per stream; the name (``actor``) and its one incarnation
+    (common/provenance.py) are the process's, shared by all its streams."""
+    return f"{actor}/{incarnation}" if env == 0 else f"{actor}/{incarnation}/{env}"
 
 
 class Credit(Message):
     """Learner → actors: which chunks have been trained on (bounded lag, replay ratio)."""
 
     TAG: ClassVar[str] = "credit"
-    acked: dict[str, int]       # "<actor>/<incarnation>" -> highest chunk seq fully trained on
+    acked: dict[str, int]       # stream ("<actor>/<incarnation>[/<env>]") -> highest chunk seq fully trained on
     env_steps: int              # env steps ingested so far by the learner
     updates: int                # gradient updates so far
     incarnation: str = ""       # the learner's start id: receivers follow one learner (common/provenance.py)

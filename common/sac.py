@@ -162,8 +162,10 @@ class Actor(nn.Module):
         return action, log_prob, torch.tanh(mean) * self.action_scale + self.action_bias
 
     @torch.no_grad()
-    def act(self, obs: np.ndarray, deterministic: bool) -> np.ndarray:
-        """Numpy in, numpy out; ``obs`` is one observation (obs_dim,) or a batch (B, obs_dim)."""
+    def act(self, obs: np.ndarray, deterministic: bool, eps: np.ndarray | None = None) -> np.ndarray:
+        """Numpy in, numpy out; ``obs`` is one observation (obs_dim,) or a batch (B, obs_dim). ``eps``:
+        the noise ε ~ N(0, 1) of a sample, shaped like the actions (drawn from torch's generator if not
+        given)."""
         p = next(self.parameters())
         x = torch.as_tensor(np.asarray(obs, dtype=np.float32), device=p.device)
         single = x.dim() == 1
@@ -173,7 +175,8 @@ class Actor(nn.Module):
         if deterministic:
             a = torch.tanh(mean) * self.action_scale + self.action_bias
         else:
-            a = squash_sample(mean, log_std, self.action_scale, self.action_bias, self.log_scale_sum)[0]
+            e = None if eps is None else torch.as_tensor(np.asarray(eps, np.float32), device=p.device).reshape(mean.shape)
+            a = squash_sample(mean, log_std, self.action_scale, self.action_bias, self.log_scale_sum, eps=e)[0]
         a = a.cpu().numpy()
         return a[0] if single else a
 

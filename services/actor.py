@@ -1,10 +1,11 @@
-"""Actor service: steps one environment with the newest policy π_θ; the shell around
-``common.cores.actor.ChunkWriter``.
+"""Actor service: steps ``actors.envs_per_actor`` environments with the newest policy π_θ; the shell
+around ``common.cores.actor.VecActor``.
 
 Algorithm 2, lines 1–6, the data-collection half: a_t ~ π_θ(·|s_t), collect s_{t+1}, the image
 I_{t+1} and the sparse reward r_{t+1}. Until the learner publishes its first policy (after the
-initial exploration steps) actions are uniform random. The chunking, bounded lag and re-sends are
-the ChunkWriter's; this shell owns the environment, Zenoh, the waits and the metrics.
+initial exploration steps) actions are uniform random. The stepping (one batched policy forward for
+all the environments), the chunking, bounded lag and re-sends are the core's, each environment its
+own stream; this shell owns the environments, Zenoh, the waits and the metrics.
 """
 
 from __future__ import annotations
@@ -16,12 +17,11 @@ import queue
 import threading
 import time
 
-import numpy as np
 import torch
 
 from common import keys
 from common.config import Config, ConfigError
-from common.cores.actor import ChunkWriter
+from common.cores.actor import ChunkWriter, VecActor, env_seeds
 from common.envs import TaskEnv
 from common.messages import Credit, MessageRejected
 from common.runtime import Every, drain, fault_point, service_main
@@ -68,19 +68,21 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
         raise ConfigError(f"--id {actor_id!r}: an actor's id starts with 'actor-'")
     run = cfg.run.name
     render = cfg.uses_labels             # sparse and dense need no images: no rendering cost
-    env = TaskEnv(cfg.env.task, image_size=cfg.env.image_size, seed=cfg.run.seed * 1000 + index,
-                  render=render, shadows=cfg.env.shadows, observation=cfg.env.observation)
+    a = cfg.actors
+    seeds = env_seeds(cfg.run.seed, index, a.envs_per_actor)     # actor index stands in for actors index·n … index·n+n−1
+    envs = [TaskEnv(cfg.env.task, image_size=cfg.env.image_size, seed=seed, render=render,
+                    shadows=cfg.env.shadows, observation=cfg.env.observation) for seed in seeds]
     bus = Bus(cfg.zenoh, run, "actor", actor_id, stop=stop, **cfg.bus_options())
     key = keys.transitions(run, actor_id)
-    a = cfg.actors
-    writer = ChunkWriter(run, actor_id, bus.incarnation, a.chunk_steps, a.max_unacked_chunks, a.resend_after_s,
-                         send=lambda payload: bus.put(key, payload, block=True))
-    stream = f"{actor_id}/{bus.incarnation}"
+    writers = [ChunkWriter(run, actor_id, bus.incarnation, a.chunk_steps, a.max_unacked_chunks, a.resend_after_s,
+                           send=lambda payload: bus.put(key, payload, block=True), env=i) for i in range(len(envs))]
+    env = envs[0]
     pi = Actor(env.obs_dim, env.act_dim, env.action_low, env.action_high, cfg.sac.hidden, cfg.sac.layers)
+    core = VecActor(envs, writers, seeds, pi)
     policy_source = LatestWeights(bus, keys.policy(run), "policy", weights_template(pi.state_dict()), producer="learner")
     policy_source.fetch()
     policy_version = 0
-    credit: queue.Queue[int] = queue.Queue()          # this stream's acked seq, from Zenoh's thread
+    credit: queue.Queue[dict[str, int]] = queue.Queue()     # the learner's acks (stream -> seq), from Zenoh's thread
     learner_up = threading.Event()
     learner = bus.follow("learner")      # one learner's Credit at a time (common/provenance.py)
 
@@ -88,7 +90,7 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
         problem = learner.admit("learner", msg.incarnation)
         if problem is not None:
             raise MessageRejected(f"credit: {problem}")
-        credit.put(msg.acked.get(stream, -1))
+        credit.put(msg.acked)
         learner_up.set()
 
     bus.subscribe(keys.credit(run), Credit, on_credit)
@@ -96,23 +98,22 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
     # its re-send (resend_after_s). The learner's first Credit says it listens.
     while not learner_up.wait(0.1) and not bus.should_stop():
         pass
-    rng = np.random.default_rng(cfg.run.seed * 1000 + index)
-    steps, waited = 0, 0.0
-    obs, image, truth = env.reset()
-    writer.reset(image, truth)
+    waited = 0.0
+    core.reset()
     reporting, steps_report = Every(cfg.run.report_every_s), 0
-    log.info("%s: stepping %s (%s), images %s, publishing to %s", actor_id, cfg.env.task, cfg.run.method,
-             f"{cfg.env.image_size}px" if render else "off", key)
+    log.info("%s: stepping %d × %s (%s, seeds %s), images %s, publishing to %s", actor_id, core.n, cfg.env.task,
+             cfg.run.method, ", ".join(map(str, seeds)), f"{cfg.env.image_size}px" if render else "off", key)
 
     def wait_for_credit() -> float:
-        """Block while too many chunks are unacked; re-send stale ones. Returns seconds waited."""
+        """Block while a stream has too many chunks unacked; re-send stale ones. Returns seconds waited."""
         t0 = time.monotonic()
         while True:
-            drain(credit, writer.acked)
-            if not writer.blocked or bus.should_stop():
+            drain(credit, core.acked)
+            if not core.blocked or bus.should_stop():
                 return time.monotonic() - t0
-            for s in writer.resend_due():
-                log.info("%s: chunk %d not acknowledged after %.0fs, sending again", actor_id, s, a.resend_after_s)
+            for stream, s in core.resend_due():
+                log.info("%s: chunk %d of %s not acknowledged after %.0fs, sending again", actor_id, s, stream,
+                         a.resend_after_s)
             time.sleep(0.002)
 
     try:
@@ -122,35 +123,27 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
             if weights is not None:
                 pi.load_state_dict(state_dict_of(weights))
                 policy_version = weights.version
-            if policy_version == 0:
-                action = rng.uniform(env.action_low, env.action_high).astype(np.float32)  # initial exploration
-            else:
-                action = pi.act(obs, deterministic=False)                                # a_t ~ π_θ(·|s_t)
-            step = env.step(action)
-            full = writer.add(obs, action, step)
-            steps += 1
-            obs = step.obs
-            if step.terminated or step.truncated:
-                obs, image, truth = env.reset()
-                writer.reset(image, truth)
-            if full:
-                writer.flush(policy_version)
+            # a_t ~ π_θ(·|s_t) for every environment (uniform random before the first policy), one step each
+            if core.step(policy_version):
+                core.flush(policy_version)
                 waited += wait_for_credit()
             if reporting.due():
                 dt = reporting.elapsed_s
-                bus.metrics(steps, {"actors/env_steps_per_s": (steps - steps_report) / dt,
-                                    "actors/wait_fraction": min(1.0, waited / dt),
-                                    "actors/policy_version": float(policy_version),
-                                    "actors/resent_chunks": float(writer.resent)})
-                steps_report, waited = steps, 0.0
+                bus.metrics(core.steps, {"actors/env_steps_per_s": (core.steps - steps_report) / dt,
+                                         "actors/wait_fraction": min(1.0, waited / dt),
+                                         "actors/policy_version": float(policy_version),
+                                         "actors/resent_chunks": float(core.resent)})
+                steps_report, waited = core.steps, 0.0
     finally:
-        log.info("%s: stopping after %d env steps", actor_id, steps)
-        env.close()
+        log.info("%s: stopping after %d env steps", actor_id, core.steps)
+        for e in envs:
+            e.close()
         bus.close()
 
 
 def _args(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--index", type=int, default=0, help="actor index: seeds its environment")
+    parser.add_argument("--index", type=int, default=0, help="actor index: seeds its environments (actors.envs_per_actor = n: "
+                        "those of single-env actors index·n … index·n + n − 1)")
     parser.add_argument("--id", default=None, help="actor id, actor-… (default actor-<index>); unique within the run")
     parser.add_argument("--join", metavar="RUN", default=None,
                         help="join a running run: take its config from its launcher through --router "

@@ -32,10 +32,10 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
     run = cfg.run.name
     bus = Bus(cfg.zenoh, run, "learner", stop=stop, **cfg.bus_options())
     core = LearnerCore(cfg, bus.incarnation)
-    # bounded: actors have at most max_unacked_chunks in flight each (a chunk dropped here is not
-    # acknowledged, so it comes again)
+    # bounded: each stream (one per actor environment) has at most max_unacked_chunks in flight (a chunk
+    # dropped here is not acknowledged, so it comes again)
     chunks = bus.subscribe_queue(keys.all_transitions(run), TransitionChunk,
-                                 maxsize=4 * cfg.actors.count * cfg.actors.max_unacked_chunks + 16, check=chunk_on_its_key)
+                                 maxsize=4 * cfg.actors.envs * cfg.actors.max_unacked_chunks + 16, check=chunk_on_its_key)
     bus.follow("actor", core.streams, name=lambda instance: instance)   # an actor's token gone: its name is free
     potential = (LatestWeights(bus, keys.potential(run), "potential", weights_template(preference_model(cfg).state_dict()),
                                producer="potential_trainer") if cfg.uses_labels else None)

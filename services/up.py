@@ -141,8 +141,9 @@ class BudgetClock:
     A Credit is taken only from the learner incarnation followed (``pins``: the first heard; the next
     once the launcher restarted the learner or its token went away), and only if its ``env_steps`` fit
     in the chunks acknowledged so far: every acknowledged chunk holds ``chunk_steps`` env steps, and
-    each stream (and each actor not yet acknowledged) may have at most ``max_unacked`` more ingested but
-    not acknowledged. A Credit claiming more is ignored and counted.
+    each stream (and each of the ``streams`` expected but not yet acknowledged: one per environment,
+    actors.count × envs_per_actor) may have at most ``max_unacked`` more ingested but not acknowledged.
+    A Credit claiming more is ignored and counted.
 
     A learner that resumes from its checkpoint (restarted by this launcher, or a whole run resumed by a
     new launcher, as an experiment cell is) starts from the env steps it had reached, which streams no
@@ -150,8 +151,8 @@ class BudgetClock:
     starting point (``base``: what it claims beyond the acknowledgements), and from then on it may grow
     only as its acknowledged chunks do."""
 
-    def __init__(self, budget: int, chunk_steps: int, max_unacked: int, actors: int):
-        self.budget, self.chunk_steps, self.max_unacked, self.actors = budget, chunk_steps, max_unacked, actors
+    def __init__(self, budget: int, chunk_steps: int, max_unacked: int, streams: int):
+        self.budget, self.chunk_steps, self.max_unacked, self.streams = budget, chunk_steps, max_unacked, streams
         self.env_steps = 0
         self.acked: dict[str, int] = {}       # stream -> highest chunk acknowledged, over the learner's Credits
         self.pins = Pins()
@@ -160,7 +161,7 @@ class BudgetClock:
 
     def capacity(self, acked: dict[str, int]) -> int:
         """The most env steps a learner can have ingested with these acknowledgements."""
-        in_flight = (len(acked) + self.actors) * self.max_unacked
+        in_flight = (len(acked) + self.streams) * self.max_unacked
         return (sum(a + 1 for a in acked.values() if a >= 0) + in_flight) * self.chunk_steps
 
     def offer(self, c: Credit) -> str | None:
@@ -405,7 +406,7 @@ class Launcher:
         self.router: Child | None = self.kids[0] if cfg.zenoh.start_router else None
         self.kids = self.kids if cfg.zenoh.start_router else self.kids[1:]
         self.budget = BudgetClock(cfg.run.steps, cfg.actors.chunk_steps, cfg.actors.max_unacked_chunks,
-                                  cfg.actors.count)
+                                  cfg.actors.envs)      # a stream per environment: count × envs_per_actor
         self.gate = MetricsGate()
         self.code_version = code_version()        # at the start: what the services run
 
@@ -417,7 +418,8 @@ class Launcher:
         cfg, run_dir = self.cfg, self.run_dir
         stop = stop_event()
         self._write_pids()
-        print(f"run {cfg.run.name}: {cfg.run.method} on {cfg.env.task}, {cfg.actors.count} actors, {cfg.run.steps} env "
+        envs = f" × {cfg.actors.envs_per_actor} envs" if cfg.actors.envs_per_actor > 1 else ""
+        print(f"run {cfg.run.name}: {cfg.run.method} on {cfg.env.task}, {cfg.actors.count} actors{envs}, {cfg.run.steps} env "
               f"steps, {cfg.env.image_size}px, labeler {labeler_summary(cfg.labeler)}\n"
               f"  folder {run_dir}   logs {run_dir / 'logs'}   router {', '.join(cfg.zenoh.router_listen)}"
               + (f"   credentials {cfg.zenoh.credentials}"

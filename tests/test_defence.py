@@ -210,7 +210,7 @@ def test_inverted_labels_show_in_the_trainers_own_truth_agreement(tmp_path):
 
 # ------------------------------------------------------------------ forged Metrics and a Credit with env_steps=1e9
 def test_the_budget_counts_only_what_the_learners_acknowledged_chunks_can_hold():
-    clock = BudgetClock(budget=1000, chunk_steps=50, max_unacked=2, actors=1)
+    clock = BudgetClock(budget=1000, chunk_steps=50, max_unacked=2, streams=1)
     assert clock.offer(Credit(acked={}, env_steps=100, updates=0, incarnation="L1")) is None   # 2 in flight
     assert clock.offer(Credit(acked={"actor-0/a": 3}, env_steps=300, updates=9, incarnation="L1")) is None
     assert clock.env_steps == 300
@@ -227,7 +227,7 @@ def test_the_budget_counts_only_what_the_learners_acknowledged_chunks_can_hold()
     assert clock.env_steps == 1000                         # capped at the budget
     # a whole run resumed by a new launcher: the learner restored 600 env steps whose streams are gone; its
     # first Credit is its starting point, and after it only what new acknowledgements hold
-    clock = BudgetClock(budget=2000, chunk_steps=50, max_unacked=2, actors=1)
+    clock = BudgetClock(budget=2000, chunk_steps=50, max_unacked=2, streams=1)
     assert clock.offer(Credit(acked={}, env_steps=600, updates=50, incarnation="L3")) is None
     assert clock.offer(Credit(acked={"actor-0/c": 1}, env_steps=700, updates=60, incarnation="L3")) is None
     assert clock.env_steps == 700

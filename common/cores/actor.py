@@ -1,11 +1,15 @@
-"""The actor's protocol logic: rows into chunks, the outbox of unacknowledged chunks, bounded lag, re-sends.
+"""The actor's logic: stepping its environments, rows into chunks, the outbox of unacknowledged chunks,
+bounded lag, re-sends.
 
-Algorithm 2, lines 1–6, the data-collection half: each env step (s_t, a_t, r_{t+1}, s_{t+1}, the
-image I_{t+1}) becomes a row; ``chunk_steps`` rows make a TransitionChunk, encoded once and handed
-to ``send``. At most ``max_unacked`` chunks may be unacknowledged (the learner's Credit says which
-it has trained on); the shell waits while ``blocked``. A chunk unacknowledged for
-``resend_after_s`` is sent again, byte for byte — the learner drops duplicates — so a learner
-restart loses nothing.
+Algorithm 2, lines 1–6, the data-collection half: a_t ~ π_θ(·|s_t) (uniform random actions until the
+first policy), then each env step (s_t, a_t, r_{t+1}, s_{t+1}, the image I_{t+1}) becomes a row;
+``chunk_steps`` rows make a TransitionChunk, encoded once and handed to ``send``. At most
+``max_unacked`` chunks may be unacknowledged (the learner's Credit says which it has trained on);
+the shell waits while ``blocked``. A chunk unacknowledged for ``resend_after_s`` is sent again, byte
+for byte — the learner drops duplicates — so a learner restart loses nothing.
+
+``ChunkWriter`` is one environment's stream; ``VecActor`` steps ``actors.envs_per_actor`` environments
+in lockstep with one batched policy forward per step, each environment its own stream.
 """
 
 from __future__ import annotations
@@ -15,7 +19,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from common.messages import TransitionChunk, encode
+from common.messages import TransitionChunk, encode, stream_name
 from common.oracle import truth_vector
 
 NO_IMAGE = np.zeros((0, 0, 3), np.uint8)     # sparse and dense render nothing
@@ -26,8 +30,10 @@ class ChunkWriter:
                 "episode", "start", "next_image", "next_truth", "start_images", "start_truth")
 
     def __init__(self, run: str, actor: str, incarnation: str, chunk_steps: int, max_unacked: int,
-                 resend_after_s: float, send: Callable[[bytes], None], clock: Callable[[], float] = time.monotonic):
-        self.run, self.actor, self.incarnation = run, actor, incarnation
+                 resend_after_s: float, send: Callable[[bytes], None], clock: Callable[[], float] = time.monotonic,
+                 env: int = 0):
+        self.run, self.actor, self.incarnation, self.env = run, actor, incarnation, env
+        self.stream = stream_name(actor, incarnation, env)    # what the learner's Credit acknowledges
         self.chunk_steps, self.max_unacked, self.resend_after_s = chunk_steps, max_unacked, resend_after_s
         self._send, self._clock = send, clock
         self.seq = 0                                      # the next chunk's number
@@ -92,7 +98,7 @@ class ChunkWriter:
             next_image=np.stack(r["next_image"]),
             start_images=np.stack(r["start_images"]) if r["start_images"] else np.zeros((0, *image_shape), np.uint8),
             next_truth=np.asarray(r["next_truth"], np.float32),
-            start_truth=np.asarray(r["start_truth"], np.float32).reshape(-1, 2))
+            start_truth=np.asarray(r["start_truth"], np.float32).reshape(-1, 2), env=self.env)
         payload = encode(chunk)
         self._send(payload)
         self.outbox[self.seq] = (payload, self._clock())
@@ -126,3 +132,111 @@ class ChunkWriter:
             self.outbox[s] = (payload, now)
         self.resent += len(due)
         return due
+
+
+# ---------------------------------------------------------------------------------- environments
+SEED_STRIDE = 1000      # run.seed · 1000 + the environment's index: seeds of different runs never meet
+
+
+def env_seeds(run_seed: int, index: int, envs_per_actor: int) -> list[int]:
+    """The seeds of actor ``index``'s environments. An actor with n environments stands in for the
+    single-environment actors index·n … index·n + n − 1: its environment i gets the seed actor
+    index·n + i would have had (run.seed · 1000 + that index), for its episodes, its exploration actions
+    and its policy noise. So a run's environments are the same whatever ``actors.envs_per_actor``
+    (with n = 1: run.seed · 1000 + index, as before)."""
+    if envs_per_actor < 1 or index < 0:
+        raise ValueError(f"actor {index} with {envs_per_actor} environments: need index ≥ 0 and at least one")
+    if (index + 1) * envs_per_actor > SEED_STRIDE:
+        raise ValueError(f"actor {index} × {envs_per_actor} environments: environment indices past "
+                         f"{SEED_STRIDE - 1} would take another run seed's")
+    return [run_seed * SEED_STRIDE + index * envs_per_actor + i for i in range(envs_per_actor)]
+
+
+class VecActor:
+    """n environments stepped in lockstep: one batched forward of π_θ per step for all of them, each
+    environment its own stream (its ``ChunkWriter``: seqs, episodes, acknowledgements, re-sends).
+
+    Each environment draws its exploration actions and its policy noise ε from its own generator,
+    seeded like the environment (``env_seeds``), so environment i behaves as a single-environment actor
+    with its seed would — exactly while actions are uniform random (the initial exploration steps); with
+    a policy, up to the float rounding of a batched forward (a row of a batched matmul may differ from
+    the same row alone in the last bit: ~1e-8 on the actions).
+
+    ``envs``: objects with ``reset() -> (obs, image, truth)``, ``step(action) -> Step``, ``action_low``,
+    ``action_high`` (``common.envs.TaskEnv``); ``policy``: a ``common.sac.Actor``."""
+
+    def __init__(self, envs: list, writers: list[ChunkWriter], seeds: list[int], policy):
+        if not (len(envs) == len(writers) == len(seeds) >= 1):
+            raise ValueError(f"{len(envs)} environments, {len(writers)} writers, {len(seeds)} seeds: one each")
+        self.envs, self.writers, self.policy = envs, writers, policy
+        self.rngs = [np.random.default_rng(s) for s in seeds]  # exploration actions and ε, per environment
+        self.obs: list[np.ndarray] = []
+        self.steps = 0                                          # env steps, all environments together
+
+    @property
+    def n(self) -> int:
+        return len(self.envs)
+
+    def reset(self) -> None:
+        """Every environment starts its first episode."""
+        self.obs = []
+        for env, w in zip(self.envs, self.writers):
+            obs, image, truth = env.reset()
+            w.reset(image, truth)
+            self.obs.append(obs)
+
+    def actions(self, policy_version: int) -> np.ndarray:
+        """a_t for every environment, (n, act_dim) float32: uniform random before the first policy
+        (version 0), else a_t ~ π_θ(·|s_t) with one forward over the n states."""
+        if policy_version == 0:
+            return np.stack([rng.uniform(env.action_low, env.action_high).astype(np.float32)
+                             for rng, env in zip(self.rngs, self.envs)])
+        act_dim = self.policy.act_dim
+        eps = np.stack([rng.standard_normal(act_dim, dtype=np.float32) for rng in self.rngs])
+        return self.policy.act(np.stack(self.obs), deterministic=False, eps=eps)
+
+    def step(self, policy_version: int) -> bool:
+        """One env step in every environment (an ended episode resets at once); True when their chunks
+        wait for ``flush`` (the environments step in lockstep, so they fill together)."""
+        if not self.obs:
+            raise ValueError("VecActor.step before reset()")
+        actions = self.actions(policy_version)
+        full = False
+        for i, (env, w) in enumerate(zip(self.envs, self.writers)):
+            step = env.step(actions[i])
+            full |= w.add(self.obs[i], actions[i], step)
+            if step.terminated or step.truncated:
+                obs, image, truth = env.reset()
+                w.reset(image, truth)
+                self.obs[i] = obs
+            else:
+                self.obs[i] = step.obs
+        self.steps += self.n
+        return full
+
+    def flush(self, policy_version: int) -> None:
+        """Send every environment's waiting rows, one chunk per stream."""
+        for w in self.writers:
+            if w.rows:
+                w.flush(policy_version)
+
+    def acked(self, acks: dict[str, int]) -> None:
+        """The learner's acknowledgements (a Credit's ``acked``: stream → highest seq trained on)."""
+        for w in self.writers:
+            seq = acks.get(w.stream)
+            if seq is not None:
+                w.acked(seq)
+
+    @property
+    def blocked(self) -> bool:
+        """Bounded lag per stream: some environment has ``max_unacked`` chunks in flight, so all wait
+        (they step in lockstep)."""
+        return any(w.blocked for w in self.writers)
+
+    def resend_due(self, now: float | None = None) -> list[tuple[str, int]]:
+        """Send again every chunk unacknowledged for ``resend_after_s``; (stream, seq) of each."""
+        return [(w.stream, s) for w in self.writers for s in w.resend_due(now)]
+
+    @property
+    def resent(self) -> int:
+        return sum(w.resent for w in self.writers)
