@@ -1,13 +1,19 @@
-"""Actor env steps/s inside the system ÷ a bare single-process `env.step + render` loop.
+"""Actor env steps/s inside the system ÷ a bare `env.step + render` loop, with 1, 2, 4 … environments
+per actor process (actors.envs_per_actor).
 
-    python bench/system_throughput.py [--task button-press] [--size 84] [--steps 1500] [--rounds 2]
+    python bench/system_throughput.py [--task button-press] [--size 84] [--steps 600] [--rounds 3] [--envs 1,2,4]
 
-The system side is the real actor service (`python -m services.actor`) as its own process,
-acting with a published policy π_θ (3×256), building chunks, publishing them over a Zenoh
-router on loopback, and waiting for credit; this process plays the learner's part of the
-protocol (it acknowledges each chunk at once), so the figure is the actor's own overhead per
-core. The bare side is `TaskEnv.step` + render with random actions at the same settings.
-Rounds alternate bare / system in one run; the ratio is the target's (≥ 0.9).
+For each n, side by side in each round:
+  * bare: n `TaskEnv`s stepped + rendered in turn in this process, random actions — the env loop alone;
+  * core: the actor's own loop without Zenoh — `VecActor` (common/cores/actor.py) with one batched forward
+    of a 3×256 policy π_θ per step for the n environments, chunks built and encoded, acknowledged at once;
+  * system: the real actor service (`python -m services.actor`, actors.envs_per_actor=n) as its own
+    process, acting with a published policy, publishing chunks over a Zenoh router on loopback and
+    waiting for credit; this process plays the learner's part of the protocol (it acknowledges each
+    chunk at once), so the figure is the actor's own overhead.
+Each figure is env steps/s of all n environments together, by the wall clock and per CPU-second the
+stepping process used (all its threads: Mesa's llvmpipe renders on several) — the per-core figure.
+The system ÷ bare ratio is the target's (≥ 0.9).
 """
 
 from __future__ import annotations
@@ -22,6 +28,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import torch
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
@@ -31,42 +38,87 @@ import zenoh  # noqa: E402
 
 from common import keys  # noqa: E402
 from common.config import ZenohSettings, dump_config, load_config  # noqa: E402
+from common.cores.actor import ChunkWriter, VecActor  # noqa: E402
 from common.envs import TaskEnv  # noqa: E402
 from common.messages import Credit, TransitionChunk, Weights, decode, encode  # noqa: E402
 from common.sac import Actor  # noqa: E402
 from common.transport import zenoh_config  # noqa: E402
 
 
-def bare(task: str, size: int, steps: int) -> float:
-    env = TaskEnv(task, image_size=size, seed=0, render=True)
+def _warm(envs: list[TaskEnv], rng: np.random.Generator) -> None:
+    for env in envs:
+        env.reset()
+        for _ in range(20):
+            env.step(rng.uniform(env.action_low, env.action_high))
+        env.reset()
+
+
+def bare(task: str, size: int, steps: int, n: int) -> tuple[float, float]:
+    """(env steps/s, env steps per CPU-second) of n environments stepped + rendered in turn."""
+    envs = [TaskEnv(task, image_size=size, seed=i, render=True) for i in range(n)]
     rng = np.random.default_rng(0)
-    env.reset()
-    for _ in range(20):
-        env.step(rng.uniform(env.action_low, env.action_high))
-    t0 = time.perf_counter()
+    _warm(envs, rng)
+    t0, c0 = time.perf_counter(), time.process_time()
     done = 0
-    env.reset()
     while done < steps:
-        s = env.step(rng.uniform(env.action_low, env.action_high))
-        done += 1
-        if s.truncated:
-            env.reset()
-    dt = time.perf_counter() - t0
+        for env in envs:
+            s = env.step(rng.uniform(env.action_low, env.action_high))
+            if s.truncated:
+                env.reset()
+        done += n
+    dt, dc = time.perf_counter() - t0, time.process_time() - c0
+    for env in envs:
+        env.close()
+    return done / dt, done / dc
+
+
+def _policy(task: str, hidden: int, layers: int) -> Actor:
+    env = TaskEnv(task, image_size=16, seed=0, render=False)
+    pi = Actor(env.obs_dim, env.act_dim, env.action_low, env.action_high, hidden, layers)
     env.close()
-    return steps / dt
+    return pi
 
 
-def system(task: str, size: int, steps: int, port: int) -> float:
+def core(task: str, size: int, steps: int, n: int, hidden: int, layers: int, chunk_steps: int) -> tuple[float, float]:
+    """(env steps/s, per CPU-second) of the actor's loop without Zenoh: VecActor with the policy, chunks
+    encoded and acknowledged at once."""
+    envs = [TaskEnv(task, image_size=size, seed=i, render=True) for i in range(n)]
+    _warm(envs, np.random.default_rng(0))
+    writers = [ChunkWriter("bench", "actor-0", "inc", chunk_steps, 2, 10.0, send=lambda payload: None, env=i)
+               for i in range(n)]
+    vec = VecActor(envs, writers, list(range(n)), _policy(task, hidden, layers))
+    vec.reset()
+    for _ in range(10):              # torch's first forwards
+        vec.step(policy_version=1)
+    vec.steps = 0
+    t0, c0 = time.perf_counter(), time.process_time()
+    while vec.steps < steps:
+        if vec.step(policy_version=1):
+            vec.flush(1)
+            vec.acked({w.stream: w.seq - 1 for w in writers})
+    dt, dc = time.perf_counter() - t0, time.process_time() - c0
+    for env in envs:
+        env.close()
+    return vec.steps / dt, vec.steps / dc
+
+
+def _cpu_s(pid: int) -> float:
+    """CPU seconds (user + system, all threads) a process has used so far."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def system(task: str, size: int, steps: int, n: int, port: int) -> tuple[float, float]:
+    """(env steps/s, per CPU-second of the actor process) of the actor service with n environments."""
     endpoint = f"tcp/127.0.0.1:{port}"
     run = "bench"
     cfg = load_config("cpu", overrides=[f"env.task={task}", f"env.image_size={size}", f"run.name={run}",
-                                        f"zenoh.connect=[{endpoint}]", "run.follow_launcher=false"])
+                                        f"zenoh.connect=[{endpoint}]", "run.follow_launcher=false",
+                                        f"actors.envs_per_actor={n}"])
     settings = ZenohSettings(connect=[endpoint])
     router = zenoh.open(zenoh_config(settings, mode="router", listen=[endpoint]))
     session = zenoh.open(zenoh_config(settings))
-    env = TaskEnv(task, image_size=16, seed=0, render=False)
-    pi = Actor(env.obs_dim, env.act_dim, env.action_low, env.action_high, cfg.sac.hidden, cfg.sac.layers)
-    env.close()
+    pi = _policy(task, cfg.sac.hidden, cfg.sac.layers)
     policy = Weights(kind="policy", version=1, tensors={k: v.detach().numpy() for k, v in pi.state_dict().items()})
     session.declare_queryable(keys.policy(run), lambda q: q.reply(q.key_expr, encode(policy)))
     stamps: list[tuple[float, int]] = []
@@ -77,7 +129,7 @@ def system(task: str, size: int, steps: int, port: int) -> float:
         c = decode(sample.payload.to_bytes(), TransitionChunk)
         with lock:
             stamps.append((time.perf_counter(), c.steps))
-            acked[f"{c.actor}/{c.incarnation}"] = c.seq
+            acked[c.stream] = c.seq
             msg = Credit(acked=dict(acked), env_steps=0, updates=0)
         session.put(keys.credit(run), encode(msg))
 
@@ -88,10 +140,13 @@ def system(task: str, size: int, steps: int, port: int) -> float:
         proc = subprocess.Popen([sys.executable, "-m", "services.actor", "--profile", "paper", "--config", str(path)],
                                 cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         try:
-            warm = 100
+            warm = 100 * n
+            cpu = []            # (env steps, CPU seconds) of the actor as the warm-up ends, and at the end
             while True:
                 with lock:
-                    total = sum(n for _, n in stamps)
+                    total = sum(k for _, k in stamps)
+                if total >= warm and not cpu or total >= warm + steps:
+                    cpu.append((total, _cpu_s(proc.pid)))
                 if total >= warm + steps:
                     break
                 if proc.poll() is not None:
@@ -107,31 +162,50 @@ def system(task: str, size: int, steps: int, port: int) -> float:
     router.close()
     # steps/s between the chunk that crossed the warm-up and the last one
     cum, t_start, n_start = 0, None, 0
-    for t, n in stamps:
-        cum += n
+    for t, k in stamps:
+        cum += k
         if t_start is None and cum >= warm:
             t_start, n_start = t, cum
     t_end = stamps[-1][0]
-    return (cum - n_start) / (t_end - t_start)
+    (s0, c0), (s1, c1) = cpu[0], cpu[-1]
+    return (cum - n_start) / (t_end - t_start), (s1 - s0) / (c1 - c0)
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__)
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--task", default="button-press")
     ap.add_argument("--size", type=int, default=84)
-    ap.add_argument("--steps", type=int, default=1500)
-    ap.add_argument("--rounds", type=int, default=2)
+    ap.add_argument("--steps", type=int, default=600, help="env steps per side, all environments together")
+    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--envs", default="1,2,4", help="environments per actor process to measure, comma-separated")
     ap.add_argument("--port", type=int, default=17611)
     a = ap.parse_args()
-    b, s = [], []
+    ns = [int(x) for x in a.envs.split(",")]
+    cfg = load_config("cpu")
+    torch.set_num_threads(cfg.actors.torch_threads)      # as the actor service runs its policy
+    sides = ("bare", "core", "system")
+    got: dict[tuple[str, int], list[tuple[float, float]]] = {(side, n): [] for side in sides for n in ns}
+    port = a.port
     for r in range(a.rounds):
-        b.append(bare(a.task, a.size, a.steps))
-        s.append(system(a.task, a.size, a.steps, a.port + r))
-        print(f"round {r + 1}: bare {b[-1]:7.1f} steps/s   actor service {s[-1]:7.1f} steps/s", flush=True)
-    print(f"{a.task} at {a.size}px, {a.steps} steps per side, one actor process (one core)")
-    print(f"bare step+render     : {np.mean(b):7.1f} steps/s")
-    print(f"actor in the system  : {np.mean(s):7.1f} steps/s")
-    print(f"ratio system/bare = {np.mean(s) / np.mean(b):.3f}  (target ≥ 0.9)")
+        for n in ns:
+            got["bare", n].append(bare(a.task, a.size, a.steps, n))
+            got["core", n].append(core(a.task, a.size, a.steps, n, cfg.sac.hidden, cfg.sac.layers, cfg.actors.chunk_steps))
+            got["system", n].append(system(a.task, a.size, a.steps, n, port))
+            port += 1
+            line = "   ".join(f"{side} {got[side, n][-1][0]:6.1f}/s ({got[side, n][-1][1]:6.1f}/CPU-s)" for side in sides)
+            print(f"round {r + 1}, {n} env{'s' if n > 1 else ' '}: {line}   system/bare "
+                  f"{got['system', n][-1][0] / got['bare', n][-1][0]:.3f}", flush=True)
+    print(f"\n{a.task} at {a.size}px, {a.steps} env steps per side, one process each, mean of {a.rounds} rounds; "
+          "env steps/s of all its environments (per CPU-second in brackets)")
+    mean = {k: np.mean(v, axis=0) for k, v in got.items()}
+    for n in ns:
+        ratios = [s[0] / b[0] for s, b in zip(got["system", n], got["bare", n])]
+        print(f"{n} env{'s' if n > 1 else ' '} per actor: bare {mean['bare', n][0]:6.1f} ({mean['bare', n][1]:6.1f})   "
+              f"core {mean['core', n][0]:6.1f} ({mean['core', n][1]:6.1f})   "
+              f"system {mean['system', n][0]:6.1f} ({mean['system', n][1]:6.1f})   "
+              f"system/bare {np.mean(ratios):.3f} (rounds: {', '.join(f'{x:.3f}' for x in ratios)})   "
+              f"system per CPU-s ÷ 1 env's {mean['system', n][1] / mean['system', ns[0]][1]:.3f}")
+    print("target: system/bare ≥ 0.9")
 
 
 if __name__ == "__main__":
