@@ -193,19 +193,21 @@ def main() -> None:
             got["system", n].append(system(a.task, a.size, a.steps, n, port))
             port += 1
             line = "   ".join(f"{side} {got[side, n][-1][0]:6.1f}/s ({got[side, n][-1][1]:6.1f}/CPU-s)" for side in sides)
-            print(f"round {r + 1}, {n} env{'s' if n > 1 else ' '}: {line}   system/bare "
-                  f"{got['system', n][-1][0] / got['bare', n][-1][0]:.3f}", flush=True)
+            (sw, sc), (bw, bc) = got["system", n][-1], got["bare", n][-1]
+            print(f"round {r + 1}, {n} env{'s' if n > 1 else ' '}: {line}   system/bare {sw / bw:.3f} "
+                  f"({sc / bc:.3f}/CPU-s)", flush=True)
     print(f"\n{a.task} at {a.size}px, {a.steps} env steps per side, one process each, mean of {a.rounds} rounds; "
           "env steps/s of all its environments (per CPU-second in brackets)")
     mean = {k: np.mean(v, axis=0) for k, v in got.items()}
     for n in ns:
-        ratios = [s[0] / b[0] for s, b in zip(got["system", n], got["bare", n])]
+        wall, cpu = ([s[i] / b[i] for s, b in zip(got["system", n], got["bare", n])] for i in (0, 1))
         print(f"{n} env{'s' if n > 1 else ' '} per actor: bare {mean['bare', n][0]:6.1f} ({mean['bare', n][1]:6.1f})   "
               f"core {mean['core', n][0]:6.1f} ({mean['core', n][1]:6.1f})   "
               f"system {mean['system', n][0]:6.1f} ({mean['system', n][1]:6.1f})   "
-              f"system/bare {np.mean(ratios):.3f} (rounds: {', '.join(f'{x:.3f}' for x in ratios)})   "
-              f"system per CPU-s ÷ 1 env's {mean['system', n][1] / mean['system', ns[0]][1]:.3f}")
-    print("target: system/bare ≥ 0.9")
+              f"system/bare {np.mean(wall):.3f} ({np.mean(cpu):.3f}/CPU-s; rounds {', '.join(f'{x:.3f}' for x in wall)} "
+              f"({', '.join(f'{x:.3f}' for x in cpu)}))   "
+              f"system per CPU-s ÷ {ns[0]} env's {mean['system', n][1] / mean['system', ns[0]][1]:.3f}")
+    print("target: system/bare ≥ 0.9 (on a core of its own: on a shared machine the per-CPU-second ratio is the one)")
 
 
 if __name__ == "__main__":

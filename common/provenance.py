@@ -124,13 +124,16 @@ def _out_of(name: str, a: np.ndarray, low: float, high: float) -> str | None:
     return None
 
 
-def chunk_problem(chunk: TransitionChunk, spec: TaskSpec) -> str | None:
+def chunk_problem(chunk: TransitionChunk, spec: TaskSpec, envs_per_actor: int = 1) -> str | None:
     """Why ``chunk`` cannot be what an actor of this task produced (it is refused whole), or None.
 
-    The sparse reward r is 1 in the goal state and 0 elsewhere, and says so of ``success``; the dense
+    It comes from one of an actor's ``envs_per_actor`` environments (the run's actors.envs_per_actor);
+    the sparse reward r is 1 in the goal state and 0 elsewhere, and says so of ``success``; the dense
     reward lies in the task's declared range; states are finite (the message checks that) and within
     the task's generous declared bound; actions within [-1, 1]; the privileged truths are distances,
     ≥ 0 and within that bound; images uint8 (their shape is the receiver's own check)."""
+    if chunk.env >= envs_per_actor:
+        return f"environment {chunk.env} of {chunk.actor}: this run's actors step {envs_per_actor} (actors.envs_per_actor)"
     r = chunk.reward
     if not np.isin(r, (0.0, 1.0)).all():
         i = int(np.flatnonzero(~np.isin(r, (0.0, 1.0)))[0])

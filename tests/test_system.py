@@ -150,3 +150,26 @@ def test_dense_method_runs_without_labeler_trainer_or_images(tmp_path):
         steps = [int(r["env_step"]) for r in csv.DictReader(f)
                  if r["source"] == "evaluator" and r["metric"] == "eval/return_discounted"]
     assert steps == [500, 1000, 1010], steps
+
+
+def test_one_actor_process_with_two_environments_is_two_streams(tmp_path):
+    """actors.envs_per_actor=2: one actor process, two streams of one name. The run can reach its budget only
+    if the learner takes and acknowledges both (the process waits while either has max_unacked_chunks in
+    flight), and the launcher's budget clock accepts Credits over both."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    cmd = [sys.executable, "-m", "services.up", "--profile", "smoke", "run.name=vec", f"run.runs_dir={tmp_path}",
+           "run.method=dense", "run.steps=1000", "run.seed=2", "actors.count=1", "actors.envs_per_actor=2",
+           f"zenoh.connect=[{endpoint}]", f"zenoh.router_listen=[{endpoint}]"]
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600,
+                          env=dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl")))
+    run_dir = tmp_path / "vec"
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert {p.stem for p in (run_dir / "logs").glob("*.log")} == {"router", "learner", "evaluator", "actor-0"}
+    assert "1 actors × 2 envs" in proc.stdout
+    actor_log = (run_dir / "logs" / "actor-0.log").read_text()
+    assert "stepping 2 × button-press" in actor_log and "seeds 2000, 2001" in actor_log     # run.seed · 1000 + 0, 1
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["env_steps"] == 1000 and summary["refused_credits"] == 0 and summary["updates"] > 0
+    with open(run_dir / "metrics.csv") as f:
+        rows = [r for r in csv.DictReader(f) if r["source"] == "learner" and r["metric"] == "learner/refused_impostor"]
+    assert rows and all(float(r["value"]) == 0 for r in rows)

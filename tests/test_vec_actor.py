@@ -186,3 +186,6 @@ def test_the_learner_takes_every_stream_of_one_actor_process_and_links_their_epi
     linked = np.flatnonzero(b.prev[: b.size] >= 0)
     assert b.size == N * FLUSHED and len(linked) == b.size - N * STARTS   # all but each episode's first row
     assert np.array_equal(b.next_obs[b.prev[linked]], b.obs[linked])    # s' of the predecessor is s: its own stream
+    # an environment this run's actors do not have (envs_per_actor = 3: 0, 1, 2) is refused whole
+    problem = core.ingest(streams[0][0].model_copy(update={"env": N, "seq": 99}))
+    assert "environment 3 of actor-1" in problem and core.refused["bounds"] == 1 and b.size == N * FLUSHED

@@ -138,7 +138,7 @@ class LearnerCore:
             return (f"chunk shapes obs {chunk.obs.shape[1:]}, action {chunk.action.shape[1:]}, "
                     f"image {chunk.next_image.shape[1:]} do not match this run's "
                     f"{b.obs.shape[1:]}, {b.action.shape[1:]}, {b.image_shape}")
-        problem = chunk_problem(chunk, self.task)
+        problem = chunk_problem(chunk, self.task, self.cfg.actors.envs_per_actor)
         if problem is not None:
             self.refused["bounds"] += 1
             return f"chunk {chunk.stream}/{chunk.seq}: {problem}"
