@@ -4,14 +4,14 @@ per actor process (actors.envs_per_actor).
     python bench/system_throughput.py [--task button-press] [--size 84] [--steps 600] [--rounds 3] [--envs 1,2,4]
 
 For each n, side by side in each round:
-  * bare: n `TaskEnv`s stepped + rendered in turn in this process, random actions — the env loop alone;
+  * bare: n `TaskEnv`s stepped + rendered in turn, random actions — the env loop alone;
   * core: the actor's own loop without Zenoh — `VecActor` (common/cores/actor.py) with one batched forward
     of a 3×256 policy π_θ per step for the n environments, chunks built and encoded, acknowledged at once;
   * system: the real actor service (`python -m services.actor`, actors.envs_per_actor=n) as its own
     process, acting with a published policy, publishing chunks over a Zenoh router on loopback and
     waiting for credit; this process plays the learner's part of the protocol (it acknowledges each
     chunk at once), so the figure is the actor's own overhead.
-Each figure is env steps/s of all n environments together, by the wall clock and per CPU-second the
+Each side runs in a fresh process of its own. Each figure is env steps/s of all n environments together, by the wall clock and per CPU-second the
 stepping process used (all its threads: Mesa's llvmpipe renders on several) — the per-core figure.
 The system ÷ bare ratio is the target's (≥ 0.9).
 """
@@ -19,6 +19,7 @@ The system ÷ bare ratio is the target's (≥ 0.9).
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import subprocess
 import sys
@@ -160,13 +161,15 @@ def system(task: str, size: int, steps: int, n: int, port: int) -> tuple[float, 
     del sub
     session.close()
     router.close()
-    # steps/s between the chunk that crossed the warm-up and the last one
+    # steps/s between the flush that crossed the warm-up and the last one: the n environments step in
+    # lockstep and flush together, so a flush is complete with its n-th chunk
+    flushes = [(stamps[i + n - 1][0], sum(k for _, k in stamps[i:i + n])) for i in range(0, len(stamps) - n + 1, n)]
     cum, t_start, n_start = 0, None, 0
-    for t, k in stamps:
+    for t, k in flushes:
         cum += k
         if t_start is None and cum >= warm:
             t_start, n_start = t, cum
-    t_end = stamps[-1][0]
+    t_end = flushes[-1][0]
     (s0, c0), (s1, c1) = cpu[0], cpu[-1]
     return (cum - n_start) / (t_end - t_start), (s1 - s0) / (c1 - c0)
 
@@ -179,24 +182,39 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--envs", default="1,2,4", help="environments per actor process to measure, comma-separated")
     ap.add_argument("--port", type=int, default=17611)
+    ap.add_argument("--side", choices=("bare", "core", "system"), help=argparse.SUPPRESS)   # one measurement, in this process
     a = ap.parse_args()
     ns = [int(x) for x in a.envs.split(",")]
     cfg = load_config("cpu")
     torch.set_num_threads(cfg.actors.torch_threads)      # as the actor service runs its policy
+    if a.side is not None:
+        n = ns[0]
+        got = {"bare": lambda: bare(a.task, a.size, a.steps, n),
+               "core": lambda: core(a.task, a.size, a.steps, n, cfg.sac.hidden, cfg.sac.layers, cfg.actors.chunk_steps),
+               "system": lambda: system(a.task, a.size, a.steps, n, a.port)}[a.side]()
+        print(json.dumps(got))
+        return
     sides = ("bare", "core", "system")
     got: dict[tuple[str, int], list[tuple[float, float]]] = {(side, n): [] for side in sides for n in ns}
     port = a.port
+
+    def measure(side: str, n: int, port: int) -> tuple[float, float]:
+        """One side in a fresh process of its own (its CPU seconds its own alone)."""
+        out = subprocess.run([sys.executable, __file__, "--side", side, "--envs", str(n), "--task", a.task,
+                              "--size", str(a.size), "--steps", str(a.steps), "--port", str(port)],
+                             cwd=ROOT, capture_output=True, text=True, check=True).stdout
+        return tuple(json.loads(out.strip().splitlines()[-1]))
+
     for r in range(a.rounds):
         for n in ns:
-            got["bare", n].append(bare(a.task, a.size, a.steps, n))
-            got["core", n].append(core(a.task, a.size, a.steps, n, cfg.sac.hidden, cfg.sac.layers, cfg.actors.chunk_steps))
-            got["system", n].append(system(a.task, a.size, a.steps, n, port))
+            for side in sides:
+                got[side, n].append(measure(side, n, port))
             port += 1
             line = "   ".join(f"{side} {got[side, n][-1][0]:6.1f}/s ({got[side, n][-1][1]:6.1f}/CPU-s)" for side in sides)
             (sw, sc), (bw, bc) = got["system", n][-1], got["bare", n][-1]
             print(f"round {r + 1}, {n} env{'s' if n > 1 else ' '}: {line}   system/bare {sw / bw:.3f} "
                   f"({sc / bc:.3f}/CPU-s)", flush=True)
-    print(f"\n{a.task} at {a.size}px, {a.steps} env steps per side, one process each, mean of {a.rounds} rounds; "
+    print(f"\n{a.task} at {a.size}px, {a.steps} env steps per side, each side a fresh process, mean of {a.rounds} rounds; "
           "env steps/s of all its environments (per CPU-second in brackets)")
     mean = {k: np.mean(v, axis=0) for k, v in got.items()}
     for n in ns:
