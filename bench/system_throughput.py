@@ -11,9 +11,9 @@ For each n, side by side in each round:
     process, acting with a published policy, publishing chunks over a Zenoh router on loopback and
     waiting for credit; this process plays the learner's part of the protocol (it acknowledges each
     chunk at once), so the figure is the actor's own overhead.
-Each side runs in a fresh process of its own. Each figure is env steps/s of all n environments together, by the wall clock and per CPU-second the
-stepping process used (all its threads: Mesa's llvmpipe renders on several) — the per-core figure.
-The system ÷ bare ratio is the target's (≥ 0.9).
+Each side runs in a fresh process of its own. Each figure is env steps/s of all n environments
+together, by the wall clock and per CPU-second the stepping process used (all its threads: Mesa's
+llvmpipe renders on several) — the per-core figure. The system ÷ bare ratio is the target's (≥ 0.9).
 """
 
 from __future__ import annotations

@@ -133,7 +133,8 @@ def chunk_problem(chunk: TransitionChunk, spec: TaskSpec, envs_per_actor: int = 
     the task's generous declared bound; actions within [-1, 1]; the privileged truths are distances,
     ≥ 0 and within that bound; images uint8 (their shape is the receiver's own check)."""
     if chunk.env >= envs_per_actor:
-        return f"environment {chunk.env} of {chunk.actor}: this run's actors step {envs_per_actor} (actors.envs_per_actor)"
+        return (f"environment {chunk.env} of {chunk.actor}: this run's actors step {envs_per_actor} "
+                "(actors.envs_per_actor)")
     r = chunk.reward
     if not np.isin(r, (0.0, 1.0)).all():
         i = int(np.flatnonzero(~np.isin(r, (0.0, 1.0)))[0])

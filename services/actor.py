@@ -69,7 +69,7 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
     run = cfg.run.name
     render = cfg.uses_labels             # sparse and dense need no images: no rendering cost
     a = cfg.actors
-    seeds = env_seeds(cfg.run.seed, index, a.envs_per_actor)     # actor index stands in for actors index·n … index·n+n−1
+    seeds = env_seeds(cfg.run.seed, index, a.envs_per_actor)    # those of single-env actors index·n … index·n + n − 1
     envs = [TaskEnv(cfg.env.task, image_size=cfg.env.image_size, seed=seed, render=render,
                     shadows=cfg.env.shadows, observation=cfg.env.observation) for seed in seeds]
     bus = Bus(cfg.zenoh, run, "actor", actor_id, stop=stop, **cfg.bus_options())
@@ -142,8 +142,9 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
 
 
 def _args(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--index", type=int, default=0, help="actor index: seeds its environments (actors.envs_per_actor = n: "
-                        "those of single-env actors index·n … index·n + n − 1)")
+    parser.add_argument("--index", type=int, default=0,
+                        help="actor index: seeds its environments (with actors.envs_per_actor = n, those of the "
+                             "single-env actors index·n … index·n + n − 1)")
     parser.add_argument("--id", default=None, help="actor id, actor-… (default actor-<index>); unique within the run")
     parser.add_argument("--join", metavar="RUN", default=None,
                         help="join a running run: take its config from its launcher through --router "

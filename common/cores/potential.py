@@ -89,7 +89,8 @@ class TrainerCore:
         """The chunk's images into 𝓘; the reason it is refused, or None."""
         if chunk.next_image.shape[1:] != self.reservoir.images.shape[1:]:
             return f"image shape {chunk.next_image.shape[1:]}, this run uses {self.reservoir.images.shape[1:]}"
-        problem = chunk_problem(chunk, self.task, self.cfg.actors.envs_per_actor) or self.streams.admit(chunk.actor, chunk.incarnation)
+        problem = (chunk_problem(chunk, self.task, self.cfg.actors.envs_per_actor)
+                   or self.streams.admit(chunk.actor, chunk.incarnation))
         if problem is not None:
             self.refused += 1
             return f"chunk {chunk.stream}/{chunk.seq}: {problem}"
