@@ -1,7 +1,7 @@
 """Actor env steps/s inside the system ÷ a bare `env.step + render` loop, with 1, 2, 4 … environments
 per actor process (actors.envs_per_actor).
 
-    python bench/system_throughput.py [--task button-press] [--size 84] [--steps 600] [--rounds 3] [--envs 1,2,4]
+    python bench/system_throughput.py [--task button-press] [--size 84] [--steps 1000] [--rounds 3] [--envs 1,2,4]
 
 For each n, side by side in each round:
   * bare: n `TaskEnv`s stepped + rendered in turn, random actions — the env loop alone;
@@ -178,7 +178,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--task", default="button-press")
     ap.add_argument("--size", type=int, default=84)
-    ap.add_argument("--steps", type=int, default=600, help="env steps per side, all environments together")
+    ap.add_argument("--steps", type=int, default=1000, help="env steps per side, all environments together")
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--envs", default="1,2,4", help="environments per actor process to measure, comma-separated")
     ap.add_argument("--port", type=int, default=17611)
