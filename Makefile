@@ -72,10 +72,12 @@ tasks-check: $(STAMP)
 test: $(STAMP)
 	$(PY) -m pytest -q
 
-# the inner loop: everything but the whole-system runs, on every core (pytest-xdist; tests marked
-# xdist_group("envs") share one worker, so the simulators they share are built once)
+# the inner loop: everything but the whole-system runs (pytest-xdist). Tests marked xdist_group("envs") share one
+# worker, so the simulators they share are built once; the "net" group (tests that mostly wait on Zenoh and
+# timeouts) runs on a worker of its own, so one worker more than cores: its waits overlap the others' work.
+TEST_WORKERS ?= $(shell echo $$(( $$(nproc 2>/dev/null || echo 1) + 1 )))
 test-fast: $(STAMP)
-	PBRS_TEST_PROFILE=fast $(PY) -m pytest -q -m "not system" -n auto --dist loadgroup
+	PBRS_TEST_PROFILE=fast $(PY) -m pytest -q -m "not system" -n $(TEST_WORKERS) --dist loadgroup
 
 # The paper's label study (Table 1) for a labeler: TASK=<task>|all, BACKEND=oracle|vllm|openai|transformers,
 # MODEL=..., ARGS="labeler.profile=table1 env.image_size=300 ..."  → runs/label-study/<task>/report.md

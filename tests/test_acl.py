@@ -16,6 +16,10 @@ from common.runtime import ServiceFailure
 from common.transport import Bus, zenoh_config
 from tests.conftest import free_port, raw_client, wait_for
 
+# Waits on Zenoh and timeouts more than it computes: `make test-fast` runs these modules on a worker of their
+# own (xdist group "net"), beside the workers that compute, so the waits overlap the work.
+pytestmark = pytest.mark.xdist_group("net")
+
 RUN = "r1"
 PRODUCE = {acl.PUBSUB: [("put", "ingress")], acl.QUERY: [("declare_queryable", "ingress"), ("reply", "ingress")],
            acl.LIVELINESS: [("liveliness_token", "ingress")]}
@@ -216,7 +220,7 @@ def test_the_router_refuses_sessions_without_valid_credentials(secure_router, cr
     user, password = credentials.role_credentials(creds, "actor")
     for login in ((), (user, password + "x"), ("pbrs-stranger", password)):
         with pytest.raises(zenoh.ZError, match="Unable to connect"):    # Zenoh gives up at its connect timeout
-            _client(endpoint, *login)
+            raw_client(endpoint, *login, timeout_ms=400)
     session = _client(endpoint, user, password)
     try:
         assert list(session.info.routers_zid())

@@ -21,6 +21,10 @@ from services.up import BudgetClock, Launcher, MetricsGate, Recorder
 from tests.conftest import wait_for
 from tests.test_acl import creds, secure_router  # noqa: F401 — the credentials folder and its router
 
+# Waits on Zenoh and timeouts more than it computes: `make test-fast` runs these modules on a worker of their
+# own (xdist group "net"), beside the workers that compute, so the waits overlap the work.
+pytestmark = pytest.mark.xdist_group("net")
+
 RUN = "r1"
 
 

@@ -17,10 +17,6 @@ from common.phi_quality import (ACCURACY, MAX_IMAGES, SPEARMAN, PhiQuality, aver
                                 preference_scores, spearman, truth_pairs)
 from common.preference import build_preference_model
 
-try:
-    import scipy.stats as scipy_stats
-except ImportError:          # the hand-computed cases below still run
-    scipy_stats = None
 
 
 # ----------------------------------------------------------------------------- Spearman by hand
@@ -42,6 +38,10 @@ def test_ties_get_average_ranks_as_scipy():
     x, y = [1, 1, 2, 3], [1, 2, 2, 3]
     rx, ry = np.array([1.5, 1.5, 3, 4]) - 2.5, np.array([1, 2.5, 2.5, 4]) - 2.5
     assert spearman(x, y) == pytest.approx((rx * ry).sum() / np.sqrt((rx ** 2).sum() * (ry ** 2).sum()))
+    try:
+        import scipy.stats as scipy_stats        # here, not at collection: every test worker would pay for it
+    except ImportError:                          # the hand-computed cases above still ran
+        scipy_stats = None
     if scipy_stats is not None:
         rng = np.random.default_rng(0)
         for _ in range(50):

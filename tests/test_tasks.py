@@ -11,8 +11,6 @@ import pytest
 from common.envs import (METAWORLD_V3, RULES_BY_FAMILY, TASKS, TRUTH_RULES, MissingGoal, TaskEnv, TaskSpec,
                          UnknownTask, oracle_check_table, task_spec)
 
-pytestmark = pytest.mark.xdist_group("envs")
-
 # Outside the paper's four, with a scripted expert that reaches the goal in < 60 steps (fast).
 FAST_GENERIC = ["reach-v3", "button-press-topdown-v3", "faucet-open-v3"]
 
@@ -283,8 +281,11 @@ def test_pbrs_env_with_standard_wrappers():
 
     import common.gym_env  # noqa: F401 — registers PBRS/Task-v0
 
+    from dataclasses import replace
+
+    short = replace(task_spec("button-press"), episode_steps=60)    # as env.episode_steps=60 makes it (spec_of)
     env = gym.wrappers.RecordEpisodeStatistics(
-        gym.make("PBRS/Task-v0", task="button-press", render_mode="rgb_array", image_size=32, image_in_info=True))
+        gym.make("PBRS/Task-v0", task=short, render_mode="rgb_array", image_size=32, image_in_info=True))
     try:
         obs, info = env.reset(seed=0)
         assert info["image"].shape == (32, 32, 3) and info["goal"] == "Press a button."
@@ -292,7 +293,7 @@ def test_pbrs_env_with_standard_wrappers():
             obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
             if truncated:
                 break
-        assert t == 499 and not terminated and info["episode"]["l"] == 500
+        assert t == 59 and not terminated and info["episode"]["l"] == 60
     finally:
         env.close()
 
@@ -351,7 +352,6 @@ def test_fetch_tasks_are_named_like_metaworlds_and_their_sizes_come_from_the_tab
         load_config("smoke", overrides=["env.task=metaworld-reach-v3", "env.goal=Reach.", "env.episode_steps=501"])
 
 
-@pytest.mark.xdist_group("envs")
 def test_fetch_episode_structure_truth_and_hidden_goal_marker():
     """Sparse reward from info["is_success"], never terminated, truncated at env.episode_steps (50 by
     default), truth from the GoalEnv's own goals, the red goal marker absent from the pixels."""

@@ -5,12 +5,17 @@ import threading
 import time
 
 import numpy as np
+import pytest
 
 from common import keys
 from common.config import load_config
 from common.messages import LabelReply, LabelRequest, Metrics, Weights, encode
 from common.transport import Bus, LatestWeights
 from tests.conftest import wait_for
+
+# Waits on Zenoh and timeouts more than it computes: `make test-fast` runs these modules on a worker of their
+# own (xdist group "net"), beside the workers that compute, so the waits overlap the work.
+pytestmark = pytest.mark.xdist_group("net")
 
 
 def test_malformed_messages_are_counted_not_fatal(zenoh_router):
@@ -165,7 +170,7 @@ def test_a_full_labeler_answers_busy_at_once_instead_of_queueing_without_bound(z
 
     monkeypatch.setattr(labeler, "MAX_PENDING", 1)
     cfg = load_config("paper", overrides=[f"zenoh.connect={zenoh_router.connect}", "labeler.name=busy",
-                                          "run.follow_launcher=false", "labeler.delay_s=1.5"])
+                                          "run.follow_launcher=false", "labeler.delay_s=0.6"])
     stop, thread = _start_labeler(labeler, cfg)
     client = Bus(zenoh_router, "t", "potential_trainer")
     try:

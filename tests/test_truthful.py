@@ -25,6 +25,10 @@ from common.weights import weights_template
 from tests import fuzz
 from tests.conftest import free_port, wait_for
 
+# Waits on Zenoh and timeouts more than it computes: `make test-fast` runs these modules on a worker of their
+# own (xdist group "net"), beside the workers that compute, so the waits overlap the work.
+pytestmark = pytest.mark.xdist_group("net")
+
 ROOT = Path(__file__).resolve().parent.parent
 
 

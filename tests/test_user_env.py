@@ -14,7 +14,6 @@ from common.envs import TaskEnv
 from common.user_env import UserEnvError, check_user_task
 
 ROOT = Path(__file__).resolve().parent.parent
-pytestmark = pytest.mark.xdist_group("envs")
 
 EXAMPLE = ["env.entry_point=examples.point_reach:PointReachEnv", "env.episode_steps=100", "env.camera=top",
            "env.goal=Move the blue ball onto the green pad.", "env.success=examples.point_reach:success",

@@ -16,6 +16,8 @@ from common.envs import Step, TaskEnv
 from common.messages import TransitionChunk, decode, stream_name
 from common.sac import Actor
 
+pytestmark = pytest.mark.xdist_group("vec")     # one worker builds the module's rollouts (the `runs` fixture)
+
 TASK, SIZE = "button-press", 48         # the smoke profile's image size
 EPISODE, CHUNK = 12, 5                  # short episodes: boundaries inside and across chunks
 EXPLORE, STEPS = 16, 28                 # uniform random actions for 16 steps, then the policy

@@ -16,6 +16,10 @@ from common.vlm import BackendUnavailable
 from common.vlm.openai_backend import OpenAIBackend
 from common.vlm.stub_server import Reply, StubChatServer, completion, images_in
 
+# Waits on Zenoh and timeouts more than it computes: `make test-fast` runs these modules on a worker of their
+# own (xdist group "net"), beside the workers that compute, so the waits overlap the work.
+pytestmark = pytest.mark.xdist_group("net")
+
 
 def settings(url, **kw) -> LabelerSettings:
     base = dict(backend="openai", base_url=url, model="Qwen/Qwen3-VL-8B-Instruct", request_timeout_s=5.0,
