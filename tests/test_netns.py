@@ -268,12 +268,16 @@ def test_a_run_over_a_lab_network_survives_a_cut_actor_and_refuses_an_intruder(t
     resent_metric = max(metric_values(run_dir / "metrics.csv", f"actor-{CUT}", "actors/resent_chunks"), default=0)
     duplicates = max(metric_values(run_dir / "metrics.csv", "learner", "learner/duplicate_chunks"), default=0)
     assert resent_logged >= 1, "the cut actor re-sent nothing"
-    # exactly once: when every chunk taken is acknowledged (an idle learner), the env steps the learner
-    # counted are the acknowledged chunks', each once — a chunk taken twice would leave a surplus for good
+    # exactly once: when every chunk taken is acknowledged (an idle learner, and at the latest at the budget,
+    # where the final evaluation waits for every update owed: BUDGET is a multiple of CHUNK_STEPS, so no chunk
+    # is cut there), the env steps the learner counted are the acknowledged chunks', each once — a chunk taken
+    # twice would leave a surplus for good
     def exact(r):
         return r["env_steps"] == CHUNK_STEPS * sum(seq + 1 for seq in r["acked"].values())
-    assert any(exact(r) and r["env_steps"] < BUDGET for r in after if r["t"] > resumed["t"]), \
-        "after the resume no Credit had the learner's env steps equal to its acknowledged chunks"
+    assert BUDGET % CHUNK_STEPS == 0
+    assert any(exact(r) for r in after if r["t"] > resumed["t"]), \
+        ("after the resume no Credit had the learner's env steps equal to its acknowledged chunks: "
+         f"{[(r['env_steps'], CHUNK_STEPS * sum(s + 1 for s in r['acked'].values())) for r in after[-8:]]}")
     # ---- the learner went on with the other actor's data while the cut node was away
     assert during, "no Credit while the link was down"
     updates_during = during[-1]["updates"] - before[-1]["updates"]
