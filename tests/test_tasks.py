@@ -163,6 +163,41 @@ def test_expert_check_on_tasks_outside_the_papers_four(env_name):
     assert task_spec(f"metaworld-{env_name}").truth_rule == row["rule"]
 
 
+# Every Meta-World v3 task outside the paper's four whose stored expert check failed, and why (README
+# "Naming a task"): listed here so that none is dropped silently, and so that a change of the check's
+# outcome shows. `make tasks-check` measures them again.
+CHECK_FAILURES = {
+    "basketball-v3": "agreement 0.889", "box-close-v3": "agreement 0.827", "disassemble-v3": "agreement 0.694",
+    "drawer-close-v3": "agreement 0.604: the drawer first drifts open while the expert reaches for it",
+    "push-back-v3": "agreement 0.203", "peg-insert-side-v3": "the expert reached the goal in 1 of 2 episodes",
+    "soccer-v3": "the expert reached the goal in 1 of 2 episodes",
+}
+PAPER_MW = {spec.env_name for spec in TASKS.values() if spec.family == "metaworld"}
+OTHER_MW = sorted(f"{b}-v3" for b in METAWORLD_V3 if f"{b}-v3" not in PAPER_MW)
+
+
+@pytest.mark.parametrize("env_name", OTHER_MW if os.environ.get("PBRS_TEST_PROFILE") != "fast" else FAST_GENERIC)
+def test_every_metaworld_task_builds_renders_without_markers_and_has_its_expert_check(env_name):
+    """Every Meta-World v3 task outside the paper's four (make test; the inner loop: three): it builds,
+    steps and renders with every marker absent from the picture, and the stored expert check
+    (common/metaworld_oracle_check.json) says the oracle prefers the later expert frame in >= 90 % of
+    >= 100 object-decided pairs — or the task is in CHECK_FAILURES with its reason."""
+    from common.tasks import PASS_AGREEMENT, _markers_hidden
+
+    with TaskEnv(task_spec(f"metaworld-{env_name}", "Do the task."), image_size=32, seed=0) as env:
+        _, image, _ = env.reset()
+        step = env.step(np.zeros(env.act_dim, np.float32))
+        assert _markers_hidden(env, image) and _markers_hidden(env, step.image), env_name
+    row = oracle_check_table()[env_name]
+    best = row["rules"][row["rule"]]
+    assert row["renders_markers_hidden"] and task_spec(f"metaworld-{env_name}").truth_rule == row["rule"]
+    if env_name in CHECK_FAILURES:
+        assert not row["passed"], f"{env_name} passes its check now: take it out of CHECK_FAILURES"
+    else:
+        assert row["passed"] and row["expert_successes"] == "2/2", row
+        assert best["object_agreement"] >= PASS_AGREEMENT and best["object_pairs"] >= 100, row
+
+
 def test_a_degenerate_reported_distance_is_passed_over_by_the_check():
     """door-open's env reports obj_to_target = 0 always; the check orders rules and must not pick it."""
     from common.tasks import check_task
