@@ -69,8 +69,11 @@ tasks: $(STAMP)
 tasks-check: $(STAMP)
 	$(PY) -m common.tasks --check $(TASKS)
 
+# the whole suite: the unit tests on every worker (as test-fast, at full fuzzing depth), then the system tests
+# one at a time (whole runs that time themselves must not share the cores); fails if either part failed
 test: $(STAMP)
-	$(PY) -m pytest -q
+	@rc=0; $(PY) -m pytest -q -m "not system" -n $(TEST_WORKERS) --dist loadgroup || rc=1; \
+	$(PY) -m pytest -q -m system || rc=1; exit $$rc
 
 # the inner loop: everything but the whole-system runs (pytest-xdist). Tests marked xdist_group("envs") share one
 # worker, so the simulators they share are built once; the "net" group (tests that mostly wait on Zenoh and
