@@ -68,7 +68,7 @@ if [ "$MODE" = gpu ]; then
   "$PY" -c "import torch, sys; sys.exit(0 if torch.cuda.is_available() else 1)" || {
     say "torch sees no CUDA device: nothing to check on a GPU (bench/gpu.sh --cpu runs the reduced CPU mode)"; exit 1; }
   step "CUDA tests" 50 "$PY" -m pytest -q -p no:cacheprovider tests/test_sac.py tests/test_preference.py -k "cuda"
-  step "SAC updates/s on CUDA" 80 "$PY" bench/sac_updates.py --device cuda --seconds 10 --rounds 4
+  step "SAC updates/s on CUDA" 80 "$PY" bench/sac_updates.py --device cuda --seconds 7 --rounds 3
   step "Phi, CNN 300 px" 50 "$PY" bench/relabel.py --paper --device cuda --models cnn \
       --images 200000 --store 20000 --seconds 4 --max-seconds 30 --tmp "$OUT"
   step "Phi, ResNet-18 360 px" 75 "$PY" bench/relabel.py --paper --device cuda --models resnet18 \
@@ -81,7 +81,8 @@ else
   # the same steps, reduced to what two CPU cores do in a few minutes (no figure here is a GPU's)
   step "graph snapshot test (CPU)" 90 "$PY" -m pytest -q -p no:cacheprovider tests/test_sac.py tests/test_preference.py \
       -k "graph or cuda or memory_mapped"
-  step "SAC updates/s on the CPU" 60 "$PY" bench/sac_updates.py --threads 2 --seconds 4 --rounds 2 --contenders ours,plain,sb3
+  step "SAC updates/s on the CPU" 60 "$PY" bench/sac_updates.py --threads 2 --seconds 4 --rounds 2 \
+      --contenders ours,plain,sb3,ours-reduced,sb3-reduced
   step "Phi forward + relabel (CNN 300 px, CPU)" 60 "$PY" bench/relabel.py --paper --models cnn \
       --images 256 --store 128 --seconds 3 --tmp "$OUT"
   step "Phi forward + relabel (ResNet-18 360 px, CPU)" 60 "$PY" bench/relabel.py --paper --models resnet18 \

@@ -19,6 +19,10 @@ and the same torch thread count, on random transitions in a preallocated buffer:
                  ``ours`` replays the update as CUDA graphs
   sb3            Stable-Baselines3 SAC ``train(gradient_steps=...)`` at net_arch [256, 256, 256]
                  (its own replay-buffer sampling included), if stable_baselines3 is importable
+  ours-reduced   ours with ``matmul_precision="reduced"`` (sac.matmul_precision): the device's fast
+                 fp32 matmul, bfloat16 products on AMX / AVX512-BF16 CPUs, TF32 on CUDA; everything
+                 else fp32
+  sb3-reduced    sb3 with the same matmul setting around its train() (what SB3 would get from it)
 
 The contenders alternate in ``--rounds`` short rounds (interleaved, so that machine noise falls
 on all of them alike); each round runs one contender for ``--seconds / --rounds`` seconds.  The
@@ -45,7 +49,7 @@ import torch.nn.functional as F
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from common.sac import SAC  # noqa: E402
+from common.sac import SAC, check_matmul_precision, matmul_precision  # noqa: E402
 
 OBS_DIM, ACT_DIM, HIDDEN, LAYERS = 39, 4, 256, 3
 
@@ -185,6 +189,14 @@ def make_sb3_contender(buf: Buffer, batch: int, device: str = "cpu"):
     return run
 
 
+def with_matmul(run, device: torch.device, precision: str):
+    """``run`` with fp32 matmuls at torch's ``precision`` ('bf16', 'tf32') on ``device``."""
+    def reduced(n: int) -> None:
+        with matmul_precision(device, precision):
+            run(n)
+    return reduced
+
+
 # ---------------------------------------------------------------------------------------- main
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -194,14 +206,12 @@ def main(argv=None) -> int:
     ap.add_argument("--rounds", type=int, default=10)
     ap.add_argument("--buffer", type=int, default=100_000, help="transitions in the random buffer")
     ap.add_argument("--contenders", default=None,
-                    help="comma-separated subset of ours,ours-masked,ours-eager,ours-autograd,plain,sb3 (default: all "
-                         "but ours-eager on the CPU, all on CUDA)")
+                    help="comma-separated subset of ours,ours-masked,ours-eager,ours-autograd,plain,sb3,ours-reduced,"
+                         "sb3-reduced (default: all but ours-masked and ours-eager on the CPU, all but "
+                         "ours-masked on CUDA; the -reduced ones where the device has fast fp32 matmuls)")
     ap.add_argument("--device", default="cpu", help="cpu or cuda (every contender on it)")
     ap.add_argument("--clock", default="wall", choices=["wall", "cpu"],
                     help="wall clock, or this thread's CPU time (only with --threads 1 on the CPU)")
-    ap.add_argument("--matmul-precision", default="highest", choices=["highest", "high", "medium"],
-                    help="torch.set_float32_matmul_precision for ALL contenders; 'medium' lets oneDNN run "
-                         "fp32 matmuls in bf16 (AMX/AVX512-BF16 CPUs): faster, ~3 significant digits")
     args = ap.parse_args(argv)
     cuda = torch.device(args.device).type == "cuda"
     if cuda and not torch.cuda.is_available():
@@ -212,15 +222,22 @@ def main(argv=None) -> int:
     sync = torch.cuda.synchronize if cuda else (lambda: None)
 
     torch.set_num_threads(args.threads)
-    torch.set_float32_matmul_precision(args.matmul_precision)
     torch.manual_seed(0)
     buf = Buffer(args.buffer, device=args.device)
     low, high = -np.ones(ACT_DIM, np.float32), np.ones(ACT_DIM, np.float32)
     default = "ours,ours-eager,ours-autograd,plain,sb3" if cuda else "ours,ours-autograd,plain,sb3"
+    try:
+        reduced = check_matmul_precision("reduced", torch.device(args.device))
+        default += ",ours-reduced,sb3-reduced"
+    except ValueError as e:
+        reduced = None
+        print(f"-reduced contenders: skipped ({e})")
     wanted = [c.strip() for c in (args.contenders or default).split(",") if c.strip()]
     ours_kw = dict(hidden=HIDDEN, layers=LAYERS, device=args.device)
     runs, agents = {}, {}
     for name in wanted:
+        if name.endswith("-reduced") and reduced is None:
+            continue                                # said above why
         if name == "ours":
             agents[name] = SAC(OBS_DIM, ACT_DIM, low, high, **ours_kw)
             runs[name] = make_torch_contender(agents[name], buf, args.batch)
@@ -237,19 +254,24 @@ def main(argv=None) -> int:
                                               buf, args.batch)
         elif name == "plain":
             runs[name] = make_torch_contender(PlainSAC(device=args.device), buf, args.batch)
-        elif name == "sb3":
+        elif name == "ours-reduced":
+            agents[name] = SAC(OBS_DIM, ACT_DIM, low, high, matmul_precision="reduced", **ours_kw)
+            runs[name] = make_torch_contender(agents[name], buf, args.batch)
+        elif name in ("sb3", "sb3-reduced"):
             try:
                 import stable_baselines3  # noqa: F401
             except ImportError:
-                print("sb3: skipped, stable_baselines3 is not importable (pip install stable-baselines3)")
+                print(f"{name}: skipped, stable_baselines3 is not importable (pip install stable-baselines3)")
                 continue
             runs[name] = make_sb3_contender(buf, args.batch, args.device)
+            if name == "sb3-reduced":
+                runs[name] = with_matmul(runs[name], torch.device(args.device), reduced)
         else:
             ap.error(f"unknown contender {name!r}")
 
     where = torch.cuda.get_device_name() if cuda else f"CPU, threads {args.threads}"
     print(f"torch {torch.__version__}, {where}, batch {args.batch}, "
-          f"fp32 matmul precision {args.matmul_precision}, {args.clock} clock, "
+          f"fp32 matmuls ieee (-reduced: {reduced or 'n/a'}), {args.clock} clock, "
           f"obs {OBS_DIM}, act {ACT_DIM}, nets {LAYERS}x{HIDDEN}, {args.rounds} rounds x "
           f"{args.seconds / args.rounds:.1f} s per contender")
     chunk = {}
@@ -286,13 +308,14 @@ def main(argv=None) -> int:
     print(f"{'contender':<15}{'median upd/s':>13}{'best':>8}   rounds")
     for name, v in rates.items():
         print(f"{name:<15}{statistics.median(v):>13.1f}{max(v):>8.1f}   " + " ".join(f"{x:.1f}" for x in v))
-    if "ours" in rates:
-        for other in ("plain", "sb3", "ours-masked", "ours-eager", "ours-autograd"):
-            if other in rates:
-                ratio_of_medians = statistics.median(rates["ours"]) / statistics.median(rates[other])
-                paired = statistics.median(a / b for a, b in zip(rates["ours"], rates[other]))
-                print(f"ours / {other}: {ratio_of_medians:.2f} (ratio of medians), "
-                      f"{paired:.2f} (median of per-round ratios)")
+    pairs = [("ours", o) for o in ("plain", "sb3", "ours-masked", "ours-eager", "ours-autograd")]
+    pairs += [("ours-reduced", "sb3"), ("ours-reduced", "sb3-reduced"), ("ours-reduced", "ours")]
+    for mine, other in pairs:
+        if mine in rates and other in rates:
+            ratio_of_medians = statistics.median(rates[mine]) / statistics.median(rates[other])
+            paired = statistics.median(a / b for a, b in zip(rates[mine], rates[other]))
+            print(f"{mine} / {other}: {ratio_of_medians:.2f} (ratio of medians), "
+                  f"{paired:.2f} (median of per-round ratios)")
     return 0
 
 

@@ -277,6 +277,10 @@ class SACSettings(_Section):
     # acknowledged) — what the paper profile needs: Table 3's 200k transitions at 300 px are 54 GB of
     # images. memory: plain arrays, lost at a restart; for small runs (configs/smoke.yaml).
     replay_storage: Literal["memory", "disk"] = "disk"
+    # fp32 matmuls of the SAC update (common/sac.py). ieee: exact fp32. reduced: the device's fast fp32
+    # matmul: bfloat16 products with fp32 sums on a CPU with AMX or AVX512-BF16 (the launcher refuses it
+    # on one without), TF32 on CUDA. Weights, Adam and all elementwise maths stay fp32.
+    matmul_precision: Literal["ieee", "reduced"] = "ieee"
     torch_threads: int = Field(1, ge=1)
 
 

@@ -44,6 +44,7 @@ loop that logs every N steps pays one sync per N updates.
 
 from __future__ import annotations
 
+import contextlib
 import math
 from collections.abc import Iterator, Mapping
 
@@ -251,6 +252,51 @@ def _adam(params, lr: float) -> torch.optim.Adam:
         return torch.optim.Adam(params, lr=lr, betas=(0.9, 0.999), foreach=True)
 
 
+# fp32 matmul precision of the SAC update (the config's sac.matmul_precision):
+#   ieee     exact fp32: the default, the reference semantics, bit-comparable with autograd;
+#   reduced  the device's fast fp32 matmul, torch's own setting torch.backends.<backend>.matmul.fp32_precision:
+#            CPU "bf16" (oneDNN multiplies bfloat16 operands, about 8 significant bits, and accumulates
+#            in fp32 on AMX / AVX512-BF16 cores), CUDA "tf32" (TensorFloat-32 tensor cores, 10 bits).
+# Only matmuls change: inputs and outputs stay fp32 tensors, and elementwise ops, Adam, Polyak and the
+# weights stay fp32. It applies inside SAC.update only, so Phi's CNN and the rest of the process keep
+# their own setting.
+REDUCED = {"cpu": "bf16", "cuda": "tf32"}
+
+
+def cpu_has_bf16() -> bool:
+    """Whether oneDNN multiplies bfloat16 in hardware here (AVX512-BF16 or AMX; torch's own probe)."""
+    return bool(torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported())
+
+
+def check_matmul_precision(precision: str, device: torch.device) -> str:
+    """torch's fp32_precision name for ``precision`` ('ieee' or 'reduced') on ``device``, or a ValueError."""
+    if precision == "ieee":
+        return "ieee"
+    if precision != "reduced":
+        raise ValueError(f"matmul_precision must be 'ieee' or 'reduced', not {precision!r}")
+    if device.type not in REDUCED:
+        raise ValueError(f"matmul_precision 'reduced' has no meaning on {device.type}: use 'ieee'")
+    if device.type == "cpu" and not cpu_has_bf16():
+        raise ValueError("matmul_precision 'reduced' on the CPU multiplies in bfloat16, which needs AVX512-BF16 "
+                         "or AMX, and this CPU has neither: use 'ieee'")
+    return REDUCED[device.type]
+
+
+@contextlib.contextmanager
+def matmul_precision(device: torch.device, precision: str):
+    """Run fp32 matmuls on ``device`` at ``precision`` inside the block, then restore the setting."""
+    backend = torch.backends.cuda.matmul if device.type == "cuda" else torch.backends.mkldnn.matmul
+    before = backend.fp32_precision
+    if precision == before or (precision == "ieee" and before == "none"):
+        yield
+        return
+    backend.fp32_precision = precision
+    try:
+        yield
+    finally:
+        backend.fp32_precision = before
+
+
 class SAC:
     """SAC learner: twin critics (one batched module), tanh-Gaussian actor, learned temperature.
 
@@ -266,7 +312,7 @@ class SAC:
                  init_temperature: float = 0.1, gamma: float = 0.99, tau: float = 0.005,
                  target_update_every: int = 2, actor_update_every: int = 1,
                  target_entropy: float | None = None, device: str | torch.device = "cpu", seed: int = 0,
-                 impl: str = "manual", cuda_graphs: bool = True):
+                 impl: str = "manual", cuda_graphs: bool = True, matmul_precision: str = "ieee"):
         if target_update_every < 1 or actor_update_every < 1:
             raise ValueError("target_update_every and actor_update_every must be >= 1")
         if impl not in ("manual", "autograd"):
@@ -275,6 +321,8 @@ class SAC:
             raise ValueError("init_temperature must be > 0")
         self.impl = impl
         self.device = torch.device(device)
+        self.matmul_precision = matmul_precision                      # 'ieee' or 'reduced'
+        self._fp32_precision = check_matmul_precision(matmul_precision, self.device)  # torch's name
         self.obs_dim, self.act_dim = int(obs_dim), int(act_dim)
         self.hidden, self.layers = int(hidden), int(layers)
         self.gamma, self.tau = float(gamma), float(tau)
@@ -329,6 +377,10 @@ class SAC:
         """
         if terminated.dtype != reward.dtype:  # a bool/uint8 done flag from a replay buffer
             terminated = terminated.to(reward.dtype)
+        with matmul_precision(self.device, self._fp32_precision):
+            return self._update(obs, action, reward, next_obs, terminated)
+
+    def _update(self, obs, action, reward, next_obs, terminated) -> LazyMetrics:
         do_actor = self.updates % self.actor_update_every == 0
         if self._graphed is not None:
             do_target = (self.updates + 1) % self.target_update_every == 0

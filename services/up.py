@@ -245,6 +245,14 @@ def preflight(cfg: Config) -> list[str]:
     problem = store_problem(cfg)     # the replay's files are sparse: a disk that fills up later is a SIGBUS
     if problem:
         problems.append(problem)
+    if cfg.sac.matmul_precision != "ieee":   # the learner this launcher starts runs here, on cfg's device
+        import torch
+
+        from common.sac import check_matmul_precision
+        try:
+            check_matmul_precision(cfg.sac.matmul_precision, torch.device(cfg.resolved_device()))
+        except ValueError as e:
+            problems.append(f"sac.matmul_precision: {e}")
     if cfg.uses_labels and not cfg.labeler.external and cfg.labeler.backend in ("vllm", "transformers"):
         needs = {"vllm": ["vllm", "PIL"], "transformers": ["transformers", "PIL"]}[cfg.labeler.backend]
         missing = [m for m in needs if importlib.util.find_spec(m) is None]

@@ -1,6 +1,7 @@
 """The service cores without Zenoh: replay-ratio accounting, bounded lag, re-sends, duplicates,
 policy cadence, the sync gate and label-round scheduling — each in milliseconds."""
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -11,6 +12,7 @@ from common.cores.actor import ChunkWriter
 from common.cores.evaluator import EvalSchedule, eval_steps, next_eval_step
 from common.cores.learner import LearnerCore
 from common.cores.potential import TrainerCore
+from common.sac import cpu_has_bf16
 from common.messages import LabelReply, TransitionChunk, decode
 from common.schedule import round_step
 
@@ -127,6 +129,19 @@ def test_replay_ratio_is_updates_per_step_after_initial_exploration(tmp_path):
     assert updates == 100 and core.sac.updates == 100
     credit = core.credit()
     assert credit.acked == {"actor-0/inc": 23} and credit.env_steps == 600 and credit.updates == 100
+
+
+@pytest.mark.skipif(not cpu_has_bf16(), reason="this CPU has no bfloat16 matmul units")
+def test_learner_runs_sac_at_the_configured_matmul_precision(tmp_path):
+    cfg = _cfg(tmp_path, "run.method=dense", "run.device=cpu", "sac.initial_exploration_steps=50", "sac.batch_size=8",
+               "sac.matmul_precision=reduced")
+    core = LearnerCore(cfg, "test")
+    assert core.sac.matmul_precision == "reduced"
+    for c in _chunks(cfg, 3):
+        assert core.ingest(c) is None
+    assert core.can_update()
+    metrics = core.update()
+    assert math.isfinite(metrics["critic_loss"]) and core.sac.updates == 1
 
 
 def test_credit_waits_for_the_chunks_updates(tmp_path):

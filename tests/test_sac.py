@@ -14,6 +14,7 @@ import pytest
 import torch
 import torch.nn as nn
 
+from common import sac as sac_mod
 from common import sac_fast
 from common.sac import (
     LOG_STD_MAX,
@@ -507,3 +508,75 @@ def test_graph_start_up_check_accepts_the_same_step_and_rejects_a_wrong_one():
         assert problem is not None and ("step" in problem or "parameter" in problem), forget
     assert all(torch.equal(a, b) for a, b in zip(before, snapshot(
         [*sac.actor.parameters(), *sac.qf.parameters(), *sac.qf_target.parameters()])))
+
+
+# ------------------------------------------------------------------------ reduced matmul precision
+needs_bf16 = pytest.mark.skipif(not sac_mod.cpu_has_bf16(), reason="this CPU has no bfloat16 matmul units")
+
+
+@needs_bf16
+@pytest.mark.parametrize("impl", IMPLS)
+def test_reduced_precision_changes_only_the_last_digits_of_an_update(impl):
+    """matmul_precision='reduced' runs bf16 products (the weights differ from exact fp32 after a step)
+    but stays within bf16's ~3 digits of the exact update, step after step."""
+    exact, fast = make_sac(impl, seed=4, hidden=128), make_sac(impl, seed=4, hidden=128, matmul_precision="reduced")
+    for s in range(5):
+        data = batch(B=256, seed=20 + s)
+        me, mf = dict(exact.update(*data)), dict(fast.update(*data))
+        for k in me:
+            assert mf[k] == pytest.approx(me[k], rel=3e-2, abs=3e-3), (s, k)
+    we = torch.cat([p.detach().flatten() for p in exact.qf.parameters()])
+    wf = torch.cat([p.detach().flatten() for p in fast.qf.parameters()])
+    assert not torch.equal(we, wf)                      # the reduced products did run
+    w0 = torch.cat([p.detach().flatten() for p in make_sac(impl, seed=4, hidden=128).qf.parameters()])
+    moved = (we - w0).norm()
+    # ... and changed a small part of what the steps did (Adam's per-weight normalisation turns a small
+    # gradient's rounding into up to a whole lr-sized step, so not a tiny part: 0.13 here)
+    assert (wf - we).norm() < 0.25 * moved
+
+
+@needs_bf16
+def test_reduced_precision_manual_still_matches_its_autograd_reference():
+    a = make_sac("manual", seed=3, hidden=128, matmul_precision="reduced")
+    b = make_sac("autograd", seed=3, hidden=128, matmul_precision="reduced")
+    for s in range(3):
+        ma, mb = dict(a.update(*batch(B=256, seed=30 + s))), dict(b.update(*batch(B=256, seed=30 + s)))
+        for k in ma:
+            assert ma[k] == pytest.approx(mb[k], rel=3e-2, abs=3e-3), (s, k)
+
+
+@needs_bf16
+def test_reduced_precision_is_scoped_to_the_update():
+    before = torch.backends.mkldnn.matmul.fp32_precision
+    sac = make_sac(hidden=128, matmul_precision="reduced")
+    sac.update(*batch(B=256))
+    assert torch.backends.mkldnn.matmul.fp32_precision == before
+    g = torch.Generator().manual_seed(0)
+    x, w = torch.randn(256, 256, generator=g), torch.randn(256, 256, generator=g)
+    exact = (x.double() @ w.double()).float()
+    torch.testing.assert_close(x @ w, exact, rtol=1e-5, atol=1e-4)   # a matmul after it is exact fp32 again
+    with sac_mod.matmul_precision(torch.device("cpu"), "bf16"):
+        assert not torch.allclose(x @ w, exact, rtol=1e-5, atol=1e-4)  # (and this check can tell)
+
+
+def test_matmul_precision_refusals(monkeypatch):
+    with pytest.raises(ValueError, match="'ieee' or 'reduced'"):
+        make_sac(matmul_precision="bf16")
+    monkeypatch.setattr(sac_mod, "cpu_has_bf16", lambda: False)
+    with pytest.raises(ValueError, match="AVX512-BF16"):
+        make_sac(matmul_precision="reduced")
+    assert make_sac(matmul_precision="ieee").matmul_precision == "ieee"
+
+
+def test_launcher_refuses_reduced_precision_where_the_learner_cannot_run_it(monkeypatch):
+    from common.config import load_config
+    from services.up import preflight
+
+    cfg = load_config("smoke", overrides=["sac.matmul_precision=reduced", "run.device=cpu"])
+    assert cfg.sac.matmul_precision == "reduced"
+    monkeypatch.setattr(sac_mod, "cpu_has_bf16", lambda: False)
+    assert any(p.startswith("sac.matmul_precision:") and "AVX512-BF16" in p for p in preflight(cfg))
+    monkeypatch.setattr(sac_mod, "cpu_has_bf16", lambda: True)
+    assert not any("matmul_precision" in p for p in preflight(cfg))
+    with pytest.raises(Exception, match="matmul_precision"):
+        load_config("smoke", overrides=["sac.matmul_precision=bf16"])

@@ -76,7 +76,7 @@ class LearnerCore:
                        hidden=s.hidden, layers=s.layers, actor_lr=s.actor_lr,
                        critic_lr=s.critic_lr, alpha_lr=s.alpha_lr, init_temperature=s.init_temperature,
                        gamma=s.gamma, tau=s.tau, target_update_every=s.target_update_every,
-                       device=self.device, seed=cfg.run.seed)
+                       device=self.device, seed=cfg.run.seed, matmul_precision=s.matmul_precision)
         self.env_steps = 0
         self.updates_owed = 0.0                       # 𝒩_π accrued by env steps, not yet done
         self.policy_version = 0
