@@ -37,6 +37,10 @@ Both use the twin critics as ONE module (:class:`TwinQ`, weights with a leading 
 size 2, one ``baddbmm`` per layer for both Q-nets), fused Adam (one kernel per optimiser; foreach
 where fused is unavailable) and one ``torch._foreach_lerp_`` for the Polyak update.
 
+``SAC(matmul_precision="reduced")`` (config ``sac.matmul_precision``) runs the update's fp32 matmuls
+at the device's fast precision: bfloat16 products with fp32 sums on a CPU with AMX or AVX512-BF16,
+TF32 on CUDA (:func:`matmul_precision`, around ``update`` only); the default ``"ieee"`` is exact fp32.
+
 ``update`` never synchronises with the device: it returns a :class:`LazyMetrics`, a mapping
 str -> float whose values stay on the device until first read (one sync for all of them), so a
 loop that logs every N steps pays one sync per N updates.
