@@ -277,6 +277,9 @@ class SACSettings(_Section):
     # acknowledged) — what the paper profile needs: Table 3's 200k transitions at 300 px are 54 GB of
     # images. memory: plain arrays, lost at a restart; for small runs (configs/smoke.yaml).
     replay_storage: Literal["memory", "disk"] = "disk"
+    # disk: a run that ends ok deletes its replay/ (54 GB at the paper's settings; only a restart reads it);
+    # true keeps it. A failed or interrupted run always keeps it, for the run's resumption.
+    keep_replay: bool = False
     # fp32 matmuls of the SAC update (common/sac.py). ieee: exact fp32. reduced: the device's fast fp32
     # matmul: bfloat16 products with fp32 sums on a CPU with AMX or AVX512-BF16 (the launcher refuses it
     # on one without), TF32 on CUDA. Weights, Adam and all elementwise maths stay fp32.

@@ -143,6 +143,26 @@ def store_problem(cfg) -> str | None:
     return disk_problem(st["folder"], st["capacity"] + st["slack"], st["obs_dim"], st["act_dim"], st["image_shape"])
 
 
+STORE_SUFFIXES = (".npy", ".pkl", ".tmp")   # every file a disk-backed store writes (arrays, commits)
+
+
+def remove_store(folder: Path) -> int | None:
+    """Delete a finished run's disk-backed replay; the bytes its files held on the disk (they are
+    sparse: less than their size), or None when ``folder`` holds anything a store does not write
+    (left as it is) or is absent."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        return None
+    files = list(folder.iterdir())
+    if any(not f.is_file() or f.suffix not in STORE_SUFFIXES for f in files):
+        return None
+    used = sum(f.stat().st_blocks * 512 for f in files)
+    for f in files:
+        f.unlink()
+    folder.rmdir()
+    return used
+
+
 class ReplayBuffer:
     def __init__(self, capacity: int, obs_dim: int, act_dim: int, image_shape: tuple[int, int, int],
                  gamma: float, seed: int = 0, reward_mode: str = "pbrs", folder: Path | None = None,

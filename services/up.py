@@ -34,7 +34,7 @@ from common import credentials, keys
 from common.config import Config, dump_config, resolve_profile
 from common.messages import Control, Credit, MessageRejected, Metrics, RunInfo
 from common.provenance import Pins, metrics_on_its_key
-from common.replay import store_problem
+from common.replay import remove_store, store_problem, store_settings
 from common.runtime import (EXIT_CONFIG, EXIT_CRASH, EXIT_NAMES, EXIT_OK, EXIT_ROUTER_LOST, FATAL_MARK, Every,
                             ServiceFailure, add_config_args, config_from_args, drain, setup_logging, stop_event)
 from common.transport import Bus, endpoint_free
@@ -515,9 +515,23 @@ class Launcher:
             (run_dir / "pids").unlink(missing_ok=True)
         if summary["status"] == "failed" and outcome.child is not None:
             print(f"\n--- last lines of {outcome.child.log_path}:\n" + "\n".join(outcome.child.tail()), flush=True)
+        summary["replay"] = self._finish_replay(summary["status"])
         (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
         print(_format_summary(summary), flush=True)
         return {"ok": EXIT_OK, "interrupted": EXIT_INTERRUPTED}.get(summary["status"], EXIT_CRASH)
+
+    def _finish_replay(self, status: str) -> str:
+        """What became of the learner's replay: a run that ended ok deletes a disk-backed one
+        (``sac.keep_replay`` keeps it); any other end keeps it for the run's resumption."""
+        folder = store_settings(self.cfg)["folder"]
+        if folder is None:
+            return "in memory"
+        if status != "ok" or self.cfg.sac.keep_replay:
+            return f"kept in {folder}" + (" (sac.keep_replay)" if status == "ok" else "")
+        freed = remove_store(folder)
+        if freed is None:
+            return f"kept in {folder} (it holds files a replay does not write, or none)"
+        return f"deleted, {freed / 2**30:.2f} GiB freed (sac.keep_replay=true keeps it)"
 
     def _watch(self, stop: threading.Event, bus: Bus, rec: Recorder, t0: float) -> Outcome:
         """Supervise the services, record metrics and show progress until the run is over: at the

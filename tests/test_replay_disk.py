@@ -153,6 +153,20 @@ def test_disk_buffer_keeps_the_large_arrays_in_files(tmp_path):
     assert isinstance(disk.next_image.base, np.memmap) or disk.next_image.base is not None
 
 
+def test_a_finished_runs_store_is_removed_whole_and_nothing_else_is(tmp_path):
+    from common.replay import remove_store
+
+    store = tmp_path / "replay"
+    disk = disk_buffer(store)
+    disk.commit({})
+    disk.close()
+    assert remove_store(store) > 0 and not store.exists()           # the bytes its sparse files held
+    assert remove_store(store) is None                               # absent: nothing to do
+    disk_buffer(store).close()
+    (store / "notes.txt").write_text("mine")                         # a file no store writes: leave it all
+    assert remove_store(store) is None and (store / "obs.npy").exists() and (store / "notes.txt").exists()
+
+
 # ----------------------------------------------------------------------------- the learner around it
 def _core_cfg(tmp_path, *overrides):
     from common.config import load_config
@@ -280,3 +294,18 @@ def test_a_store_larger_than_the_free_disk_is_refused_before_the_run_starts(tmp_
     monkeypatch.setattr(shutil, "disk_usage", lambda p: real(p)._replace(free=need))
     assert not any("replay on disk" in p for p in preflight(cfg))
     assert not any("replay on disk" in p for p in preflight(load_config("smoke", overrides=[f"run.runs_dir={tmp_path}"])))
+
+
+@pytest.mark.parametrize("status, keep, gone", [("ok", False, True), ("ok", True, False), ("failed", False, False),
+                                               ("interrupted", False, False)])
+def test_the_launcher_deletes_the_replay_only_of_a_run_that_ended_ok(tmp_path, status, keep, gone):
+    from services.up import Launcher
+
+    cfg = _core_cfg(tmp_path, f"sac.keep_replay={str(keep).lower()}")
+    store = cfg.run_dir() / "replay"
+    disk_buffer(store).close()
+    said = Launcher(cfg, cfg.run_dir(), profile="smoke")._finish_replay(status)
+    assert store.exists() != gone, said
+    assert said.startswith("deleted" if gone else "kept"), said
+    memory = _core_cfg(tmp_path, "sac.replay_storage=memory")
+    assert Launcher(memory, memory.run_dir(), profile="smoke")._finish_replay("ok") == "in memory"

@@ -69,6 +69,8 @@ def test_sigkilled_learner_resumes_with_every_acknowledged_transition(tmp_path):
     assert proc.returncode == 0, out[-4000:]
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["reason"] == "budget reached" and "learner" in summary["restarts"], summary
+    # ended ok: the replay's files are gone (sac.keep_replay=false), and the summary says so
+    assert summary["replay"].startswith("deleted") and not (run_dir / "replay").exists(), summary["replay"]
     restored = [v for v in _metric(metrics, "learner", "replay/restored") if v > 0]
     assert restored and restored[0] >= acked_before, (restored[:1], acked_before)
     # the restarted learner trains on transitions from before the kill (episode ids it reopened)
