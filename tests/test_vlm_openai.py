@@ -13,6 +13,7 @@ from common.labeling import PairBatch, make_backend
 from common.messages import LabelReply, LabelRequest, Metrics
 from common.transport import Bus
 from common.vlm import BackendUnavailable
+from common.vlm.images import data_url
 from common.vlm.openai_backend import OpenAIBackend
 from common.vlm.stub_server import Reply, StubChatServer, completion, images_in
 
@@ -200,6 +201,26 @@ def test_concurrency_is_bounded():
         assert len(srv.requests) == 6
         assert srv.max_inflight == 2                           # two at once, never more
         be.close()
+
+
+def test_an_image_held_twice_in_a_batch_is_encoded_once_and_sent_in_every_pair(monkeypatch):
+    import common.vlm.openai_backend as ob
+
+    encoded = []
+    monkeypatch.setattr(ob, "data_url", lambda img: encoded.append(img.tobytes()) or data_url(img))
+    frames = batch(3, size=16, seed=1).images0                  # three distinct frames
+    order = [(0, 1), (1, 0), (2, 1), (0, 0), (2, 0), (1, 2)]    # as order=both and one trajectory ask
+    b = PairBatch(goal=["Press a button."] * 6, images0=frames[[i for i, _ in order]],
+                  images1=frames[[j for _, j in order]], truth0=np.zeros((6, 2), np.float32),
+                  truth1=np.zeros((6, 2), np.float32), task=["button-press"] * 6, run=["r"] * 6)
+    with StubChatServer() as srv:
+        be = OpenAIBackend(settings(srv.url, concurrency=4))
+        out = be.label(b)
+        be.close()
+    assert sorted(encoded) == sorted(f.tobytes() for f in frames)        # each frame encoded once
+    assert out.failed == [False] * 6 and out.parsed == [True] * 6
+    sent = sorted((images_in(body)[0].tobytes(), images_in(body)[1].tobytes()) for body in srv.requests)
+    assert sent == sorted((frames[i].tobytes(), frames[j].tobytes()) for i, j in order)   # lossless, every pair
 
 
 def test_cached_pairs_never_reach_the_server_even_after_a_restart(tmp_path):

@@ -6,6 +6,9 @@ in the prompt, the system prompt (Kitchen template) as a system message.
 
 Built on the official ``openai`` client (``OpenAI``, shared by a pool of ``concurrency`` worker
 threads, so that many requests are in flight; each worker encodes its pair's PNGs and then asks).
+An image that occurs more than once in a batch (``labeler.order=both`` asks every image twice; pairs
+drawn from one trajectory share frames) is encoded once: the first worker to need it encodes it, the
+others wait for that PNG, and it is dropped after its last pair.
 Threads rather than ``AsyncOpenAI`` on an event loop: the client costs about 0.9 ms of CPU a request
 synchronously and 1.3–1.6 ms through its asynchronous stack (measured side by side on this project's
 2-core machine against the stub server), and one event-loop thread serialises all of that work, while
@@ -37,11 +40,12 @@ import random
 import threading
 import time
 import weakref
-from concurrent.futures import ThreadPoolExecutor
+from collections import Counter
+from concurrent.futures import Future, ThreadPoolExecutor
 from functools import partial
 
 from common.vlm.base import Answer, BackendUnavailable, Query, VLMBackend
-from common.vlm.images import data_url
+from common.vlm.images import data_url, image_hash
 
 try:
     import openai
@@ -71,11 +75,12 @@ def endpoint(base_url: str) -> str:
     return url if url.endswith("/chat/completions") else url + "/chat/completions"
 
 
-def request_body(settings, query: Query) -> dict:
-    """The JSON body for one pair (exposed for tests and for users who want to see it)."""
+def request_body(settings, query: Query, url1: str | None = None, url2: str | None = None) -> dict:
+    """The JSON body for one pair (exposed for tests and for users who want to see it); ``url1``/``url2``:
+    the images' data URLs when they are encoded already."""
     body = {
         "model": settings.model,
-        "messages": query.prompt.openai_messages(data_url(query.image1), data_url(query.image2)),
+        "messages": query.prompt.openai_messages(url1 or data_url(query.image1), url2 or data_url(query.image2)),
         "temperature": settings.temperature,
         "top_p": settings.top_p,
         "presence_penalty": settings.presence_penalty,
@@ -148,10 +153,18 @@ class OpenAIBackend(VLMBackend):
                  settings.concurrency, settings.api_key_env, "set" if key else "unset: no key sent")
 
     def generate(self, queries: list[Query]) -> list[Answer]:
-        return list(self._pool.map(self._one, queries))
+        keys = [(image_hash(q.image1), image_hash(q.image2)) for q in queries]
+        shared = _SharedImages(Counter(k for pair in keys for k in pair))
+        return list(self._pool.map(partial(self._one, shared), queries, keys))
 
-    def _one(self, query: Query) -> Answer:
-        return self._ask(request_body(self.settings, query))     # PNG encoding here, beside the others' requests
+    def _one(self, shared: _SharedImages, query: Query, keys: tuple[str, str]) -> Answer:
+        # PNG encoding here, beside the others' requests
+        try:
+            body = request_body(self.settings, query, shared.url(keys[0], query.image1),
+                                shared.url(keys[1], query.image2))
+        finally:
+            shared.used(keys)
+        return self._ask(body)
 
     def _ask(self, body: dict) -> Answer:
         s = self.settings
@@ -193,6 +206,41 @@ class OpenAIBackend(VLMBackend):
 
     def close(self) -> None:
         self._closer()
+
+
+class _SharedImages:
+    """One batch's data URLs of the images it holds more than once, each encoded by the first worker that
+    needs it (the others wait for it) and dropped after its last pair; an image held once is not kept."""
+
+    def __init__(self, uses: Counter):
+        self._left = {k: n for k, n in uses.items() if n > 1}    # pairs still to take each shared image
+        self._urls: dict[str, Future] = {}
+        self._lock = threading.Lock()
+
+    def url(self, key: str, img) -> str:
+        if key not in self._left:                    # held once: nothing to share
+            return data_url(img)
+        with self._lock:
+            url = self._urls.get(key)
+            mine = url is None
+            if mine:
+                url = self._urls[key] = Future()
+        if mine:
+            try:
+                url.set_result(data_url(img))
+            except BaseException as e:               # the pairs waiting for it fail as this one does
+                url.set_exception(e)
+                raise
+        return url.result()
+
+    def used(self, keys: tuple[str, str]) -> None:
+        with self._lock:
+            for key in keys:
+                if key in self._left:
+                    self._left[key] -= 1
+                    if not self._left[key]:
+                        del self._left[key]
+                        self._urls.pop(key, None)
 
 
 def _count(stats: dict, request) -> None:
