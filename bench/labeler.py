@@ -6,7 +6,10 @@ Measures, each printed as a figure:
   1. ``openai`` backend against the local stub chat-completions server (its own process on
      127.0.0.1, answers at once): labels/s and per-request latency (sent → answered; each worker
      encodes its pair's PNGs before, beside the other workers' requests) at concurrency 1 and 4 — the overhead
-     (PNG encoding, JSON, HTTP) a real server's generation time adds to;
+     (PNG encoding, JSON, HTTP) a real server's generation time adds to. The pairs are drawn from 24
+     frames, so a batch holds each frame several times and the backend encodes it once; the lines
+     "every image distinct" send the same pairs with one pixel changed in each image, so that every
+     image is encoded (as in a batch of pairs from a large replay, asked in one order);
   2. the same through the labeler service over Zenoh (M = 20 pairs per query, as the paper's
      potential trainer asks): query round-trip latency and labels/s, cold and from the cache;
   3. ``transformers`` backend on the tiny random Qwen3-VL (~0.2M parameters) on the CPU, with
@@ -133,7 +136,23 @@ def bench_openai(n: int, size: int) -> None:
             wall = time.perf_counter() - t0
             assert len(out.labels) == n and all(out.parsed)
             line(f"concurrency {conc}", n, wall, lat)
+            b = distinct(pairs(n, size))
+            lat.clear()
+            t0 = time.perf_counter()
+            out = be.label(b)
+            wall = time.perf_counter() - t0
+            assert len(out.labels) == n and all(out.parsed)
+            line(f"concurrency {conc}, every image distinct", n, wall, lat)
             be.close()
+
+
+def distinct(b: PairBatch) -> PairBatch:
+    """The same pairs with one pixel of every image changed so that no two images of the batch are equal."""
+    for images, side in ((b.images0, 0), (b.images1, 1)):
+        for i in range(len(images)):
+            v = 2 * i + side
+            images[i, 0, 0] = (v & 255, v >> 8 & 255, 7)
+    return b
 
 
 def bench_service(n_queries: int, size: int) -> None:
