@@ -199,6 +199,10 @@ class LabelerSettings(_Section):
     request_timeout_s: float = Field(600.0, gt=0)    # per HTTP request (socket connect/read)
     retries: int = Field(3, ge=0, le=20)             # extra tries on timeouts, 408/409/429/5xx, bad bodies
     retry_backoff_s: float = Field(1.0, ge=0.0)      # unusable 200 replies: first back-off, doubling (HTTP errors: the openai client's own back-off)
+    # zlib level of the PNGs sent (lossless at every level). 0: stored, the least CPU per request (84 px:
+    # ~0.3 ms less per image) and files ~2x larger (84 px 21 KB, 300 px 270 KB); right for a server on
+    # the lab network. 6: the smallest files, for a server across a slow link.
+    png_compress_level: int = Field(0, ge=0, le=9)
     extended_sampling: bool = True        # also send top_k, repetition_penalty (vLLM/SGLang/llama.cpp; hosted APIs may refuse)
     # vllm / transformers
     device: Literal["auto", "cpu", "cuda"] = "auto"  # transformers

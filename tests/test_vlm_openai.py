@@ -207,7 +207,7 @@ def test_an_image_held_twice_in_a_batch_is_encoded_once_and_sent_in_every_pair(m
     import common.vlm.openai_backend as ob
 
     encoded = []
-    monkeypatch.setattr(ob, "data_url", lambda img: encoded.append(img.tobytes()) or data_url(img))
+    monkeypatch.setattr(ob, "data_url", lambda img, level: encoded.append(img.tobytes()) or data_url(img, level))
     frames = batch(3, size=16, seed=1).images0                  # three distinct frames
     order = [(0, 1), (1, 0), (2, 1), (0, 0), (2, 0), (1, 2)]    # as order=both and one trajectory ask
     b = PairBatch(goal=["Press a button."] * 6, images0=frames[[i for i, _ in order]],
@@ -288,3 +288,27 @@ def test_labeler_service_over_zenoh_with_the_openai_backend(zenoh_router):
             stop.set()
             thread.join(5)
             client.close()
+
+
+@pytest.mark.parametrize("level", [0, 1, 9])
+def test_pngs_are_sent_at_the_configured_zlib_level_and_stay_lossless(level):
+    import base64
+    import zlib
+
+    b = batch(2, size=16, seed=2)
+    b.images0[:, :8] = 40                                     # half flat: compressible at levels > 0
+    with StubChatServer() as srv:
+        be = OpenAIBackend(settings(srv.url, concurrency=1, png_compress_level=level))
+        be.label(b)
+        be.close()
+    body = srv.requests[0]
+    assert images_in(body)[0].tobytes() == b.images0[0].tobytes() and images_in(body)[1].tobytes() == b.images1[0].tobytes()
+    urls = [part["image_url"]["url"] for m in body["messages"] if isinstance(m["content"], list)
+            for part in m["content"] if part.get("type") == "image_url"]
+    png = base64.b64decode(urls[0].split(",", 1)[1])
+    at = png.index(b"IDAT")
+    idat = png[at + 4: at + 4 + int.from_bytes(png[at - 4:at], "big")]
+    assert idat[1] >> 6 == {0: 0, 1: 0, 9: 3}[level]          # zlib header FLEVEL: fastest … max
+    raw = 16 * (1 + 16 * 3)
+    assert len(zlib.decompress(idat)) == raw
+    assert (len(idat) > raw) == (level == 0)                  # level 0: stored, larger than the pixels

@@ -30,8 +30,9 @@ def image_hash(img: np.ndarray) -> str:
 
 
 def encode_png(img: np.ndarray, level: int = 1) -> bytes:
-    """PNG bytes of an RGB image. zlib level 1: on real renders it is 2.5× (84 px) to 4× (300 px)
-    faster than level 6 for files 2–8% larger (measured with ``bench/labeler.py``'s frames)."""
+    """PNG bytes of an RGB image at zlib ``level`` (0 stored … 9; lossless at every level). On real
+    renders level 1 is 2.5× (84 px) to 4× (300 px) faster than level 6 for files 2–8% larger, and 0
+    faster again for files about twice as large (measured with ``bench/labeler.py``'s frames)."""
     buf = io.BytesIO()
     to_pil(img).save(buf, format="PNG", compress_level=level)
     return buf.getvalue()
@@ -48,8 +49,8 @@ def decode_png(data: bytes) -> np.ndarray:
         raise ValueError("not a PNG") from None
 
 
-def data_url(img: np.ndarray) -> str:
-    return "data:image/png;base64," + base64.b64encode(encode_png(img)).decode("ascii")
+def data_url(img: np.ndarray, level: int = 1) -> str:
+    return "data:image/png;base64," + base64.b64encode(encode_png(img, level)).decode("ascii")
 
 
 def to_pil(img: np.ndarray) -> Image.Image:

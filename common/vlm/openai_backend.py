@@ -80,7 +80,8 @@ def request_body(settings, query: Query, url1: str | None = None, url2: str | No
     the images' data URLs when they are encoded already."""
     body = {
         "model": settings.model,
-        "messages": query.prompt.openai_messages(url1 or data_url(query.image1), url2 or data_url(query.image2)),
+        "messages": query.prompt.openai_messages(url1 or data_url(query.image1, settings.png_compress_level),
+                                                 url2 or data_url(query.image2, settings.png_compress_level)),
         "temperature": settings.temperature,
         "top_p": settings.top_p,
         "presence_penalty": settings.presence_penalty,
@@ -154,7 +155,7 @@ class OpenAIBackend(VLMBackend):
 
     def generate(self, queries: list[Query]) -> list[Answer]:
         keys = [(image_hash(q.image1), image_hash(q.image2)) for q in queries]
-        shared = _SharedImages(Counter(k for pair in keys for k in pair))
+        shared = _SharedImages(Counter(k for pair in keys for k in pair), self.settings.png_compress_level)
         return list(self._pool.map(partial(self._one, shared), queries, keys))
 
     def _one(self, shared: _SharedImages, query: Query, keys: tuple[str, str]) -> Answer:
@@ -212,14 +213,15 @@ class _SharedImages:
     """One batch's data URLs of the images it holds more than once, each encoded by the first worker that
     needs it (the others wait for it) and dropped after its last pair; an image held once is not kept."""
 
-    def __init__(self, uses: Counter):
+    def __init__(self, uses: Counter, level: int):
+        self._level = level                                       # the PNGs' zlib level
         self._left = {k: n for k, n in uses.items() if n > 1}    # pairs still to take each shared image
         self._urls: dict[str, Future] = {}
         self._lock = threading.Lock()
 
     def url(self, key: str, img) -> str:
         if key not in self._left:                    # held once: nothing to share
-            return data_url(img)
+            return data_url(img, self._level)
         with self._lock:
             url = self._urls.get(key)
             mine = url is None
@@ -227,7 +229,7 @@ class _SharedImages:
                 url = self._urls[key] = Future()
         if mine:
             try:
-                url.set_result(data_url(img))
+                url.set_result(data_url(img, self._level))
             except BaseException as e:               # the pairs waiting for it fail as this one does
                 url.set_exception(e)
                 raise
