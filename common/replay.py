@@ -143,7 +143,9 @@ def store_problem(cfg) -> str | None:
     return disk_problem(st["folder"], st["capacity"] + st["slack"], st["obs_dim"], st["act_dim"], st["image_shape"])
 
 
-STORE_SUFFIXES = (".npy", ".pkl", ".tmp")   # every file a disk-backed store writes (arrays, commits)
+# every file in a disk-backed store's folder: its arrays, its commits, and the learner's copy of the
+# potential r_ψ its Φ values came from (common/cores/learner.py, potential-v<version>.pt)
+STORE_SUFFIXES = (".npy", ".pkl", ".tmp", ".pt")
 
 
 def remove_store(folder: Path) -> int | None:

@@ -160,6 +160,7 @@ def test_a_finished_runs_store_is_removed_whole_and_nothing_else_is(tmp_path):
     disk = disk_buffer(store)
     disk.commit({})
     disk.close()
+    (store / "potential-v3.pt").write_bytes(b"r_psi")               # as the learner keeps beside it
     assert remove_store(store) > 0 and not store.exists()           # the bytes its sparse files held
     assert remove_store(store) is None                               # absent: nothing to do
     disk_buffer(store).close()
