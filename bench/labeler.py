@@ -128,21 +128,14 @@ def bench_openai(n: int, size: int) -> None:
                 return a
 
             be._ask = timed
-            b = pairs(n, size)
             be.label(pairs(4, size, start=WARM))     # warm-up
-            lat.clear()
-            t0 = time.perf_counter()
-            out = be.label(b)
-            wall = time.perf_counter() - t0
-            assert len(out.labels) == n and all(out.parsed)
-            line(f"concurrency {conc}", n, wall, lat)
-            b = distinct(pairs(n, size))
-            lat.clear()
-            t0 = time.perf_counter()
-            out = be.label(b)
-            wall = time.perf_counter() - t0
-            assert len(out.labels) == n and all(out.parsed)
-            line(f"concurrency {conc}, every image distinct", n, wall, lat)
+            for b, what in ((pairs(n, size), ""), (distinct(pairs(n, size)), ", every image distinct")):
+                lat.clear()
+                t0 = time.perf_counter()
+                out = be.label(b)
+                wall = time.perf_counter() - t0
+                assert len(out.labels) == n and all(out.parsed)
+                line(f"concurrency {conc}{what}", n, wall, lat)
             be.close()
 
 
