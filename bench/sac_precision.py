@@ -8,8 +8,8 @@ a CPU (``bench/sac_updates.py``), and about 3 significant digits per product are
 the project's SAC (the paper's 3x256 networks and batch 512) on Gymnasium's Pendulum-v1, a dense-
 reward task SAC solves in a few thousand steps, with each precision from the same seed, and prints
 per run the mean return of the last 10 training episodes and of 10 deterministic evaluation
-episodes, and the wall time.  Pendulum's returns run from about -1600 (no control) to about -150
-(swung up and held).  One update per env step after 1,000 random steps.
+episodes, and the wall time.  Pendulum's returns run from about -1800 (early in training) to about
+-150 (swung up and held).  One update per env step after 1,000 random steps.
 """
 
 from __future__ import annotations
