@@ -381,6 +381,8 @@ class SAC:
         """
         if terminated.dtype != reward.dtype:  # a bool/uint8 done flag from a replay buffer
             terminated = terminated.to(reward.dtype)
+        if self._fp32_precision == "ieee":           # the default: no setting to change per update
+            return self._update(obs, action, reward, next_obs, terminated)
         with matmul_precision(self.device, self._fp32_precision):
             return self._update(obs, action, reward, next_obs, terminated)
 
