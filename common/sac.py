@@ -257,7 +257,8 @@ def _adam(params, lr: float) -> torch.optim.Adam:
 
 
 # fp32 matmul precision of the SAC update (the config's sac.matmul_precision):
-#   ieee     exact fp32: the default, the reference semantics, bit-comparable with autograd;
+#   ieee     exact fp32: the default, the reference semantics, bit-comparable with autograd (it leaves
+#            torch's process-wide setting as it is: exact unless the program itself changed it);
 #   reduced  the device's fast fp32 matmul, torch's own setting torch.backends.<backend>.matmul.fp32_precision:
 #            CPU "bf16" (oneDNN multiplies bfloat16 operands, about 8 significant bits, and accumulates
 #            in fp32 on AMX / AVX512-BF16 cores), CUDA "tf32" (TensorFloat-32 tensor cores, 10 bits).
