@@ -312,3 +312,77 @@ def test_pngs_are_sent_at_the_configured_zlib_level_and_stay_lossless(level):
     raw = 16 * (1 + 16 * 3)
     assert len(zlib.decompress(idat)) == raw
     assert (len(idat) > raw) == (level == 0)                  # level 0: stored, larger than the pixels
+
+
+# ---------------------------------------------------------------- the http:// transport (common/vlm/http11.py)
+
+def test_plain_http_goes_through_the_stdlib_transport_and_https_through_httpx():
+    from common.vlm.http11 import StdlibTransport
+
+    plain = OpenAIBackend(settings("http://127.0.0.1:9/v1"))
+    tls = OpenAIBackend(settings("https://api.example.invalid/v1"))
+    try:
+        assert isinstance(plain._client._client._transport, StdlibTransport)
+        assert not isinstance(tls._client._client._transport, StdlibTransport)
+    finally:
+        plain.close()
+        tls.close()
+
+
+def test_each_worker_keeps_one_connection_alive_across_batches():
+    with StubChatServer() as srv:
+        be = OpenAIBackend(settings(srv.url, concurrency=2))
+        for seed in range(3):
+            assert be.label(batch(4, seed=seed)).failed == [False] * 4
+        be.close()
+    assert len(srv.requests) == 12 and len(set(srv.peers)) <= 2          # 12 requests over at most 2 connections
+    assert be.stats == {"requests": 12, "retries": 0, "errors": 0}
+
+
+def test_a_server_restarted_between_batches_costs_no_request_and_no_retry():
+    with StubChatServer() as srv:
+        be = OpenAIBackend(settings(srv.url, concurrency=1))
+        assert be.label(batch(2)).failed == [False, False]
+        port = srv.port
+    with StubChatServer(port=port) as again:                             # the idle connection is dead now
+        out = be.label(batch(2, seed=1))
+        be.close()
+    assert out.failed == [False, False] and len(again.requests) == 2
+    assert be.stats == {"requests": 4, "retries": 0, "errors": 0}
+
+
+def test_connection_close_and_a_hang_up_open_a_new_connection():
+    replies = iter([Reply(headers={"Connection": "close"}), Reply(hang_up=True)])
+
+    with StubChatServer(lambda body: next(replies, Reply())) as srv:
+        be = OpenAIBackend(settings(srv.url, concurrency=1))
+        out = be.label(batch(3))
+        be.close()
+    assert out.failed == [False] * 3 and out.parsed == [True] * 3
+    assert len(srv.requests) == 4                       # the hung-up request was sent again, by the client's retry
+    assert be.stats == {"requests": 4, "retries": 1, "errors": 0}
+    assert len(set(srv.peers)) == 3                     # closed after the 1st reply, and after the hang-up
+
+
+def test_a_gzip_encoded_reply_is_decoded():
+    import gzip
+    import json
+
+    body = gzip.compress(json.dumps(completion("so the answer is 1")).encode())
+    with StubChatServer(lambda b: Reply(body=body, headers={"Content-Encoding": "gzip"})) as srv:
+        be = OpenAIBackend(settings(srv.url, concurrency=1))
+        out = be.label(batch(1))
+        be.close()
+    assert out.labels == [1] and out.parsed == [True]
+
+
+def test_a_proxy_from_the_environment_still_carries_plain_http(monkeypatch):
+    with StubChatServer() as target, StubChatServer() as proxy:
+        for var in ("NO_PROXY", "no_proxy", "ALL_PROXY", "all_proxy", "http_proxy"):
+            monkeypatch.delenv(var, raising=False)
+        monkeypatch.setenv("HTTP_PROXY", f"http://127.0.0.1:{proxy.port}")
+        be = OpenAIBackend(settings(target.url, concurrency=1))
+        out = be.label(batch(1))
+        be.close()
+    assert out.parsed == [True]
+    assert len(proxy.requests) == 1 and not target.requests             # httpx's transport, with its proxy

@@ -39,6 +39,7 @@ import os
 import random
 import threading
 import time
+import urllib.request
 import weakref
 from collections import Counter
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -49,6 +50,8 @@ from common.vlm.images import data_url, image_hash
 
 try:
     import openai
+
+    from common.vlm.http11 import StdlibTransport
 except ImportError:          # a core dependency; a stale install gets BackendUnavailable, not a traceback
     openai = None
 
@@ -143,10 +146,16 @@ class OpenAIBackend(VLMBackend):
         for name in ("httpx", "httpx2"):   # not a log line per request (the old backend wrote none)
             if logging.getLogger(name).level == logging.NOTSET:
                 logging.getLogger(name).setLevel(logging.WARNING)
+        # plain http (a server on the lab network): the standard library's http.client under the client
+        # (common/vlm/http11.py); https, or a proxy in the environment (which httpx then applies, NO_PROXY
+        # and all): httpx's own transport
+        direct = not {"http", "all"} & set(urllib.request.getproxies())
+        transport = {"transport": StdlibTransport()} if direct and self.url.lower().startswith("http://") else {}
         self._client = openai.OpenAI(
             api_key=key or NO_KEY, base_url=self.url.removesuffix(CHAT),
             timeout=settings.request_timeout_s, max_retries=settings.retries,
-            http_client=openai.DefaultHttpxClient(event_hooks={"request": [partial(_count, self.stats)]}))
+            http_client=openai.DefaultHttpxClient(event_hooks={"request": [partial(_count, self.stats)]},
+                                                  **transport))
         # at most `concurrency` requests in flight: one per worker
         self._pool = ThreadPoolExecutor(max_workers=settings.concurrency, thread_name_prefix="openai")
         self._closer = weakref.finalize(self, _stop, self._pool, self._client)   # close(), or when dropped

@@ -16,7 +16,9 @@ from __future__ import annotations
 
 import argparse
 import base64
+import contextlib
 import json
+import socket
 import threading
 import time
 from dataclasses import dataclass, field
@@ -38,6 +40,7 @@ class Reply:
     text: str = "The answer is 1."
     headers: dict = field(default_factory=dict)
     delay_s: float = 0.0
+    hang_up: bool = False      # close the connection without an answer (after the delay)
 
 
 def completion(text: str | None, model: str = "stub") -> dict:
@@ -71,12 +74,31 @@ def brighter_wins(body: dict) -> Reply:
 class _Server(ThreadingHTTPServer):
     request_queue_size = 128      # the default 5 drops concurrent connects (clients then wait 1 s to retry)
 
+    def __init__(self, *args, **kwargs):
+        self.open_connections: set[socket.socket] = set()     # closed with the server, as a real one's are
+        super().__init__(*args, **kwargs)
+
+    def process_request(self, request, client_address):
+        self.open_connections.add(request)
+        super().process_request(request, client_address)
+
+    def shutdown_request(self, request):
+        self.open_connections.discard(request)
+        super().shutdown_request(request)
+
+    def server_close(self):
+        super().server_close()
+        for conn in list(self.open_connections):
+            with contextlib.suppress(OSError):
+                conn.shutdown(socket.SHUT_RDWR)
+
 
 class StubChatServer:
     def __init__(self, respond: Callable[[dict], Reply] = brighter_wins, port: int = 0):
         self.respond = respond
         self.requests: list[dict] = []
         self.headers: list[Message] = []        # case-insensitive: headers[i]["Authorization"]
+        self.peers: list[tuple[str, int]] = []  # each request's client address: one per TCP connection
         self.inflight = 0
         self.max_inflight = 0
         self._lock = threading.Lock()
@@ -116,9 +138,13 @@ class StubChatServer:
                 with server._lock:
                     server.requests.append(body)
                     server.headers.append(self.headers)
+                    server.peers.append(self.client_address)
                 reply = server.respond(body)
                 if reply.delay_s:
                     time.sleep(min(reply.delay_s, MAX_DELAY_S))
+                if reply.hang_up:
+                    self.close_connection = True
+                    return
                 self._send(reply, body.get("model", "stub"))
 
             def _send(self, reply: Reply, model: str = "stub") -> None:
