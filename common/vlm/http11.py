@@ -23,12 +23,26 @@ from __future__ import annotations
 
 import contextlib
 import http.client
+import importlib
 import select
 import socket
 import threading
-from typing import Callable
+from collections.abc import Callable
 
-import httpx2 as httpx        # the openai client's httpx
+import openai
+
+
+def _clients_httpx():
+    """The httpx the installed openai client is built on: ``httpx2`` (openai 3) or ``httpx`` (1 and 2), whose
+    transport interface and exceptions this transport must speak."""
+    for cls in openai.DefaultHttpxClient.__mro__:
+        name = cls.__module__.split(".")[0]
+        if name in ("httpx", "httpx2"):
+            return importlib.import_module(name)
+    raise ImportError(f"openai {openai.__version__}: its HTTP client is not httpx")
+
+
+httpx = _clients_httpx()
 
 
 class StdlibTransport(httpx.BaseTransport):
