@@ -223,6 +223,29 @@ def test_an_image_held_twice_in_a_batch_is_encoded_once_and_sent_in_every_pair(m
     assert sent == sorted((frames[i].tobytes(), frames[j].tobytes()) for i, j in order)   # lossless, every pair
 
 
+def test_behind_the_cache_each_image_is_hashed_once(tmp_path, monkeypatch):
+    import common.vlm.cache as cache_module
+    import common.vlm.images as images
+    import common.vlm.openai_backend as ob
+
+    hashed = []
+
+    def counted(img):
+        hashed.append(img.tobytes())
+        return images.image_hash(img)
+
+    monkeypatch.setattr(cache_module, "image_hash", counted)
+    monkeypatch.setattr(ob, "image_hash", counted)
+    b = batch(3, seed=4)
+    b.images1[2] = b.images0[0]                                 # one frame in two pairs: shared, still
+    with StubChatServer() as srv:
+        be = make_backend(settings(srv.url, cache_path=str(tmp_path / "cache.sqlite")))
+        out = be.label(b)
+        be.close()
+    assert out.failed == [False] * 3 and len(srv.requests) == 3
+    assert len(hashed) == 6                                     # by the cache; the backend reuses them
+
+
 def test_cached_pairs_never_reach_the_server_even_after_a_restart(tmp_path):
     path = tmp_path / "cache.sqlite"
     with StubChatServer() as srv:

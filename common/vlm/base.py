@@ -38,6 +38,7 @@ class Query:
     prompt: Prompt
     image1: np.ndarray          # (H, W, 3) uint8, "Image 1"
     image2: np.ndarray          # (H, W, 3) uint8, "Image 2"
+    hashes: tuple[str, str] | None = None   # the two images' image_hash, where the caller has them already
 
 
 @dataclass
@@ -83,12 +84,13 @@ class VLMBackend:
         prompt = self.prompt_for(batch, i)
         return batch.goal[i], prompt.digest, self.model_id
 
-    def label(self, batch: PairBatch) -> Labels:
+    def label(self, batch: PairBatch, hashes: list[tuple[str, str]] | None = None) -> Labels:
+        """``hashes``: each pair's two image hashes, where the caller (the label cache) has computed them."""
         n = len(batch.goal)
         if n == 0:
             return Labels([], [], parsed=[], cached=[], failed=[])
-        queries = [Query(self.prompt_for(batch, i), check_rgb(batch.images0[i]), check_rgb(batch.images1[i]))
-                   for i in range(n)]
+        queries = [Query(self.prompt_for(batch, i), check_rgb(batch.images0[i]), check_rgb(batch.images1[i]),
+                         hashes[i] if hashes is not None else None) for i in range(n)]
         t0 = time.monotonic()
         answers = self.generate(queries)
         if len(answers) != n:

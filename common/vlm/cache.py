@@ -143,7 +143,7 @@ class CachedBackend:
         if first:
             idx = list(first.values())
             try:
-                got = self.inner.label(take(batch, idx))
+                got = self.inner.label(take(batch, idx), [(meta[i]["image1"], meta[i]["image2"]) for i in idx])
             except BackendUnavailable as e:
                 if not hits:
                     raise           # nothing to answer with: the labeler replies an error, the trainer retries

@@ -163,7 +163,7 @@ class OpenAIBackend(VLMBackend):
                  settings.concurrency, settings.api_key_env, "set" if key else "unset: no key sent")
 
     def generate(self, queries: list[Query]) -> list[Answer]:
-        keys = [(image_hash(q.image1), image_hash(q.image2)) for q in queries]
+        keys = [q.hashes or (image_hash(q.image1), image_hash(q.image2)) for q in queries]
         shared = _SharedImages(Counter(k for pair in keys for k in pair), self.settings.png_compress_level)
         return list(self._pool.map(partial(self._one, shared), queries, keys))
 
