@@ -11,7 +11,8 @@ Measures, each printed as a figure:
      "every image distinct" send the same pairs with one pixel changed in each image, so that every
      image is encoded (as in a batch of pairs from a large replay, asked in one order);
   2. the same through the labeler service over Zenoh (M = 20 pairs per query, as the paper's
-     potential trainer asks): query round-trip latency and labels/s, cold and from the cache;
+     potential trainer asks, at the labeler's default concurrency 8): query round-trip latency and
+     labels/s, cold, from the cache, and cold with every image distinct;
   3. ``transformers`` backend on the tiny random Qwen3-VL (~0.2M parameters) on the CPU, with
      ``max_tokens`` new tokens per answer: labels/s and per-batch latency (processor + generate).
 
@@ -174,21 +175,27 @@ def bench_service(n_queries: int, size: int) -> None:
         th.start()
         client = Bus(zs, "bench", "potential_trainer")
         try:
-            reqs = []
-            for q in range(n_queries):
-                b = pairs(20, size, start=20 * q)
-                reqs.append(LabelRequest(run="bench", request_id=f"q{q}", task="button-press", goal=b.goal[0],
-                                         images0=b.images0, images1=b.images1, truth0=b.truth0, truth1=b.truth1))
+            def queries(make):
+                out = []
+                for q in range(n_queries):
+                    b = make(pairs(20, size, start=20 * q))
+                    out.append(LabelRequest(run="bench", request_id=f"q{q}", task="button-press", goal=b.goal[0],
+                                            images0=b.images0, images1=b.images1, truth0=b.truth0, truth1=b.truth1))
+                return out
+
+            reqs, distinct_reqs = queries(lambda b: b), queries(distinct)
             warm = LabelRequest(**{**reqs[0].__dict__, "request_id": "warm", "images0": reqs[0].images1,
                                    "images1": reqs[0].images0})
             for _ in range(100):
                 if client.request(keys.labeler_queries("bench"), warm, LabelReply, 5.0) is not None:
                     break
                 time.sleep(0.1)
-            for label in ("cold (every pair to the server)", "repeat (every pair from the cache)"):
+            for label, asked in (("cold (every pair to the server)", reqs),
+                                 ("repeat (every pair from the cache)", reqs),
+                                 ("cold, every image distinct", distinct_reqs)):
                 lat = []
                 t0 = time.perf_counter()
-                for r in reqs:
+                for r in asked:
                     t = time.perf_counter()
                     reply = client.request(keys.labeler_queries("bench"), r, LabelReply, 60.0)
                     lat.append(time.perf_counter() - t)
