@@ -129,7 +129,8 @@ def _mapped(on_timeout: type, on_error: type, request: httpx.Request, drop: Call
         if isinstance(e, TimeoutError):                  # socket.timeout
             raise on_timeout(str(e) or "timed out", request=request) from e
         if isinstance(e, (http.client.BadStatusLine, http.client.IncompleteRead, http.client.LineTooLong)):
-            raise httpx.RemoteProtocolError(str(e) or type(e).__name__, request=request) from e  # RemoteDisconnected too
+            # RemoteDisconnected (closed before the status line) is a BadStatusLine
+            raise httpx.RemoteProtocolError(str(e) or type(e).__name__, request=request) from e
         if isinstance(e, (OSError, http.client.HTTPException)):
             raise on_error(f"{type(e).__name__}: {e}", request=request) from e
         raise
