@@ -20,6 +20,35 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 
+@pytest.fixture(scope="session", autouse=True)
+def _metaworld_tasks_once():
+    """Meta-World's MT1 benchmark for (task, seed), built once per test process. Every Meta-World TaskEnv goes
+    through ``gym.make("Meta-World/MT1", env_name, seed)``, which builds the benchmark: 50 seeded object
+    positions, drawn by resetting a throw-away env 51 times (~0.55 s of CPU, most of a construction). Its
+    tasks are a pure function of (task, seed) — immutable records — so a test process reuses them; each env
+    is still built, wrapped and seeded by Meta-World's own code. The services (and the system tests' processes)
+    are not touched."""
+    import functools
+
+    try:
+        import metaworld
+    except ImportError:
+        yield
+        return
+    built = metaworld.MT1
+
+    @functools.lru_cache(maxsize=None)
+    def seeded(env_name, seed):
+        return built(env_name, seed=seed)
+
+    def mt1(env_name, seed=None):
+        return built(env_name, seed=seed) if seed is None else seeded(env_name, seed)
+
+    metaworld.MT1 = mt1
+    yield
+    metaworld.MT1 = built
+
+
 @pytest.fixture(scope="session")
 def task_envs():
     """``get(task, seed=1)``: a TaskEnv without rendering, one per (task, seed) for every test of this test
