@@ -15,8 +15,12 @@ synchronously and 1.3–1.6 ms through its asynchronous stack (measured side by 
 blocked threads overlap their sockets' sends and receives. Requests go through the client's own
 ``post`` (its call for an endpoint with a body as given), not ``chat.completions.create``: the body
 is plain JSON already, and ``create`` walks it, base64 images included, through its typed-params
-transform (~0.8 ms a request here) and more per-call wrapping; the bytes sent are the same. Retries, timeout, headers, authentication and ``extra_body`` (the
-client's ``extra_json``) are the client's either way. Per request: the client's
+transform (~0.8 ms a request here) and more per-call wrapping; the bytes sent are the same. Retries,
+timeout, headers, authentication and ``extra_body`` (the client's ``extra_json``) are the client's
+either way. Under the client, a plain-``http://`` server (a server on the lab network) is reached
+through the standard library's ``http.client`` (``common/vlm/http11.py``; ~0.15 ms of CPU a request
+less than httpx's own transport), an ``https://`` one, or any where the environment names a proxy,
+through httpx's. Images already hashed by the label cache are not hashed again. Per request: the client's
 timeout (``request_timeout_s``) and its retries (``max_retries`` = ``retries``) on connection
 errors, timeouts and HTTP 408/409/429/5xx, with the client's exponential back-off and jitter
 (``Retry-After`` honoured); other HTTP errors (400, 401, 404, …) are not retried. A reply the
