@@ -409,3 +409,71 @@ def test_a_proxy_from_the_environment_still_carries_plain_http(monkeypatch):
         be.close()
     assert out.parsed == [True]
     assert len(proxy.requests) == 1 and not target.requests             # httpx's transport, with its proxy
+
+
+class RawServer:
+    """A TCP server on 127.0.0.1 that reads each HTTP request whole and writes ``reply`` (raw bytes) back, then
+    closes the connection: for answers no well-behaved server gives (a broken status line, a cut body, chunks)."""
+
+    def __init__(self, reply: bytes):
+        import socket
+
+        self.reply, self.requests = reply, 0
+        self._sock = socket.socket()
+        self._sock.bind(("127.0.0.1", 0))
+        self._sock.listen(16)
+        self.url = f"http://127.0.0.1:{self._sock.getsockname()[1]}/v1"
+        threading.Thread(target=self._serve, daemon=True).start()
+
+    def _serve(self) -> None:
+        while True:
+            try:
+                conn, _ = self._sock.accept()
+            except OSError:
+                return
+            with conn:
+                data = b""
+                while b"\r\n\r\n" not in data:
+                    data += conn.recv(65536)
+                head, _, body = data.partition(b"\r\n\r\n")
+                length = int(next(line.split(b":")[1] for line in head.split(b"\r\n")
+                                  if line.lower().startswith(b"content-length")))
+                while len(body) < length:
+                    body += conn.recv(65536)
+                self.requests += 1
+                conn.sendall(self.reply)
+
+    def close(self) -> None:
+        self._sock.close()
+
+
+def test_a_chunked_reply_is_read_whole():
+    import json
+
+    payload = json.dumps(completion("so the answer is 0")).encode()
+    half = len(payload) // 2
+    chunks = b"".join(b"%x\r\n%s\r\n" % (len(c), c) for c in (payload[:half], payload[half:])) + b"0\r\n\r\n"
+    srv = RawServer(b"HTTP/1.1 200 OK\r\nContent-Type: application/json\r\nTransfer-Encoding: chunked\r\n"
+                    b"Connection: close\r\n\r\n" + chunks)
+    be = OpenAIBackend(settings(srv.url, concurrency=1))
+    out = be.label(batch(1))
+    be.close()
+    srv.close()
+    assert out.labels == [0] and out.parsed == [True] and srv.requests == 1
+
+
+@pytest.mark.parametrize("reply,why", [
+    (b"garbage\r\n\r\n", "broken status line"),
+    (b"HTTP/1.1 200 OK\r\nContent-Type: application/json\r\nContent-Length: 500\r\n\r\n{\"choi", "body cut short"),
+    (b"", "closed without an answer"),
+])
+def test_a_broken_answer_is_retried_then_reported_never_a_hang(reply, why):
+    srv = RawServer(reply)
+    be = OpenAIBackend(settings(srv.url, concurrency=1, retries=1, request_timeout_s=5.0))
+    t = time.monotonic()
+    with pytest.raises(BackendUnavailable, match="APIConnectionError"):
+        be.label(batch(1))
+    assert time.monotonic() - t < 4.0, why                    # not the timeout: the error is seen at once
+    assert srv.requests == 2 and be.stats == {"requests": 2, "retries": 1, "errors": 1}
+    be.close()
+    srv.close()
