@@ -14,7 +14,7 @@ from typing import Protocol
 import numpy as np
 
 from common.config import NOISE_FIELDS, LabelerSettings, calibrated_noise
-from common.oracle import Oracle, OracleNoise
+from common.oracle import Oracle, OracleNoise, truth_mapping
 
 
 @dataclass
@@ -46,9 +46,6 @@ class LabelBackend(Protocol):
     def label(self, batch: PairBatch) -> Labels: ...
 
 
-TRUTH_KEYS = ("obj_to_goal", "grip_to_obj")
-
-
 class OracleBackend:
     """The paper's oracle: object-to-goal first, gripper-to-object when the object has not moved,
     each label flipped with probability 1 − a (plus optional order bias / no-preference noise)."""
@@ -71,8 +68,7 @@ class OracleBackend:
         return self._per_task[task]
 
     def label(self, batch: PairBatch) -> Labels:
-        pairs = [(dict(zip(TRUTH_KEYS, map(float, a))), dict(zip(TRUTH_KEYS, map(float, b))))
-                 for a, b in zip(batch.truth0, batch.truth1)]
+        pairs = [(truth_mapping(a), truth_mapping(b)) for a, b in zip(batch.truth0, batch.truth1)]
         if not self.calibrated:
             return Labels(self.oracle.label_batch(pairs))
         tasks = batch.task or [""] * len(pairs)
