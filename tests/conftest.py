@@ -21,32 +21,54 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 
 @pytest.fixture(scope="session", autouse=True)
-def _metaworld_tasks_once():
-    """Meta-World's MT1 benchmark for (task, seed), built once per test process. Every Meta-World TaskEnv goes
-    through ``gym.make("Meta-World/MT1", env_name, seed)``, which builds the benchmark: 50 seeded object
-    positions, drawn by resetting a throw-away env 51 times (~0.55 s of CPU, most of a construction). Its
-    tasks are a pure function of (task, seed) — immutable records — so a test process reuses them; each env
-    is still built, wrapped and seeded by Meta-World's own code. The services (and the system tests' processes)
-    are not touched."""
+def _simulators_built_once():
+    """What every env construction rebuilds from the same inputs, built once per test process; each env still
+    gets its own copy, built, wrapped and seeded by its library's own code. The services (and the system
+    tests' processes) are not touched.
+
+    * Meta-World's MT1 benchmark for (task, seed): ``gym.make("Meta-World/MT1", env_name, seed)`` builds it —
+      50 seeded object positions, drawn by resetting a throw-away env 51 times (~0.55 s of CPU, most of a
+      construction). Its tasks are a pure function of (task, seed), immutable records.
+    * A MuJoCo model compiled from an XML file (``MjModel.from_xml_path``, ~0.15 s each, 60-odd in the env
+      tests): each caller gets a copy of the model compiled at the file's first load (``copy.copy``: an exact
+      ``mj_copyModel``, ~12 ms), so the camera turns and hidden markers one env sets stay its own."""
+    import copy
     import functools
 
+    import mujoco
+
+    compile_xml = mujoco.MjModel.from_xml_path
+
+    @functools.lru_cache(maxsize=None)
+    def compiled(path: str, mtime_ns: int, size: int):
+        return compile_xml(path)
+
+    def from_xml_path(filename, assets=None):
+        if assets is not None:                     # in-memory files: compiled as asked, never cached
+            return compile_xml(filename, assets)
+        st = os.stat(filename)
+        return copy.copy(compiled(os.path.abspath(filename), st.st_mtime_ns, st.st_size))
+
+    mujoco.MjModel.from_xml_path = staticmethod(from_xml_path)
     try:
         import metaworld
     except ImportError:
-        yield
-        return
-    built = metaworld.MT1
+        metaworld = None
+    if metaworld is not None:
+        built = metaworld.MT1
 
-    @functools.lru_cache(maxsize=None)
-    def seeded(env_name, seed):
-        return built(env_name, seed=seed)
+        @functools.lru_cache(maxsize=None)
+        def seeded(env_name, seed):
+            return built(env_name, seed=seed)
 
-    def mt1(env_name, seed=None):
-        return built(env_name, seed=seed) if seed is None else seeded(env_name, seed)
+        def mt1(env_name, seed=None):
+            return built(env_name, seed=seed) if seed is None else seeded(env_name, seed)
 
-    metaworld.MT1 = mt1
+        metaworld.MT1 = mt1
     yield
-    metaworld.MT1 = built
+    mujoco.MjModel.from_xml_path = staticmethod(compile_xml)
+    if metaworld is not None:
+        metaworld.MT1 = built
 
 
 @pytest.fixture(scope="session")
