@@ -477,3 +477,27 @@ def test_a_broken_answer_is_retried_then_reported_never_a_hang(reply, why):
     assert srv.requests == 2 and be.stats == {"requests": 2, "retries": 1, "errors": 1}
     be.close()
     srv.close()
+
+
+def test_an_idle_connection_on_a_descriptor_above_1023_is_still_checked():
+    import os
+    import resource
+
+    if resource.getrlimit(resource.RLIMIT_NOFILE)[0] < 1200:
+        pytest.skip("needs an open-files limit above 1200")
+    pipes = [os.pipe() for _ in range(520)]                # push the next sockets past select()'s 1023
+    try:
+        with StubChatServer() as srv:
+            be = OpenAIBackend(settings(srv.url, concurrency=1))
+            assert be.label(batch(1)).failed == [False]
+            port = srv.port
+        with StubChatServer(port=port) as again:             # the idle connection (fd > 1023) is dead now
+            out = be.label(batch(1, seed=1))
+            be.close()
+        assert max(fd for pair in pipes for fd in pair) > 1023
+        assert out.failed == [False] and len(again.requests) == 1
+        assert be.stats == {"requests": 2, "retries": 0, "errors": 0}
+    finally:
+        for r, w in pipes:
+            os.close(r)
+            os.close(w)

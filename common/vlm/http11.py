@@ -109,6 +109,12 @@ class StdlibTransport(httpx.BaseTransport):
 
 
 def _readable(sock: socket.socket) -> bool:
+    """Whether an idle connection has something to read: EOF (the server closed it) or bytes it never asked for.
+    ``poll`` where there is one: ``select`` refuses descriptors above 1023, which a busy labeler can hold."""
+    if hasattr(select, "poll"):
+        p = select.poll()
+        p.register(sock, select.POLLIN)
+        return bool(p.poll(0))
     return bool(select.select([sock], [], [], 0)[0])
 
 
