@@ -248,15 +248,37 @@ class PotentialSettings(_Section):
     # reference: RL-VLM-F's image CNN exactly (ReLU convs, one Linear; common/preference.py says which
     # reading of Table 2's "output activation: sigmoid" it follows); mlp: the earlier Linear(·→256) head
     head: Literal["reference", "mlp"] = "reference"
-    updates_per_round: int = Field(100, ge=1)     # 𝒩_r (not given in the paper)
-    batch_size: int = Field(128, ge=1)            # D (not given in the paper)
+    # How r_ψ is trained each round — not given in the paper, which takes its values from RL-VLM-F; the
+    # reference's own regimen is the default (docs/fidelity.md cites its lines; common/preference.py
+    # fit_preferences). reference: up to max_epochs shuffled passes over the whole of 𝓓, stopping after
+    # a pass whose training accuracy exceeds stop_accuracy (RL-VLM-F run.sh Meta-World reward_update=10,
+    # train_PEBBLE.py's 0.97); fixed: 𝒩_r = updates_per_round random minibatches (this project's earlier).
+    regimen: Literal["reference", "fixed"] = "reference"
+    max_epochs: int = Field(10, ge=1)             # reference: RL-VLM-F's reward_update on Meta-World
+    stop_accuracy: float = Field(0.97, gt=0, le=1)   # reference: train_PEBBLE.py learn_reward
+    updates_per_round: int = Field(100, ge=1)     # 𝒩_r, regimen=fixed (not given in the paper)
+    # D: RL-VLM-F's train_batch_size, 64 for its image CNN (32 for its ResNet: the resnet18 default)
+    batch_size: int = Field(64, ge=1)
+    # members of r_ψ, each on its own batches; Φ = λ·mean_i σ(f_i) (RL-VLM-F, PEBBLE: ensemble_size 3)
+    ensemble: int = Field(3, ge=1)
+    # ours, off by default (the reference has no augmentation): random shifts of up to this many pixels
+    # of every training image (DrQ-style; common/preference.py shift_images)
+    augment_shift: int = Field(0, ge=0)
     reservoir_size: int = Field(20_000, ge=2)     # image buffer 𝓘, uniform over all seen images
     torch_threads: int = Field(1, ge=1)
+    # (D_obj, D_grip): the distances at which the truth potential's progress is 0 (common/pbrs.py
+    # truth_progress; run.method=pbrs-truth, and the trainer's comparison of r_ψ with it). Empty: the
+    # launcher measures them once before any service starts (mean distances at 5 seeded resets) and
+    # writes them into the run's config.yaml, as it does a user env's sizes.
+    truth_scale: list[float] = []
 
     @model_validator(mode="after")
     def _same_depth(self) -> "PotentialSettings":
         if not (len(self.kernels) == len(self.channels) == len(self.strides)):
             raise ValueError("kernels, channels and strides must have the same length")
+        if self.truth_scale and (len(self.truth_scale) != 2 or min(self.truth_scale) <= 0):
+            raise ValueError(f"truth_scale must be two distances > 0 [D_obj, D_grip] (or empty: measured), "
+                             f"got {self.truth_scale}")
         return self
 
 
@@ -330,6 +352,9 @@ class Config(_Section):
             raise ValueError(f"labeler.backend=oracle needs the env's ground truth and {spec.user.what} has no "
                              "env.truth=module:function (truth(env, obs, info) -> (obj_to_goal, grip_to_obj)); "
                              "give one, or label with a VLM (labeler.backend=openai|vllm|transformers)")
+        if spec.truth_rule == "none" and self.method.potential_scale == "truth":
+            raise ValueError(f"run.method={self.run.method} needs the env's ground truth and {spec.user.what} has no "
+                             "env.truth=module:function (truth(env, obs, info) -> (obj_to_goal, grip_to_obj))")
         if spec.name != self.env.task:       # metaworld-button-press-v3 is the paper's button-press
             object.__setattr__(self.env, "task", spec.name)
         # The paper's per-family and per-method values, wherever the user did not set the field.
@@ -338,6 +363,8 @@ class Config(_Section):
             _default(self.sac, "actor_lr", 1e-3)           # Table 3
             _default(self.sac, "tau", 0.001)               # Table 3
             _default(self.potential, "model", "resnet18")  # Table 2
+        if self.potential.model == "resnet18":
+            _default(self.potential, "batch_size", 32)     # RL-VLM-F's train_batch_size for its ResNet
         _default(self.sac, "replay_capacity", self.method.replay_capacity)   # Table 3, per method
         _default(self.labeler, "seed", self.run.seed)   # each seed its own label noise, not one shared sequence
         lab = self.labeler
@@ -400,6 +427,11 @@ class Config(_Section):
     @property
     def method(self) -> Method:
         return METHODS[self.run.method]
+
+    @property
+    def has_truth(self) -> bool:
+        """The task's actors publish a real truth (obj_to_goal, grip_to_obj): not a user env without env.truth."""
+        return self.task_spec().truth_rule != "none"
 
     def bus_options(self) -> dict[str, Any]:
         """How a service of this run connects: follow the run's launcher unless told not to."""

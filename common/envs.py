@@ -832,3 +832,19 @@ class TaskEnv:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+TRUTH_SCALE_SEED = 20_000        # the resets measure_truth_scale reads: seeds no actor or held-out rollout uses
+TRUTH_SCALE_RESETS = 5
+
+
+def measure_truth_scale(task: "str | TaskSpec", seed: int = 0, resets: int = TRUTH_SCALE_RESETS) -> list[float]:
+    """(D_obj, D_grip): the mean obj_to_goal and grip_to_obj over ``resets`` seeded resets of ``task`` (no
+    rendering) — the distances at which the truth potential's progress is 0 (``common.pbrs.truth_progress``).
+    A mean below 1 mm (a task whose reset already has the object at its goal) is raised to 1 mm."""
+    with TaskEnv(task, image_size=1, seed=seed, render=False) as env:
+        rows = []
+        for k in range(resets):
+            _, _, truth = env.reset(seed=TRUTH_SCALE_SEED + seed + k)
+            rows.append([truth["obj_to_goal"], truth["grip_to_obj"]])
+    return [max(1e-3, float(v)) for v in np.mean(np.asarray(rows, np.float64), axis=0)]

@@ -15,6 +15,18 @@ potential version the trainer scores r_ψ on them and reports
 ρ near 1 and accuracy near 1 say the labels teach a potential that rises along a successful
 trajectory; ρ near 0 and accuracy near ½ say they teach nothing (a VLM no better than a coin).
 
+* saturation, on the same images (``saturation``): ``potential/heldout_median_abs_f`` (median |r_ψ|),
+  ``potential/heldout_saturated_share`` (images with Φ = λσ(r_ψ) within 0.01 of 0 or λ) and
+  ``potential/heldout_flat_step_share`` (consecutive kept images whose Φ differs by less than 1e-3).
+  A Φ that orders the trajectory but is flat along most of it shapes almost nothing: read them beside ρ.
+
+Against the truth potential over what the run has seen (``truth_agreement``, once per version, on
+up to ``TRUTH_IMAGES`` images of the trainer's reservoir 𝓘 and their truth):
+``potential/truth_pair_agreement`` — over up to ``TRUTH_PAIRS`` random pairs of them that the oracle's
+rule decides, the share r_ψ orders as the rule does (a tie ½); ``potential/truth_spearman`` — ρ between
+r_ψ and the ``pbrs-truth`` potential λ·p(s) (common/pbrs.py ``truth_progress``) on the same images. They
+say, round by round, how far a run's Φ is from the truth's on the states the policy actually visits.
+
 * ``potential/progress_spearman_ceiling`` — reported once: the ρ a potential that ranks the held-out
   images exactly as the oracle's rule does would reach (each image scored by how many of the others
   the rule prefers it to; ``truth_wins``). The expert does not make progress under the rule at every
@@ -48,6 +60,11 @@ ACCURACY = "potential/heldout_accuracy"
 CEILING = "potential/progress_spearman_ceiling"
 MAX_IMAGES = 60
 MAX_PAIRS = 500
+TRUTH_IMAGES = 512
+TRUTH_PAIRS = 2000
+MEDIAN_ABS_F, SATURATED, FLAT_STEPS = ("potential/heldout_median_abs_f", "potential/heldout_saturated_share",
+                                      "potential/heldout_flat_step_share")
+TRUTH_AGREEMENT, TRUTH_SPEARMAN = "potential/truth_pair_agreement", "potential/truth_spearman"
 HELDOUT_SEED_OFFSET = 10_000      # the held-out rollout's seed: run.seed + this (actors use run.seed·1000 + index)
 
 
@@ -128,6 +145,44 @@ def heldout_accuracy(scores: Sequence[float] | np.ndarray, i: np.ndarray, j: np.
     return float(np.where(tie, 0.5, right.astype(np.float64)).mean())
 
 
+def saturation(scores: Sequence[float] | np.ndarray, lam: float) -> dict[str, float]:
+    """How flat Φ = λσ(r_ψ) is over scores in time order: median |r_ψ|, the share of Φ within 0.01 of 0 or λ,
+    and the share of consecutive steps where Φ changes by less than 1e-3 (NaN with one score)."""
+    from common.pbrs import potential
+
+    f = np.asarray(scores, np.float64)
+    phi = potential(f, lam).astype(np.float64)
+    return {MEDIAN_ABS_F: float(np.median(np.abs(f))),
+            SATURATED: float(np.mean((phi < 0.01) | (phi > lam - 0.01))),
+            FLAT_STEPS: float(np.mean(np.abs(np.diff(phi)) < 1e-3)) if len(phi) > 1 else float("nan")}
+
+
+def truth_agreement(scores: np.ndarray, truth: np.ndarray, *, same_state_tol: float = 1e-3,
+                    scale: Sequence[float] = (), pairs: int = TRUTH_PAIRS, seed: int = 0) -> dict[str, float]:
+    """r_ψ's ``scores`` of images against their truth rows (n, 2): the pair agreement with the oracle's rule
+    (over up to ``pairs`` random pairs the rule decides; a tie ½) and, given the truth potential's
+    ``scale``, Spearman's ρ with λ·p(s) (λ does not change ranks). Empty with fewer than 2 images."""
+    from common.oracle import truth_mapping
+    from common.pbrs import truth_progress
+
+    n = len(scores)
+    if n < 2:
+        return {}
+    rng = np.random.default_rng(seed)
+    a, b = rng.integers(0, n, size=(2, pairs))
+    keep = a != b
+    rows = [(i, j, preference(truth_mapping(truth[i]), truth_mapping(truth[j]), same_state_tol=same_state_tol))
+            for i, j in zip(a[keep], b[keep])]
+    rows = [r for r in rows if r[2] != NO_PREFERENCE]
+    out = {}
+    if rows:
+        i, j, y = (np.asarray(c, np.int64) for c in zip(*rows))
+        out[TRUTH_AGREEMENT] = heldout_accuracy(scores, i, j, y)
+    if len(scale) == 2:
+        out[TRUTH_SPEARMAN] = spearman(scores, truth_progress(truth, scale))
+    return {k: v for k, v in out.items() if np.isfinite(v)}
+
+
 @torch.no_grad()
 def preference_scores(model: nn.Module, images: np.ndarray, device: str = "cpu", batch: int = 256) -> np.ndarray:
     """r_ψ(I) for each uint8 image (N, H, W, 3), in eval mode (BatchNorm of ResNet-18 uses its running
@@ -188,7 +243,7 @@ class PhiQuality:
     """The held-out images and their truth; ``score(model)`` the two metrics for one r_ψ."""
 
     def __init__(self, images: np.ndarray, steps: Sequence[int], truths: Sequence[Mapping[str, float]], *,
-                 same_state_tol: float = 1e-3, max_pairs: int = MAX_PAIRS, seed: int = 0):
+                 same_state_tol: float = 1e-3, max_pairs: int = MAX_PAIRS, seed: int = 0, lam: float = 0.9):
         if not (len(images) == len(steps) == len(truths)):
             raise ValueError(f"{len(images)} images, {len(steps)} steps and {len(truths)} truths")
         self.images = np.ascontiguousarray(images)
@@ -196,15 +251,17 @@ class PhiQuality:
         self.i, self.j, self.y = truth_pairs(truths, same_state_tol=same_state_tol, max_pairs=max_pairs, seed=seed)
         self.ceiling = spearman(truth_wins(truths, same_state_tol=same_state_tol), self.steps)   # ρ of the rule itself
         self.trajectory: ExpertTrajectory | None = None   # how it was made, when from the expert
+        self.lam = lam                                    # λ of Φ = λσ(r_ψ), for the saturation figures
 
     @classmethod
     def from_expert(cls, task, image_size: int, seed: int, *, shadows: bool = False,
                     same_state_tol: float = 1e-3, max_images: int = MAX_IMAGES,
-                    max_pairs: int = MAX_PAIRS) -> PhiQuality:
+                    max_pairs: int = MAX_PAIRS, lam: float = 0.9) -> PhiQuality:
         """``task``: a name or a ``TaskSpec`` (a run's, ``cfg.task_spec()``)."""
         traj = render_expert_trajectory(task, image_size, seed, shadows=shadows, max_images=max_images)
         task = getattr(task, "name", task)
-        q = cls(traj.images, traj.steps, traj.truths, same_state_tol=same_state_tol, max_pairs=max_pairs, seed=seed)
+        q = cls(traj.images, traj.steps, traj.truths, same_state_tol=same_state_tol, max_pairs=max_pairs, seed=seed,
+                lam=lam)
         q.trajectory = traj
         log.info("held-out expert trajectory for Φ quality: %s seed %d, %d env steps (%s), %d images of %d px, "
                  "%d labelled pairs; the oracle rule's own progress ρ (the ceiling) %.2f; rendered in %.2fs", task,
@@ -220,12 +277,14 @@ class PhiQuality:
         """The run's held-out trajectory: its task, image size and shadows, seed run.seed + 10,000
         (no actor's), the labeler's same-state tolerance for the truth."""
         return cls.from_expert(cfg.task_spec(), cfg.env.image_size, cfg.run.seed + HELDOUT_SEED_OFFSET,
-                               shadows=cfg.env.shadows, same_state_tol=cfg.labeler.same_state_tol)
+                               shadows=cfg.env.shadows, same_state_tol=cfg.labeler.same_state_tol,
+                               lam=cfg.potential.lam)
 
     def metrics(self, scores: Sequence[float] | np.ndarray) -> dict[str, float]:
-        """Both metrics for r_ψ's scores on the held-out images (NaN where undefined)."""
+        """Both metrics for r_ψ's scores on the held-out images (NaN where undefined), and its saturation."""
         return {SPEARMAN: spearman(scores, self.steps),                   # ρ(r_ψ, t) = ρ(Φ, t)
-                ACCURACY: heldout_accuracy(scores, self.i, self.j, self.y)}
+                ACCURACY: heldout_accuracy(scores, self.i, self.j, self.y),
+                **saturation(scores, self.lam)}
 
     def score(self, model: nn.Module | Callable[[np.ndarray], np.ndarray], device: str = "cpu") -> dict[str, float]:
         """Both metrics for a preference model r_ψ (an nn.Module, or any function images → scores)."""

@@ -182,14 +182,149 @@ def preference_accuracy(score0: torch.Tensor, score1: torch.Tensor, labels: torc
     return float((pred == labels[keep].long()).float().mean())
 
 
+class PreferenceEnsemble(nn.Module):
+    """r_ψ as an ensemble of members (RL-VLM-F and PEBBLE: 3), each trained on its own shuffled batches.
+
+    The reference combines its members as the mean of their activated outputs (RL-VLM-F
+    ``reward_model.r_hat``: the mean of the tanh outputs). Here a member's activated output is σ(f_i)
+    (``bounded_scores``), so the ensemble's σ(f) is their mean: ``forward`` returns f = logit(mean_i σ(f_i)),
+    and Φ = λσ(f) = λ·mean_i σ(f_i) (Eq. 5) everywhere a single model's f went. Members without a bounded
+    output (the ``mlp`` head) are combined as the mean of their f_i."""
+
+    def __init__(self, members: Sequence[nn.Module]):
+        super().__init__()
+        if len(members) < 2:
+            raise ValueError("an ensemble needs at least 2 members (1: use the member itself)")
+        self.members = nn.ModuleList(members)
+        self.bounded_scores = bool(getattr(members[0], "bounded_scores", False))
+        self.image_size = members[0].image_size
+
+    def member_scores(self, images: torch.Tensor) -> torch.Tensor:
+        """(members, B): each member's f_i."""
+        return torch.stack([m(images) for m in self.members])
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        f = self.member_scores(images)
+        if not self.bounded_scores:
+            return f.mean(0)
+        p = torch.sigmoid(f).mean(0).clamp(1e-7, 1 - 1e-7)     # mean_i σ(f_i), away from 0 and 1 in float32
+        return torch.log(p) - torch.log1p(-p)                   # logit: σ(forward) is the members' mean
+
+
+def members_of(model: nn.Module) -> list[nn.Module]:
+    """The models trained one by one: an ensemble's members, else the model itself."""
+    return list(model.members) if isinstance(model, PreferenceEnsemble) else [model]
+
+
 def build_preference_model(image_size: int, kernels: Sequence[int], channels: Sequence[int],
-                           strides: Sequence[int], model: str = "cnn", head: str = "reference") -> nn.Module:
-    """r_ψ as Table 2 specifies: the CNN (Meta-World) or ResNet-18 (Franka Kitchen)."""
-    if model == "resnet18":
-        return PreferenceResNet18(image_size)
-    if model == "cnn":
-        return PreferenceCNN(image_size, kernels, channels, strides, head)
-    raise ValueError(f"unknown preference model {model!r}; known: cnn, resnet18")
+                           strides: Sequence[int], model: str = "cnn", head: str = "reference",
+                           ensemble: int = 1) -> nn.Module:
+    """r_ψ as Table 2 specifies: the CNN (Meta-World) or ResNet-18 (Franka Kitchen); with ``ensemble`` > 1
+    that many independently initialised members (``PreferenceEnsemble``)."""
+    def one() -> nn.Module:
+        if model == "resnet18":
+            return PreferenceResNet18(image_size)
+        if model == "cnn":
+            return PreferenceCNN(image_size, kernels, channels, strides, head)
+        raise ValueError(f"unknown preference model {model!r}; known: cnn, resnet18")
+
+    if ensemble < 1:
+        raise ValueError(f"ensemble must be >= 1, got {ensemble}")
+    return one() if ensemble == 1 else PreferenceEnsemble([one() for _ in range(ensemble)])
+
+
+REGIMENS = ("reference", "fixed")
+
+
+def shift_images(images: np.ndarray, pad: int, rng: np.random.Generator) -> np.ndarray:
+    """Random shifts (DrQ's augmentation): each uint8 image (B, H, W, 3) padded by ``pad`` pixels with its
+    edge and cropped back to H × W at a random offset in [0, 2·pad]², independently per image."""
+    if pad <= 0:
+        return images
+    b, h, w, _ = images.shape
+    padded = np.pad(images, ((0, 0), (pad, pad), (pad, pad), (0, 0)), mode="edge")
+    dy, dx = rng.integers(0, 2 * pad + 1, size=(2, b))
+    out = np.empty_like(images)
+    for k in range(b):
+        out[k] = padded[k, dy[k]:dy[k] + h, dx[k]:dx[k] + w]
+    return out
+
+
+def fit_preferences(model: nn.Module, optimizer: torch.optim.Optimizer, images0: np.ndarray, images1: np.ndarray,
+                    labels: np.ndarray, *, regimen: str, batch_size: int, updates: int, max_epochs: int,
+                    stop_accuracy: float, loss: str, rng: np.random.Generator, device: str | torch.device = "cpu",
+                    shift: int = 0) -> dict[str, float]:
+    """Train r_ψ on the preference set 𝓓 = (σ⁰, σ¹, y) once (one label round), with Eq. 3 or 4; −1 labels
+    are left out. Every member of an ensemble draws its own minibatches; their losses are summed into one
+    step of one optimizer (RL-VLM-F ``train_reward``).
+
+    ``reference`` (RL-VLM-F / PEBBLE ``learn_reward``): up to ``max_epochs`` passes over the whole of 𝓓, each
+    a fresh permutation per member cut into minibatches of ``batch_size`` (the last one smaller), stopping
+    after a pass whose training accuracy (the members' mean, over the pass's minibatches) exceeds
+    ``stop_accuracy``. ``fixed``: ``updates`` minibatches (𝒩_r) drawn uniformly with replacement.
+    ``shift`` > 0: each training image randomly shifted by up to that many pixels (ours, off by default).
+
+    Returns the round's figures: ``potential/loss`` and ``potential/train_accuracy`` (over the last pass,
+    or every step of ``fixed``), ``potential/epochs`` (passes run) and ``potential/updates_in_round``."""
+    if regimen not in REGIMENS:
+        raise ValueError(f"unknown regimen {regimen!r}; one of {', '.join(REGIMENS)}")
+    valid = np.flatnonzero(np.asarray(labels) >= 0)
+    if len(valid) == 0:
+        return {}
+    members = members_of(model)
+    loss_fn = LOSSES[loss]
+
+    def step(batches: list[np.ndarray]) -> tuple[float, list[float]]:
+        total, accs = 0.0, []
+        for member, idx in zip(members, batches):
+            x0, x1 = images0[idx], images1[idx]
+            if shift:
+                x0, x1 = shift_images(x0, shift, rng), shift_images(x1, shift, rng)
+            y = torch.from_numpy(np.asarray(labels[idx], np.int64)).to(device)
+            s0 = member(torch.from_numpy(np.ascontiguousarray(x0)).to(device))     # r_ψ(σ⁰)
+            s1 = member(torch.from_numpy(np.ascontiguousarray(x1)).to(device))     # r_ψ(σ¹)
+            total = total + loss_fn(loss_scores(member, s0), loss_scores(member, s1), y)
+            accs.append(preference_accuracy(s0.detach(), s1.detach(), y))
+        optimizer.zero_grad(set_to_none=True)
+        total.backward()
+        optimizer.step()
+        return float(total.detach()) / len(members), accs
+
+    model.train()
+    losses: list[float] = []
+    accs: list[float] = []
+    epochs = steps = 0
+    try:
+        if regimen == "fixed":
+            n = min(batch_size, len(valid))
+            for _ in range(updates):
+                loss_value, a = step([rng.choice(valid, size=n, replace=len(valid) < batch_size) for _ in members])
+                losses.append(loss_value)
+                accs += a
+                steps += 1
+        else:
+            for _ in range(max_epochs):
+                perms = [rng.permutation(valid) for _ in members]
+                losses, accs, weights = [], [], []
+                for lo in range(0, len(valid), batch_size):
+                    batches = [perm[lo:lo + batch_size] for perm in perms]
+                    loss_value, a = step(batches)
+                    losses.append(loss_value)
+                    accs += a
+                    weights += [len(b) for b in batches]
+                    steps += 1
+                epochs += 1
+                # the pass's accuracy: every pair counted once per member
+                accuracy = float(np.average(np.nan_to_num(accs, nan=0.0), weights=weights))
+                if accuracy > stop_accuracy:
+                    break
+    finally:
+        model.eval()
+    out = {"potential/loss": float(np.mean(losses)), "potential/updates_in_round": float(steps),
+           "potential/train_accuracy": float(np.nanmean(accs))}
+    if regimen == "reference":
+        out["potential/epochs"], out["potential/train_accuracy"] = float(epochs), accuracy
+    return out
 
 
 class Potential:

@@ -63,6 +63,8 @@ class Transitions(NamedTuple):
     next_image: np.ndarray     # I(s') per row
     start_images: np.ndarray   # I(s) of each row that opens an episode, in order
     dense_reward: np.ndarray | None = None
+    next_truth: np.ndarray | None = None    # (n, 2) [obj_to_goal, grip_to_obj] of s': a truth potential's input
+    start_truth: np.ndarray | None = None   # the same for each start image
 
 
 class Batch(NamedTuple):
@@ -246,6 +248,7 @@ class ReplayBuffer:
         self.relabels = 0
         self._job: _Relabel | None = None
         self._fn: PotentialFn | None = None
+        self._on_truth = False    # Φ from each row's truth, not its image (``use_truth_potential``)
         self._rng = np.random.default_rng(seed)
         self.last_sampled = np.zeros(0, np.int64)   # the slots of the last sample
         self._committed = (0, 0)  # (insertions, current phi array) at the last commit
@@ -282,8 +285,14 @@ class ReplayBuffer:
         if self.folder is not None and self.inserted + n - self._committed[0] > self.slack:
             raise RuntimeError(f"{self.inserted - self._committed[0]} + {n} insertions since the last commit "
                                f"exceed the slack of {self.slack} slots: commit first")
-        phi_next = self._phi_of(self._fn, next_image, n)
-        phi_start = self._phi_of(self._fn, start_images, len(start_images))
+        if self._on_truth:        # pbrs-truth: Φ of each state from its truth row
+            if rows.next_truth is None or rows.start_truth is None:
+                raise ValueError("a truth potential needs each row's next_truth and start_truth")
+            phi_next = self._phi_of(self._fn, rows.next_truth, n)
+            phi_start = self._phi_of(self._fn, rows.start_truth, len(start_images))
+        else:
+            phi_next = self._phi_of(self._fn, next_image, n)
+            phi_start = self._phi_of(self._fn, start_images, len(start_images))
         job = self._job
         job_next = job_start = None
         if job is not None:
@@ -390,11 +399,22 @@ class ReplayBuffer:
             return np.zeros(n, np.float32)
         return np.asarray(fn(images), np.float32)
 
+    def use_truth_potential(self, fn: PotentialFn) -> None:
+        """``pbrs-truth``: Φ of every state is ``fn`` of its truth row (common/pbrs.py ``TruthPotential``),
+        fixed for the whole run — version 1 from the first transition on, never relabelled. A reopened
+        store made under it (version 1) takes ``fn`` back for the transitions still to come."""
+        if self._job is not None or self.version not in (0, 1) or (self.version == 0 and self.inserted):
+            raise ValueError(f"a truth potential fixes Φ from the first transition on; this replay already holds "
+                             f"{self.inserted} insertions under potential v{self.version}")
+        self._fn, self.version, self._on_truth = fn, 1, True
+
     # ---------------------------------------------------------------- relabel
     def begin_relabel(self, version: int, fn: PotentialFn) -> None:
         """Start recomputing Φ for every stored transition under potential ``version``, into the spare Φ array.
 
         A newer version replaces a relabel still in progress."""
+        if self._on_truth:
+            raise ValueError("this replay's Φ is the fixed truth potential: it is never relabelled")
         spare = 1 - self._phi_index
         if self.folder is not None and self._committed[1] == spare:
             raise RuntimeError("the last commit still names the spare Φ array: commit after a relabel completes")

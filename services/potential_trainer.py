@@ -130,9 +130,10 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
                 bus.publish(keys.potential(run), core.complete_round(request, reply))
                 rounds.write(request, reply, at)          # the round's pairs and answers, to TensorBoard
                 train_s = time.monotonic() - t1 - core.quality.get("potential/heldout_score_s", 0.0)
-                # Φ quality of this version (progress ρ, held-out accuracy) at the round's env step
+                # this version's training and quality (progress ρ, held-out accuracy, truth agreement), once,
+                # at the round's env step
                 bus.metrics(at, {"labels/round_env_step": float(at), "labels/round_wait_s": t1 - t0,
-                                 "potential/train_s": train_s, **core.quality})
+                                 "potential/train_s": train_s, **core.version_metrics()})
                 log.info("potential v%d at env step %d: %d labels, loss %.3f, train acc %.2f (label %.2fs, "
                          "train %.2fs)", core.version, at, core.dataset.count,
                          core.stats.get("potential/loss", float("nan")),

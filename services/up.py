@@ -354,7 +354,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     setup_logging("up")
     cfg = config_from_args(args)            # an invalid config exits 2 here, before anything starts
-    problem = _check_user_env(cfg)          # a user's own env: built and its hooks called once, here
+    problem = _check_user_env(cfg) or _measure_truth_scale(cfg)   # a user's env: built and its hooks called once
     if problem:
         print(f"error: {problem}", file=sys.stderr)
         return EXIT_CONFIG
@@ -396,6 +396,26 @@ def _check_user_env(cfg: Config) -> str | None:
         return str(e) if type(e).__name__ == "UserEnvError" else f"env.task={cfg.env.task}: {type(e).__name__}: {e}"
     if line:
         print(line, flush=True)
+    return None
+
+
+def _measure_truth_scale(cfg: Config) -> str | None:
+    """The truth potential's distances (``potential.truth_scale``), measured once here (5 seeded resets, no
+    rendering) and written into ``cfg``, so into the run's config.yaml: ``pbrs-truth``'s learner needs them,
+    and a labelled method's trainer compares r_ψ with that potential. Nothing to do for other runs, when
+    given, or for a task with no truth; the problem (an env that cannot be built), or None."""
+    p = cfg.potential
+    if p.truth_scale or not cfg.has_truth or not (cfg.uses_labels or cfg.method.potential_scale == "truth"):
+        return None
+    from common.envs import measure_truth_scale
+
+    try:
+        p.truth_scale = measure_truth_scale(cfg.task_spec(), cfg.run.seed)
+    except Exception as e:  # noqa: BLE001 — a user's env may raise anything; the run must not start
+        return f"env.task={cfg.env.task}: measuring the truth potential's scale: {type(e).__name__}: {e}"
+    if cfg.method.potential_scale == "truth":
+        print(f"truth potential: Φ = {p.lam}·p(s), progress 0 at obj_to_goal {p.truth_scale[0]:.3g}, "
+              f"grip_to_obj {p.truth_scale[1]:.3g} (mean distances at 5 seeded resets)", flush=True)
     return None
 
 
@@ -452,7 +472,8 @@ class Launcher:
         self._write_pids()
         envs = f" × {cfg.actors.envs_per_actor} envs" if cfg.actors.envs_per_actor > 1 else ""
         print(f"run {cfg.run.name}: {cfg.run.method} on {cfg.env.task}, {cfg.actors.count} actors{envs}, {cfg.run.steps} env "
-              f"steps, {cfg.env.image_size}px, labeler {labeler_summary(cfg.labeler)}\n"
+              f"steps, {cfg.env.image_size}px, "
+              + (f"labeler {labeler_summary(cfg.labeler)}" if cfg.uses_labels else "no labeler") + "\n"
               f"  folder {run_dir}   logs {run_dir / 'logs'}   router {', '.join(cfg.zenoh.router_listen)}"
               + (f"   credentials {cfg.zenoh.credentials}"
                  f"{' + access control' if cfg.zenoh.access_control else ''}" if cfg.zenoh.credentials else ""),

@@ -34,6 +34,7 @@ from common.cores.evaluator import next_eval_step
 from common.delivery import FirstDelivery, SeqSet
 from common.messages import Credit, TransitionChunk, Weights
 from common.methods import potential_scale
+from common.pbrs import TruthPotential
 from common.preference import Potential, build_preference_model
 from common.provenance import Pins, chunk_problem
 from common.replay import ReplayBuffer, store_settings
@@ -48,7 +49,7 @@ log = logging.getLogger("learner")
 def preference_model(cfg: Config) -> torch.nn.Module:
     """r_ψ as this run's config builds it (untrained)."""
     p = cfg.potential
-    return build_preference_model(cfg.env.image_size, p.kernels, p.channels, p.strides, p.model, p.head)
+    return build_preference_model(cfg.env.image_size, p.kernels, p.channels, p.strides, p.model, p.head, p.ensemble)
 
 
 def potential_from_weights(w: Weights, cfg: Config, device: str) -> Potential:
@@ -106,6 +107,11 @@ class LearnerCore:
         self.relabel_started = 0.0
         self.ckpt: Path = cfg.run_dir() / "checkpoints" / "learner.pt"
         self.next_checkpoint = cfg.run.checkpoint_every_steps
+        if cfg.method.potential_scale == "truth":    # pbrs-truth: Φ = λ·p(truth), fixed (version 1), no r_ψ
+            if len(cfg.potential.truth_scale) != 2:
+                raise ValueError("run.method=pbrs-truth needs potential.truth_scale [D_obj, D_grip] (the launcher "
+                                 "measures it before any service starts: common.envs.measure_truth_scale)")
+            self.buffer.use_truth_potential(TruthPotential(cfg.potential.lam, cfg.potential.truth_scale))
         self.resumed = self._restore()
         # a resumed learner hands out the snapshot at its checkpoint's step again (the evaluator skips repeats)
         self.next_eval: int | None = next_eval_step(self.env_steps, cfg.eval.every_steps, cfg.run.steps)
@@ -151,7 +157,8 @@ class LearnerCore:
         for stream, seq, floor, _ in self.pending:
             taken.setdefault(stream, SeqSet()).add(seq, floor)
         self.delivery.restore(taken)
-        if self.buffer.version > 0:     # Φ for the transitions still to come: the stored version's potential
+        if self.buffer.version > 0 and not self.cfg.method.potential_scale == "truth":
+            # Φ for the transitions still to come: the stored version's potential
             p = torch.load(self._potential_file(self.buffer.version), map_location=self.device, weights_only=True)
             self.buffer.restore_potential(p["version"], potential_from_state(p["state_dict"], self.cfg, self.device))
         self.restored_size, self._restored_episodes = self.buffer.size, self.buffer.next_episode_id
@@ -400,7 +407,19 @@ class LearnerCore:
                   "replay/commits": float(self.commits[False] + self.commits[True]),
                   "replay/commit_ms": self._commit_ms(False), "replay/checkpoint_commit_ms": self._commit_ms(True)}
         values.update({f"sac/{k}": float(v) for k, v in info.items()})
+        values.update(self.shaping_figures())
         return {k: v for k, v in values.items() if v == v}     # NaN: not measured
+
+    def shaping_figures(self) -> dict[str, float]:
+        """PBRS on the last batch SAC trained on: mean Φ(s'), mean |F| with F = γΦ(s') − Φ(s) (Eq. 1), and
+        the share of its transitions whose |F| < 1e-3 (a flat Φ shapes nothing there). Empty otherwise."""
+        idx = self.buffer.last_sampled
+        if self.buffer.reward_mode != "pbrs" or len(idx) == 0 or self.buffer.version == 0:
+            return {}
+        phi_s, phi_next = self.buffer.potentials(idx)
+        f = np.abs(self.cfg.sac.gamma * phi_next - phi_s)
+        return {"shaping/phi_mean": float(phi_next.mean()), "shaping/abs_f_mean": float(f.mean()),
+                "shaping/flat_share": float((f < 1e-3).mean())}
 
     def _commit_ms(self, durable: bool) -> float:
         """Mean time of a plain commit, or of a durable one (at checkpoints); NaN before the first."""

@@ -29,8 +29,8 @@ from common.config import Config
 from common.delivery import FirstDelivery
 from common.messages import Credit, LabelReply, LabelRequest, MessageRejected, TransitionChunk, Weights
 from common.oracle import preference, truth_mapping
-from common.phi_quality import ACCURACY, SPEARMAN, PhiQuality
-from common.preference import LOSSES, build_preference_model, loss_scores, preference_accuracy
+from common.phi_quality import ACCURACY, SPEARMAN, TRUTH_IMAGES, PhiQuality, preference_scores, truth_agreement
+from common.preference import build_preference_model, fit_preferences, preference_accuracy
 from common.provenance import Pins, chunk_problem
 from common.replay import PreferenceDataset, Reservoir
 from common.runtime import save_atomic
@@ -48,9 +48,9 @@ class TrainerCore:
         p = cfg.potential
         size = cfg.env.image_size
         self.device = cfg.resolved_device()
-        self.model = build_preference_model(size, p.kernels, p.channels, p.strides, p.model, p.head).to(self.device)   # r_ψ
-        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=p.lr)
-        self.loss_fn = LOSSES[p.loss]
+        self.model = build_preference_model(size, p.kernels, p.channels, p.strides, p.model, p.head,
+                                            p.ensemble).to(self.device)   # r_ψ (an ensemble of p.ensemble)
+        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=p.lr)   # one Adam over every member
         self.reservoir = Reservoir(p.reservoir_size, (size, size, 3), cfg.run.seed + 17)
         self.rng = np.random.default_rng(cfg.run.seed + 29)
         run_dir = cfg.run_dir()
@@ -71,7 +71,7 @@ class TrainerCore:
         # for them (not the labeler's own figure): among decisive labels y ∈ {0, 1} of pairs whose truth
         # has a preference (common/oracle.py ``preference``), the fraction that agrees with it
         self.truth_agree, self.truth_decisive = 0, 0
-        self.stats: dict[str, float] = {}
+        self.stats: dict[str, float] = {}    # the latest round's figures (r_ψ's training, new-pairs accuracy)
         self.label_counts = {0: 0, 1: 0, -1: 0, "none": 0}   # "none": the answer held no label
         self.phi_quality = phi_quality     # the held-out expert trajectory r_ψ is scored on; None: not scored
         self.quality: dict[str, float] = {}   # the latest version's Φ-quality metrics (and the scoring time)
@@ -198,48 +198,44 @@ class TrainerCore:
                 self.truth_agree += int(y == truth)
 
     def score_quality(self) -> dict[str, float]:
-        """Score the current r_ψ on the held-out expert trajectory: ρ(Φ, progress) and the held-out
-        preference accuracy, into ``quality`` (a value that is undefined — e.g. ρ of a constant r_ψ — is
-        left out rather than reported as NaN). Empty without a held-out trajectory. Not in ``report``: the
-        shell reports each version's quality once, at the env step of the round that made it, so that a
-        curve of ρ has one point per version, not a staircase of repeats."""
-        if self.phi_quality is None:
-            return {}
+        """Score the current r_ψ: on the held-out expert trajectory (ρ(Φ, progress), the held-out preference
+        accuracy, Φ's saturation) and against the truth potential on up to ``TRUTH_IMAGES`` images of 𝓘
+        (``truth_agreement``), into ``quality`` (a value that is undefined — e.g. ρ of a constant r_ψ — is
+        left out rather than reported as NaN). Not in ``report``: the shell reports each version's quality
+        once, at the env step of the round that made it, so that a curve of ρ has one point per version,
+        not a staircase of repeats."""
         t0 = time.perf_counter()
-        values = self.phi_quality.score(self.model, self.device)       # r_ψ on each held-out image
+        values: dict[str, float] = {}
+        if self.phi_quality is not None:
+            values.update(self.phi_quality.score(self.model, self.device))       # r_ψ on each held-out image
+        if self.cfg.has_truth and self.reservoir.size >= 2:
+            n = self.reservoir.size
+            pick = np.random.default_rng(self.version).choice(n, size=min(n, TRUTH_IMAGES), replace=False)
+            scores = preference_scores(self.model, self.reservoir.images[pick], self.device)
+            values.update(truth_agreement(scores, self.reservoir.truth[pick], seed=self.version,
+                                          same_state_tol=self.cfg.labeler.same_state_tol,
+                                          scale=self.cfg.potential.truth_scale))
+        values = {k: v for k, v in values.items() if math.isfinite(v)}
+        self.quality = {}
+        if not values and self.phi_quality is None:
+            return {}
         elapsed = time.perf_counter() - t0
-        for key in (SPEARMAN, ACCURACY):
-            if not math.isfinite(values[key]):
-                del values[key]
         self.quality = {**values, "potential/heldout_score_s": elapsed}
-        log.info("r_ψ v%d on the held-out expert trajectory: progress ρ %s, held-out accuracy %s (%.3fs)",
-                 self.version, _fmt(values.get(SPEARMAN)), _fmt(values.get(ACCURACY)), elapsed)
+        log.info("r_ψ v%d: held-out progress ρ %s, held-out accuracy %s; against the truth on 𝓘: pair agreement "
+                 "%s, ρ %s (%.3fs)", self.version, _fmt(values.get(SPEARMAN)), _fmt(values.get(ACCURACY)),
+                 _fmt(values.get("potential/truth_pair_agreement")), _fmt(values.get("potential/truth_spearman")),
+                 elapsed)
         return self.quality
 
     def train(self) -> None:
-        """𝒩_r minibatch steps on 𝓓 (Eq. 3 or 4); −1 labels are excluded by the loss."""
+        """Train r_ψ on the whole of 𝓓 for this round (Eq. 3 or 4), as ``potential.regimen`` says
+        (common/preference.py ``fit_preferences``); −1 labels are excluded by the loss."""
         i0, i1, y = self.dataset.arrays()
-        valid = np.flatnonzero(y >= 0)
-        if len(valid) == 0:
-            return
         p = self.cfg.potential
-        self.model.train()
-        losses, accs = [], []
-        for _ in range(p.updates_per_round):
-            idx = self.rng.choice(valid, size=min(p.batch_size, len(valid)), replace=len(valid) < p.batch_size)
-            x0 = torch.from_numpy(i0[idx]).to(self.device)
-            x1 = torch.from_numpy(i1[idx]).to(self.device)
-            labels = torch.from_numpy(y[idx].astype(np.int64)).to(self.device)
-            s0, s1 = self.model(x0), self.model(x1)     # r_ψ(σ⁰), r_ψ(σ¹)
-            loss = self.loss_fn(loss_scores(self.model, s0), loss_scores(self.model, s1), labels)
-            self.optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            self.optimizer.step()
-            losses.append(loss.detach())
-            accs.append(preference_accuracy(s0.detach(), s1.detach(), labels))
-        self.model.eval()
-        self.stats["potential/loss"] = float(torch.stack(losses).mean())
-        self.stats["potential/train_accuracy"] = float(np.nanmean(accs))
+        self.stats.update(fit_preferences(
+            self.model, self.optimizer, i0, i1, y, regimen=p.regimen, batch_size=p.batch_size,
+            updates=p.updates_per_round, max_epochs=p.max_epochs, stop_accuracy=p.stop_accuracy, loss=p.loss,
+            rng=self.rng, device=self.device, shift=p.augment_shift))
 
     def _make_weights(self) -> None:
         self.weights = Weights(kind="potential", version=self.version, env_steps=self.env_steps,
@@ -254,8 +250,12 @@ class TrainerCore:
                 "labels/no_preference": float(c[-1]), "labels/no_label": float(c["none"]),
                 "potential/reservoir": float(self.reservoir.size), "potential/images_seen": float(self.reservoir.seen),
                 "potential/refused_chunks": float(self.refused),
-                **({"labels/truth_agreement": self.truth_agree / self.truth_decisive} if self.truth_decisive else {}),
-                **self.stats}
+                **({"labels/truth_agreement": self.truth_agree / self.truth_decisive} if self.truth_decisive else {})}
+
+    def version_metrics(self) -> dict[str, float]:
+        """What the shell reports once per potential version, at its round's env step: r_ψ's training on
+        the round (loss, accuracy, epochs), its accuracy on the round's new pairs, and its quality."""
+        return {**self.stats, **self.quality}
 
 
 def _fmt(value: float | None) -> str:
