@@ -1,4 +1,4 @@
-"""The four methods of the paper, in one table: everything any service needs to know about a method.
+"""The four methods of the paper and a fifth of ours, in one table: everything any service needs to know about a method.
 
   sparse    the goal reward r only (Table 3: 1M replay)
   dense     the environment's hand-designed reward (Meta-World's own; Kitchen: −distances)

@@ -420,7 +420,7 @@ def aggregate(experiment_dir: Path, grid_step: int | None = None, snap: float = 
         alignment=ALIGNMENT.format(grid=grid_text, snap=snap, thr=SUCCESS_THRESHOLD, ci=ci * 100, reps=f"{reps:,}"))
 
 
-METHOD_ORDER = ("sparse", "dense", "rl-vlm-f", "vlm-pbrs")
+METHOD_ORDER = ("sparse", "dense", "rl-vlm-f", "vlm-pbrs", "pbrs-truth")
 
 
 def method_rank(method: str) -> int:

@@ -33,7 +33,8 @@ from experiments.aggregate import (DEFAULT_REPS, DEFAULT_SNAP, METHOD_ORDER, RET
                                    SUCCESS_THRESHOLD, Aggregate, aggregate)
 
 # One colour per method in every figure (the paper draws VLM-PBRS in green); other methods take the rest.
-METHOD_COLORS = {"sparse": "#1f77b4", "dense": "#ff7f0e", "rl-vlm-f": "#d62728", "vlm-pbrs": "#2ca02c"}
+METHOD_COLORS = {"sparse": "#1f77b4", "dense": "#ff7f0e", "rl-vlm-f": "#d62728", "vlm-pbrs": "#2ca02c",
+                 "pbrs-truth": "#000000"}       # the truth potential's upper bound: black
 _SPARE_COLORS = ("#9467bd", "#8c564b", "#e377c2", "#7f7f7f", "#bcbd22", "#17becf")
 _LINESTYLES = ("-", "--", ":", "-.")
 assert tuple(METHOD_COLORS) == METHOD_ORDER
@@ -42,7 +43,7 @@ FIGURES = ("curves_return", "curves_success", "iqm")
 
 
 def method_color(method: str, methods: list[str]) -> str:
-    """The method's colour: fixed for the paper's four, the spare ones in order of the others' names."""
+    """The method's colour: fixed for the paper's four and pbrs-truth, the spare ones in order of the others' names."""
     if method in METHOD_COLORS:
         return METHOD_COLORS[method]
     others = sorted(m for m in set(methods) if m not in METHOD_COLORS)

@@ -123,8 +123,8 @@ def test_preference_scores_are_the_models_output_in_eval_mode():
 SEEDS = range(8)
 
 
-def _cfg(runs_dir, seed=0):
-    return load_config("smoke", overrides=[f"run.runs_dir={runs_dir}", "run.name=core", f"run.seed={seed}"])
+def _cfg(runs_dir, seed=0, *overrides):
+    return load_config("smoke", overrides=[f"run.runs_dir={runs_dir}", "run.name=core", f"run.seed={seed}", *overrides])
 
 
 def _rollout_chunks(cfg, n_expert=3, n_random=1, steps=80):
@@ -267,3 +267,34 @@ def test_new_pairs_accuracy_is_r_psi_on_the_rounds_labels_before_training_on_the
     assert core.stats[NEW_PAIRS] == pytest.approx(1 / 5)
     core.score_new_pairs(request, np.full(6, -1, np.int8))               # no decisive label: left out, not NaN
     assert NEW_PAIRS not in core.stats and NEW_PAIRS not in core.report()
+
+
+def test_r_psi_is_compared_with_the_truth_potential_on_the_reservoir_once_per_version(tmp_path):
+    """potential/truth_pair_agreement and potential/truth_spearman: r_ψ on 𝓘's images against their truth."""
+    from common.phi_quality import TRUTH_AGREEMENT, TRUTH_SPEARMAN
+
+    core = TrainerCore(_cfg(tmp_path, 0, "potential.truth_scale=[1.0, 1.0]"), "test")
+    size = core.cfg.env.image_size
+    obj = np.linspace(0.9, 0.1, 40)                       # the object nearer its goal in each later image
+    images = np.broadcast_to((255 * (1 - obj)).astype(np.uint8)[:, None, None, None], (40, size, size, 3)).copy()
+    core.reservoir.offer(images, np.stack([obj, np.full(40, 0.3)], axis=1).astype(np.float32))
+    core.model = _Brightness(+1.0)                        # brighter = nearer the goal: the truth's order
+    values = core.score_quality()
+    assert values[TRUTH_AGREEMENT] == 1.0 and values[TRUTH_SPEARMAN] == pytest.approx(1.0)
+    core.model = _Brightness(-1.0)
+    values = core.score_quality()
+    assert values[TRUTH_AGREEMENT] == 0.0 and values[TRUTH_SPEARMAN] == pytest.approx(-1.0)
+    assert TRUTH_AGREEMENT not in core.report() and TRUTH_AGREEMENT in core.version_metrics()
+    no_scale = TrainerCore(_cfg(tmp_path / "b", 0), "test")      # no scale: the pair agreement only
+    no_scale.reservoir.offer(images, np.stack([obj, np.full(40, 0.3)], axis=1).astype(np.float32))
+    no_scale.model = _Brightness(+1.0)
+    assert set(no_scale.score_quality()) == {TRUTH_AGREEMENT, "potential/heldout_score_s"}
+
+
+def test_saturation_counts_flat_and_saturated_steps():
+    from common.phi_quality import FLAT_STEPS, MEDIAN_ABS_F, SATURATED, saturation
+
+    f = np.array([-20.0, -19.0, 0.0, 0.5, 30.0])          # Φ = 0.9σ(f): ≈0, ≈0, 0.45, 0.56, ≈0.9
+    s = saturation(f, 0.9)
+    assert s[MEDIAN_ABS_F] == 19.0 and s[SATURATED] == pytest.approx(3 / 5)
+    assert s[FLAT_STEPS] == pytest.approx(1 / 4)          # only −20 → −19 changes Φ by < 1e-3

@@ -164,3 +164,107 @@ def test_potential_on_cuda_streams_the_same_phi():
     pot = Potential(net, lam=0.9, device="cuda", batch=8, chunk=3)
     for sl in (slice(0, 10), slice(2, 9), slice(0, 1)):
         np.testing.assert_allclose(pot(images[sl]), ref[sl], rtol=1e-3, atol=1e-4)
+
+
+# ----------------------------------------------------------------------------- the training regimen
+class _Brightness(torch.nn.Module):
+    """f = w · mean pixel: one weight, starting at 0 (every pair a tie: predicted "image 1")."""
+
+    def __init__(self):
+        super().__init__()
+        self.w = torch.nn.Parameter(torch.zeros(()))
+
+    def forward(self, images):
+        return self.w * images.float().mean(dim=(1, 2, 3)) / 255.0
+
+
+def _brightness_pairs(n, rng):
+    dark = rng.integers(0, 100, (n, 4, 4, 3), dtype=np.uint8)
+    bright = rng.integers(150, 255, (n, 4, 4, 3), dtype=np.uint8)
+    return dark, bright, np.ones(n, np.int8)            # image 2 is always the better one
+
+
+def _fit(model, i0, i1, y, **kw):
+    from common.preference import fit_preferences
+
+    opt = torch.optim.SGD(model.parameters(), lr=50.0)
+    args = dict(regimen="reference", batch_size=8, updates=5, max_epochs=10, stop_accuracy=0.97, loss="ce",
+                rng=np.random.default_rng(0))
+    return fit_preferences(model, opt, i0, i1, y, **{**args, **kw})
+
+
+def test_reference_regimen_stops_after_the_first_pass_above_the_accuracy_threshold():
+    """32 pairs in 4 minibatches: on pass 1 the first minibatch is all ties (w = 0: scored wrong), the other
+    three right after its step, so the pass's accuracy is ¾ — below 0.97; pass 2 is all right: it stops."""
+    i0, i1, y = _brightness_pairs(32, np.random.default_rng(1))
+    stats = _fit(_Brightness(), i0, i1, y)
+    assert stats["potential/epochs"] == 2 and stats["potential/updates_in_round"] == 8
+    assert stats["potential/train_accuracy"] == 1.0
+    stats = _fit(_Brightness(), i0, i1, y, stop_accuracy=0.7)          # ¾ already passes 0.7: one pass
+    assert stats["potential/epochs"] == 1 and stats["potential/train_accuracy"] == 0.75
+    stats = _fit(_Brightness(), i0, i1, y, max_epochs=1, stop_accuracy=0.99)
+    assert stats["potential/epochs"] == 1
+
+
+def test_reference_regimen_runs_every_pass_when_the_labels_cannot_be_fit():
+    i0, i1, _ = _brightness_pairs(32, np.random.default_rng(1))
+    y = np.random.default_rng(2).integers(0, 2, 32).astype(np.int8)     # a coin: no w fits them above 0.97
+    stats = _fit(_Brightness(), i0, i1, y, max_epochs=6)
+    assert stats["potential/epochs"] == 6 and stats["potential/updates_in_round"] == 24
+    y[:5] = -1                                                          # no-preference pairs are left out
+    stats = _fit(_Brightness(), i0, i1, y, max_epochs=1)
+    assert stats["potential/updates_in_round"] == 4                     # 27 pairs in minibatches of 8
+
+
+def test_fixed_regimen_takes_its_n_r_updates_and_an_ensemble_member_each_its_own_batches():
+    from common.preference import PreferenceEnsemble
+
+    i0, i1, y = _brightness_pairs(32, np.random.default_rng(1))
+    stats = _fit(_Brightness(), i0, i1, y, regimen="fixed", updates=7)
+    assert stats["potential/updates_in_round"] == 7 and "potential/epochs" not in stats
+    members = [_Brightness(), _Brightness()]
+    seen = []
+    for m in members:
+        m.register_forward_hook(lambda mod, inp, out: seen.append((id(mod), inp[0].sum().item())))
+    ens = PreferenceEnsemble.__new__(PreferenceEnsemble)
+    torch.nn.Module.__init__(ens)
+    ens.members, ens.bounded_scores = torch.nn.ModuleList(members), False
+    _fit(ens, i0, i1, y, max_epochs=1)
+    first = [s for mid, s in seen if mid == id(members[0])]
+    second = [s for mid, s in seen if mid == id(members[1])]
+    assert len(first) == len(second) == 8 and first != second          # 4 minibatches × 2 images, other draws
+    with pytest.raises(ValueError, match="unknown regimen"):
+        _fit(_Brightness(), i0, i1, y, regimen="adaptive")
+
+
+def test_an_ensembles_potential_is_lambda_times_the_mean_of_its_members_sigmoids():
+    from common.preference import Potential, PreferenceEnsemble, build_preference_model
+
+    torch.manual_seed(0)
+    ens = build_preference_model(48, [5, 3, 3, 3], [4, 4, 4, 4], [3, 2, 2, 2], ensemble=3)
+    assert isinstance(ens, PreferenceEnsemble) and len(ens.members) == 3 and ens.bounded_scores
+    with torch.no_grad():                 # members far apart, so the combination is visible
+        for k, m in enumerate(ens.members):
+            m.head[1].bias.fill_(2.0 * k - 2.0)
+    images = np.random.default_rng(0).integers(0, 255, (5, 48, 48, 3), dtype=np.uint8)
+    x = torch.from_numpy(images)
+    with torch.no_grad():
+        member_sigmoids = torch.stack([torch.sigmoid(m(x)) for m in ens.members]).mean(0)
+        np.testing.assert_allclose(torch.sigmoid(ens(x)).numpy(), member_sigmoids.numpy(), rtol=1e-5)
+    np.testing.assert_allclose(Potential(ens, lam=0.9)(images), 0.9 * member_sigmoids.numpy(), rtol=1e-5)
+    assert not isinstance(build_preference_model(48, [5, 3, 3, 3], [4, 4, 4, 4], [3, 2, 2, 2]), PreferenceEnsemble)
+    with pytest.raises(ValueError, match="ensemble must be >= 1"):
+        build_preference_model(48, [5, 3, 3, 3], [4, 4, 4, 4], [3, 2, 2, 2], ensemble=0)
+
+
+def test_random_shifts_move_each_image_by_at_most_pad_pixels():
+    from common.preference import shift_images
+
+    img = np.zeros((64, 16, 16, 3), np.uint8)
+    img[:, 8, 8] = 255                                        # one bright pixel in the middle
+    out = shift_images(img, 2, np.random.default_rng(0))
+    assert out.shape == img.shape and out.dtype == np.uint8
+    where = np.argwhere(out[..., 0] == 255)
+    assert len(where) == 64 and np.abs(where[:, 1:] - 8).max() <= 2
+    assert len({(r, c) for _, r, c in where}) > 10             # independent offsets per image
+    assert shift_images(img, 0, np.random.default_rng(0)) is img
