@@ -18,7 +18,7 @@ PROFILE_ARG := $(if $(PROFILE),--profile $(PROFILE)) $(if $(DRY_RUN),--dry-run)
 
 export MUJOCO_GL ?= egl
 
-.PHONY: tasks tasks-check up down router credentials test test-fast smoke experiment plot label-study show-labels bench bench-system bench-learner bench-relabel bench-labeler labeler install clean
+.PHONY: tasks tasks-check up down router credentials test test-fast smoke experiment plot keep label-study show-labels bench bench-system bench-learner bench-relabel bench-labeler labeler install clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -59,6 +59,11 @@ experiment: $(STAMP)
 
 plot: $(STAMP)
 	$(PY) -m experiments.report runs/$(EXP)
+
+# Keep an experiment's ended cells (their cell.json, summary.json, metrics.csv, config.yaml) in results/<EXP>/,
+# to commit: its figures then rebuild from a clone with `python -m experiments.report results/<EXP>`
+keep: $(STAMP)
+	$(PY) -m experiments.keep runs/$(EXP)
 
 # Every task: family, goal text (or "needs env.goal"), its oracle rule and whether it passed the expert check.
 tasks: $(STAMP)

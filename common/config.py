@@ -264,6 +264,11 @@ class PotentialSettings(_Section):
     # ours, off by default (the reference has no augmentation): random shifts of up to this many pixels
     # of every training image (DrQ-style; common/preference.py shift_images)
     augment_shift: int = Field(0, ge=0)
+    # what the Bradley–Terry loss compares (Eq. 3): sigmoid, σ(f) of the bounded output (our reading of Table
+    # 2's "output activation: sigmoid", as RL-VLM-F's tanh); logit, f itself (σ only in Φ = λσ(f))
+    loss_on: Literal["sigmoid", "logit"] = "sigmoid"
+    # ours, beyond the paper: Φ = λσ((f − μ)/s) with μ, s of f over the images the run has seen, set each round
+    standardize: bool = False
     reservoir_size: int = Field(20_000, ge=2)     # image buffer 𝓘, uniform over all seen images
     torch_threads: int = Field(1, ge=1)
     # (D_obj, D_grip): the distances at which the truth potential's progress is 0 (common/pbrs.py

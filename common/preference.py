@@ -211,16 +211,55 @@ class PreferenceEnsemble(nn.Module):
         return torch.log(p) - torch.log1p(-p)                   # logit: σ(forward) is the members' mean
 
 
+class Standardized(nn.Module):
+    """Ours, beyond the paper (``potential.standardize``): r_ψ's score standardised by the statistics of the
+    images the run has seen, f' = (f − μ) / s, so that Φ = λσ(f') keeps f's order but does not saturate as
+    f grows over the rounds (Φ within 0.01 of 0 or λ on most of a trajectory shapes nothing there). μ and s
+    are buffers, set after each round's training from the trainer's reservoir (``calibrate``), and travel
+    with the weights to the learner. Training sees the inner model's f; only Φ (and its ranks: none) change."""
+
+    def __init__(self, inner: nn.Module):
+        super().__init__()
+        self.inner = inner
+        self.register_buffer("mu", torch.zeros(()))
+        self.register_buffer("sd", torch.ones(()))
+        self.bounded_scores = getattr(inner, "bounded_scores", False)
+        self.image_size = inner.image_size
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        return (self.inner(images) - self.mu) / self.sd
+
+
+@torch.no_grad()
+def calibrate(model: nn.Module, images: np.ndarray, batch: int = 256) -> dict[str, float]:
+    """Set a ``Standardized`` r_ψ's μ and s from its inner scores on ``images`` (uint8, N×H×W×3); nothing for
+    another model. The statistics set, or {}."""
+    if not isinstance(model, Standardized) or len(images) < 2:
+        return {}
+    device = model.mu.device
+    was_training = model.training
+    model.eval()
+    f = torch.cat([model.inner(torch.from_numpy(np.ascontiguousarray(images[k:k + batch])).to(device))
+                   for k in range(0, len(images), batch)])
+    model.train(was_training)
+    model.mu.fill_(float(f.mean()))
+    model.sd.fill_(max(float(f.std()), 1e-3))
+    return {"potential/standardize_mu": float(model.mu), "potential/standardize_sd": float(model.sd)}
+
+
 def members_of(model: nn.Module) -> list[nn.Module]:
     """The models trained one by one: an ensemble's members, else the model itself."""
+    if isinstance(model, Standardized):
+        return members_of(model.inner)
     return list(model.members) if isinstance(model, PreferenceEnsemble) else [model]
 
 
 def build_preference_model(image_size: int, kernels: Sequence[int], channels: Sequence[int],
                            strides: Sequence[int], model: str = "cnn", head: str = "reference",
-                           ensemble: int = 1) -> nn.Module:
+                           ensemble: int = 1, standardize: bool = False) -> nn.Module:
     """r_ψ as Table 2 specifies: the CNN (Meta-World) or ResNet-18 (Franka Kitchen); with ``ensemble`` > 1
-    that many independently initialised members (``PreferenceEnsemble``)."""
+    that many independently initialised members (``PreferenceEnsemble``); ``standardize``: wrapped in
+    ``Standardized`` (ours)."""
     def one() -> nn.Module:
         if model == "resnet18":
             return PreferenceResNet18(image_size)
@@ -230,7 +269,8 @@ def build_preference_model(image_size: int, kernels: Sequence[int], channels: Se
 
     if ensemble < 1:
         raise ValueError(f"ensemble must be >= 1, got {ensemble}")
-    return one() if ensemble == 1 else PreferenceEnsemble([one() for _ in range(ensemble)])
+    net = one() if ensemble == 1 else PreferenceEnsemble([one() for _ in range(ensemble)])
+    return Standardized(net) if standardize else net
 
 
 REGIMENS = ("reference", "fixed")
@@ -253,7 +293,7 @@ def shift_images(images: np.ndarray, pad: int, rng: np.random.Generator) -> np.n
 def fit_preferences(model: nn.Module, optimizer: torch.optim.Optimizer, images0: np.ndarray, images1: np.ndarray,
                     labels: np.ndarray, *, regimen: str, batch_size: int, updates: int, max_epochs: int,
                     stop_accuracy: float, loss: str, rng: np.random.Generator, device: str | torch.device = "cpu",
-                    shift: int = 0) -> dict[str, float]:
+                    shift: int = 0, loss_on: str = "sigmoid") -> dict[str, float]:
     """Train r_ψ on the preference set 𝓓 = (σ⁰, σ¹, y) once (one label round), with Eq. 3 or 4; −1 labels
     are left out. Every member of an ensemble draws its own minibatches; their losses are summed into one
     step of one optimizer (RL-VLM-F ``train_reward``).
@@ -263,11 +303,16 @@ def fit_preferences(model: nn.Module, optimizer: torch.optim.Optimizer, images0:
     after a pass whose training accuracy (the members' mean, over the pass's minibatches) exceeds
     ``stop_accuracy``. ``fixed``: ``updates`` minibatches (𝒩_r) drawn uniformly with replacement.
     ``shift`` > 0: each training image randomly shifted by up to that many pixels (ours, off by default).
+    ``loss_on``: what Eq. 3/4 compare — ``sigmoid``, σ(f) for a model with the bounded output (our reading of
+    Table 2, ``PreferenceCNN``), or ``logit``, f itself (Bradley–Terry on r_ψ as Sec. 3.3 writes it; σ only
+    in Φ = λσ(f)).
 
     Returns the round's figures: ``potential/loss`` and ``potential/train_accuracy`` (over the last pass,
     or every step of ``fixed``), ``potential/epochs`` (passes run) and ``potential/updates_in_round``."""
     if regimen not in REGIMENS:
         raise ValueError(f"unknown regimen {regimen!r}; one of {', '.join(REGIMENS)}")
+    if loss_on not in ("sigmoid", "logit"):
+        raise ValueError(f"loss_on must be sigmoid or logit, got {loss_on!r}")
     valid = np.flatnonzero(np.asarray(labels) >= 0)
     if len(valid) == 0:
         return {}
@@ -283,7 +328,9 @@ def fit_preferences(model: nn.Module, optimizer: torch.optim.Optimizer, images0:
             y = torch.from_numpy(np.asarray(labels[idx], np.int64)).to(device)
             s0 = member(torch.from_numpy(np.ascontiguousarray(x0)).to(device))     # r_ψ(σ⁰)
             s1 = member(torch.from_numpy(np.ascontiguousarray(x1)).to(device))     # r_ψ(σ¹)
-            total = total + loss_fn(loss_scores(member, s0), loss_scores(member, s1), y)
+            if loss_on == "sigmoid":
+                s0, s1 = loss_scores(member, s0), loss_scores(member, s1)
+            total = total + loss_fn(s0, s1, y)
             accs.append(preference_accuracy(s0.detach(), s1.detach(), y))
         optimizer.zero_grad(set_to_none=True)
         total.backward()

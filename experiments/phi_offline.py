@@ -35,13 +35,16 @@ import torch
 from common.config import Config, load_config
 from common.oracle import preference, truth_mapping
 from common.phi_quality import FLAT_STEPS, HELDOUT_SEED_OFFSET, MEDIAN_ABS_F, SATURATED, PhiQuality, preference_scores
-from common.preference import build_preference_model, fit_preferences, preference_accuracy
+from common.preference import build_preference_model, calibrate, fit_preferences, preference_accuracy
 from common.schedule import round_step
 
 
 @dataclass
 class Exploration:
-    """Per env step of one exploration: the simulator state to draw it from and its truth."""
+    """Per env step of one exploration: the simulator state to draw it from and its truth. The objects'
+    positions are not all in the state (Meta-World places them in the model at each reset), so each step
+    also keeps the seed of its episode's reset, which the renderer replays before it sets the state."""
+    reset_seed: np.ndarray
     qpos: np.ndarray
     qvel: np.ndarray
     mocap_pos: np.ndarray
@@ -54,12 +57,13 @@ def explore(task, steps: int, seed: int, expert_every: int = 0, expert_noise: fl
     = n, every n-th episode is the scripted expert's with Gaussian action noise ``expert_noise``."""
     from common.envs import TaskEnv
 
-    rows: dict[str, list] = {"qpos": [], "qvel": [], "mocap_pos": [], "mocap_quat": [], "truth": []}
+    rows: dict[str, list] = {"reset_seed": [], "qpos": [], "qvel": [], "mocap_pos": [], "mocap_quat": [], "truth": []}
     rng = np.random.default_rng(seed)
     with TaskEnv(task, image_size=1, seed=seed, render=False) as env:
         data = env._env.data
 
         def keep(truth: dict) -> None:
+            rows["reset_seed"].append(reset_seed)
             for k, v in (("qpos", data.qpos), ("qvel", data.qvel), ("mocap_pos", data.mocap_pos),
                          ("mocap_quat", data.mocap_quat)):
                 rows[k].append(np.array(v, np.float64))
@@ -67,7 +71,8 @@ def explore(task, steps: int, seed: int, expert_every: int = 0, expert_noise: fl
 
         episode, t = 0, 0
         while len(rows["truth"]) < steps:
-            obs, _, truth = env.reset(seed=seed * 1000 + episode)
+            reset_seed = seed * 1000 + episode
+            obs, _, truth = env.reset(seed=reset_seed)
             expert = expert_every > 0 and episode % expert_every == expert_every - 1
             keep(truth)
             for _ in range(env.spec.episode_steps):
@@ -92,22 +97,22 @@ class StateRenderer:
         from common.envs import TaskEnv
 
         self.env = TaskEnv(task, image_size=image_size, seed=seed, render=True)
-        self.env.reset(seed=seed)
+        self.reset_seed: int | None = None
         self.cache: dict[int, np.ndarray] = {}
 
     def __call__(self, ex: Exploration, idx: np.ndarray) -> np.ndarray:
         import mujoco
 
-        out = []
         b = self.env._env
-        for i in map(int, idx):
-            if i not in self.cache:
-                b.data.qpos[:], b.data.qvel[:] = ex.qpos[i], ex.qvel[i]
-                b.data.mocap_pos[:], b.data.mocap_quat[:] = ex.mocap_pos[i], ex.mocap_quat[i]
-                mujoco.mj_forward(b.model, b.data)
-                self.cache[i] = self.env.render()
-            out.append(self.cache[i])
-        return np.stack(out)
+        for i in sorted(set(map(int, idx)) - set(self.cache), key=lambda i: (ex.reset_seed[i], i)):
+            if ex.reset_seed[i] != self.reset_seed:     # the episode's objects where its reset put them
+                self.reset_seed = int(ex.reset_seed[i])
+                self.env.reset(seed=self.reset_seed)
+            b.data.qpos[:], b.data.qvel[:] = ex.qpos[i], ex.qvel[i]
+            b.data.mocap_pos[:], b.data.mocap_quat[:] = ex.mocap_pos[i], ex.mocap_quat[i]
+            mujoco.mj_forward(b.model, b.data)
+            self.cache[i] = self.env.render()
+        return np.stack([self.cache[int(i)] for i in idx])
 
     def close(self) -> None:
         self.env.close()
@@ -118,7 +123,8 @@ def replay_rounds(cfg: Config, ex: Exploration, render: StateRenderer, heldout: 
     """The trainer's rounds over ``ex`` with ``cfg.potential``'s regimen; one row of figures per round."""
     p = cfg.potential
     torch.manual_seed(seed)
-    model = build_preference_model(cfg.env.image_size, p.kernels, p.channels, p.strides, p.model, p.head, p.ensemble)
+    model = build_preference_model(cfg.env.image_size, p.kernels, p.channels, p.strides, p.model, p.head, p.ensemble,
+                                   p.standardize)
     optimizer = torch.optim.Adam(model.parameters(), lr=p.lr)
     rng = np.random.default_rng(seed + 29)
     pairs = np.random.default_rng(seed + 17)
@@ -148,7 +154,9 @@ def replay_rounds(cfg: Config, ex: Exploration, render: StateRenderer, heldout: 
         stats = fit_preferences(model, optimizer, np.concatenate(i0s), np.concatenate(i1s), np.concatenate(ys),
                                 regimen=p.regimen, batch_size=p.batch_size, updates=p.updates_per_round,
                                 max_epochs=p.max_epochs, stop_accuracy=p.stop_accuracy, loss=p.loss, rng=rng,
-                                shift=p.augment_shift)
+                                shift=p.augment_shift, loss_on=p.loss_on)
+        if p.standardize:       # μ, s over frames seen so far (the trainer's reservoir holds them)
+            calibrate(model, render(ex, np.random.default_rng(seed + version).integers(0, at, size=256)))
         row["train_s"] = time.perf_counter() - t0
         row.update({k.split("/", 1)[1]: v for k, v in stats.items()})
         scored = [q.metrics(preference_scores(model, q.images)) for q in heldout]

@@ -268,3 +268,56 @@ def test_random_shifts_move_each_image_by_at_most_pad_pixels():
     assert len(where) == 64 and np.abs(where[:, 1:] - 8).max() <= 2
     assert len({(r, c) for _, r, c in where}) > 10             # independent offsets per image
     assert shift_images(img, 0, np.random.default_rng(0)) is img
+
+
+def test_loss_on_logit_compares_f_itself_and_sigmoid_the_bounded_output():
+    """Eq. 3 on f (σ only in Φ) against Eq. 3 on σ(f): with f = ±3 the first loss is log(1 + e^−6), the second
+    log(1 + e^−(σ(3) − σ(−3)))."""
+    from common.preference import fit_preferences
+
+    class Fixed(torch.nn.Module):
+        bounded_scores = True
+
+        def __init__(self):
+            super().__init__()
+            self.w = torch.nn.Parameter(torch.ones(()))
+
+        def forward(self, images):
+            return self.w * torch.where(images.float().mean(dim=(1, 2, 3)) > 127, 3.0, -3.0)
+
+    i0, i1, y = _brightness_pairs(8, np.random.default_rng(0))
+    kw = dict(regimen="fixed", batch_size=8, updates=1, max_epochs=1, stop_accuracy=1.0, loss="ce",
+              rng=np.random.default_rng(0))
+    opt = torch.optim.SGD(Fixed().parameters(), lr=0.0)
+    on_logit = fit_preferences(Fixed(), opt, i0, i1, y, loss_on="logit", **kw)["potential/loss"]
+    on_sigmoid = fit_preferences(Fixed(), opt, i0, i1, y, loss_on="sigmoid", **kw)["potential/loss"]
+    assert on_logit == pytest.approx(math.log1p(math.exp(-6.0)), rel=1e-4)
+    d = 1 / (1 + math.exp(-3.0)) - 1 / (1 + math.exp(3.0))
+    assert on_sigmoid == pytest.approx(math.log1p(math.exp(-d)), rel=1e-4)
+    with pytest.raises(ValueError, match="loss_on"):
+        fit_preferences(Fixed(), opt, i0, i1, y, loss_on="tanh", **kw)
+
+
+def test_standardized_potential_keeps_the_order_and_centres_f_on_the_seen_images():
+    from common.preference import Potential, Standardized, build_preference_model, calibrate, members_of
+
+    torch.manual_seed(0)
+    net = build_preference_model(48, [5, 3, 3, 3], [4, 4, 4, 4], [3, 2, 2, 2], ensemble=2, standardize=True)
+    assert isinstance(net, Standardized) and len(members_of(net)) == 2
+    with torch.no_grad():
+        for m in members_of(net):
+            m.head[1].weight.mul_(3000.0)          # f spread far: σ(f) saturates without standardising
+    images = np.random.default_rng(0).integers(0, 255, (64, 48, 48, 3), dtype=np.uint8)
+    x = torch.from_numpy(images)
+    with torch.no_grad():
+        raw = net.inner(x).numpy()
+    stats = calibrate(net, images)
+    assert stats["potential/standardize_mu"] == pytest.approx(raw.mean(), rel=1e-4, abs=1e-6)
+    with torch.no_grad():
+        f = net(x).numpy()
+    assert abs(f.mean()) < 1e-4 and f.std(ddof=1) == pytest.approx(1.0, rel=1e-3)
+    assert (np.argsort(f) == np.argsort(raw)).all()                      # the same order
+    assert set(net.state_dict()) >= {"mu", "sd"}                         # they travel with the weights
+    phi = Potential(net, lam=0.9)(images)
+    assert ((phi > 0.01) & (phi < 0.89)).mean() > 0.9                    # Φ no longer flat at 0 or λ
+    assert calibrate(build_preference_model(48, [5, 3, 3, 3], [4, 4, 4, 4], [3, 2, 2, 2]), images) == {}

@@ -49,7 +49,8 @@ log = logging.getLogger("learner")
 def preference_model(cfg: Config) -> torch.nn.Module:
     """r_ψ as this run's config builds it (untrained)."""
     p = cfg.potential
-    return build_preference_model(cfg.env.image_size, p.kernels, p.channels, p.strides, p.model, p.head, p.ensemble)
+    return build_preference_model(cfg.env.image_size, p.kernels, p.channels, p.strides, p.model, p.head, p.ensemble,
+                                  p.standardize)
 
 
 def potential_from_weights(w: Weights, cfg: Config, device: str) -> Potential:

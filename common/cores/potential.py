@@ -30,7 +30,7 @@ from common.delivery import FirstDelivery
 from common.messages import Credit, LabelReply, LabelRequest, MessageRejected, TransitionChunk, Weights
 from common.oracle import preference, truth_mapping
 from common.phi_quality import ACCURACY, SPEARMAN, TRUTH_IMAGES, PhiQuality, preference_scores, truth_agreement
-from common.preference import build_preference_model, fit_preferences, preference_accuracy
+from common.preference import build_preference_model, calibrate, fit_preferences, preference_accuracy
 from common.provenance import Pins, chunk_problem
 from common.replay import PreferenceDataset, Reservoir
 from common.runtime import save_atomic
@@ -49,7 +49,7 @@ class TrainerCore:
         size = cfg.env.image_size
         self.device = cfg.resolved_device()
         self.model = build_preference_model(size, p.kernels, p.channels, p.strides, p.model, p.head,
-                                            p.ensemble).to(self.device)   # r_ψ (an ensemble of p.ensemble)
+                                            p.ensemble, p.standardize).to(self.device)   # r_ψ (p.ensemble members)
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=p.lr)   # one Adam over every member
         self.reservoir = Reservoir(p.reservoir_size, (size, size, 3), cfg.run.seed + 17)
         self.rng = np.random.default_rng(cfg.run.seed + 29)
@@ -235,7 +235,11 @@ class TrainerCore:
         self.stats.update(fit_preferences(
             self.model, self.optimizer, i0, i1, y, regimen=p.regimen, batch_size=p.batch_size,
             updates=p.updates_per_round, max_epochs=p.max_epochs, stop_accuracy=p.stop_accuracy, loss=p.loss,
-            rng=self.rng, device=self.device, shift=p.augment_shift))
+            rng=self.rng, device=self.device, shift=p.augment_shift, loss_on=p.loss_on))
+        if p.standardize:      # Φ = λσ((f − μ)/s), μ and s of f over (up to 2,048 of) the images seen
+            n = self.reservoir.size
+            pick = np.random.default_rng(self.version).choice(n, size=min(n, 2048), replace=False)
+            self.stats.update(calibrate(self.model, self.reservoir.images[pick]))
 
     def _make_weights(self) -> None:
         self.weights = Weights(kind="potential", version=self.version, env_steps=self.env_steps,
