@@ -272,9 +272,9 @@ class PotentialSettings(_Section):
     reservoir_size: int = Field(20_000, ge=2)     # image buffer 𝓘, uniform over all seen images
     torch_threads: int = Field(1, ge=1)
     # (D_obj, D_grip): the distances at which the truth potential's progress is 0 (common/pbrs.py
-    # truth_progress; run.method=pbrs-truth, and the trainer's comparison of r_ψ with it). Empty: the
-    # launcher measures them once before any service starts (mean distances at 5 seeded resets) and
-    # writes them into the run's config.yaml, as it does a user env's sizes.
+    # truth_progress; run.method=pbrs-truth, and the trainer's comparison of r_ψ with it). Empty: measured
+    # (mean distances at 5 seeded resets) — for pbrs-truth by the launcher before any service starts, into
+    # the run's config.yaml as it does a user env's sizes; for a labelled method by its trainer at start.
     truth_scale: list[float] = []
 
     @model_validator(mode="after")

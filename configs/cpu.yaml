@@ -16,7 +16,7 @@ sac:
 potential:
   label_every_steps: 1000      # K; paper: 4000 (Table 2)
   reservoir_size: 10000
-  updates_per_round: 50
+  updates_per_round: 50        # 𝒩_r with potential.regimen=fixed (the default, reference, trains by passes over 𝓓)
 eval:
   every_steps: 2000
   episodes: 3

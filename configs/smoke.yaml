@@ -20,7 +20,7 @@ potential:
   label_every_steps: 300
   queries_per_round: 10
   reservoir_size: 1000
-  updates_per_round: 10
+  updates_per_round: 10        # with potential.regimen=fixed only
   batch_size: 32
   channels: [8, 8, 16, 16]
 eval:

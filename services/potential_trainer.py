@@ -91,6 +91,14 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
     except Exception as e:  # noqa: BLE001 — a diagnostic that cannot render must not stop training
         log.error("no Φ-quality metrics this run: rendering the held-out expert trajectory of %s failed: %s: %s",
                   cfg.env.task, type(e).__name__, e)
+    if cfg.has_truth and not cfg.potential.truth_scale:    # the truth potential r_ψ is compared with
+        try:
+            from common.envs import measure_truth_scale
+
+            cfg.potential.truth_scale = measure_truth_scale(cfg.task_spec(), cfg.run.seed)
+        except Exception as e:  # noqa: BLE001 — a diagnostic: without it only the pair agreement is reported
+            log.error("no potential/truth_spearman this run: measuring the truth potential's scale failed: %s: %s",
+                      type(e).__name__, e)
     if core.phi_quality is not None:
         start = {"potential/heldout_render_s": core.phi_quality.trajectory.render_s}
         if math.isfinite(core.phi_quality.ceiling):

@@ -400,12 +400,12 @@ def _check_user_env(cfg: Config) -> str | None:
 
 
 def _measure_truth_scale(cfg: Config) -> str | None:
-    """The truth potential's distances (``potential.truth_scale``), measured once here (5 seeded resets, no
-    rendering) and written into ``cfg``, so into the run's config.yaml: ``pbrs-truth``'s learner needs them,
-    and a labelled method's trainer compares r_ψ with that potential. Nothing to do for other runs, when
-    given, or for a task with no truth; the problem (an env that cannot be built), or None."""
+    """``pbrs-truth``: the truth potential's distances (``potential.truth_scale``), measured once here (5 seeded
+    resets, no rendering) and written into ``cfg``, so into the run's config.yaml, which its learner reads.
+    (A labelled method's trainer measures them itself, for its comparison of r_ψ with that potential.)
+    Nothing to do for other runs or when given; the problem (an env that cannot be built), or None."""
     p = cfg.potential
-    if p.truth_scale or not cfg.has_truth or not (cfg.uses_labels or cfg.method.potential_scale == "truth"):
+    if p.truth_scale or cfg.method.potential_scale != "truth":
         return None
     from common.envs import measure_truth_scale
 
@@ -413,9 +413,8 @@ def _measure_truth_scale(cfg: Config) -> str | None:
         p.truth_scale = measure_truth_scale(cfg.task_spec(), cfg.run.seed)
     except Exception as e:  # noqa: BLE001 — a user's env may raise anything; the run must not start
         return f"env.task={cfg.env.task}: measuring the truth potential's scale: {type(e).__name__}: {e}"
-    if cfg.method.potential_scale == "truth":
-        print(f"truth potential: Φ = {p.lam}·p(s), progress 0 at obj_to_goal {p.truth_scale[0]:.3g}, "
-              f"grip_to_obj {p.truth_scale[1]:.3g} (mean distances at 5 seeded resets)", flush=True)
+    print(f"truth potential: Φ = {p.lam}·p(s), progress 0 at obj_to_goal {p.truth_scale[0]:.3g}, "
+          f"grip_to_obj {p.truth_scale[1]:.3g} (mean distances at 5 seeded resets)", flush=True)
     return None
 
 

@@ -152,6 +152,33 @@ def test_dense_method_runs_without_labeler_trainer_or_images(tmp_path):
     assert steps == [500, 1000, 1010], steps
 
 
+def test_pbrs_truth_runs_shaped_by_the_truth_potential_without_labeler_trainer_or_images(tmp_path):
+    """The upper bound end to end: no labeler, no trainer, no images; the launcher measured the truth scale
+    into the run's config; the learner's Φ is version 1 from the start and shapes SAC's batches."""
+    import yaml
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    cmd = [sys.executable, "-m", "services.up", "--profile", "smoke", "run.name=truth", f"run.runs_dir={tmp_path}",
+           "run.method=pbrs-truth", "run.steps=1000", f"zenoh.connect=[{endpoint}]", f"zenoh.router_listen=[{endpoint}]"]
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600,
+                          env=dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl")))
+    run_dir = tmp_path / "truth"
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert "truth potential: Φ = 0.9·p(s)" in proc.stdout and "no labeler" in proc.stdout
+    assert {p.stem for p in (run_dir / "logs").glob("*.log")} == {"router", "learner", "evaluator", "actor-0", "actor-1"}
+    scale = yaml.safe_load((run_dir / "config.yaml").read_text())["potential"]["truth_scale"]
+    assert len(scale) == 2 and min(scale) > 0
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["status"] == "ok" and summary["labels"] == 0 and summary["updates"] > 0
+    rows = defaultdict(list)
+    with open(run_dir / "metrics.csv") as f:
+        for r in csv.DictReader(f):
+            rows[(r["source"], r["metric"])].append((int(r["env_step"]), float(r["value"])))
+    assert set(values(rows, "learner", "potential/version")) == {1.0}
+    assert values(rows, "learner", "shaping/abs_f_mean") and max(values(rows, "learner", "shaping/abs_f_mean")) > 0
+    assert 0 < max(values(rows, "learner", "shaping/phi_mean")) <= 0.9
+
+
 def test_one_actor_process_with_two_environments_is_two_streams(tmp_path):
     """actors.envs_per_actor=2: one actor process, two streams of one name. The run can reach its budget only
     if the learner takes and acknowledges both (the process waits while either has max_unacked_chunks in
