@@ -1,8 +1,8 @@
 """Keep an experiment's finished cells in the repository, so that its figures rebuild from a clone.
 
 A long sweep outlives one session only through what is committed, and ``runs/`` is not. This copies,
-for every cell of ``runs/<experiment>`` whose run has ended (its ``summary.json`` exists), the small
-files the report reads — ``cell.json``, ``summary.json``, ``metrics.csv``, ``config.yaml`` — into
+for every cell of ``runs/<experiment>`` whose run has finished (its ``summary.json`` says ``ok`` or
+``failed``; an interrupted cell resumes from its folder instead), the small files the report reads — ``cell.json``, ``summary.json``, ``metrics.csv``, ``config.yaml`` — into
 ``results/<experiment>/`` with the same layout, and the experiment's ``spec.yaml`` beside them.
 Nothing else (no replay, checkpoints, TensorBoard or logs). A cell already kept is copied again only
 if its run's summary changed. Then ``python -m experiments.report results/<experiment>`` draws the
@@ -14,21 +14,27 @@ figures from the kept cells alone, e.g. on a fresh clone.
 from __future__ import annotations
 
 import argparse
+import json
 import shutil
 import sys
 from pathlib import Path
 
 CELL_FILES = ("cell.json", "summary.json", "metrics.csv", "config.yaml")
+FINISHED = ("ok", "failed")
 EXPERIMENT_FILES = ("spec.yaml", "experiment.yaml")
 
 
 def keep(experiment: Path, results: Path) -> list[Path]:
-    """Copy every ended cell's small files; the cells copied (relative to the experiment folder)."""
+    """Copy every finished cell's small files; the cells copied (relative to the experiment folder)."""
     experiment, out = Path(experiment), Path(results) / Path(experiment).name
     copied = []
     for summary in sorted(experiment.rglob("summary.json")):
         cell = summary.parent
-        if not (cell / "cell.json").exists():
+        try:
+            finished = json.loads(summary.read_text()).get("status") in FINISHED
+        except (OSError, ValueError):
+            finished = False
+        if not finished or not (cell / "cell.json").exists():
             continue
         rel = cell.relative_to(experiment)
         dest = out / rel
