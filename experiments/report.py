@@ -259,6 +259,51 @@ def text_table(agg: Aggregate) -> str:
     return "\n".join(out)
 
 
+PHI_METRICS = {"potential/progress_spearman": "rho", "potential/truth_spearman": "truth_spearman",
+               "potential/heldout_flat_step_share": "flat_step_share"}
+PHI_CEILING = "potential/progress_spearman_ceiling"
+
+
+def phi_quality_rows(agg: Aggregate) -> pd.DataFrame:
+    """Every ok cell's Φ quality per potential version, from its metrics.csv (the trainer's rows): task, method,
+    axes, seed, env_step, ρ against the held-out expert's progress, its ceiling, ρ against the truth potential
+    on the images seen, the held-out flat-step share. Empty for runs without a trainer."""
+    rows = []
+    for c in agg.used:
+        m = pd.read_csv(c.path / "metrics.csv")
+        m = m[m.source == "potential_trainer"]
+        ceiling = m[m.metric == PHI_CEILING].value
+        wide = (m[m.metric.isin(list(PHI_METRICS))].pivot_table(index="env_step", columns="metric", values="value",
+                                                                 aggfunc="last").rename(columns=PHI_METRICS))
+        for step, r in wide.iterrows():
+            rows.append({"task": c.task, "method": c.method, "axes": c.axes_text, "seed": c.seed, "env_step": step,
+                         "ceiling": float(ceiling.iloc[0]) if len(ceiling) else float("nan"),
+                         **{k: r.get(k, float("nan")) for k in PHI_METRICS.values()}})
+    return pd.DataFrame(rows)
+
+
+def plot_phi_quality(rows: pd.DataFrame, out: Path) -> None:
+    """One panel per task: each seed's ρ(Φ, progress) per version (solid) and ρ against the truth potential
+    (dotted), the rule's ceiling dashed — ``phi_quality.png``."""
+    tasks = sorted(rows.task.unique())
+    nrows, ncols = _task_grid(len(tasks))
+    fig, axes = plt.subplots(nrows, ncols, figsize=(5 * ncols, 3.6 * nrows), squeeze=False)
+    for ax, task in zip(axes.flat, tasks):
+        t = rows[rows.task == task]
+        for k, (seed, g) in enumerate(sorted(t.groupby("seed"), key=lambda x: x[0])):
+            color = plt.cm.tab10(k % 10)
+            ax.plot(g.env_step, g.rho, color=color, lw=1.6, label=f"seed {seed}: held-out progress ρ")
+            ax.plot(g.env_step, g.truth_spearman, color=color, lw=1.0, ls=":", label=f"seed {seed}: ρ with Φ_truth on the images seen")
+        ax.axhline(t.ceiling.mean(), color="k", ls="--", lw=1, label=f"the rule's ceiling {t.ceiling.mean():.2f}")
+        ax.axhline(0, color="grey", lw=0.5)
+        ax.set(title=task, xlabel="env steps", ylabel="Spearman ρ", ylim=(-1.05, 1.05))
+        ax.legend(fontsize=7, loc="lower right")
+    for ax in list(axes.flat)[len(tasks):]:
+        ax.axis("off")
+    fig.suptitle("Φ quality per potential version")
+    _save(fig, out, "phi_quality")
+
+
 def report(experiment_dir: Path, out: Path | None = None, *, grid_step: int | None = None,
            snap: float = DEFAULT_SNAP, reps: int = DEFAULT_REPS, seed: int = 0, quiet: bool = False) -> Path:
     """Aggregate ``experiment_dir``, write every output into ``out`` (default <experiment>/analysis/) and
@@ -274,6 +319,10 @@ def report(experiment_dir: Path, out: Path | None = None, *, grid_step: int | No
         plot_curves(agg, RETURN, out, "curves_return")
         plot_curves(agg, SUCCESS, out, "curves_success")
         plot_iqm(agg, out)
+        phi = phi_quality_rows(agg)
+        if len(phi):
+            phi.to_csv(out / "phi_quality.csv", index=False)
+            plot_phi_quality(phi, out)
     path = out / "report.md"
     path.write_text(markdown(agg))
     if not quiet:

@@ -211,3 +211,23 @@ def test_an_experiment_with_nothing_ok_says_so(tmp_path, capsys):
     assert not (exp / "analysis" / "curves_return.png").exists()
     assert len(pd.read_csv(exp / "analysis" / "curves.csv")) == 0
     assert "no cell finished ok" in capsys.readouterr().out
+
+
+def test_report_draws_phi_quality_from_the_trainers_rows(tmp_path):
+    """phi_quality.csv holds each ok cell's ρ per version as its metrics.csv has it, and phi_quality.png is drawn."""
+    exp = tmp_path / "phi"
+    exp.mkdir()
+    for seed in (0, 1):
+        folder = make_cell(exp, "button-press", "vlm-pbrs", seed, [(100, 0.0, 0.0), (200, 0.0, 0.0)])
+        extra = ["1,0,potential_trainer,potential/progress_spearman_ceiling,0.9"]
+        for step, rho in ((100, -0.5 + seed), (200, 0.25 + seed / 2)):
+            extra += [f"2,{step},potential_trainer,potential/progress_spearman,{rho}",
+                      f"2,{step},potential_trainer,potential/truth_spearman,{rho / 2}",
+                      f"2,{step},learner,potential/progress_spearman,7"]        # another source's: ignored
+        with open(folder / "metrics.csv", "a") as f:
+            f.write("\n".join(extra) + "\n")
+    out = tmp_path / "out"
+    report(exp, out, reps=REPS, quiet=True)
+    phi = pd.read_csv(out / "phi_quality.csv").sort_values(["seed", "env_step"])
+    assert phi.rho.tolist() == [-0.5, 0.25, 0.5, 0.75] and phi.truth_spearman.tolist() == [-0.25, 0.125, 0.25, 0.375]
+    assert (phi.ceiling == 0.9).all() and (out / "phi_quality.png").stat().st_size > 0
