@@ -195,6 +195,8 @@ class SlurmExecutor:
         return lines
 
     def start(self, cells: list[Cell]) -> None:
+        if not cells:         # every cell left is another process's (still ending): nothing to submit yet
+            return
         py = shlex.quote(sys.executable)
         if any(self.spec.shares_labeler(c) for c in cells) and not self._labeler_alive():
             self._submit_labeler()

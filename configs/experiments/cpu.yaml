@@ -5,7 +5,7 @@ name: cpu
 profile: cpu
 budget: 50000
 tasks: [button-press]
-methods: [sparse, dense, rl-vlm-f, vlm-pbrs]
+methods: [sparse, dense, rl-vlm-f, vlm-pbrs, pbrs-truth]
 seeds: 3
 labeler: {backend: oracle, accuracy: 1.0}
 parallel: 1
