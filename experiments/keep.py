@@ -44,6 +44,12 @@ def keep(experiment: Path, results: Path) -> list[Path]:
         for name in CELL_FILES:
             if (cell / name).exists():
                 shutil.copy2(cell / name, dest / name)
+        # this machine's paths of the run folder, as the repository-relative runs/<experiment>/<cell>
+        for name in ("config.yaml", "summary.json", "cell.json"):
+            f = dest / name
+            if f.exists():
+                text = f.read_text()
+                f.write_text(text.replace(str(cell.resolve()), f"runs/{experiment.name}/{rel}"))
         copied.append(rel)
     for name in EXPERIMENT_FILES:
         if (experiment / name).exists():

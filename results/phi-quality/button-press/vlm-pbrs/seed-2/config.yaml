@@ -4,7 +4,7 @@ run:
   steps: 30000
   seed: 2
   runs_dir: runs
-  folder: /work/main/runs/phi-quality/button-press/vlm-pbrs/seed-2
+  folder: runs/phi-quality/button-press/vlm-pbrs/seed-2
   device: auto
   checkpoint_every_steps: 5000
   follow_launcher: true
