@@ -129,17 +129,24 @@ def test_topology_is_what_the_services_declare(smoke_run):
             assert got <= allowed, f"{link.key}: {sorted(got - allowed)} {side} it, TOPOLOGY does not say so"
 
 
-def test_dense_method_runs_without_labeler_trainer_or_images(tmp_path):
+def _unlabelled_smoke_run(tmp_path, method, steps):
+    """A smoke make up of a method without labels, on its own router port; (the launcher's output, run folder).
+    No labeler and no trainer start."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    # a budget that is no multiple of eval.every_steps (500) nor of the chunk (25): evaluated at it too
-    cmd = [sys.executable, "-m", "services.up", "--profile", "smoke", "run.name=dense", f"run.runs_dir={tmp_path}",
-           "run.method=dense", "run.steps=1010", f"zenoh.connect=[{endpoint}]", f"zenoh.router_listen=[{endpoint}]"]
+    cmd = [sys.executable, "-m", "services.up", "--profile", "smoke", f"run.name={method}", f"run.runs_dir={tmp_path}",
+           f"run.method={method}", f"run.steps={steps}", f"zenoh.connect=[{endpoint}]", f"zenoh.router_listen=[{endpoint}]"]
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600,
                           env=dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl")))
-    run_dir = tmp_path / "dense"
+    run_dir = tmp_path / method
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     logs = {p.stem for p in (run_dir / "logs").glob("*.log")}
     assert logs == {"router", "learner", "evaluator", "actor-0", "actor-1"}, logs
+    return proc.stdout, run_dir
+
+
+def test_dense_method_runs_without_labeler_trainer_or_images(tmp_path):
+    # a budget that is no multiple of eval.every_steps (500) nor of the chunk (25): evaluated at it too
+    _, run_dir = _unlabelled_smoke_run(tmp_path, "dense", 1010)
     learner_log = (run_dir / "logs" / "learner.log").read_text()
     assert "learner (dense)" in learner_log and "× 0px" in learner_log
     assert "images off" in (run_dir / "logs" / "actor-0.log").read_text()
@@ -157,15 +164,8 @@ def test_pbrs_truth_runs_shaped_by_the_truth_potential_without_labeler_trainer_o
     into the run's config; the learner's Φ is version 1 from the start and shapes SAC's batches."""
     import yaml
 
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    cmd = [sys.executable, "-m", "services.up", "--profile", "smoke", "run.name=truth", f"run.runs_dir={tmp_path}",
-           "run.method=pbrs-truth", "run.steps=1000", f"zenoh.connect=[{endpoint}]", f"zenoh.router_listen=[{endpoint}]"]
-    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600,
-                          env=dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl")))
-    run_dir = tmp_path / "truth"
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
-    assert "truth potential: Φ = 0.9·p(s)" in proc.stdout and "no labeler" in proc.stdout
-    assert {p.stem for p in (run_dir / "logs").glob("*.log")} == {"router", "learner", "evaluator", "actor-0", "actor-1"}
+    out, run_dir = _unlabelled_smoke_run(tmp_path, "pbrs-truth", 1000)
+    assert "truth potential: Φ = 0.9·p(s)" in out and "no labeler" in out
     scale = yaml.safe_load((run_dir / "config.yaml").read_text())["potential"]["truth_scale"]
     assert len(scale) == 2 and min(scale) > 0
     summary = json.loads((run_dir / "summary.json").read_text())
