@@ -30,6 +30,27 @@ class _Section(BaseModel):
     model_config = ConfigDict(extra="forbid", validate_assignment=True)
 
 
+def router_mismatch(z: "ZenohSettings") -> str | None:
+    """A launcher that starts its own router but whose services would connect elsewhere: the problem."""
+    if z.start_router and not {_port(e) for e in z.connect} & {_port(e) for e in z.router_listen}:
+        return (f"zenoh.connect {z.connect} reaches none of the run's own router's endpoints zenoh.router_listen "
+                f"{z.router_listen}: set one (zenoh.connect follows zenoh.router_listen when unset), or "
+                f"zenoh.start_router=false to use another router")
+    return None
+
+
+def _port(endpoint: str) -> str:
+    """``tcp/host:7447`` → ``7447``."""
+    return endpoint.rpartition(":")[2]
+
+
+def _local(endpoint: str) -> str:
+    """A listen endpoint as a service on this machine connects to it (a wildcard host is loopback)."""
+    proto, _, addr = endpoint.partition("/")
+    host, _, port = addr.rpartition(":")
+    return f"{proto}/127.0.0.1:{port}" if host in ("0.0.0.0", "[::]", "") else endpoint
+
+
 class ZenohSettings(_Section):
     mode: Literal["peer", "client"] = "client"
     connect: list[str] = ["tcp/127.0.0.1:7447"]     # the router's endpoint(s)
@@ -51,6 +72,8 @@ class ZenohSettings(_Section):
         if self.credentials and self.mode != "client":
             raise ValueError("zenoh.credentials needs zenoh.mode=client: peers connect to each other past the "
                              "router, which is where credentials and access control are checked")
+        if self.start_router and "connect" not in self.model_fields_set:   # the run's own router: where it listens
+            object.__setattr__(self, "connect", [_local(e) for e in self.router_listen])
         if self.credentials and self.router_connect:
             raise ValueError("zenoh.credentials with zenoh.router_connect is not supported: Zenoh's access control "
                              "cannot name the router this one connects to (it learns a user name only from sessions "
@@ -177,6 +200,9 @@ class LabelerSettings(_Section):
     same_state_tol: float = Field(1e-3, ge=0.0)
     seed: int = 0                          # oracle noise; VLM sampling seed (vllm, transformers); run.seed unless set
     timeout_s: float = Field(30.0, gt=0)   # trainer's wait for one reply; 900 by default with a VLM / external labeler
+    # the trainer's longest wait for a round's labels, retries and all, before the run fails naming the
+    # labeler's last error (a VLM server gone); unset: max(300 s, 4 × timeout_s) (1 h with a VLM)
+    max_silence_s: float | None = Field(None, gt=0)
     max_batch_pairs: int = Field(256, ge=1)   # pairs (from all runs) per backend call
     delay_s: float = Field(0.0, ge=0)      # added to every backend call: simulates a slow VLM (tests, studies)
     # --- VLM backends (vllm, openai, transformers) ---
@@ -193,7 +219,7 @@ class LabelerSettings(_Section):
     presence_penalty: float = Field(1.5, ge=-2.0, le=2.0)  # ditto
     max_tokens: int = Field(16384, ge=1)             # ditto ("output sequence length")
     # openai
-    base_url: str = "http://127.0.0.1:8000/v1"      # …/v1 of the server (…/chat/completions is appended)
+    base_url: str = ""                    # …/v1 of the server (…/chat/completions is appended); openai: required
     api_key_env: str = "OPENAI_API_KEY"   # name of the environment variable holding the key (unset: no key sent)
     concurrency: int = Field(8, ge=1, le=256)        # requests in flight at once
     request_timeout_s: float = Field(600.0, gt=0)    # per HTTP request (socket connect/read)
@@ -218,7 +244,12 @@ class LabelerSettings(_Section):
     def _vlm_settings(self) -> "LabelerSettings":
         if (self.backend != "oracle" or self.external) and "timeout_s" not in self.model_fields_set:
             object.__setattr__(self, "timeout_s", 900.0)    # a VLM batch takes minutes, not seconds
-        if self.backend == "openai" and not self.base_url.startswith(("http://", "https://")):
+        if self.max_silence_s is None:
+            object.__setattr__(self, "max_silence_s", max(300.0, 4 * self.timeout_s))
+        if self.backend == "openai" and not self.external and not self.base_url:
+            raise ValueError("labeler.backend=openai needs labeler.base_url, the server's …/v1 URL "
+                             "(e.g. http://gpu-node:8000/v1 for `vllm serve`): there is no default")
+        if self.backend == "openai" and self.base_url and not self.base_url.startswith(("http://", "https://")):
             raise ValueError(f"labeler.base_url must start with http:// or https:// (got {self.base_url!r})")
         if self.backend != "oracle" and not self.external:   # only a VLM labeler reads the template
             from common.vlm.prompts import TemplateError, check_choice

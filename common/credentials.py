@@ -22,6 +22,7 @@ from typing import Any
 
 from common.acl import ROLES, access_control, username
 from common.config import ConfigError
+from common.durable import write_atomic
 
 DICTIONARY = "dictionary.txt"
 ROUTER_CONFIG = "router.json5"
@@ -108,14 +109,7 @@ def client_settings(folder: str | Path, role: str) -> dict[str, Any]:
 def _write_private(path: Path, text: str) -> None:
     """Write ``text`` to ``path`` readable by the owner only, replacing it at once (a service that
     reads it meanwhile sees the old file or the new one, never half of one)."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-    try:
-        os.fchmod(fd, 0o600)
-        os.write(fd, text.encode())
-    finally:
-        os.close(fd)
-    tmp.replace(path)
+    write_atomic(path, text, mode=0o600)
 
 
 def _nested(settings: dict[str, Any]) -> dict[str, Any]:

@@ -40,6 +40,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from common.durable import fsync_dir, read_checked, write_atomic
 from common.pbrs import shaped_reward
 
 log = logging.getLogger("replay")
@@ -531,8 +532,10 @@ class ReplayBuffer:
     def _read_meta(self) -> dict | None:
         if self.folder is None or not (self.folder / META).exists():
             return None
-        with open(self.folder / META, "rb") as f:
-            return pickle.load(f)
+        def read(path: Path) -> dict:
+            with open(path, "rb") as f:
+                return pickle.load(f)
+        return read_checked(self.folder / META, read, "the replay's commit")
 
     def commit(self, extra: dict, durable: bool = False) -> None:
         """Write the buffer's bookkeeping (and the caller's ``extra``) atomically beside the arrays.
@@ -563,11 +566,7 @@ class ReplayBuffer:
                 os.fsync(f.fileno())
         tmp.replace(self.folder / META)
         if durable:                           # the rename itself, too
-            fd = os.open(self.folder, os.O_RDONLY)
-            try:
-                os.fsync(fd)
-            finally:
-                os.close(fd)
+            fsync_dir(self.folder)
         for p in self._freed:
             heapq.heappush(self._free, p)
         self._freed.clear()
@@ -661,9 +660,11 @@ class PreferenceDataset:
         self.images0: list[np.ndarray] = []
         self.images1: list[np.ndarray] = []
         self.labels: list[np.ndarray] = []
+        def read(path: Path) -> tuple[np.ndarray, ...]:
+            with np.load(path) as d:
+                return d["images0"], d["images1"], d["labels"]
         for f in sorted(folder.glob("round-*.npz")):
-            with np.load(f) as d:
-                self._append(d["images0"], d["images1"], d["labels"])
+            self._append(*read_checked(f, read, "the label round"))
         self.rounds = len(self.labels)
 
     def _append(self, i0: np.ndarray, i1: np.ndarray, y: np.ndarray) -> None:
@@ -674,10 +675,9 @@ class PreferenceDataset:
 
     def add(self, i0: np.ndarray, i1: np.ndarray, y: np.ndarray, t0: np.ndarray, t1: np.ndarray,
             answers: list[str], parsed: list[bool], env_step: int = -1) -> None:
-        tmp = self.folder / f".round-{self.rounds:06d}.tmp.npz"
-        np.savez(tmp, images0=i0, images1=i1, labels=y, truth0=t0, truth1=t1, answers=np.asarray(answers, dtype=str),
-                 parsed=np.asarray(parsed or [True] * len(y), bool), env_step=np.int64(env_step))
-        tmp.replace(self.folder / f"round-{self.rounds:06d}.npz")
+        write_atomic(self.folder / f"round-{self.rounds:06d}.npz", lambda f: np.savez(
+            f, images0=i0, images1=i1, labels=y, truth0=t0, truth1=t1, answers=np.asarray(answers, dtype=str),
+            parsed=np.asarray(parsed or [True] * len(y), bool), env_step=np.int64(env_step)))   # durable: labels cost
         self._append(i0, i1, y)
         self.rounds += 1
 

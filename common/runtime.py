@@ -4,7 +4,12 @@ A service never outlives its failure: ``service_main`` turns any uncaught except
 non-zero exit with the traceback in the log and one ``FATAL`` line the launcher quotes, and
 leaves by ``os._exit`` so that Zenoh's threads cannot keep a broken process alive. The exit
 code says whether a restart can help (``EXIT_CRASH``, ``EXIT_ROUTER_LOST``) or not
-(``EXIT_CONFIG``: the same config fails the same way; ``EXIT_ORPHANED``: the run is over).
+(``EXIT_CONFIG``: the same config fails the same way; ``EXIT_ORPHANED``: the run is over;
+``EXIT_DISK``: a full or read-only disk, named with its path and free space).
+
+Signals: SIGTERM and SIGINT only set the stop event, and they set it from a thread of its own
+(``signal.set_wakeup_fd``), never from the handler: a handler that took the event's lock while the
+interrupted main thread held it in ``Event.wait`` deadlocked the launcher. A second signal escalates.
 """
 
 from __future__ import annotations
@@ -20,10 +25,11 @@ import threading
 import time
 import traceback
 from collections.abc import Callable
-from pathlib import Path
 from typing import TypeVar
 
 from common.config import Config, ConfigError, load_config
+from common.durable import UnreadableFile, disk_problem
+from common.durable import save_atomic as save_atomic  # noqa: F401 — where the services import it from
 
 log = logging.getLogger("runtime")
 T = TypeVar("T")
@@ -33,8 +39,11 @@ EXIT_CRASH = 1          # an uncaught exception: a restart may help
 EXIT_CONFIG = 2         # the config (or the install) cannot run: a restart cannot help
 EXIT_ROUTER_LOST = 3    # no Zenoh router for longer than zenoh.router_timeout_s
 EXIT_ORPHANED = 4       # the run's launcher is gone: the run is over
+EXIT_DISK = 5           # a full or read-only disk: a restart cannot help
+EXIT_INTERRUPTED = 130  # stopped by a signal (the shell's 128 + SIGINT)
 EXIT_NAMES = {EXIT_OK: "ok", EXIT_CRASH: "crashed", EXIT_CONFIG: "config error",
-              EXIT_ROUTER_LOST: "router lost", EXIT_ORPHANED: "launcher gone"}
+              EXIT_ROUTER_LOST: "router lost", EXIT_ORPHANED: "launcher gone", EXIT_DISK: "disk full or read-only",
+              EXIT_INTERRUPTED: "interrupted"}
 FATAL_MARK = "FATAL"    # the one log line that names a service's failure (the launcher quotes it)
 
 
@@ -71,8 +80,10 @@ def fault_point(service: str, where: str) -> None:
 def exit_code_for(exc: BaseException) -> int:
     if isinstance(exc, ServiceFailure):
         return exc.code
-    if isinstance(exc, ConfigError):
+    if isinstance(exc, (ConfigError, UnreadableFile)):
         return EXIT_CONFIG
+    if disk_problem(exc) is not None:
+        return EXIT_DISK
     if isinstance(exc, SystemExit):
         return exc.code if isinstance(exc.code, int) else (EXIT_OK if exc.code is None else EXIT_CONFIG)
     return EXIT_CRASH
@@ -148,16 +159,6 @@ def drain(q: "queue.Queue[T]", handle: Callable[[T], object], timeout_s: float =
         return n
 
 
-def save_atomic(obj: object, path: Path) -> None:
-    """torch.save through a temporary file, so a crash never leaves a half-written checkpoint."""
-    import torch
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    torch.save(obj, tmp)
-    tmp.replace(path)
-
-
 def add_config_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--profile", default=None, help="config profile: paper (GPU defaults) or a configs/<name>.yaml")
     parser.add_argument("--config", action="append", default=[], help="YAML file(s) merged over the profile")
@@ -177,15 +178,50 @@ def setup_logging(name: str) -> None:
                         format=f"%(asctime)s {name:>10} %(levelname)s %(message)s", datefmt="%H:%M:%S")
 
 
-def stop_event() -> threading.Event:
-    """An event set by SIGTERM or SIGINT, so loops end at a step boundary and clean up."""
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT)
+
+
+def _ignore(_signum: int, _frame: object) -> None:
+    """The Python-level handler: nothing (it must take no lock); the wakeup fd carries the signal."""
+
+
+def stop_event(on_repeat: Callable[[int], None] | None = None) -> threading.Event:
+    """An event set by SIGTERM or SIGINT, so loops end at a step boundary and clean up.
+
+    The handler does nothing itself: the C-level handler writes the signal's number to a pipe
+    (``signal.set_wakeup_fd``) and a daemon thread reading it sets the event — so a signal that lands
+    while the main thread is inside ``stop.wait()`` cannot deadlock on the event's own lock. A second
+    stop signal calls ``on_repeat(signum)`` (default: leave at once with ``EXIT_INTERRUPTED``).
+    Call from the main thread (the only one that may install handlers)."""
     stop = threading.Event()
+    r, w = os.pipe()
+    os.set_blocking(w, False)              # a flood of signals drops bytes, never blocks the handler
+    old = signal.set_wakeup_fd(w, warn_on_full_buffer=False)
+    if old != -1:
+        log.debug("replaced an earlier signal wakeup fd %d", old)
+    repeat = on_repeat or (lambda signum: (log.error("second %s: leaving now", signal.Signals(signum).name),
+                                           hard_exit(EXIT_INTERRUPTED)))
 
-    def handler(signum: int, _frame: object) -> None:
-        stop.set()
+    def watch() -> None:
+        seen = 0
+        while True:
+            try:
+                data = os.read(r, 64)
+            except OSError:
+                return
+            for signum in data:
+                if signum not in STOP_SIGNALS:
+                    continue
+                seen += 1
+                if seen == 1:
+                    log.info("%s: stopping", signal.Signals(signum).name)
+                    stop.set()
+                else:
+                    repeat(signum)
 
-    signal.signal(signal.SIGTERM, handler)
-    signal.signal(signal.SIGINT, handler)
+    threading.Thread(target=watch, name="stop-signals", daemon=True).start()
+    for s in STOP_SIGNALS:
+        signal.signal(s, _ignore)
     return stop
 
 
@@ -208,7 +244,10 @@ def service_main(name: str, main: Callable[[Config, argparse.Namespace, threadin
     except BaseException as e:  # noqa: BLE001 — every way out is reported, then the process ends
         code = exit_code_for(e)
         if code != EXIT_OK:
-            if not isinstance(e, (SystemExit, ServiceFailure)):
+            if not isinstance(e, (SystemExit, ServiceFailure)) and code != EXIT_DISK:
                 log.error("uncaught exception in %s:\n%s", name, "".join(traceback.format_exception(e)).rstrip())
-            log.error("%s %s: %s: %s", FATAL_MARK, EXIT_NAMES.get(code, "failed"), type(e).__name__, e)
+            if code == EXIT_DISK:        # the path and the free space, not a traceback to read
+                log.error("%s %s: %s", FATAL_MARK, name, disk_problem(e))
+            else:
+                log.error("%s %s: %s: %s", FATAL_MARK, EXIT_NAMES.get(code, "failed"), type(e).__name__, e)
     hard_exit(code)

@@ -36,6 +36,7 @@ from typing import Any
 
 import numpy as np
 
+from common.durable import write_atomic
 from common.envs import (FETCH, FETCH_PREFIX, GENERIC_METAWORLD_RULE, METAWORLD_PREFIX, METAWORLD_V3,
                          ORACLE_CHECK_TABLE, RULES_BY_FAMILY, TASKS, USER_TASK, oracle_check_table, task_spec)
 
@@ -136,11 +137,7 @@ def write_table(rows: dict[str, dict[str, Any]], path: str = ORACLE_CHECK_TABLE)
                     f">= {MIN_OBJECT_PAIRS} such pairs and >= {PASS_AGREEMENT} is the task's")
     table["tasks"].update(rows)
     table["tasks"] = dict(sorted(table["tasks"].items()))
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(table, f, indent=1)
-        f.write("\n")
-    os.replace(tmp, path)
+    write_atomic(path, json.dumps(table, indent=1) + "\n")
 
 
 # The Fetch scripted controller's check (common.experts.FetchExpert, 10 seeded episodes; the share of decided

@@ -34,6 +34,7 @@ from pathlib import Path
 import yaml
 
 from common.config import dump_config
+from common.durable import write_atomic
 from experiments.spec import Cell, Spec, SpecError, config_hash, load_spec
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -168,7 +169,7 @@ def _attempt(spec: Spec, cell: Cell, scale: float, folder: Path, info_path: Path
                  "axes": dict(cell.axes), "scale": scale, "budget": cfg.run.steps, "run": cfg.run.name,
                  "profile": spec.profile, "config_hash": digest, "shared_labeler": shared is not None,
                  "attempts": [*info.get("attempts", []), attempt]})
-    info_path.write_text(json.dumps(info, indent=2))
+    write_atomic(info_path, json.dumps(info, indent=2))
     cfg_path = folder / "cell.yaml"          # the cell's whole config; the launcher copies it to config.yaml
     dump_config(cfg, cfg_path)
     cmd = [sys.executable, "-m", "services.up", "--profile", spec.profile, "--config", str(cfg_path)]
@@ -197,7 +198,7 @@ def _attempt(spec: Spec, cell: Cell, scale: float, folder: Path, info_path: Path
         attempt["ended"] = f"the shared labeler started again at {moved[0]}"
     else:
         moved = None
-    info_path.write_text(json.dumps(info, indent=2))
+    write_atomic(info_path, json.dumps(info, indent=2))
     return code, moved
 
 

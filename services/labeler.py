@@ -30,6 +30,7 @@ from pathlib import Path
 from common import keys
 from common.config import Config
 from common.cores.labeler import LabelerCore
+from common.durable import write_atomic
 from common.labeling import make_backend
 from common.messages import LabelRequest, Metrics
 from common.runtime import EXIT_CONFIG, Every, fault_point, service_main
@@ -153,9 +154,7 @@ def _write_endpoint(path: Path, endpoints: list[str]) -> None:
     if host in ("0.0.0.0", "[::]", ""):
         host = socket.getfqdn()
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(f"{proto}/{host}:{port}\n")
-    tmp.replace(path)
+    write_atomic(path, f"{proto}/{host}:{port}\n")
     log.info("endpoint %s/%s:%s written to %s", proto, host, port, path)
 
 

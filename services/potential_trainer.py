@@ -38,12 +38,25 @@ REFUSED = "label_request:"     # how the labeler's refusal of a malformed reques
 MAX_REFUSED = 3
 
 
-def query_labels(bus: Bus, cfg: Config, request: LabelRequest, labelers: set[str]) -> LabelReply | None:
+class LabelFailures:
+    """The label requests of this run that came back with no labels (an error, or no reply in time):
+    ``labels/failed_requests``, which the launcher's progress line shows beside the last error."""
+
+    def __init__(self) -> None:
+        self.count = 0
+        self.last: str | None = None
+
+
+def query_labels(bus: Bus, cfg: Config, request: LabelRequest, labelers: set[str],
+                 failures: LabelFailures | None = None) -> LabelReply | None:
     """Ask the labeler for the request's labels; retry (same pairs) until answered or stopping.
     Runs on a worker thread: the service loop keeps taking chunks meanwhile. ``labelers``: the
-    liveliness tokens of the labelers of that name that are up (to say so when none is)."""
+    liveliness tokens of the labelers of that name that are up (to say so when none is). No labels
+    for ``labeler.max_silence_s`` fails the service, naming the labeler's last error."""
     key = keys.labeler_queries(cfg.labeler.name)
     delay, refused = 0.5, 0
+    failures = failures if failures is not None else LabelFailures()
+    t0 = time.monotonic()
     while not bus.should_stop():
         reply = bus.request(key, request, LabelReply, cfg.labeler.timeout_s)
         if reply is not None:
@@ -57,8 +70,15 @@ def query_labels(bus: Bus, cfg: Config, request: LabelRequest, labelers: set[str
         if refused >= MAX_REFUSED:
             raise ServiceFailure(f"the labeler {cfg.labeler.name!r} refuses this run's label requests "
                                  f"({refused} times): {bus.last_error}", EXIT_CONFIG)
-        log.warning("no labels from %s yet%s; retrying in %.1fs", key,
-                    "" if labelers else f" (no labeler {cfg.labeler.name!r} is up)", delay)
+        failures.count += 1
+        failures.last = bus.last_error or (f"no reply within labeler.timeout_s={cfg.labeler.timeout_s:.0f}s"
+                                           + ("" if labelers else f" (no labeler {cfg.labeler.name!r} is up)"))
+        silent = time.monotonic() - t0
+        if silent > cfg.labeler.max_silence_s:
+            raise ServiceFailure(f"no labels from the {cfg.labeler.backend} labeler {cfg.labeler.name!r} for "
+                                 f"{silent:.0f}s (labeler.max_silence_s={cfg.labeler.max_silence_s:.0f}); "
+                                 f"last error: {failures.last}", EXIT_CONFIG)
+        log.warning("no labels from %s yet (%s); retrying in %.1fs", key, failures.last, delay)
         bus.stop.wait(delay)
         delay = min(delay * 2, 10.0)
     return None
@@ -107,6 +127,7 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
         if core.version > 0:             # resumed: the restored r_ψ's quality, before its next round
             bus.metrics(core.env_steps, core.score_quality())
     asking = ThreadPoolExecutor(1, thread_name_prefix="label-round")
+    failures = LabelFailures()
     rounds = RoundLog(cfg.run_dir() / "tensorboard" / "labels")
     pending: tuple[Future, LabelRequest, float, int] | None = None    # the round waiting for its labels
 
@@ -118,7 +139,8 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
     def report() -> None:
         bus.metrics(core.env_steps, {**core.report(), "potential/dropped_chunks": float(bus.dropped),
                                      "labels/round_pending": float(pending is not None),
-                                     "labels/labeler_up": float(bool(labelers))})
+                                     "labels/labeler_up": float(bool(labelers)),
+                                     "labels/failed_requests": float(failures.count)})
 
     try:
         while not bus.should_stop():
@@ -126,7 +148,7 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
             drain(chunks, ingest, timeout_s=0.1)       # 𝓘 keeps filling while a round waits
             if pending is None and core.due():
                 request = core.make_request()
-                pending = (asking.submit(query_labels, bus, cfg, request, labelers), request, time.monotonic(), core.env_steps)
+                pending = (asking.submit(query_labels, bus, cfg, request, labelers, failures), request, time.monotonic(), core.env_steps)
                 bus.metrics(core.env_steps, {"labels/round_started": float(core.version)})
             if pending is not None and pending[0].done():
                 future, request, t0, at = pending

@@ -24,25 +24,31 @@ import signal
 import subprocess
 import sys
 import threading
+import tempfile
 import time
+import traceback
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
 import yaml
 
 from common import credentials, keys
-from common.config import Config, dump_config, resolve_profile
+from common.config import Config, dump_config, resolve_profile, router_mismatch
 from common.messages import Control, Credit, MessageRejected, Metrics, RunInfo
 from common.provenance import Pins, metrics_on_its_key
+from common.durable import disk_problem, free_bytes, write_atomic
 from common.replay import remove_store, store_problem, store_settings
-from common.runtime import (EXIT_CONFIG, EXIT_CRASH, EXIT_NAMES, EXIT_OK, EXIT_ROUTER_LOST, FATAL_MARK, Every,
-                            ServiceFailure, add_config_args, config_from_args, drain, setup_logging, stop_event)
+from common.runtime import (EXIT_CONFIG, EXIT_CRASH, EXIT_DISK, EXIT_INTERRUPTED, EXIT_NAMES, EXIT_OK,
+                            EXIT_ROUTER_LOST, FATAL_MARK, Every, ServiceFailure, add_config_args, config_from_args,
+                            drain, exit_code_for, hard_exit, setup_logging, stop_event)
 from common.transport import Bus, endpoint_free
 
 log = logging.getLogger("up")
 MAX_RESTARTS = 3          # crashes of one service before the run fails
 MAX_CLEAN_EXITS = 10      # exits with code 0 that nobody asked for (restarted, not counted as crashes)
-EXIT_INTERRUPTED = 130
+LOW_DISK_BYTES = 64 * 2**20   # a SIGBUS with less than this free where the run writes: a full disk
+SERVICE_GRACE_S = 20.0    # how long the services have to stop after the stop message before they are killed
 LOG_TAIL = 15             # lines of a failed service's log printed with the failure
 
 
@@ -91,7 +97,7 @@ class Recorder:
 
     def __init__(self, run_dir: Path):
         self.path = run_dir / "metrics.csv"
-        new = not self.path.exists()
+        new = not self.path.exists() or self.path.stat().st_size == 0     # never rows without the header
         self._file = open(self.path, "a", newline="")
         self._csv = csv.writer(self._file)
         if new:
@@ -233,11 +239,17 @@ def _children(cfg: Config, cfg_path: Path, run_dir: Path) -> list[Child]:
 def preflight(cfg: Config) -> list[str]:
     """What would make the run fail at once, found before any service starts."""
     problems = []
+    mismatch = router_mismatch(cfg.zenoh)
+    if mismatch:
+        problems.append(mismatch)
     if cfg.zenoh.start_router:
-        busy = [e for e in cfg.zenoh.router_listen if not endpoint_free(e)]
-        if busy:
-            problems.append(f"router endpoint {', '.join(busy)} is in use (another run? `make down RUN=<name>` "
-                            "stops one; or share a standalone router: `make router` and zenoh.start_router=false)")
+        for e in [e for e in cfg.zenoh.router_listen if not endpoint_free(e)]:
+            holder = _router_holder(Path(cfg.run.runs_dir), e)
+            problems.append(f"router endpoint {e} is in use"
+                            + (f" by run {holder} (`make down RUN={holder}` stops it)" if holder else
+                               " (another run? `make down RUN=<name>` stops one)")
+                            + "; or give this run another port: zenoh.router_listen=[tcp/127.0.0.1:<port>]; "
+                            "or share a standalone router: `make router` and zenoh.start_router=false")
     if cfg.zenoh.credentials:        # every service this launcher starts logs in: its role's file must be there
         kids = _children(cfg, Path("config.yaml"), Path("."))
         roles = ["launcher"] + [k.name.split("-", 1)[0] for k in kids if k.name != "router"]
@@ -253,6 +265,12 @@ def preflight(cfg: Config) -> list[str]:
             check_matmul_precision(cfg.sac.matmul_precision, torch.device(cfg.resolved_device()))
         except ValueError as e:
             problems.append(f"sac.matmul_precision: {e}")
+    if cfg.uses_labels and not cfg.labeler.external and cfg.labeler.backend == "openai":
+        from common.vlm.openai_backend import probe       # the server is reached before any service starts
+
+        problem = probe(cfg.labeler)
+        if problem:
+            problems.append(problem)
     if cfg.uses_labels and not cfg.labeler.external and cfg.labeler.backend in ("vllm", "transformers"):
         needs = {"vllm": ["vllm", "PIL"], "transformers": ["transformers", "PIL"]}[cfg.labeler.backend]
         missing = [m for m in needs if importlib.util.find_spec(m) is None]
@@ -260,6 +278,21 @@ def preflight(cfg: Config) -> list[str]:
             problems.append(f"labeler.backend={cfg.labeler.backend} needs {', '.join(missing)}: "
                             f"pip install -e '.[{cfg.labeler.backend}]' (or labeler.backend=openai against a server)")
     return problems
+
+
+def _router_holder(runs_dir: Path, endpoint: str) -> str | None:
+    """The run under ``runs_dir`` whose live launcher owns a router on ``endpoint`` (from its config.yaml
+    and pids file), or None."""
+    for pids in runs_dir.glob("*/pids"):
+        try:
+            launcher = int(pids.read_text().split()[1])
+            os.kill(launcher, 0)
+            listen = yaml.safe_load((pids.parent / "config.yaml").read_text())["zenoh"]["router_listen"]
+        except (OSError, ValueError, IndexError, KeyError, TypeError, yaml.YAMLError):
+            continue
+        if endpoint in listen:
+            return pids.parent.name
+    return None
 
 
 def check_outcome(cfg: Config, s: dict) -> list[str]:
@@ -283,14 +316,18 @@ def check_outcome(cfg: Config, s: dict) -> list[str]:
     return problems
 
 
-def _progress(rec: Recorder, env_steps: int, budget: int, t0: float, bus: Bus) -> str:
+def _progress(rec: Recorder, env_steps: int, budget: int, t0: float, bus: Bus, recent_rate: float) -> str:
+    """The progress line. ``recent_rate``: env steps per second since the last line (0 while the actors
+    wait, e.g. at the label gate), beside the whole run's mean."""
     el = time.monotonic() - t0
     ev_ret, ev_succ = rec.get("eval/return_discounted", "evaluator"), rec.get("eval/success_rate", "evaluator")
     lost = bus.router_lost_since
     router = f" | ROUTER LOST {time.monotonic() - lost:.0f}s, reconnecting" if lost is not None else ""
-    return (f"[{el:6.0f}s] env steps {env_steps:>7}/{budget} ({env_steps / max(el, 1e-9):5.1f}/s, actors "
-            f"{rec.total('actors/env_steps_per_s'):5.1f}/s) | updates {rec.get('learner/updates', 'learner', 0):.0f} "
-            f"| labels {rec.get('labels/count', 'potential_trainer', 0):.0f}{_agreement(rec)} "
+    failed = rec.get("labels/failed_requests", "potential_trainer", 0)
+    label_errors = f", {failed:.0f} requests failed" if failed > 0 else ""
+    return (f"[{el:6.0f}s] env steps {env_steps:>7}/{budget} ({recent_rate:5.1f}/s now, "
+            f"{env_steps / max(el, 1e-9):5.1f}/s mean) | updates {rec.get('learner/updates', 'learner', 0):.0f} "
+            f"| labels {rec.get('labels/count', 'potential_trainer', 0):.0f}{_agreement(rec)}{label_errors} "
             f"| Φ v{rec.get('potential/version', 'learner', 0):.0f} "
             f"| eval return {ev_ret:.3f} success {ev_succ:.2f} "
             f"| rejected {rec.total('messages/rejected') + bus.rejected:.0f}{router}")
@@ -305,10 +342,11 @@ def _agreement(rec: Recorder) -> str:
 @dataclass(frozen=True)
 class Outcome:
     """Why the run stopped: ``ok`` (the budget was reached), ``interrupted`` or ``failed`` (a part
-    failed for good: ``child``, if it was one service)."""
+    failed for good: ``child``, if it was one service; ``disk``: because a disk was full or read-only)."""
     status: str
     reason: str
     child: Child | None = None
+    disk: bool = False
 
 
 def _supervise(kid: Child, env: dict[str, str], own_router: bool) -> Outcome | None:
@@ -467,7 +505,8 @@ class Launcher:
 
     def run(self) -> int:
         cfg, run_dir = self.cfg, self.run_dir
-        stop = stop_event()
+        self.hurry = threading.Event()        # a second stop signal: no more grace for the services
+        stop = stop_event(on_repeat=self._hurry)
         self._write_pids()
         envs = f" × {cfg.actors.envs_per_actor} envs" if cfg.actors.envs_per_actor > 1 else ""
         print(f"run {cfg.run.name}: {cfg.run.method} on {cfg.env.task}, {cfg.actors.count} actors{envs}, {cfg.run.steps} env "
@@ -511,33 +550,67 @@ class Launcher:
         t0 = time.monotonic()
         try:
             outcome = self._watch(stop, bus, rec, t0)
-        except BaseException as e:  # a bug here: the run still stops, says so, and the error is raised
-            outcome = Outcome("failed", f"the launcher failed: {type(e).__name__}: {e}")
-            raise
-        finally:
-            wall = time.monotonic() - t0
-            reason = outcome.reason
-            print(f"stopping ({reason})...", flush=True)
+        except Exception as e:  # noqa: BLE001 — a full disk, or a bug here: the run still stops and says so
+            problem = disk_problem(e, rec.path)
+            if problem is None:
+                log.error("the launcher failed:\n%s", "".join(traceback.format_exception(e)).rstrip())
+            outcome = Outcome("failed", f"launcher: {problem}" if problem
+                              else f"the launcher failed: {type(e).__name__}: {e}", disk=problem is not None)
+        return self._finish(outcome, bus, rec, t0)
+
+    def _hurry(self, signum: int) -> None:
+        """A second SIGTERM or SIGINT: the services get no more grace (they are killed at once)."""
+        print(f"second {signal.Signals(signum).name}: killing the services now", file=sys.stderr, flush=True)
+        self.hurry.set()
+
+    def _finish(self, outcome: Outcome, bus: Bus, rec: Recorder, t0: float) -> int:
+        """Stop everything and write the summary, whatever fails on the way (a full disk, a lost router):
+        each step is tried on its own, and what failed becomes one of the summary's problems."""
+        cfg, run_dir = self.cfg, self.run_dir
+        wall = time.monotonic() - t0
+        reason = outcome.reason
+        print(f"stopping ({reason})...", flush=True)
+        problems: list[str] = []
+
+        disk = outcome.disk
+
+        def attempt(what: str, fn: Callable[[], object], where: Path | None = None) -> object:
+            nonlocal disk
             try:
-                bus.publish(keys.control(cfg.run.name), Control(command="stop", reason=reason,
-                                                                     incarnation=bus.incarnation))
-            except Exception:  # the router is gone
-                pass
-            services = [k for k in self.kids if k is not self.router]
-            _shutdown(services, grace_s=20.0)
+                return fn()
+            except Exception as e:  # noqa: BLE001 — the next step must run all the same
+                problem = disk_problem(e, where)
+                disk = disk or problem is not None
+                log.error("%s %s failed: %s", FATAL_MARK, what, problem or f"{type(e).__name__}: {e}")
+                problems.append(f"launcher: {what}: {problem or f'{type(e).__name__}: {e}'}")
+                return None
+
+        attempt("the stop message", lambda: bus.publish(keys.control(cfg.run.name), Control(
+            command="stop", reason=reason, incarnation=bus.incarnation)))
+        services = [k for k in self.kids if k is not self.router]
+        _shutdown(services, grace_s=SERVICE_GRACE_S, hurry=self.hurry)
+        if not self.hurry.is_set():
             time.sleep(1.0)   # last metrics
-            rec.write()
-            summary = self._summary(rec, bus, wall, outcome.status, reason)
-            bus.close()
-            if self.router is not None:
-                _shutdown([self.router], grace_s=5.0)
-            rec.close()
-            (run_dir / "pids").unlink(missing_ok=True)
+        attempt("writing metrics", rec.write, rec.path)
+        summary = self._summary(rec, bus, wall, outcome.status, reason)
+        attempt("closing the bus", bus.close)
+        if self.router is not None:
+            _shutdown([self.router], grace_s=5.0, hurry=self.hurry)
+        attempt("closing metrics.csv and TensorBoard", rec.close, rec.path)
+        (run_dir / "pids").unlink(missing_ok=True)
         if summary["status"] == "failed" and outcome.child is not None:
             print(f"\n--- last lines of {outcome.child.log_path}:\n" + "\n".join(outcome.child.tail()), flush=True)
-        summary["replay"] = self._finish_replay(summary["status"])
-        (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+        summary["replay"] = attempt("finishing the replay", lambda: self._finish_replay(summary["status"]))
+        if problems:
+            summary["problems"] += problems
+            if summary["status"] == "ok":
+                summary["status"], summary["reason"] = "failed", "; ".join(problems)
+        path = write_summary(summary, run_dir / "summary.json")
         print(_format_summary(summary), flush=True)
+        if path != run_dir / "summary.json":
+            print(f"summary.json could not be written in {run_dir}: written to {path}", file=sys.stderr, flush=True)
+        if summary["status"] == "failed" and disk:
+            return EXIT_DISK
         return {"ok": EXIT_OK, "interrupted": EXIT_INTERRUPTED}.get(summary["status"], EXIT_CRASH)
 
     def _finish_replay(self, status: str) -> str:
@@ -560,6 +633,7 @@ class Launcher:
         progress = Every(cfg.run.report_every_s)
         progress.now()
         shown_lost, reached = None, None
+        shown = (time.monotonic(), self.env_steps)     # the last progress line's time and env steps
         while True:
             if self.env_steps >= cfg.run.steps:
                 reached = time.monotonic() if reached is None else reached
@@ -575,7 +649,7 @@ class Launcher:
                 return Outcome("failed", f"launcher: {bus.failure}")
             for k in self.kids:
                 if not k.alive():
-                    outcome = _supervise(k, self.env, own_router=self.router is not None)
+                    outcome = self._disk_outcome(k) or _supervise(k, self.env, own_router=self.router is not None)
                     if outcome is not None:
                         return outcome
                     self.restarted(k)
@@ -584,8 +658,29 @@ class Launcher:
             lost = bus.router_lost_since
             if progress.due() or (lost is not None and lost != shown_lost):     # a lost router is shown at once
                 shown_lost = lost
-                print(_progress(rec, self.env_steps, cfg.run.steps, t0, bus)
+                now, steps = time.monotonic(), self.env_steps
+                rate = (steps - shown[1]) / max(now - shown[0], 1e-9)
+                shown = (now, steps)
+                print(_progress(rec, steps, cfg.run.steps, t0, bus, rate)
                       + (" | waiting for the final evaluation" if reached is not None else ""), flush=True)
+
+    def _disk_outcome(self, kid: Child) -> Outcome | None:
+        """A service that ended on a full or read-only disk fails the run at once (a restart would meet
+        the same disk): its own FATAL line, or — a SIGBUS, the memory-mapped replay's way of meeting a
+        full disk — the free space where the run writes."""
+        code = kid.proc.returncode
+        if code == EXIT_DISK:      # its log may be on the full disk too: the free space is said here
+            free = free_bytes(self.run_dir)
+            return Outcome("failed", f"{kid.name} stopped on a full or read-only disk"
+                           + (f" ({free / 2**20:.1f} MiB free in {self.run_dir})" if free is not None else "")
+                           + f": {kid.failure_line()}", kid, disk=True)
+        if code == -signal.SIGBUS:
+            folder = store_settings(self.cfg)["folder"] or self.run_dir
+            free = free_bytes(folder)
+            if free is not None and free < LOW_DISK_BYTES:
+                return Outcome("failed", f"{kid.name} died of SIGBUS (its memory-mapped replay in {folder}): "
+                               f"disk full ({free / 2**20:.1f} MiB free there)", kid, disk=True)
+        return None
 
     def _on_credit(self, c: Credit) -> None:
         problem = self.budget.offer(c)
@@ -655,7 +750,9 @@ def evaluated_at(rec: Recorder, env_step: int) -> bool:
     return rec.steps.get(("evaluator", "eval/return_discounted"), -1) >= env_step
 
 
-def _shutdown(kids: list[Child], grace_s: float) -> None:
+def _shutdown(kids: list[Child], grace_s: float, hurry: threading.Event | None = None) -> None:
+    """SIGTERM to each child, then SIGKILL to those still alive after ``grace_s`` (or as soon as
+    ``hurry`` is set: a second stop signal to the launcher)."""
     deadline = time.monotonic() + grace_s
     for k in kids:
         if k.alive():
@@ -663,13 +760,27 @@ def _shutdown(kids: list[Child], grace_s: float) -> None:
     for k in kids:
         if k.proc is None:
             continue
-        try:
-            k.proc.wait(max(0.1, deadline - time.monotonic()))
-        except subprocess.TimeoutExpired:
+        while k.proc.poll() is None and time.monotonic() < deadline and not (hurry is not None and hurry.is_set()):
+            time.sleep(0.05)
+        if k.proc.poll() is None:
             log.warning("%s did not stop in %.0fs; killing it", k.name, grace_s)
             k.proc.kill()
             k.proc.wait()
             k.killed = True
+
+
+def write_summary(summary: dict, path: Path) -> Path:
+    """``summary.json`` written durably where it belongs; if that disk cannot take it (full, read-only),
+    in the system's temporary folder instead. Where it went."""
+    text = json.dumps(summary, indent=2)
+    try:
+        write_atomic(path, text)
+        return path
+    except OSError as e:
+        fallback = Path(tempfile.gettempdir()) / f"{summary['run']}-summary.json"
+        log.error("%s cannot write %s: %s", FATAL_MARK, path, disk_problem(e, path) or e)
+        write_atomic(fallback, text)
+        return fallback
 
 
 def _format_summary(s: dict) -> str:
@@ -679,5 +790,20 @@ def _format_summary(s: dict) -> str:
     return "\n".join(lines)
 
 
+def cli() -> None:
+    """The command line: ``main``'s exit code, and out by ``os._exit`` — Zenoh's threads are not daemons,
+    and a launcher whose run is over must not linger (after a full disk it once did for minutes)."""
+    try:
+        code = main()
+    except SystemExit as e:
+        code = exit_code_for(e)
+    except KeyboardInterrupt:                 # before the stop handlers are installed
+        code = EXIT_INTERRUPTED
+    except BaseException:  # noqa: BLE001 — printed, then the exit code says it
+        traceback.print_exc()
+        code = EXIT_CRASH
+    hard_exit(code)
+
+
 if __name__ == "__main__":
-    raise SystemExit(main())
+    cli()

@@ -63,16 +63,16 @@ def test_kitchen_and_method_defaults_follow_the_paper_unless_set():
 
 
 def test_vlm_defaults_follow_the_task_family_as_in_the_paper():
-    mw = load_config("paper", overrides=["labeler.backend=openai", "env.task=button-press"]).labeler
+    mw = load_config("paper", overrides=["labeler.backend=openai", "labeler.base_url=http://vlm:8000/v1", "env.task=button-press"]).labeler
     assert mw.model == "AIDC-AI/Ovis2-16B" and mw.temperature == 0.0 and mw.max_tokens == 1024  # Ovis2 card
     assert mw.trust_remote_code is True
-    kit = load_config("paper", overrides=["labeler.backend=openai", "env.task=microwave"]).labeler
+    kit = load_config("paper", overrides=["labeler.backend=openai", "labeler.base_url=http://vlm:8000/v1", "env.task=microwave"]).labeler
     assert kit.model == "Qwen/Qwen3-VL-8B-Instruct"
     assert (kit.temperature, kit.top_p, kit.top_k, kit.presence_penalty, kit.max_tokens) == (0.7, 0.8, 20, 1.5, 16384)
-    mine = load_config("paper", overrides=["labeler.backend=openai", "labeler.model=AIDC-AI/Ovis2-8B",
+    mine = load_config("paper", overrides=["labeler.backend=openai", "labeler.base_url=http://vlm:8000/v1", "labeler.model=AIDC-AI/Ovis2-8B",
                                            "labeler.temperature=0.3"]).labeler
     assert mine.temperature == 0.3 and mine.max_tokens == 1024          # an explicit value wins
     oracle = load_config("paper").labeler
     assert oracle.model == "Qwen/Qwen3-VL-8B-Instruct" and oracle.temperature == 0.7   # untouched
-    cfg = load_config("paper", overrides=["labeler.backend=openai", "labeler.model=my-vlm"])
+    cfg = load_config("paper", overrides=["labeler.backend=openai", "labeler.base_url=http://vlm:8000/v1", "labeler.model=my-vlm"])
     assert any("no sampling defaults known" in w for w in cfg.warnings())

@@ -259,3 +259,87 @@ def test_make_down_stops_one_run_and_never_another_checkout(tmp_path):
             if p.poll() is None:
                 p.kill()
             p.wait()
+
+
+# ----------------------------------------------------------------------------- stop signals, a full disk
+def _services_gone(pids: dict[str, int], timeout: float) -> dict[str, int]:
+    """The run's processes still alive after ``timeout`` seconds (killed then, so nothing outlives a test)."""
+    _wait(lambda: not any(_alive(p) for p in pids.values()), timeout)
+    left = {k: p for k, p in pids.items() if _alive(p)}
+    for p in left.values():
+        os.kill(p, signal.SIGKILL)
+    return left
+
+
+@pytest.mark.parametrize("signals", [1, 2])
+def test_sigterm_to_the_launcher_always_ends_the_run_with_its_summary(tmp_path, signals):
+    """Once: a clean stop (status interrupted, exit 130) within the services' grace; twice in a row: the
+    second kills the services at once. Both: summary.json written, no process of the run left."""
+    from services.up import SERVICE_GRACE_S
+
+    proc, _ = _up(tmp_path, "term", "run.method=vlm-pbrs", "run.steps=100000", "run.report_every_s=1")
+    run_dir = tmp_path / "term"
+    assert _wait(lambda: len(_pids(run_dir)) >= 7, 120), _pids(run_dir)   # launcher, router, 5 services
+    pids = _pids(run_dir)
+    time.sleep(np.random.default_rng(signals).uniform(1.0, 4.0))          # a moment of _watch
+    t0 = time.monotonic()
+    for i in range(signals):
+        proc.send_signal(signal.SIGTERM)
+        if i + 1 < signals:
+            time.sleep(0.3)        # two at once are one pending signal to the kernel
+    out = _finish(proc, SERVICE_GRACE_S + 30)
+    took = time.monotonic() - t0
+    assert proc.returncode == 130, out[-3000:]
+    assert took < SERVICE_GRACE_S + 15, took
+    s = json.loads((run_dir / "summary.json").read_text())
+    assert s["status"] == "interrupted", s
+    assert _services_gone(pids, 10) == {}
+    if signals == 2:
+        assert "second SIGTERM: killing the services now" in out
+    print(f"{signals} SIGTERM: launcher exit {proc.returncode} {took:.1f}s after the signal")
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A 48 MiB tmpfs mounted for the test (root only; skipped where mounting is impossible)."""
+    where = tmp_path / "disk"
+    where.mkdir()
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=48m", "tmpfs", str(where)], capture_output=True, text=True)
+    if r.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here ({r.stderr.strip() or r.returncode}): the full-disk test needs root")
+    try:
+        yield where
+    finally:
+        subprocess.run(["umount", "-l", str(where)], capture_output=True)
+
+
+def test_a_full_disk_fails_the_run_within_a_minute_with_its_summary(tmp_path, small_disk):
+    proc, _ = _up(small_disk, "full", "run.method=vlm-pbrs", "run.steps=100000", "run.report_every_s=1")
+    run_dir = small_disk / "full"
+    try:
+        assert _wait(lambda: (run_dir / "metrics.csv").exists() and
+                     _metric(run_dir / "metrics.csv", "potential_trainer", "potential/version"), 180)
+        pids = _pids(run_dir)
+        with open(small_disk / "filler", "wb") as f:        # the disk fills up
+            try:
+                while True:
+                    f.write(b"\0" * 2**20)
+            except OSError:
+                pass
+        t0 = time.monotonic()
+        out = _finish(proc, 60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    took = time.monotonic() - t0
+    assert proc.returncode == 5, out[-3000:]                  # EXIT_DISK
+    assert "disk full" in out and str(run_dir) in out, out[-3000:]
+    summary = run_dir / "summary.json"
+    if not summary.exists():                                   # then a fallback it names
+        fallback = out.split("summary.json could not be written in ")[1].split(": written to ")[1].split()[0]
+        summary = Path(fallback)
+    s = json.loads(summary.read_text())
+    assert s["status"] == "failed" and "disk full" in s["reason"], s
+    assert _services_gone(pids, 10) == {}
+    assert s["restarts"] == {}                                  # no restart loop on a full disk
+    print(f"disk full: launcher exit {proc.returncode} {took:.1f}s after the disk filled; reason: {s['reason']}")

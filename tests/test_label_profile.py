@@ -109,7 +109,7 @@ def test_the_oracle_backend_gives_each_task_its_own_calibrated_noise():
     (["labeler.profile=table1", "labeler.accuracy=0.7"], "do not set labeler.accuracy too"),
     (["labeler.profile=table1", "labeler.stats=[1,2,0,0.6]"], "both set"),
     (["labeler.stats=[1,2,3]"], "got 3 numbers"),
-    (["labeler.profile=table1", "labeler.backend=openai"], "calibrates the oracle backend"),
+    (["labeler.profile=table1", "labeler.backend=openai", "labeler.base_url=http://vlm:8000/v1"], "calibrates the oracle backend"),
     (["labeler.profile=tabel1"], "profile"),
 ])
 def test_a_wrong_calibration_is_a_config_error(overrides, match):

@@ -52,7 +52,7 @@ def test_without_truth_the_oracle_refuses_and_a_vlm_backend_still_works():
     no_truth = [a for a in EXAMPLE if not a.startswith("env.truth")]
     with pytest.raises(ConfigError, match="labeler.backend=oracle needs the env's ground truth.*env.truth"):
         config(no_truth)
-    cfg = config(no_truth + ["labeler.backend=openai"])
+    cfg = config(no_truth + ["labeler.backend=openai", "labeler.base_url=http://vlm:8000/v1"])
     assert cfg.task_spec().truth_rule == "none"
     assert config(no_truth + ["run.method=sparse"]).task_spec().truth_rule == "none"   # no labels: no oracle
 
@@ -151,7 +151,7 @@ def test_a_registered_id_wrapped_as_a_user_env_reads_success_from_info():
     env — a Dict observation flattened in key order (achieved_goal 3, desired_goal 3, observation 10),
     success from its info["is_success"], no truth hook: a VLM labeler only."""
     args = ["env.id=gymnasium_robotics:FetchReach-v4", "env.episode_steps=10", "env.goal=Reach the goal.",
-            "labeler.backend=openai"]
+            "labeler.backend=openai", "labeler.base_url=http://vlm:8000/v1"]
     cfg = config(args)
     line = check_user_task(cfg)
     assert (cfg.env.observation_dim, cfg.env.action_dim) == (16, 4) and "truth none (no oracle)" in line

@@ -34,7 +34,7 @@ class Scripted(VLMBackend):
 
 
 def settings(**kw):
-    return LabelerSettings(backend="openai", model=kw.pop("model", "m1"), **kw)
+    return LabelerSettings(backend="openai", base_url=kw.pop("base_url", "http://vlm:8000/v1"), model=kw.pop("model", "m1"), **kw)
 
 
 def pairs(n, seed=0, goal="Open a drawer.", task="drawer-open"):

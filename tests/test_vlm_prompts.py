@@ -110,7 +110,7 @@ def test_custom_template_by_path_keeps_other_braces(tmp_path):
     assert p.system == "Goal: Press a button."
     assert (p.before, p.between, p.after) == ("A ", " B ", ' answer as {"y": 0}')
     assert p.digest != get_template("metaworld").digest
-    cfg = load_config("paper", overrides=["labeler.backend=openai", f"labeler.prompt_template={f}"])
+    cfg = load_config("paper", overrides=["labeler.backend=openai", "labeler.base_url=http://vlm:8000/v1", f"labeler.prompt_template={f}"])
     assert cfg.labeler.prompt_template == str(f)
 
 
@@ -136,7 +136,7 @@ def test_config_names_the_field_for_a_missing_template():
     with pytest.raises(ConfigError, match="prompt_template"):
         load_config("paper", overrides=["labeler.backend=vllm", "labeler.prompt_template=/no/such/template.yaml"])
     with pytest.raises(ConfigError, match="shipped: kitchen, metaworld"):
-        load_config("paper", overrides=["labeler.backend=openai", "labeler.prompt_template=kichen"])
+        load_config("paper", overrides=["labeler.backend=openai", "labeler.base_url=http://vlm:8000/v1", "labeler.prompt_template=kichen"])
     # an oracle run (or one using an external labeler) does not read templates
     assert load_config("paper", overrides=["labeler.prompt_template=/elsewhere.yaml"]).labeler.backend == "oracle"
 

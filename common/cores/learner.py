@@ -38,7 +38,7 @@ from common.pbrs import TruthPotential
 from common.preference import Potential, build_preference_model
 from common.provenance import Pins, chunk_problem
 from common.replay import ReplayBuffer, store_settings
-from common.runtime import save_atomic
+from common.durable import read_checked, save_atomic
 from common.sac import SAC
 from common.schedule import max_rounds, round_step
 from common.weights import state_dict_of, tensors_of
@@ -121,7 +121,8 @@ class LearnerCore:
 
     # ------------------------------------------------------------------ state
     def _restore(self) -> bool:
-        state = torch.load(self.ckpt, map_location=self.device, weights_only=False) if self.ckpt.exists() else None
+        state = read_checked(self.ckpt, lambda p: torch.load(p, map_location=self.device, weights_only=False),
+                             "the learner's checkpoint") if self.ckpt.exists() else None
         if state is not None:
             self.sac.load_state_dict(state["sac"])
             self.env_steps, self.policy_version = state["env_steps"], state["policy_version"]
@@ -160,7 +161,8 @@ class LearnerCore:
         self.delivery.restore(taken)
         if self.buffer.version > 0 and not self.cfg.method.potential_scale == "truth":
             # Φ for the transitions still to come: the stored version's potential
-            p = torch.load(self._potential_file(self.buffer.version), map_location=self.device, weights_only=True)
+            p = read_checked(self._potential_file(self.buffer.version),
+                             lambda f: torch.load(f, map_location=self.device, weights_only=True), "the stored potential")
             self.buffer.restore_potential(p["version"], potential_from_state(p["state_dict"], self.cfg, self.device))
         self.restored_size, self._restored_episodes = self.buffer.size, self.buffer.next_episode_id
 

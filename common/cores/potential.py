@@ -33,7 +33,7 @@ from common.phi_quality import ACCURACY, SPEARMAN, TRUTH_IMAGES, PhiQuality, pre
 from common.preference import build_preference_model, calibrate, fit_preferences, preference_accuracy
 from common.provenance import Pins, chunk_problem
 from common.replay import PreferenceDataset, Reservoir
-from common.runtime import save_atomic
+from common.durable import read_checked, save_atomic
 from common.schedule import first_round, round_step
 from common.weights import tensors_of
 
@@ -76,7 +76,8 @@ class TrainerCore:
         self.phi_quality = phi_quality     # the held-out expert trajectory r_ψ is scored on; None: not scored
         self.quality: dict[str, float] = {}   # the latest version's Φ-quality metrics (and the scoring time)
         if self.ckpt.exists():
-            state = torch.load(self.ckpt, map_location=self.device, weights_only=False)
+            state = read_checked(self.ckpt, lambda p: torch.load(p, map_location=self.device, weights_only=False),
+                                 "r_ψ's checkpoint")
             self.model.load_state_dict(state["model"])
             self.optimizer.load_state_dict(state["optimizer"])
             self.version, self.next_round_at = state["version"], state["next_round_at"]

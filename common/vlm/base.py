@@ -97,7 +97,9 @@ class VLMBackend:
             raise RuntimeError(f"{self.name} backend returned {len(answers)} answers for {n} pairs")
         failed = [a.text is None for a in answers]
         if all(failed):
-            raise BackendUnavailable(f"{self.name}: no pair of {n} could be answered; first error: "
+            where = getattr(self, "url", None)
+            raise BackendUnavailable(f"{self.name}{f' at {where}' if where else ''}: no pair of {n} could be "
+                                     f"answered; first error: "
                                      f"{answers[0].error}")
         labels, texts, parsed, reasons = [], [], [], []
         for a in answers:

@@ -43,6 +43,7 @@ import os
 import random
 import threading
 import time
+import urllib.error
 import urllib.request
 import weakref
 from collections import Counter
@@ -71,6 +72,29 @@ RAW = openai.APIResponse[object] if openai is not None else None   # the reply u
 
 
 _STATS_LOCK = threading.Lock()      # the workers count into one dict
+
+
+def probe(settings, timeout_s: float = 10.0) -> str | None:
+    """Whether the server at ``labeler.base_url`` answers, asked before any service starts: a GET of
+    ``…/models`` (served by vLLM, SGLang, llama.cpp and hosted APIs). The problem naming the URL, or None.
+    A server that answers at all (even 404: no /models route) is up; a refused key is a problem."""
+    url = endpoint(settings.base_url).removesuffix(CHAT) + "/models"
+    key = os.environ.get(settings.api_key_env, "") if settings.api_key_env else ""
+    req = urllib.request.Request(url, headers={"Authorization": f"Bearer {key}"} if key else {})
+    opener = urllib.request.build_opener(urllib.request.ProxyHandler(urllib.request.getproxies()))
+    try:
+        with opener.open(req, timeout=timeout_s) as reply:
+            reply.read(1 << 20)
+        return None
+    except urllib.error.HTTPError as e:
+        if e.code in (401, 403):
+            return (f"labeler.base_url {settings.base_url}: the server refused the key (HTTP {e.code}); "
+                    f"check ${settings.api_key_env}")
+        return None
+    except (urllib.error.URLError, OSError) as e:
+        reason = getattr(e, "reason", e)
+        return (f"labeler.base_url {settings.base_url}: no VLM server answers at {url} ({reason}); start one "
+                f"(deploy/labeler.md) or fix the URL")
 
 
 class _Retryable(Exception):

@@ -115,6 +115,11 @@ class StubChatServer:
             def log_message(self, *args) -> None:   # quiet
                 pass
 
+            def do_GET(self) -> None:  # noqa: N802 — the model list (the launcher's preflight asks it)
+                if not self.path.rstrip("/").endswith("/models"):
+                    return self._send(Reply(404, {"error": {"message": f"no route {self.path}"}}))
+                self._send(Reply(200, {"object": "list", "data": [{"id": "stub", "object": "model"}]}))
+
             def do_POST(self) -> None:  # noqa: N802 — http.server's naming
                 with server._lock:
                     server.inflight += 1

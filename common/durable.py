@@ -1,0 +1,117 @@
+"""Files that survive a crash, and a full or read-only disk that says so.
+
+Every file a run resumes from (checkpoints, potentials, label rounds, the replay's commit, summaries,
+credentials) is written by ``write_atomic``: to a temporary file beside it, flushed to the disk
+(``fsync``), renamed over the old one, and the folder flushed, so that after a crash, a full disk or a
+filesystem remounted read-only the path holds the old file or the new one — never a 0-byte or
+half-written one. ``read_checked`` is the other side: a file that is empty or cannot be parsed raises
+``UnreadableFile`` naming it, its size and what to do, never an ``EOFError`` traceback.
+
+``disk_problem`` tells a full or read-only disk (ENOSPC, EDQUOT, EROFS) from every other error and
+words it with the path and the free space there: services exit with ``EXIT_DISK`` on it (a restart
+cannot help) and the launcher stops the run with that line.
+"""
+
+from __future__ import annotations
+
+import errno
+import os
+import shutil
+from collections.abc import Callable
+from pathlib import Path
+from typing import IO, TypeVar
+
+T = TypeVar("T")
+
+DISK_ERRNOS = {errno.ENOSPC: "disk full", errno.EDQUOT: "disk quota exceeded", errno.EROFS: "read-only filesystem"}
+
+
+class UnreadableFile(Exception):
+    """A file a service resumes from is empty or does not parse (a write cut short by a fault)."""
+
+
+def fsync_dir(folder: Path) -> None:
+    """Flush a folder's entries (a rename into it) to the disk."""
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def write_atomic(path: str | Path, data: bytes | str | Callable[[IO[bytes]], None], mode: int | None = None) -> None:
+    """Replace ``path`` with ``data`` (bytes, text, or a function that writes to a binary file) durably:
+    a reader sees the old file or the new one, and after a crash the disk holds one of them whole.
+    ``mode``: the new file's permission bits from its creation on (e.g. 0o600 for a secret)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o666 if mode is None else mode)
+    try:
+        if mode is not None:
+            os.fchmod(fd, mode)                 # whatever the umask
+        with os.fdopen(fd, "wb") as f:
+            if callable(data):
+                data(f)
+            else:
+                f.write(data.encode() if isinstance(data, str) else data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except OSError as e:
+        tmp.unlink(missing_ok=True)             # a full disk keeps no partial temporary file
+        if e.filename is None:                  # torch.save, np.savez: the error names no file
+            raise OSError(e.errno, e.strerror, str(path)) from e
+        raise
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    fsync_dir(path.parent)
+
+
+def save_atomic(obj: object, path: Path) -> None:
+    """``torch.save`` through ``write_atomic``: a crash never leaves a half-written checkpoint."""
+    import torch
+
+    write_atomic(path, lambda f: torch.save(obj, f))
+
+
+def read_checked(path: Path, read: Callable[[Path], T], what: str = "file") -> T:
+    """``read(path)``, or ``UnreadableFile`` naming the path, its size and the way out if it is empty or
+    does not parse (a missing file is the caller's business: FileNotFoundError passes through)."""
+    size = path.stat().st_size
+    if size == 0:
+        raise UnreadableFile(f"{what} {path} is empty (0 bytes: a write cut short by a full or failed disk?); "
+                             f"move it away to go on without it")
+    try:
+        return read(path)
+    except (FileNotFoundError, PermissionError):
+        raise
+    except Exception as e:  # noqa: BLE001 — torch, numpy and pickle each raise their own kinds
+        raise UnreadableFile(f"{what} {path} ({size} bytes) cannot be read: {type(e).__name__}: {e}; "
+                             f"move it away to go on without it") from None
+
+
+def free_bytes(path: str | Path) -> int | None:
+    """Free bytes on the filesystem holding ``path`` (its nearest existing parent); None if unknown."""
+    p = Path(path).absolute()
+    while not p.exists() and p != p.parent:
+        p = p.parent
+    try:
+        return shutil.disk_usage(p).free
+    except OSError:
+        return None
+
+
+def disk_problem(exc: BaseException, where: str | Path | None = None) -> str | None:
+    """A full or read-only disk behind ``exc`` (or its causes), in words with the path and the free
+    space there (``where``: the path to name when the error carries none); None for any other error."""
+    seen = 0
+    while exc is not None and seen < 8:
+        if isinstance(exc, OSError) and exc.errno in DISK_ERRNOS:
+            where = exc.filename or where or ""
+            free = free_bytes(where) if where else None
+            return (f"{DISK_ERRNOS[exc.errno]}" + (f" writing {where}" if where else "")
+                    + (f" ({free / 2**20:.1f} MiB free there)" if free is not None else ""))
+        exc, seen = exc.__cause__ or exc.__context__, seen + 1
+    return None
