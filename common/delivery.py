@@ -45,17 +45,40 @@ class SeqSet:
 
 
 class FirstDelivery:
-    """Chunks arrive at least once (actors re-send what was not acknowledged): keep only the first."""
+    """Chunks arrive at least once (actors re-send what was not acknowledged): keep only the first.
 
-    def __init__(self) -> None:
+    ``window`` (the learner's: the actors' ``max_unacked_chunks``): a stream's sender has at most that
+    many chunks unacknowledged, and the receiver acknowledges only chunks it took — so once a stream is
+    anchored (its first chunk here, or the first since a restart), a genuine chunk's floor is at most one
+    past the numbers taken in a row, and its number less than ``window`` past that. A chunk outside is
+    refused (``outside_window``) and never moves the floor: a forger 1,000 numbers ahead on a genuine
+    stream cannot make the receiver take that stream's real chunks as duplicates."""
+
+    def __init__(self, window: int | None = None) -> None:
         self._taken: dict[str, SeqSet] = {}
+        self._anchored: set[str] = set()
+        self.window = window
         self.duplicates = 0
+        self.outside_window = 0
 
     def restore(self, taken: dict[str, SeqSet]) -> None:
-        """Start from chunks taken before a restart (those in a reopened replay)."""
-        self._taken = taken
+        """Start from chunks taken before a restart (those in a reopened replay). Acknowledgements sent
+        after that commit are lost with the process: each stream re-anchors on its first chunk."""
+        self._taken, self._anchored = taken, set()
+
+    def outside(self, chunk: TransitionChunk) -> str | None:
+        """Why ``chunk`` cannot be its stream's (a number or floor past the window), or None."""
+        if self.window is None or chunk.stream not in self._anchored:
+            return None
+        low = self._taken[chunk.stream].low
+        if chunk.first_unacked > low + 1 or chunk.seq > low + self.window + 1 or chunk.seq < chunk.first_unacked:
+            return (f"chunk {chunk.seq} (floor {chunk.first_unacked}) of {chunk.stream} is outside its window: "
+                    f"chunks up to {low} taken, at most {self.window} unacknowledged")
+        return None
 
     def is_new(self, chunk: TransitionChunk) -> bool:
+        """Whether ``chunk`` is new (False: a re-send, counted). Check ``outside`` first where a window is set."""
+        self._anchored.add(chunk.stream)
         if not self._taken.setdefault(chunk.stream, SeqSet()).add(chunk.seq, chunk.first_unacked):
             self.duplicates += 1
             return False

@@ -428,23 +428,32 @@ class LatestWeights:
     token has gone away: a restarted learner or trainer always drops its token before its successor
     publishes (its session closes; the successor needs seconds to start). So a forged ``version=2**62``
     under another incarnation is refused outright, and one under the genuine incarnation (which, with
-    the access control, only the key's own consumers can read) must also be within ``max_jump``
-    versions of the one held. A version bound alone cannot be sound: a receiver that joins or comes
+    the access control, only the key's own consumers can read) must also be within what its producer
+    could have published since the version held was adopted: ``JUMP_SLACK`` + ``MAX_VERSIONS_PER_S`` × the
+    seconds since (and never more than ``max_jump``) — a forged v1,037 seconds after v37 is refused even
+    with credentials off. A version bound alone cannot be sound: a receiver that joins or comes
     back late legitimately sees any jump; the producer's presence is what a forger cannot take away.
     (Without credentials a forger can read the incarnation and hold a token too: see
     common/provenance.py for what a receiver can and cannot know.) ``producer=None``: no following
     (any incarnation is taken as the newest, the behaviour before)."""
 
     MAX_JUMP = 1_000_000     # versions ahead of the one held, within one incarnation (π: one per ≥ 1 update)
+    # π is published every sac.policy_publish_every (≥ 50 in every profile) updates: 100 versions a second
+    # would be 5,000–25,000 SAC updates a second, beyond any learner here; Φ's versions come minutes apart
+    MAX_VERSIONS_PER_S = 100.0
+    JUMP_SLACK = 16
 
     def __init__(self, bus: Bus, key: str, kind: str, template: WeightsTemplate | None = None, *,
-                 producer: str | None = None, max_jump: int | None = None):
+                 producer: str | None = None, max_jump: int | None = None,
+                 clock: Callable[[], float] = time.monotonic):
         self._bus, self._key, self._kind, self._template = bus, key, kind, template
         self._lock = threading.Lock()
         self._latest: Weights | None = None
         self._fresh = False
         self._taken = 0
         self._max_jump = self.MAX_JUMP if max_jump is None else max_jump
+        self._clock = clock
+        self._adopted_at = 0.0                  # when the version held was taken (the clock's time)
         self._producer = producer
         self.pins = bus.follow(producer) if producer is not None and bus.run else None
         bus.subscribe(key, Weights, self._offer)
@@ -458,12 +467,15 @@ class LatestWeights:
             if problem is not None:
                 raise MessageRejected(f"{self._kind} weights v{msg.version}: {problem}")
         with self._lock:
-            cur = self._latest
-            if cur is not None and msg.incarnation == cur.incarnation and msg.version > cur.version + self._max_jump:
-                raise MessageRejected(f"{self._kind} weights v{msg.version} after v{cur.version} of the same "
-                                      f"incarnation: a jump of more than {self._max_jump} versions")
+            cur, now = self._latest, self._clock()
+            if cur is not None and msg.incarnation == cur.incarnation:
+                limit = min(self._max_jump, self.JUMP_SLACK + int(self.MAX_VERSIONS_PER_S * (now - self._adopted_at)))
+                if msg.version > cur.version + limit:
+                    raise MessageRejected(f"{self._kind} weights v{msg.version} {now - self._adopted_at:.1f}s after "
+                                          f"v{cur.version} of the same incarnation: more than the {limit} versions "
+                                          f"its producer could have published since")
             if cur is None or msg.incarnation != cur.incarnation or msg.version > cur.version:
-                self._latest, self._fresh = msg, True
+                self._latest, self._fresh, self._adopted_at = msg, True, now
 
     def fetch(self, timeout_s: float = 2.0) -> None:
         """Ask whoever serves the key for its newest value (once at start, or after a gap)."""

@@ -96,8 +96,17 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
     bus.subscribe(keys.credit(run), Credit, core.on_credit)
     bus.serve_latest(keys.potential(run), lambda: core.weights)
     labelers: set[str] = set()
-    bus.watch_presence(keys.labeler_alive(cfg.labeler.name, "*"),
-                       lambda key, alive: labelers.add(key) if alive else labelers.discard(key))
+    most = [0]       # the most labelers up at once under this run's labeler name: > 1 is a second responder
+
+    def on_labeler(key: str, alive: bool) -> None:
+        labelers.add(key) if alive else labelers.discard(key)
+        if len(labelers) > most[0]:
+            most[0] = len(labelers)
+            if most[0] > 1:
+                log.error("%d labelers answer under the name %r at once: %s", most[0], cfg.labeler.name,
+                          ", ".join(sorted(labelers)))
+
+    bus.watch_presence(keys.labeler_alive(cfg.labeler.name, "*"), on_labeler)
     reporting = Every(cfg.run.report_every_s)
     log.info("potential trainer: K=%d, M=%d, N=%d, reservoir %d, labeler %r, %s schedule",
              cfg.potential.label_every_steps, cfg.potential.queries_per_round, cfg.potential.query_budget,
@@ -140,6 +149,7 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
         bus.metrics(core.env_steps, {**core.report(), "potential/dropped_chunks": float(bus.dropped),
                                      "labels/round_pending": float(pending is not None),
                                      "labels/labeler_up": float(bool(labelers)),
+                                     "labels/labelers_most": float(most[0]),
                                      "labels/failed_requests": float(failures.count)})
 
     try:

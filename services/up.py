@@ -106,6 +106,7 @@ class Recorder:
 
         self._tb = SummaryWriter(str(run_dir / "tensorboard"))
         self.latest: dict[tuple[str, str], float] = {}
+        self._by_incarnation: dict[tuple[str, str, str], float] = {}   # PER_INCARNATION counters, every process's
         self.steps: dict[tuple[str, str], int] = {}     # (source, metric) -> the highest env step reported
         self._inbox: queue.SimpleQueue[Metrics] = queue.SimpleQueue()   # unbounded: no metric is dropped
 
@@ -124,6 +125,8 @@ class Recorder:
             self._csv.writerow([f"{m.wall_time:.3f}", m.env_step, m.source, name, repr(float(value))])
             self._tb.add_scalar(f"{name}/{m.source}", value, m.env_step, walltime=m.wall_time)
             self.latest[(m.source, name)] = float(value)
+            if name in PER_INCARNATION:
+                self._by_incarnation[(m.source, m.incarnation, name)] = float(value)
             self.steps[(m.source, name)] = max(m.env_step, self.steps.get((m.source, name), m.env_step))
 
     def get(self, metric: str, source: str | None = None, default: float = float("nan")) -> float:
@@ -133,6 +136,10 @@ class Recorder:
         return max(values) if values else default
 
     def total(self, metric: str) -> float:
+        """The metric summed over sources — and, for a PER_INCARNATION counter, over each source's processes
+        (a restarted service counts from 0 again: its predecessors' counts stay in the total)."""
+        if metric in PER_INCARNATION:
+            return sum(v for (_, _, n), v in self._by_incarnation.items() if n == metric)
         return sum(v for (s, n), v in self.latest.items() if n == metric)
 
     def close(self) -> None:
@@ -193,6 +200,14 @@ class BudgetClock:
         return None
 
 
+# Counts that only grow within one process (an incarnation): refused when negative or decreasing. Those in
+# PER_INCARNATION start again at 0 in a restarted process, so the run's total sums every incarnation's last.
+COUNTERS = frozenset({"messages/rejected", "labels/count", "learner/updates", "eval/count", "learner/duplicate_chunks",
+                      "labels/failed_requests", "learner/refused_impostor", "learner/refused_out_of_bounds",
+                      "learner/refused_outside_window"})
+PER_INCARNATION = frozenset({"messages/rejected"})
+
+
 class MetricsGate:
     """Which Metrics the launcher records: a source's own, on its own key (``source`` = the key's last
     part), from the one incarnation of it followed — for a source that holds a token in the run (every
@@ -203,6 +218,8 @@ class MetricsGate:
         self.pins = Pins()
         self.with_token: set[str] = set()
         self.refused = 0
+        self._lock = threading.Lock()
+        self._counted: dict[tuple[str, str, str], float] = {}     # (source, incarnation, counter) -> last value
 
     def token(self, instance: str, alive: bool) -> None:
         if alive:
@@ -214,9 +231,26 @@ class MetricsGate:
         problem = metrics_on_its_key(key, m)
         if problem is None and m.source in self.with_token:
             problem = self.pins.admit(m.source, m.incarnation)
+        if problem is None:
+            problem = self._counters(m)
         if problem is not None:
             self.refused += 1
         return problem
+
+    def _counters(self, m: Metrics) -> str | None:
+        """A counter (``COUNTERS``) that is negative or smaller than the same incarnation said before cannot
+        be a count: the whole message is refused."""
+        with self._lock:
+            for name in COUNTERS.intersection(m.values):
+                value, key = m.values[name], (m.source, m.incarnation, name)
+                if not value >= 0:
+                    return f"metrics from {m.source}: counter {name} = {value} is negative"
+                if value < self._counted.get(key, 0.0):
+                    return (f"metrics from {m.source}: counter {name} went down, {self._counted[key]:.0f} → "
+                            f"{value:.0f}, in one incarnation")
+            for name in COUNTERS.intersection(m.values):
+                self._counted[(m.source, m.incarnation, name)] = m.values[name]
+        return None
 
 
 def _children(cfg: Config, cfg_path: Path, run_dir: Path) -> list[Child]:
@@ -304,6 +338,9 @@ def check_outcome(cfg: Config, s: dict) -> list[str]:
         problems.append(f"the learner made no gradient update in {steps} env steps")
     if s["updates"] > 0 and not s["policy_version"] >= 1:
         problems.append("the learner published no policy")
+    if s.get("labelers_most", 0) > 1:
+        problems.append(f"{s['labelers_most']} labelers answered under the name {cfg.labeler.name!r} at once: a second "
+                        f"process (another run's labeler, or a forger) may have labelled this run's pairs")
     if cfg.uses_labels and steps >= max(initial, 1) + cfg.potential.label_every_steps:
         if not s["labels"] > 0:
             problems.append(f"{cfg.run.method} got no labels by env step {steps} (first round due at {max(initial, 1)})")
@@ -324,13 +361,15 @@ def _progress(rec: Recorder, env_steps: int, budget: int, t0: float, bus: Bus, r
     lost = bus.router_lost_since
     router = f" | ROUTER LOST {time.monotonic() - lost:.0f}s, reconnecting" if lost is not None else ""
     failed = rec.get("labels/failed_requests", "potential_trainer", 0)
+    most = rec.get("labels/labelers_most", "potential_trainer", 0)
+    two = f" | {most:.0f} LABELERS ANSWER UNDER ONE NAME" if most > 1 else ""
     label_errors = f", {failed:.0f} requests failed" if failed > 0 else ""
     return (f"[{el:6.0f}s] env steps {env_steps:>7}/{budget} ({recent_rate:5.1f}/s now, "
             f"{env_steps / max(el, 1e-9):5.1f}/s mean) | updates {rec.get('learner/updates', 'learner', 0):.0f} "
             f"| labels {rec.get('labels/count', 'potential_trainer', 0):.0f}{_agreement(rec)}{label_errors} "
             f"| Φ v{rec.get('potential/version', 'learner', 0):.0f} "
             f"| eval return {ev_ret:.3f} success {ev_succ:.2f} "
-            f"| rejected {rec.total('messages/rejected') + bus.rejected:.0f}{router}")
+            f"| rejected {rec.total('messages/rejected') + bus.rejected:.0f}{router}{two}")
 
 
 def _agreement(rec: Recorder) -> str:
@@ -726,6 +765,7 @@ class Launcher:
              "refused_credits": self.budget.ignored, "refused_metrics": self.gate.refused,
              # computed by the trainer from the truth of the pairs it asked, not the labeler's own figure
              "labels_truth_agreement": rec.get("labels/truth_agreement", "potential_trainer"),
+             "labelers_most": int(rec.get("labels/labelers_most", "potential_trainer", 0)),
              "restarts": {k.name: k.restarts for k in self.kids if k.restarts},
              "clean_exits": {k.name: k.clean_exits for k in self.kids if k.clean_exits},
              "exit_codes": {k.name: k.proc.returncode for k in self.kids if k.proc and k is not self.router},

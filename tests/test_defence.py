@@ -129,6 +129,30 @@ def test_a_forged_weights_version_is_not_adopted_and_the_genuine_producer_is_fol
                 b.close()
 
 
+def test_a_forged_policy_with_the_copied_incarnation_and_a_jump_no_learner_could_make_is_refused(zenoh_router):
+    """Credentials off: a forger that copied the learner's incarnation off the bus publishes v1,037 while the
+    actors hold v37 — more versions than the learner could have published in the seconds since."""
+    now = [100.0]
+    genuine, sub = Bus(zenoh_router, RUN, "learner"), Bus(zenoh_router, RUN, "actor", "actor-0")
+    try:
+        source = LatestWeights(sub, keys.policy(RUN), "policy", {"w": ((2, 2), "float32")}, producer="learner",
+                               clock=lambda: now[0])
+        time.sleep(0.3)
+        genuine.publish(keys.policy(RUN), _weights("policy", 37, genuine.incarnation))
+        assert wait_for(lambda: (w := source.take_new()) is not None and w.version == 37)
+        now[0] += 2.0                             # 2 s later: at most 16 + 100 × 2 versions on
+        genuine.publish(keys.policy(RUN), _weights("policy", 1037, genuine.incarnation, value=0.0))
+        assert wait_for(lambda: sub.rejected == 1) and source.take_new() is None
+        genuine.publish(keys.policy(RUN), _weights("policy", 38 + 200, genuine.incarnation))   # within the bound
+        assert wait_for(lambda: (w := source.take_new()) is not None and w.version == 238)
+        now[0] += 10.0                            # a receiver that was away 10 s: 1,016 more are possible
+        genuine.publish(keys.policy(RUN), _weights("policy", 238 + 1000, genuine.incarnation))
+        assert wait_for(lambda: (w := source.take_new()) is not None and w.version == 1238)
+    finally:
+        genuine.close()
+        sub.close()
+
+
 # ------------------------------------------------------------------ a TransitionChunk as actor-0 with reward 1e9
 def test_a_forged_chunk_with_a_huge_reward_is_refused_whole_and_counted(tmp_path):
     core = LearnerCore(_cfg(tmp_path, "run.method=dense"), "test")
@@ -143,6 +167,25 @@ def test_a_forged_chunk_with_a_huge_reward_is_refused_whole_and_counted(tmp_path
     core.streams.left("actor-0")              # actor-0's token went away: its restart is taken
     assert core.ingest(_chunk(core, seq=0, incarnation="restarted")) is None and core.env_steps == 10
     assert core.report({}, 0.0)["learner/refused_out_of_bounds"] == 1
+
+
+def test_chunks_far_ahead_on_a_genuine_stream_are_refused_and_its_real_chunks_all_trained_on(tmp_path):
+    """A leaked actor credential: chunks 1,000 numbers ahead on actor-0's own stream (its incarnation read off
+    the bus). They are refused and counted and never become the stream's floor, so every genuine chunk that
+    follows is new, not a duplicate."""
+    core = LearnerCore(_cfg(tmp_path, "run.method=dense"), "test")
+    assert core.ingest(_chunk(core, seq=0)) is None                       # the stream is anchored
+    for k in range(10):
+        forged = _chunk(core, seq=1000 + k, first_unacked=1000 + k)
+        assert "outside its window" in core.ingest(forged)
+    assert "outside its window" in core.ingest(_chunk(core, seq=1, first_unacked=500))   # a floor past what was taken
+    assert core.refused["window"] == 11 and core.env_steps == 5
+    for seq in range(1, 40):                                              # actor-0 goes on, acknowledged as it goes
+        assert core.ingest(_chunk(core, seq=seq, first_unacked=seq)) is None
+    assert core.delivery.duplicates == 0 and core.env_steps == 5 * 40
+    assert core.report({}, 0.0)["learner/refused_outside_window"] == 11
+    # a new stream (another actor, or a learner restarted without its replay) anchors wherever it starts
+    assert core.ingest(_chunk(core, actor="actor-1", incarnation="a1", seq=950, first_unacked=950)) is None
 
 
 def test_a_chunk_must_name_the_actor_of_its_key(secure_router, tmp_path):
@@ -312,3 +355,29 @@ def test_pins_follow_one_incarnation_per_name_until_it_leaves():
     assert pins.admit("a", "3") is not None and pins.handovers == 1
     with pytest.raises(MessageRejected):
         raise MessageRejected(pins.admit("a", "3"))
+
+
+def test_counters_in_metrics_must_be_counts_and_a_restarted_process_keeps_its_predecessors_counts(tmp_path):
+    from services.up import MetricsGate, Recorder
+
+    gate, rec = MetricsGate(), Recorder(tmp_path)
+    key = keys.metrics(RUN, "learner")
+
+    def offer(value, incarnation="i1", **more):
+        m = Metrics(source="learner", env_step=0, wall_time=0.0, incarnation=incarnation,
+                    values={"messages/rejected": value, **more})
+        problem = gate.check(key, m)
+        if problem is None:
+            rec.offer(m)
+            rec.write()
+        return problem
+
+    assert offer(3.0) is None
+    assert "is negative" in offer(-100000.0)                      # the forged figure of the issue
+    assert "went down, 3 → 1" in offer(1.0)
+    assert "is negative" in offer(float("nan"))
+    assert offer(5.0, **{"learner/updates": 10.0}) is None
+    assert "learner/updates went down" in offer(6.0, **{"learner/updates": 2.0})
+    assert offer(4.0, incarnation="i2") is None                   # the restarted learner counts from 0 again
+    assert gate.refused == 4 and rec.total("messages/rejected") == 5.0 + 4.0
+    rec.close()

@@ -343,3 +343,25 @@ def test_a_full_disk_fails_the_run_within_a_minute_with_its_summary(tmp_path, sm
     assert _services_gone(pids, 10) == {}
     assert s["restarts"] == {}                                  # no restart loop on a full disk
     print(f"disk full: launcher exit {proc.returncode} {took:.1f}s after the disk filled; reason: {s['reason']}")
+
+
+def test_a_second_labeler_under_the_runs_labeler_name_is_named_in_its_problems(tmp_path):
+    proc, endpoint = _up(tmp_path, "twolab", "run.method=vlm-pbrs", "run.steps=1500", "run.report_every_s=1")
+    run_dir = tmp_path / "twolab"
+    second = None
+    try:
+        assert _wait(lambda: "labeler" in _pids(run_dir), 120)
+        second = subprocess.Popen([sys.executable, "-m", "services.labeler", "--profile", "smoke",
+                                   f"zenoh.connect=[{endpoint}]", "zenoh.start_router=false", "labeler.name=twolab",
+                                   "run.name=twolab", "run.follow_launcher=false"],
+                                  cwd=ROOT, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        out = _finish(proc, 300)
+    finally:
+        if second is not None:
+            second.kill()
+            second.wait()
+    assert proc.returncode == 1, out[-3000:]
+    s = json.loads((run_dir / "summary.json").read_text())
+    assert s["labelers_most"] == 2 and s["status"] == "failed", s
+    assert any("2 labelers answered under the name 'twolab'" in p for p in s["problems"]), s["problems"]
+    assert "2 LABELERS ANSWER UNDER ONE NAME" in out

@@ -84,10 +84,10 @@ class LearnerCore:
         self.policy_version = 0
         self.policy_msg: Weights | None = None        # the newest policy (served to late joiners)
         self._published_at = -1                       # sac.updates when the newest policy was made
-        self.delivery = FirstDelivery()
+        self.delivery = FirstDelivery(window=cfg.actors.max_unacked_chunks)   # a stream's sender's bounded lag
         # one process per actor name (common/provenance.py); the shell releases a name when its token goes
         self.streams = Pins()
-        self.refused = {"bounds": 0, "impostor": 0}   # chunks refused whole, by why
+        self.refused = {"bounds": 0, "impostor": 0, "window": 0}   # chunks refused whole, by why
         self.over_budget = 0                          # env steps that arrived after run.steps: dropped
         self.sync = cfg.uses_labels and cfg.potential.schedule == "sync"
         self.max_rounds = max_rounds(cfg.potential.query_budget, cfg.potential.queries_per_round)
@@ -223,6 +223,10 @@ class LearnerCore:
         if self.buffer.folder is not None and chunk.steps > self.buffer.slack:
             self.refused["bounds"] += 1
             return f"chunk {chunk.stream}/{chunk.seq}: {chunk.steps} rows, more than actors.chunk_steps allows"
+        problem = self.delivery.outside(chunk)
+        if problem is not None:         # numbers no genuine sender of this stream can have: never the new floor
+            self.refused["window"] += 1
+            return problem
         if not self.delivery.is_new(chunk):
             return None                 # a re-send we already have: the next Credit acknowledges it again
         done = self.partial.get((chunk.stream, chunk.seq), 0)
@@ -406,6 +410,7 @@ class LearnerCore:
                   "learner/held_chunks": float(len(self.held)),
                   "learner/refused_out_of_bounds": float(self.refused["bounds"]),
                   "learner/refused_impostor": float(self.refused["impostor"]),
+                  "learner/refused_outside_window": float(self.refused["window"]),
                   "replay/restored": float(self.restored_size), "replay/sampled_restored": self._sampled_restored,
                   "replay/commits": float(self.commits[False] + self.commits[True]),
                   "replay/commit_ms": self._commit_ms(False), "replay/checkpoint_commit_ms": self._commit_ms(True)}
