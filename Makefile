@@ -54,11 +54,12 @@ credentials: $(STAMP)
 # An experiment (configs/experiments/<name>.yaml): every cell, resumable; its figures at the end.
 #   make experiment SPEC=configs/experiments/cpu.yaml [SCALE=0.5] [EXECUTOR=slurm] [ARGS="--partition cpu --time 24:00:00"]
 #   make plot EXP=cpu            (figures and report of runs/cpu/ again, e.g. while it runs)
+#   make plot RUN=<run>          (one run's page: runs/<run>/plot.png and the plot.csv it was drawn from)
 experiment: $(STAMP)
 	$(PY) -m experiments.run $(SPEC) $(if $(SCALE),--scale $(SCALE)) $(if $(EXECUTOR),--executor $(EXECUTOR)) $(ARGS)
 
 plot: $(STAMP)
-	$(PY) -m experiments.report runs/$(EXP)
+	$(PY) -m experiments.run_plot $(if $(RUN),--run runs/$(RUN)) $(if $(EXP),--experiment runs/$(EXP)) --runs-dir runs
 
 # Keep an experiment's ended cells (their cell.json, summary.json, metrics.csv, config.yaml) in results/<EXP>/,
 # to commit: its figures then rebuild from a clone with `python -m experiments.report results/<EXP>`

@@ -28,8 +28,7 @@ ROOT = Path(__file__).resolve().parent.parent
 def one_run(profile: str, steps: int, runs_dir: Path, name: str, credentials: Path | None) -> tuple[float, list[float]]:
     args = [sys.executable, "-m", "services.up", "--profile", profile, f"run.steps={steps}", f"run.name={name}",
             f"run.runs_dir={runs_dir}"]
-    if credentials is not None:
-        args.append(f"zenoh.credentials={credentials}")
+    args.append(f"zenoh.credentials={credentials}" if credentials is not None else "zenoh.auth=none")
     proc = subprocess.run(args, cwd=ROOT, capture_output=True, text=True, timeout=1800)
     run = runs_dir / name
     summary = json.loads((run / "summary.json").read_text()) if (run / "summary.json").exists() else {}

@@ -66,9 +66,15 @@ class ZenohSettings(_Section):
     # with access_control, lets each role do only what common/keys.py TOPOLOGY says (common/acl.py)
     credentials: str = ""
     access_control: bool = True
+    # credentials (the default): with no zenoh.credentials, a launcher that starts its own router makes (once)
+    # and reuses <run.runs_dir>/.credentials, so no process of this machine joins the run unauthenticated.
+    # none: no login anywhere (a warning says so) — for tests that open raw sessions to a run's router
+    auth: Literal["credentials", "none"] = "credentials"
 
     @model_validator(mode="after")
     def _credentials_need_a_router(self) -> "ZenohSettings":
+        if self.auth == "none" and self.credentials:
+            raise ValueError("zenoh.auth=none with zenoh.credentials set: choose one")
         if self.credentials and self.mode != "client":
             raise ValueError("zenoh.credentials needs zenoh.mode=client: peers connect to each other past the "
                              "router, which is where credentials and access control are checked")

@@ -231,6 +231,33 @@ def oracle_check_status(spec: TaskSpec) -> str:
     return "passed" if row.get("passed") else "failed"
 
 
+def suggest_task(name: str, n: int = 3) -> list[str]:
+    """The valid task names closest to ``name``, across families: ``pick-place`` → ``metaworld-pick-place-v3``
+    (a bare Meta-World or Fetch name is matched with its family's prefix and suffix)."""
+    import difflib
+
+    metaworld = {f"{METAWORLD_PREFIX}{b}-v3": b for b in METAWORLD_V3}
+    fetch = {f"{FETCH_PREFIX}{f}-v4": f for f in FETCH}
+    bare = name.lower().strip()
+    given = next((p for p in (METAWORLD_PREFIX, METAWORLD_ALIAS_PREFIX, FETCH_PREFIX) if bare.startswith(p)), "")
+    bare = bare.removeprefix(given)
+    bare = bare.removesuffix("-v3").removesuffix("-v4").removesuffix("-v2")
+    exact = sorted((full for full, b in {**metaworld, **fetch}.items() if b.lower() == bare),
+                   key=lambda full: not (given and full.startswith(given)))    # the family it was written with first
+    # names compared as written, and each family's bare names against the bare input
+    pool = {**{t: t for t in TASKS}, **metaworld, **fetch}
+    close = difflib.get_close_matches(name, list(pool), n=n, cutoff=0.6)
+    close += [full for b in difflib.get_close_matches(bare, [*metaworld.values(), *fetch.values()], n=n, cutoff=0.6)
+              for full, bb in {**metaworld, **fetch}.items() if bb == b]
+    return list(dict.fromkeys(exact + close))[:n]
+
+
+def _unknown(name: str, hint: str = "") -> UnknownTask:
+    close = suggest_task(name) if isinstance(name, str) else []
+    did = f" — did you mean {' or '.join(close)}?" if close else ""
+    return UnknownTask(f"unknown task {name!r}{hint}{did}; {naming_help()}")
+
+
 def naming_help() -> str:
     return (f"valid tasks: the paper's {', '.join(TASKS)}; or any Meta-World v3 task as "
             f"{METAWORLD_PREFIX}<name>-v3 (e.g. {METAWORLD_PREFIX}reach-v3, with env.goal=\"<the goal "
@@ -314,7 +341,7 @@ def task_spec(name: str, goal: str | None = None, *, require_goal: bool = False)
             if rest is not None:
                 hint = (f" (no Meta-World v3 task {rest!r})" if rest.endswith("-v3")
                         else f" (Meta-World tasks are named {METAWORLD_PREFIX}<name>-v3)")
-            raise UnknownTask(f"unknown task {name!r}{hint}; {naming_help()}")
+            raise _unknown(name, hint)
         spec = TASKS.get(base)
         if spec is None:
             row = oracle_check_table().get(f"{base}-v3")

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import fcntl
 import hashlib
 import importlib.util
 import json
@@ -34,6 +35,7 @@ from pathlib import Path
 import yaml
 
 from common import credentials, keys
+from common.acl import ROLES
 from common.config import Config, dump_config, resolve_profile, router_mismatch
 from common.messages import Control, Credit, MessageRejected, Metrics, RunInfo
 from common.provenance import Pins, metrics_on_its_key
@@ -452,12 +454,44 @@ def main(argv: list[str] | None = None) -> int:
         for p in problems:
             print(f"error: {p}", file=sys.stderr)
         return EXIT_CONFIG if problems else EXIT_OK
+    warning = default_credentials(cfg)
+    if warning:
+        print(f"warning: {warning}", file=sys.stderr)
     problems = preflight(cfg)
     if problems:
         for p in problems:
             print(f"error: {p}", file=sys.stderr)
         return EXIT_CONFIG
     return Launcher(cfg, run_dir, resolve_profile(args.profile)).run()
+
+
+def default_credentials(cfg: Config) -> str | None:
+    """Secure by default: a run that starts its own router and names no ``zenoh.credentials`` gets the
+    checkout's own, ``<run.runs_dir>/.credentials`` (made once, mode 0700/0600, reused by later runs; the
+    folder's actor.json is what an actor on another machine needs), written into ``cfg`` and so into the
+    run's config.yaml. A warning when the run stays open: ``zenoh.auth=none``, or a router it did not start
+    or one it links to another (``zenoh.router_connect``, a shared labeler's), which credentials cannot cover."""
+    z = cfg.zenoh
+    if z.credentials:
+        return None
+    if z.auth == "none":
+        return ("zenoh.auth=none: this run's router admits any process that reaches it (every user of this "
+                "machine, on loopback); leave zenoh.auth at its default for per-role credentials")
+    if not z.start_router or z.router_connect or z.mode != "client":
+        why = ("it uses a router it did not start" if not z.start_router else
+               "its router links to another (zenoh.router_connect)" if z.router_connect else f"zenoh.mode={z.mode}")
+        return (f"this run is not authenticated: {why}; give zenoh.credentials (make credentials, "
+                f"deploy/security.md) to close it")
+    folder = Path(cfg.run.runs_dir) / ".credentials"
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    with open(folder.parent / ".credentials.lock", "w") as lock:    # runs starting at once make it once
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if credentials.missing(folder, ROLES, router=True):
+            credentials.write_credentials(folder, z.router_listen)
+            print(f"credentials: made {folder}/ (per-role logins and the router's access control; later runs "
+                  f"reuse it)", flush=True)
+    z.credentials = str(folder.resolve())
+    return None
 
 
 def _check_user_env(cfg: Config) -> str | None:

@@ -82,7 +82,8 @@ def test_launcher_killed_leaves_no_service_and_no_step_past_the_budget(tmp_path)
     # Killed when the learner's own credit (watched live here) says 200 steps are left: its
     # services step on for the seconds until they notice, past the budget if nothing held it.
     budget = 1500
-    proc, endpoint = _up(tmp_path, "orphans", "run.method=dense", f"run.steps={budget}", "run.launcher_grace_s=3")
+    proc, endpoint = _up(tmp_path, "orphans", "run.method=dense", f"run.steps={budget}", "run.launcher_grace_s=3",
+                         "zenoh.auth=none")      # the test's own session watches the Credit
     run_dir = tmp_path / "orphans"
     session = zenoh.open(zenoh_config(ZenohSettings(connect=[endpoint])))
     credited = []
@@ -122,10 +123,10 @@ def test_launcher_killed_leaves_no_service_and_no_step_past_the_budget(tmp_path)
 # ----------------------------------------------------------------------------- router loss
 def test_a_run_that_loses_its_router_says_so_and_exits(tmp_path):
     """Run B on run A's router (warned at start); A ends, B's services and launcher fail 'router lost'."""
-    a, endpoint = _up(tmp_path, "owner", "run.method=dense", "run.steps=700")
+    a, endpoint = _up(tmp_path, "owner", "run.method=dense", "run.steps=700", "zenoh.auth=none")
     assert _wait(lambda: (tmp_path / "owner" / "metrics.csv").exists(), 120)
     b, _ = _up(tmp_path, "dependent", "run.method=dense", "run.steps=100000", "zenoh.router_timeout_s=4",
-               endpoint=endpoint, own_router=False)
+               "zenoh.auth=none", endpoint=endpoint, own_router=False)
     out_a = _finish(a, 240)
     assert a.returncode == 0, out_a[-3000:]
     t_end = time.monotonic()
@@ -153,7 +154,7 @@ RECEIVERS = {"transitions": 2, "credit": 4, "policy": 2, "eval": 1, "potential":
 
 def test_fuzzed_messages_on_every_key_are_all_counted_and_the_run_finishes_ok(tmp_path):
     run, budget = "fuzz", 6000
-    proc, endpoint = _up(tmp_path, run, f"run.steps={budget}")
+    proc, endpoint = _up(tmp_path, run, f"run.steps={budget}", "zenoh.auth=none")   # the fuzzer's raw session
     run_dir = tmp_path / run
     session = zenoh.open(zenoh_config(ZenohSettings(connect=[endpoint])))
     block = zenoh.CongestionControl.BLOCK
@@ -259,6 +260,31 @@ def test_make_down_stops_one_run_and_never_another_checkout(tmp_path):
             if p.poll() is None:
                 p.kill()
             p.wait()
+
+
+# ----------------------------------------------------------------------------- secure by default
+def test_a_default_run_refuses_a_session_without_credentials(tmp_path):
+    """No credentials option: the run makes the checkout's own (runs_dir/.credentials, private) and its router
+    admits only their users — a raw session of another process on this machine cannot join at all, so it can
+    neither read transitions nor publish a policy."""
+    proc, endpoint = _up(tmp_path, "closed", "run.method=dense", "run.steps=100000")
+    run_dir = tmp_path / "closed"
+    try:
+        assert _wait(lambda: len(_pids(run_dir)) >= 6, 120), _pids(run_dir)
+        folder = tmp_path / ".credentials"
+        assert (folder / "actor.json").exists() and oct(folder.stat().st_mode & 0o777) == "0o700"
+        assert oct((folder / "learner.json").stat().st_mode & 0o777) == "0o600"
+        conf = zenoh_config(ZenohSettings(connect=[endpoint], start_router=False))
+        conf.insert_json5("connect/timeout_ms", "5000")
+        with pytest.raises(zenoh.ZError, match="Unable to connect"):
+            zenoh.open(conf)
+        config = (run_dir / "config.yaml").read_text()
+        assert f"credentials: {folder.resolve()}" in config        # the services log in with them
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        out = _finish(proc, 60)
+    assert proc.returncode == 130, out[-2000:]
+    assert "zenoh.auth=none" not in out and f"credentials {folder.resolve()} + access control" in out
 
 
 # ----------------------------------------------------------------------------- stop signals, a full disk

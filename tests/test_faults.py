@@ -34,7 +34,8 @@ def test_killed_services_are_restarted_and_no_label_is_lost(tmp_path):
     run = "faults"
     cmd = [sys.executable, "-m", "services.up", "--profile", "smoke", f"run.name={run}", f"run.runs_dir={tmp_path}",
            "run.steps=2500", f"zenoh.connect=[{endpoint}]", f"zenoh.router_listen=[{endpoint}]",
-           "labeler.name=faults-test", "labeler.timeout_s=3", "actors.resend_after_s=3"]
+           "labeler.name=faults-test", "labeler.timeout_s=3", "actors.resend_after_s=3",
+           "zenoh.auth=none"]      # the test sends garbage from a raw session
     env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
     proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     run_dir = tmp_path / run

@@ -71,6 +71,20 @@ def test_unknown_names_stop_with_the_choices_and_how_to_name_metaworld():
     assert "spec_of" in str(pytest.raises(UnknownTask, task_spec, "user").value)       # a user env is the config's
 
 
+def test_unknown_names_suggest_the_closest_spellings_across_families():
+    def did_you_mean(bad):
+        return str(pytest.raises(UnknownTask, task_spec, bad).value).split("did you mean ")[1].split("?")[0].split(" or ")
+
+    assert did_you_mean("pick-place")[0] == "metaworld-pick-place-v3"       # a real Meta-World task, bare
+    assert did_you_mean("fetch-push")[0] == "fetch-push-v4"                  # the family it was written with first
+    assert did_you_mean("metaworld-reach-v2")[0] == "metaworld-reach-v3"
+    assert did_you_mean("buton-press")[0] == "button-press"                  # a typo of one of the paper's
+    assert "did you mean" not in str(pytest.raises(UnknownTask, task_spec, "zzzzzz").value)
+    for names in (did_you_mean(b) for b in ("pick-place", "microwav", "fetch-reach")):
+        for name in names:
+            task_spec(name)                                                 # every suggestion is a real task
+
+
 def test_a_task_outside_the_papers_table_needs_a_goal():
     from common.config import ConfigError, load_config
 
