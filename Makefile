@@ -18,14 +18,21 @@ PROFILE_ARG := $(if $(PROFILE),--profile $(PROFILE)) $(if $(DRY_RUN),--dry-run)
 
 export MUJOCO_GL ?= egl
 
-.PHONY: tasks tasks-check up down router credentials test test-fast smoke experiment plot keep label-study show-labels bench bench-system bench-learner bench-relabel bench-labeler labeler install clean
+.PHONY: eval tasks tasks-check up down router credentials test test-fast smoke experiment plot keep label-study show-labels bench bench-system bench-learner bench-relabel bench-labeler labeler install clean
 
+# First use: a few minutes of installing, said step by step (pip's own progress bars on a terminal).
 $(STAMP): pyproject.toml
+	@echo "== setting up $(VENV) (once, a few minutes): 1/3 the virtual environment and pip"
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --upgrade --quiet pip
-	$(PY) -m pip install --quiet "$(TORCH)"
-	$(PY) -m pip install --quiet -e ".[test]"
+	@echo "== 2/3 $(TORCH) (the largest download)"
+	$(PY) -m pip install --progress-bar on "$(TORCH)" | grep -v "^Requirement already satisfied" || true
+	@$(PY) -c "import torch" || { echo "error: $(TORCH) did not install"; exit 1; }
+	@echo "== 3/3 this project and its packages (mujoco, metaworld, zenoh, …)"
+	$(PY) -m pip install --progress-bar on -e ".[test]" | grep -E "^(Collecting|Successfully|ERROR)" || true
+	@$(PY) -c "import common, zenoh, mujoco, metaworld" || { echo "error: the install did not finish (above)"; exit 1; }
 	touch $(STAMP)
+	@echo "== set up; $(VENV) is reused from now on"
 
 install: $(STAMP)
 
@@ -93,6 +100,12 @@ test-fast: $(STAMP)
 label-study: $(STAMP)
 	$(PY) -m experiments.label_study --task $(or $(TASK),button-press) $(if $(PROFILE),--profile $(PROFILE)) \
 	  $(if $(BACKEND),labeler.backend=$(BACKEND)) $(if $(MODEL),labeler.model=$(MODEL)) $(ARGS)
+
+# Evaluate a run's saved policy again with the evaluator's episodes: make eval RUN=<name> [EPISODES=n] [VIDEO=1]
+#   (CHECKPOINT=learner: the learner's last checkpoint instead of the policy the final evaluation evaluated)
+eval: $(STAMP)
+	$(PY) -m experiments.evaluate runs/$(RUN) $(if $(EPISODES),--episodes $(EPISODES)) $(if $(VIDEO),--video) \
+	  $(if $(CHECKPOINT),--checkpoint $(CHECKPOINT))
 
 # A contact sheet of a run's labelled pairs (label, truth, answer): RUN=<name> [ROUND=n]
 show-labels: $(STAMP)

@@ -360,6 +360,10 @@ class EvalSettings(_Section):
     episodes: int = Field(10, ge=1)
     # at the budget the launcher waits up to this long for the evaluation at run.steps before it stops
     final_wait_s: float = Field(300.0, ge=0)
+    # a video of evaluation episode 0 (runs/<RUN>/videos/, common/video.py): at the final evaluation, and
+    # with video_every also at each of its multiples; false: none
+    video: bool = True
+    video_every: int | None = Field(None, ge=1)
 
 
 class Config(_Section):

@@ -17,21 +17,32 @@ import torch
 
 from common import keys
 from common.config import Config
-from common.cores.evaluator import EvalSchedule, eval_steps, evaluate
+from common.cores.evaluator import EVAL_SEED_OFFSET, EvalSchedule, eval_steps, evaluate
+from common.durable import save_atomic
 from common.envs import TaskEnv
 from common.messages import Weights
 from common.runtime import fault_point, service_main
+from common.video import record_video
 from common.sac import Actor
 from common.transport import Bus
 from common.weights import check_weights, state_dict_of, weights_template
 
 log = logging.getLogger("evaluator")
+FINAL_POLICY = "eval-policy-final.pt"     # the policy the evaluation at the budget evaluated
+
+
+def video_due(settings, env_steps: int, final: bool) -> bool:
+    """``eval.video``: a video at the final evaluation; with ``eval.video_every`` also at its multiples."""
+    if not settings.video:
+        return False
+    every = settings.video_every
+    return final or (every is not None and env_steps % every == 0)
 
 
 def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
     torch.set_num_threads(1)
     run = cfg.run.name
-    env = TaskEnv(cfg.task_spec(), image_size=16, seed=cfg.run.seed + 10_007, render=False,
+    env = TaskEnv(cfg.task_spec(), image_size=16, seed=cfg.run.seed + EVAL_SEED_OFFSET, render=False,
                   observation=cfg.env.observation)
     bus = Bus(cfg.zenoh, run, "evaluator", stop=stop, **cfg.bus_options())
     pi = Actor(env.obs_dim, env.act_dim, env.action_low, env.action_high, cfg.sac.hidden, cfg.sac.layers)
@@ -52,8 +63,19 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
         if not schedule.due(w.env_steps):      # evaluated already
             return
         pi.load_state_dict(state_dict_of(w))
-        result, episodes = evaluate(env, pi, cfg.eval.episodes, cfg.sac.gamma)
+        result, episodes = evaluate(env, pi, cfg.eval.episodes, cfg.sac.gamma, cfg.run.seed)
         schedule.done(w.env_steps)
+        final = w.env_steps >= cfg.run.steps
+        if final:              # the final snapshot, for `make eval` (the learner may train on after it)
+            save_atomic({"policy": pi.state_dict(), "env_steps": w.env_steps, "version": w.version,
+                         "result": result}, cfg.run_dir() / "checkpoints" / FINAL_POLICY)
+        if video_due(cfg.eval, w.env_steps, final):
+            try:
+                path, frames, _ = record_video(cfg, pi, cfg.run_dir() / "videos" / f"eval-{w.env_steps:08d}")
+                result["eval/video_frames"] = float(frames)
+                log.info("video of evaluation episode 0 at %d env steps: %s (%d frames)", w.env_steps, path, frames)
+            except Exception as e:  # noqa: BLE001 — a video is a view of the run: its failure is logged, not fatal
+                log.error("no video at %d env steps: %s: %s", w.env_steps, type(e).__name__, e)
         for values in episodes:                # one row per episode in metrics.csv, at the snapshot's step
             bus.metrics(w.env_steps, values, block=True, with_rejected=False)
         result["eval/policy_version"] = float(w.meta.get("policy_version", w.version))

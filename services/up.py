@@ -36,7 +36,7 @@ import yaml
 
 from common import credentials, keys
 from common.acl import ROLES
-from common.config import Config, dump_config, resolve_profile, router_mismatch
+from common.config import Config, RunSettings, dump_config, resolve_profile, router_mismatch
 from common.messages import Control, Credit, MessageRejected, Metrics, RunInfo
 from common.provenance import Pins, metrics_on_its_key
 from common.durable import disk_problem, free_bytes, write_atomic
@@ -50,6 +50,7 @@ log = logging.getLogger("up")
 MAX_RESTARTS = 3          # crashes of one service before the run fails
 MAX_CLEAN_EXITS = 10      # exits with code 0 that nobody asked for (restarted, not counted as crashes)
 LOW_DISK_BYTES = 64 * 2**20   # a SIGBUS with less than this free where the run writes: a full disk
+PAPER_STEPS = RunSettings.model_fields["steps"].default    # the paper's budget: 1M env steps
 SERVICE_GRACE_S = 20.0    # how long the services have to stop after the stop message before they are killed
 LOG_TAIL = 15             # lines of a failed service's log printed with the failure
 
@@ -680,6 +681,9 @@ class Launcher:
                 summary["status"], summary["reason"] = "failed", "; ".join(problems)
         path = write_summary(summary, run_dir / "summary.json")
         print(_format_summary(summary), flush=True)
+        if summary["status"] == "ok" and cfg.run.steps < PAPER_STEPS:
+            print(f"  note: {cfg.run.steps} env steps is a demonstration budget; the paper trains {PAPER_STEPS:,} "
+                  f"(profile paper), and little or no success is expected this short", flush=True)
         if path != run_dir / "summary.json":
             print(f"summary.json could not be written in {run_dir}: written to {path}", file=sys.stderr, flush=True)
         if summary["status"] == "failed" and disk:
@@ -707,6 +711,7 @@ class Launcher:
         progress.now()
         shown_lost, reached = None, None
         shown = (time.monotonic(), self.env_steps)     # the last progress line's time and env steps
+        resuming = (self.run_dir / "checkpoints" / "learner.pt").exists()   # said once the learner reports
         while True:
             if self.env_steps >= cfg.run.steps:
                 reached = time.monotonic() if reached is None else reached
@@ -728,6 +733,12 @@ class Launcher:
                     self.restarted(k)
                     self._write_pids()
             rec.write()
+            if resuming and ("learner", "learner/env_steps") in rec.latest:
+                resuming = False
+                print(f"resumed from {rec.get('learner/env_steps', 'learner', 0):.0f} env steps: replay "
+                      f"{rec.get('replay/size', 'learner', 0):.0f} transitions, policy "
+                      f"v{rec.get('learner/policy_version', 'learner', 0):.0f}, Φ "
+                      f"v{rec.get('potential/version', 'learner', 0):.0f}", flush=True)
             lost = bus.router_lost_since
             if progress.due() or (lost is not None and lost != shown_lost):     # a lost router is shown at once
                 shown_lost = lost

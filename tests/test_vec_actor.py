@@ -179,7 +179,7 @@ def test_the_learner_takes_every_stream_of_one_actor_process_and_links_their_epi
     for chunks in zip(*streams):                       # interleaved, as they arrive
         for c in chunks:
             assert core.ingest(c) is None
-    assert core.refused == {"bounds": 0, "impostor": 0} and core.env_steps == N * FLUSHED
+    assert core.refused == {"bounds": 0, "impostor": 0, "window": 0} and core.env_steps == N * FLUSHED
     while core.can_update():                           # nothing is owed before the initial exploration steps
         core.update()
     credit = core.credit(force=True)

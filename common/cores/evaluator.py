@@ -7,11 +7,14 @@ snapshot once, in order.
 
 The evaluation: the discounted return Σ_t γ^t r_t on the sparse ground-truth reward, averaged over
 episodes, and the success rate (an episode succeeds if it reaches the goal state at any step), with
-the deterministic policy; each episode's own figures are kept too. No rendering: the policy acts on
-the state vector.
+the deterministic policy; each episode's own figures are kept too. Episode i of every evaluation starts
+from the same seeded reset (``episode_seed``), so `make eval` of a saved snapshot gives the run's figures
+again. No rendering: the policy acts on the state vector (a video episode is drawn beside it).
 """
 
 from __future__ import annotations
+
+from collections.abc import Callable
 
 import numpy as np
 
@@ -45,27 +48,47 @@ class EvalSchedule:
         self.last = env_steps
 
 
-def evaluate(env, pi, episodes: int, gamma: float) -> tuple[dict[str, float], list[dict[str, float]]]:
-    """``episodes`` deterministic episodes of ``pi`` (an ``Actor``) in ``env`` (a ``TaskEnv``): the means,
-    and each episode's ``eval/episode`` (index), ``eval/episode_return_discounted``,
-    ``eval/episode_return`` and ``eval/episode_success``."""
+EVAL_SEED_OFFSET = 10_007      # evaluation episodes never share a start state with the actors' (seed + 0, 1, …)
+
+
+def episode_seed(run_seed: int, i: int) -> int:
+    """The reset seed of evaluation episode ``i``: the same start states at every evaluation of a run (so
+    evaluations compare policies, not draws) and in ``make eval`` of its checkpoints."""
+    return run_seed + EVAL_SEED_OFFSET + i
+
+
+def evaluate(env, pi, episodes: int, gamma: float, run_seed: int,
+             on_step: Callable[[int, int, object], None] | None = None
+             ) -> tuple[dict[str, float], list[dict[str, float]]]:
+    """``episodes`` deterministic episodes of ``pi`` (an ``Actor``) in ``env`` (a ``TaskEnv``), episode ``i``
+    reset with ``episode_seed(run_seed, i)``: the means, and each episode's ``eval/episode`` (index),
+    ``eval/episode_return_discounted``, ``eval/episode_return`` and ``eval/episode_success`` — and the task's
+    dense reward summed (``eval/return_dense``: never trained on by sparse methods, a finer view of the policy).
+    ``on_step(i, t, step)``: called after every step (t = −1 right after the reset, ``step`` None) — a video."""
     per_episode = []
     for i in range(episodes):
-        obs, _, _ = env.reset()
-        ret = disc = 0.0
+        obs, _, _ = env.reset(seed=episode_seed(run_seed, i))
+        if on_step is not None:
+            on_step(i, -1, None)
+        ret = disc = dense = 0.0
         success, t = False, 0
         while True:
             step = env.step(pi.act(obs, deterministic=True))
             ret += step.reward
+            dense += step.dense_reward
             disc += gamma ** t * step.reward
             success |= bool(step.success)
+            if on_step is not None:
+                on_step(i, t, step)
             t += 1
             obs = step.obs
             if step.terminated or step.truncated:
                 break
         per_episode.append({"eval/episode": float(i), "eval/episode_return_discounted": disc,
-                            "eval/episode_return": ret, "eval/episode_success": float(success)})
+                            "eval/episode_return": ret, "eval/episode_success": float(success),
+                            "eval/episode_return_dense": dense})
     mean = lambda name: float(np.mean([e[name] for e in per_episode]))  # noqa: E731
     return ({"eval/return_discounted": mean("eval/episode_return_discounted"),
-             "eval/return": mean("eval/episode_return"), "eval/success_rate": mean("eval/episode_success")},
+             "eval/return": mean("eval/episode_return"), "eval/success_rate": mean("eval/episode_success"),
+             "eval/return_dense": mean("eval/episode_return_dense")},
             per_episode)
