@@ -8,6 +8,8 @@ PY     := $(VENV)/bin/python
 # newest that common/sac_fast.py's private torch calls are tested on): move both together.
 TORCH  ?= torch==2.13.0
 STAMP  := $(VENV)/.installed
+# the console entry point (services/cli.py): the same commands as these targets, from any directory
+CLI    := $(VENV)/bin/vlm-pbrs
 
 # make up overrides: STEPS, ACTORS, SEED, RUN, TASK, METHOD, PROFILE, plus any ARGS="section.field=value ..."
 # DRY_RUN=1 prints the resolved config and the services that would start, and exits.
@@ -30,17 +32,18 @@ $(STAMP): pyproject.toml
 	@$(PY) -c "import torch" || { echo "error: $(TORCH) did not install"; exit 1; }
 	@echo "== 3/3 this project and its packages (mujoco, metaworld, zenoh, …)"
 	$(PY) -m pip install --progress-bar on -e ".[test]" | grep -E "^(Collecting|Successfully|ERROR)" || true
-	@$(PY) -c "import common, zenoh, mujoco, metaworld" || { echo "error: the install did not finish (above)"; exit 1; }
+	@$(PY) -c "import common, configs, zenoh, mujoco, metaworld" && test -x $(CLI) || \
+	  { echo "error: the install did not finish (above)"; exit 1; }
 	touch $(STAMP)
 	@echo "== set up; $(VENV) is reused from now on"
 
 install: $(STAMP)
 
 up: $(STAMP)
-	$(PY) -m services.up $(PROFILE_ARG) $(OVERRIDES)
+	$(CLI) up $(PROFILE_ARG) $(OVERRIDES)
 
 smoke: $(STAMP)
-	$(PY) -m services.up --profile smoke $(OVERRIDES)
+	$(CLI) up --profile smoke $(OVERRIDES)
 
 # make down RUN=<name>: stop that run; make down: every run of this checkout (never another checkout's)
 down:
@@ -63,19 +66,19 @@ credentials: $(STAMP)
 #   make plot EXP=cpu            (figures and report of runs/cpu/ again, e.g. while it runs)
 #   make plot RUN=<run>          (one run's page: runs/<run>/plot.png and the plot.csv it was drawn from)
 experiment: $(STAMP)
-	$(PY) -m experiments.run $(SPEC) $(if $(SCALE),--scale $(SCALE)) $(if $(EXECUTOR),--executor $(EXECUTOR)) $(ARGS)
+	$(CLI) experiment $(SPEC) $(if $(SCALE),--scale $(SCALE)) $(if $(EXECUTOR),--executor $(EXECUTOR)) $(ARGS)
 
 plot: $(STAMP)
-	$(PY) -m experiments.run_plot $(if $(RUN),--run runs/$(RUN)) $(if $(EXP),--experiment runs/$(EXP)) --runs-dir runs
+	$(CLI) plot $(if $(RUN),--run runs/$(RUN)) $(if $(EXP),--experiment runs/$(EXP)) --runs-dir runs
 
 # Keep an experiment's ended cells (their cell.json, summary.json, metrics.csv, config.yaml) in results/<EXP>/,
 # to commit: its figures then rebuild from a clone with `python -m experiments.report results/<EXP>`
 keep: $(STAMP)
-	$(PY) -m experiments.keep runs/$(EXP)
+	$(CLI) keep runs/$(EXP)
 
 # Every task: family, goal text (or "needs env.goal"), its oracle rule and whether it passed the expert check.
 tasks: $(STAMP)
-	@$(PY) -m common.tasks
+	@$(CLI) tasks
 
 # The expert check of every Meta-World v3 task outside the paper's four (or TASKS="reach-v3 push-v3"):
 # picks each task's oracle rule and writes common/metaworld_oracle_check.json (a few minutes on a CPU)
@@ -98,13 +101,13 @@ test-fast: $(STAMP)
 # The paper's label study (Table 1) for a labeler: TASK=<task>|all, BACKEND=oracle|vllm|openai|transformers,
 # MODEL=..., ARGS="labeler.profile=table1 env.image_size=300 ..."  → runs/label-study/<task>/report.md
 label-study: $(STAMP)
-	$(PY) -m experiments.label_study --task $(or $(TASK),button-press) $(if $(PROFILE),--profile $(PROFILE)) \
+	$(CLI) label-study --task $(or $(TASK),button-press) $(if $(PROFILE),--profile $(PROFILE)) \
 	  $(if $(BACKEND),labeler.backend=$(BACKEND)) $(if $(MODEL),labeler.model=$(MODEL)) $(ARGS)
 
 # Evaluate a run's saved policy again with the evaluator's episodes: make eval RUN=<name> [EPISODES=n] [VIDEO=1]
 #   (CHECKPOINT=learner: the learner's last checkpoint instead of the policy the final evaluation evaluated)
 eval: $(STAMP)
-	$(PY) -m experiments.evaluate runs/$(RUN) $(if $(EPISODES),--episodes $(EPISODES)) $(if $(VIDEO),--video) \
+	$(CLI) eval runs/$(RUN) $(if $(EPISODES),--episodes $(EPISODES)) $(if $(VIDEO),--video) \
 	  $(if $(CHECKPOINT),--checkpoint $(CHECKPOINT))
 
 # A contact sheet of a run's labelled pairs (label, truth, answer): RUN=<name> [ROUND=n]

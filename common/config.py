@@ -18,8 +18,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from common import keys
 from common.methods import METHODS, Method, MethodName
-
-CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
+from configs import CONFIG_DIR          # the data package: found in a checkout and in an installed copy
 
 
 class ConfigError(ValueError):

@@ -194,51 +194,80 @@ class SlurmExecutor:
         lines += [f"#SBATCH {x}" for x in opts.get("extra", [])]
         return lines
 
+    def _setup(self) -> list[str]:
+        """The spec's ``slurm.setup`` lines (module load, conda activate, …), after every #SBATCH line (sbatch
+        reads no directive past the first command)."""
+        setup = self.options.get("setup", [])
+        setup = [setup] if isinstance(setup, str) else list(setup)
+        return ["# slurm.setup (the spec's preamble)", *map(str, setup)] if setup else []
+
+    def dry_run(self, cells: list[Cell]) -> list[Path]:
+        """The sbatch scripts ``start`` would submit for ``cells``, written to ``slurm/dry-run/``; nothing
+        is submitted."""
+        folder = self.folder / "dry-run"
+        folder.mkdir(exist_ok=True)
+        listing = folder / "cells.txt"
+        listing.write_text("".join(f"{c.path}\n" for c in cells))
+        written = []
+        if cells:
+            (folder / "cells.sbatch").write_text(self._cells_script(cells, listing))
+            written.append(folder / "cells.sbatch")
+        if any(self.spec.shares_labeler(c) for c in cells):
+            (folder / "labeler.sbatch").write_text(self._labeler_script())
+            written.append(folder / "labeler.sbatch")
+        return written
+
     def start(self, cells: list[Cell]) -> None:
         if not cells:         # every cell left is another process's (still ending): nothing to submit yet
             return
-        py = shlex.quote(sys.executable)
         if any(self.spec.shares_labeler(c) for c in cells) and not self._labeler_alive():
             self._submit_labeler()
         listing = self.folder / f"cells-{int(time.time())}.txt"
         listing.write_text("".join(f"{c.path}\n" for c in cells))
-        grace = int(self.options.get("requeue_grace_s", 120))
-        opts = {k: v for k, v in self.options.items() if k != "labeler"}
         script = self.folder / "cells.sbatch"
-        script.write_text("\n".join(self._header(f"{self.spec.name}-cells", opts, str(self.folder / "cell-%A_%a.out")) + [
-            f"#SBATCH --array=0-{len(cells) - 1}%{self.parallel}", "#SBATCH --requeue",
-            f"#SBATCH --signal=B:USR1@{grace}",
-            "# near the time limit: stop the run (its checkpoints stay), requeue; the requeued job resumes",
-            # (an array task is named <array job>_<task>: its own job id is not always accepted)
-            "trap 'kill -TERM $child; wait $child; scontrol requeue ${SLURM_ARRAY_JOB_ID}_${SLURM_ARRAY_TASK_ID}' USR1",
-            f"{py} -m experiments.cell {shlex.quote(str(self.exp_dir))} --list {shlex.quote(str(listing))} "
-            "--index $SLURM_ARRAY_TASK_ID &", "child=$!", "wait $child", "code=$?", "wait $child 2>/dev/null",
-            "exit $code", ""]))
+        script.write_text(self._cells_script(cells, listing))
         job = self._sbatch(script)
         self.arrays[job] = list(cells)
         (self.folder / "arrays").open("a").write(f"{job} {listing.name}\n")
         print(f"cells array job {job}: {len(cells)} tasks, at most {self.parallel} at once "
               f"(sbatch script {script})", flush=True)
 
-    def _submit_labeler(self) -> None:
+    def _cells_script(self, cells: list[Cell], listing: Path) -> str:
         py = shlex.quote(sys.executable)
+        grace = int(self.options.get("requeue_grace_s", 120))
+        opts = {k: v for k, v in self.options.items() if k != "labeler"}
+        return "\n".join(self._header(f"{self.spec.name}-cells", opts, str(self.folder / "cell-%A_%a.out")) + [
+            f"#SBATCH --array=0-{len(cells) - 1}%{self.parallel}", "#SBATCH --requeue",
+            f"#SBATCH --signal=B:USR1@{grace}", *self._setup(),
+            "# near the time limit: stop the run (its checkpoints stay), requeue; the requeued job resumes",
+            # (an array task is named <array job>_<task>: its own job id is not always accepted)
+            "trap 'kill -TERM $child; wait $child; scontrol requeue ${SLURM_ARRAY_JOB_ID}_${SLURM_ARRAY_TASK_ID}' USR1",
+            f"{py} -m experiments.cell {shlex.quote(str(self.exp_dir))} --list {shlex.quote(str(listing))} "
+            "--index $SLURM_ARRAY_TASK_ID &", "child=$!", "wait $child", "code=$?", "wait $child 2>/dev/null",
+            "exit $code", ""])
+
+    def _submit_labeler(self) -> None:
         (self.exp_dir / "labeler.endpoint").unlink(missing_ok=True)
+        script = self.folder / "labeler.sbatch"
+        script.write_text(self._labeler_script())
+        self.labeler_job = self._sbatch(script)
+        (self.folder / "labeler.job").write_text(self.labeler_job)
+        print(f"labeler job {self.labeler_job} submitted", flush=True)
+
+    def _labeler_script(self) -> str:
+        py = shlex.quote(sys.executable)
         lab_opts = {**{k: v for k, v in self.options.items() if k in ("partition", "account", "time", "extra")},
                     **self.options.get("labeler", {})}
         if "gres" not in lab_opts and self.spec.labeler.get("backend", "oracle") in VLM_BACKENDS:
             lab_opts["gres"] = "gpu:1"
         port = int(self.options.get("labeler_port", 17447))
-        script = self.folder / "labeler.sbatch"
-        script.write_text("\n".join(self._header(f"{self.spec.name}-labeler", lab_opts,
-                                                 str(self.folder / "labeler-%j.out")) + [
+        return "\n".join(self._header(f"{self.spec.name}-labeler", lab_opts,
+                                                 str(self.folder / "labeler-%j.out")) + [*self._setup(),
             f"exec {py} -m services.labeler --router --profile {self.spec.profile} "
             f"--endpoint-file {shlex.quote(str(self.exp_dir / 'labeler.endpoint'))} "
             f"labeler.name={self.spec.name}-labeler 'zenoh.router_listen=[tcp/0.0.0.0:{port}]' "
             f"'zenoh.connect=[tcp/127.0.0.1:{port}]' run.follow_launcher=false "
-            + " ".join(shlex.quote(f"labeler.{k}={v}") for k, v in self.spec.labeler.items()), ""]))
-        self.labeler_job = self._sbatch(script)
-        (self.folder / "labeler.job").write_text(self.labeler_job)
-        print(f"labeler job {self.labeler_job} submitted", flush=True)
+            + " ".join(shlex.quote(f"labeler.{k}={v}") for k, v in self.spec.labeler.items()), ""])
 
     def _labeler_alive(self) -> bool:
         job = self.folder / "labeler.job"
@@ -340,6 +369,28 @@ def default_parallel(spec: Spec) -> int:
     return int(spec.parallel or max(1, (os.cpu_count() or 2) // 2))
 
 
+def slurm_executor(args: argparse.Namespace, spec: Spec, exp_dir: Path, parallel: int) -> SlurmExecutor:
+    """The Slurm executor with the command line's options over the spec's ``slurm:`` section."""
+    opts = {"partition": args.partition, "time": args.time, "account": args.account,
+            "cpus_per_task": args.cpus_per_task, "mem": args.mem}
+    if args.sbatch:
+        opts["extra"] = [*spec.slurm.get("extra", []), *args.sbatch]
+    if args.labeler_gres:
+        opts["labeler"] = {**spec.slurm.get("labeler", {}), "gres": args.labeler_gres}
+    return SlurmExecutor(spec, exp_dir, parallel, opts)
+
+
+def resolve_spec(path: Path) -> Path:
+    """``path`` as given, or — when no such file is here — the packaged spec of that name: ``cpu``,
+    ``cpu.yaml`` or ``configs/experiments/cpu.yaml`` from any directory (an installed ``vlm-pbrs``)."""
+    if path.exists():
+        return path
+    from configs import CONFIG_DIR
+
+    packaged = CONFIG_DIR / "experiments" / (path.name if path.suffix == ".yaml" else f"{path.name}.yaml")
+    return packaged if packaged.exists() else path
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(prog="python -m experiments.run", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -359,7 +410,7 @@ def main() -> int:
     slurm.add_argument("--labeler-gres", default=None, help="the labeler job's --gres (default gpu:1 for a VLM)")
     args = ap.parse_args()
     try:
-        spec = load_spec(args.spec)
+        spec = load_spec(resolve_spec(args.spec))
         if args.methods:
             only = args.methods.split(",")
             unknown = sorted(set(only) - set(spec.methods))
@@ -372,21 +423,19 @@ def main() -> int:
     except SpecError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    parallel = args.parallel or default_parallel(spec)
     if args.dry_run:
         for c in spec.selected():
             print(f"  {state(spec, c, exp_dir):<11} {c.path}")
+        if args.executor == "slurm":       # the scripts it would submit, for the cells not done
+            todo = [c for c in spec.selected() if state(spec, c, exp_dir) not in ("done", "running")]
+            for path in slurm_executor(args, spec, exp_dir, parallel).dry_run(todo):
+                print(f"  would submit {path}")
         return 0
-    parallel = args.parallel or default_parallel(spec)
     if args.executor == "local":
         executor = LocalExecutor(spec, exp_dir, parallel)
     else:
-        opts = {"partition": args.partition, "time": args.time, "account": args.account,
-                "cpus_per_task": args.cpus_per_task, "mem": args.mem}
-        if args.sbatch:
-            opts["extra"] = [*spec.slurm.get("extra", []), *args.sbatch]
-        if args.labeler_gres:
-            opts["labeler"] = {**spec.slurm.get("labeler", {}), "gres": args.labeler_gres}
-        executor = SlurmExecutor(spec, exp_dir, parallel, opts)
+        executor = slurm_executor(args, spec, exp_dir, parallel)
     stop_flag = [False]
 
     def on_signal(signum, _frame):

@@ -23,7 +23,9 @@ from pathlib import Path
 
 import yaml
 
-PROMPT_DIR = Path(__file__).resolve().parent.parent.parent / "configs" / "prompts"
+from configs import CONFIG_DIR
+
+PROMPT_DIR = CONFIG_DIR / "prompts"
 GOAL, IMAGE1, IMAGE2 = "{goal}", "{image1}", "{image2}"
 # Fetch and a user's env (not in the paper): the generic single-stage template
 FAMILY_TEMPLATE = {"metaworld": "metaworld", "kitchen": "kitchen", "fetch": "metaworld", "user": "metaworld"}
