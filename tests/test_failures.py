@@ -379,6 +379,7 @@ def test_a_second_labeler_under_the_runs_labeler_name_is_named_in_its_problems(t
         assert _wait(lambda: "labeler" in _pids(run_dir), 120)
         second = subprocess.Popen([sys.executable, "-m", "services.labeler", "--profile", "smoke",
                                    f"zenoh.connect=[{endpoint}]", "zenoh.start_router=false", "labeler.name=twolab",
+                                   f"zenoh.credentials={tmp_path / '.credentials'}",    # the run's own labeler role
                                    "run.name=twolab", "run.follow_launcher=false"],
                                   cwd=ROOT, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         out = _finish(proc, 300)

@@ -29,7 +29,7 @@ def test_sigkilled_learner_resumes_with_every_acknowledged_transition(tmp_path):
     cmd = [sys.executable, "-m", "services.up", "--profile", "smoke", f"run.name={run}", f"run.runs_dir={tmp_path}",
            "run.steps=2000", "sac.replay_storage=disk", "sac.replay_capacity=4000",   # no wrap: size ≥ acked is exact
            f"zenoh.connect=[{endpoint}]", f"zenoh.router_listen=[{endpoint}]", "labeler.name=replay-restart-test",
-           "actors.resend_after_s=3"]
+           "actors.resend_after_s=3", "zenoh.auth=none"]            # the test listens with a raw session
     env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
     proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     run_dir = tmp_path / run

@@ -41,7 +41,9 @@ def test_a_runs_page_and_its_csv_hold_exactly_the_runs_rows(tmp_path):
     wanted = {(s, m) for p in PANELS for s, m, _ in p.series}
     expect = rows[[(s, m) in wanted or ("*", m) in wanted for s, m in zip(rows["source"], rows["metric"])]]
     assert len(drawn) == len(expect) == 6 * 6
-    assert drawn.reset_index(drop=True).equals(expect[["env_step", "source", "metric", "value"]].reset_index(drop=True))
+    pd.testing.assert_frame_equal(drawn.reset_index(drop=True),      # the same rows, values to float precision
+                                  expect[["env_step", "source", "metric", "value"]].reset_index(drop=True),
+                                  check_exact=False, rtol=1e-12, check_dtype=False)
     assert "replay/size" not in set(drawn["metric"]) and "labeler" not in set(drawn["source"])
 
 

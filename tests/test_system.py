@@ -9,6 +9,8 @@ import sys
 from collections import defaultdict
 from pathlib import Path
 
+import imageio.v2 as imageio
+import numpy as np
 import pytest
 
 from tests.conftest import free_port
@@ -22,7 +24,8 @@ def smoke_run(tmp_path_factory):
     runs = tmp_path_factory.mktemp("runs")
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     cmd = [sys.executable, "-m", "services.up", "--profile", "smoke", "run.name=system", f"run.runs_dir={runs}",
-           f"zenoh.connect=[{endpoint}]", f"zenoh.router_listen=[{endpoint}]", "labeler.name=system-test"]
+           f"zenoh.connect=[{endpoint}]", f"zenoh.router_listen=[{endpoint}]", "labeler.name=system-test",
+           "eval.video_every=1000"]
     # PBRS_WIRING: every service writes the keys it declared (the topology test)
     env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"), PBRS_WIRING=str(runs / "wiring"))
     proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
@@ -234,3 +237,60 @@ def test_new_family_runs_a_smoke_make_up_with_the_oracle(tmp_path, name, task_ar
         env = yaml.safe_load((tmp_path / name / "config.yaml").read_text())["env"]
         assert (env["task"], env["observation_dim"], env["action_dim"]) == ("user", 6, 2)
         assert "user env env.entry_point=examples.point_reach:PointReachEnv: observation 6, action 2" in proc.stdout
+
+
+# ----------------------------------------------------------------------------- looking at the run (issue #26)
+def _metric(metrics_csv: Path, name: str) -> list[tuple[int, float]]:
+    import csv
+
+    with open(metrics_csv) as f:
+        return [(int(r["env_step"]), float(r["value"])) for r in csv.DictReader(f)
+                if r["source"] == "evaluator" and r["metric"] == name]
+
+
+def test_the_run_leaves_its_videos_and_make_eval_repeats_its_final_evaluation(smoke_run):
+    """Evaluation videos (eval.video_every=1000 and the final one) and `make eval` of the run's saved policy:
+    the same episodes and policy give the run's own figures at the budget."""
+    run_dir, _, stdout = smoke_run
+    assert "demonstration budget" in stdout                            # the closing line says what to expect
+    budget = json.loads((run_dir / "summary.json").read_text())["budget"]
+    videos = sorted((run_dir / "videos").glob("eval-*"))
+    assert [v.stem for v in videos] == [f"eval-{s:08d}" for s in range(1000, budget, 1000)] + [f"eval-{budget:08d}"]
+    frames = imageio.mimread(videos[-1], memtest=False)
+    from common.config import load_config
+
+    steps = load_config("paper", [run_dir / "config.yaml"]).task_spec().episode_steps
+    assert frames and frames[0].ndim == 3 and len({f.shape for f in frames}) == 1
+    assert len(frames) == steps == 500                                  # one frame per env step of the episode
+    chart = np.asarray(frames[-1])[:, -100:]                           # Φ (green) is drawn beside the frame
+    assert ((chart[..., 1] > 120) & (chart[..., 0] < 90) & (chart[..., 2] < 90)).any()
+
+    ev = subprocess.run([sys.executable, "-m", "experiments.evaluate", str(run_dir)], cwd=ROOT, capture_output=True,
+                        text=True, timeout=300)
+    assert ev.returncode == 0, ev.stderr[-2000:]
+    again = json.loads(ev.stdout)
+    final = dict(_metric(run_dir / "metrics.csv", "eval/return_dense"))[budget]
+    assert again["eval/return_dense"] == pytest.approx(final, rel=1e-6, abs=1e-6)   # the same episodes, the same policy
+    assert again["eval/success_rate"] == dict(_metric(run_dir / "metrics.csv", "eval/success_rate"))[budget]
+    assert f"{budget} env steps" in again["policy"]
+    ev = subprocess.run([sys.executable, "-m", "experiments.evaluate", str(run_dir), "--episodes", "2", "--video",
+                         "--checkpoint", "learner"], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert ev.returncode == 0, ev.stderr[-2000:]
+    out = json.loads(ev.stdout)
+    assert out["episodes"] == 2 and Path(out["video"]).exists() and out["video_frames"] == len(frames)
+
+
+def test_make_plot_on_the_run_draws_exactly_its_metrics(smoke_run):
+    from experiments.run_plot import PANELS, plot_run
+
+    run_dir, _, _ = smoke_run
+    png, out = plot_run(run_dir)
+    import pandas as pd
+
+    drawn, rows = pd.read_csv(out), pd.read_csv(run_dir / "metrics.csv")
+    wanted = {(s, m) for p in PANELS for s, m, _ in p.series}
+    expect = rows[[(s, m) in wanted or ("*", m) in wanted for s, m in zip(rows["source"], rows["metric"])]]
+    assert png.stat().st_size > 10_000 and len(drawn) == len(expect) > 50
+    pd.testing.assert_frame_equal(drawn.reset_index(drop=True),      # the same rows, values to float precision
+                                  expect[["env_step", "source", "metric", "value"]].reset_index(drop=True),
+                                  check_exact=False, rtol=1e-12, check_dtype=False)
