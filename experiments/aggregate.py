@@ -99,6 +99,7 @@ class Aggregate:
     missing: list[str]                 # spec cells with no folder
     grids: dict[str, np.ndarray]       # task → grid
     alignment: str                     # ALIGNMENT filled in
+    also: list[str] = field(default_factory=list)   # other experiments' folders whose cells were added
 
     @property
     def used(self) -> list[Cell]:
@@ -355,15 +356,17 @@ def _final(cell: Cell, metric: str) -> tuple[float, float]:
 # ----------------------------------------------------------------------------------------------- aggregate
 
 def aggregate(experiment_dir: Path, grid_step: int | None = None, snap: float = DEFAULT_SNAP,
-              reps: int = DEFAULT_REPS, seed: int = 0, ci: float = 0.95) -> Aggregate:
+              reps: int = DEFAULT_REPS, seed: int = 0, ci: float = 0.95, also: list[Path] = ()) -> Aggregate:
     """Load every cell under ``experiment_dir`` and aggregate the ok ones (see the module docstring).
 
     grid_step: the grid's spacing in env steps (default per task: the smallest eval.every_steps of its
     cells; if no config says, the smallest gap between a cell's evaluations). snap: the fraction of the
     spacing within which an evaluation is placed on a grid step (0: pure interpolation). reps, seed, ci:
-    the bootstrap's resamples, random seed and interval size."""
+    the bootstrap's resamples, random seed and interval size. also: other experiments' folders whose cells
+    join these (a third arm run elsewhere with the same settings: each cell's cell.json still names its own
+    experiment); their specs' cells are not counted as missing here."""
     exp_dir = Path(experiment_dir)
-    cells = find_cells(exp_dir)
+    cells = find_cells(exp_dir) + [c for other in also for c in find_cells(Path(other))]
     used = [c for c in cells if c.status == "ok"]
     excluded = [c for c in cells if c.status != "ok"]
     spec = spec_of(exp_dir)
@@ -413,7 +416,7 @@ def aggregate(experiment_dir: Path, grid_step: int | None = None, snap: float = 
     grid_text = (("every task: " + next(iter(grid_of.values()))) if len(set(grid_of.values())) == 1 else
                  "; ".join(f"{t}: {text}" for t, text in grid_of.items())) if grid_of else "no ok cell"
     return Aggregate(
-        experiment=experiment, cells=cells,
+        experiment=experiment, cells=cells, also=[str(Path(o)) for o in also],
         curves=pd.DataFrame(curve_rows, columns=[*KEY, "env_step", "metric", "mean", "sem", "n_seeds"]),
         per_seed=pd.DataFrame(seed_rows, columns=[*KEY, "seed", "cell", "env_step", "metric", "value"]),
         summary=summary, excluded=excluded, missing=missing, grids=grids,

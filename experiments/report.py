@@ -208,6 +208,8 @@ def markdown(agg: Aggregate) -> str:
     lines = [f"# Experiment {agg.experiment}", "",
              f"{len(agg.cells)} cells found, {n_ok} finished ok and counted, {len(agg.excluded)} left out"
              + (f", {len(agg.missing)} in the spec with no folder" if agg.missing else "") + ".", "",
+             *([f"With the cells of {', '.join(agg.also)} (each cell's cell.json names its experiment).", ""]
+               if agg.also else []),
              "## How the curves were aligned and what is shown", "", agg.alignment, ""]
     if n_ok:
         lines += ["## Figures", "", "Discounted return on the sparse reward (the paper's y-axis):", "",
@@ -305,13 +307,14 @@ def plot_phi_quality(rows: pd.DataFrame, out: Path) -> None:
 
 
 def report(experiment_dir: Path, out: Path | None = None, *, grid_step: int | None = None,
-           snap: float = DEFAULT_SNAP, reps: int = DEFAULT_REPS, seed: int = 0, quiet: bool = False) -> Path:
+           snap: float = DEFAULT_SNAP, reps: int = DEFAULT_REPS, seed: int = 0, quiet: bool = False,
+           also: list[Path] = ()) -> Path:
     """Aggregate ``experiment_dir``, write every output into ``out`` (default <experiment>/analysis/) and
     return the path of report.md."""
     experiment_dir = Path(experiment_dir)
     out = Path(out) if out is not None else experiment_dir / "analysis"
     out.mkdir(parents=True, exist_ok=True)
-    agg = aggregate(experiment_dir, grid_step=grid_step, snap=snap, reps=reps, seed=seed)
+    agg = aggregate(experiment_dir, grid_step=grid_step, snap=snap, reps=reps, seed=seed, also=also)
     agg.curves.to_csv(out / "curves.csv", index=False)
     agg.per_seed.to_csv(out / "per_seed.csv", index=False)
     agg.summary.to_csv(out / "summary.csv", index=False)
@@ -335,6 +338,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m experiments.report", description=__doc__.split("\n\n")[0])
     ap.add_argument("experiment", type=Path, help="the experiment folder, runs/<experiment>")
     ap.add_argument("--out", type=Path, help="where to write (default: <experiment>/analysis/)")
+    ap.add_argument("--with", dest="also", type=Path, action="append", default=[],
+                    help="another experiment's folder whose cells join these (e.g. a third arm run elsewhere)")
     ap.add_argument("--grid-step", type=int, help="grid spacing in env steps (default: the cells' eval.every_steps)")
     ap.add_argument("--snap", type=float, default=DEFAULT_SNAP,
                     help="evaluations within this fraction of the spacing are placed on the grid step (default %(default)s)")
@@ -344,7 +349,8 @@ def main(argv: list[str] | None = None) -> int:
     if not args.experiment.is_dir():
         print(f"error: {args.experiment} is not a folder", file=sys.stderr)
         return 2
-    report(args.experiment, args.out, grid_step=args.grid_step, snap=args.snap, reps=args.reps, seed=args.seed)
+    report(args.experiment, args.out, grid_step=args.grid_step, snap=args.snap, reps=args.reps, seed=args.seed,
+           also=args.also)
     return 0
 
 
