@@ -20,7 +20,7 @@ PROFILE_ARG := $(if $(PROFILE),--profile $(PROFILE)) $(if $(DRY_RUN),--dry-run)
 
 export MUJOCO_GL ?= egl
 
-.PHONY: eval tasks tasks-check up down router credentials test test-fast smoke experiment plot keep label-study show-labels bench bench-system bench-learner bench-relabel bench-labeler labeler install clean
+.PHONY: test-long eval tasks tasks-check up down router credentials test test-fast smoke experiment plot keep label-study show-labels bench bench-system bench-learner bench-relabel bench-labeler labeler install clean
 
 # First use: a few minutes of installing, said step by step (pip's own progress bars on a terminal).
 $(STAMP): pyproject.toml
@@ -87,9 +87,15 @@ tasks-check: $(STAMP)
 
 # the whole suite: the unit tests on every worker (as test-fast, at full fuzzing depth), then the system tests
 # one at a time (whole runs that time themselves must not share the cores); fails if either part failed
+# make test: the unit tests, then the whole-system runs of seconds (under 15 min on 2 cores with the install).
+# make test-long: the whole-system runs of minutes (experiments killed and resumed, Slurm, network namespaces,
+# a fuzzed run: ~17 min on 2 cores); CI (.ci/run) runs both.
 test: $(STAMP)
 	@rc=0; $(PY) -m pytest -q -m "not system" -n $(TEST_WORKERS) --dist loadgroup || rc=1; \
-	$(PY) -m pytest -q -m system || rc=1; exit $$rc
+	$(PY) -m pytest -q -m "system and not long" || rc=1; exit $$rc
+
+test-long: $(STAMP)
+	$(PY) -m pytest -q -m long
 
 # the inner loop: everything but the whole-system runs (pytest-xdist). Tests marked xdist_group("envs") share one
 # worker, so the simulators they share are built once; the "net" group (tests that mostly wait on Zenoh and

@@ -88,6 +88,7 @@ def _attempts(folder):
 
 
 @pytest.mark.system
+@pytest.mark.long
 def test_tiny_experiment_killed_and_resumed(tmp_path):
     runs = tmp_path / "runs"
     exp = runs / "tiny"
@@ -136,6 +137,7 @@ def test_tiny_experiment_killed_and_resumed(tmp_path):
 
 
 @pytest.mark.system
+@pytest.mark.long
 def test_a_shared_labeler_that_dies_is_started_again_and_its_cells_follow_it(tmp_path):
     """SIGKILL the shared labeler while the vlm-pbrs cells run: the runner starts it again (another
     port), each running cell restarts from its checkpoints connected to the new one, and the sweep ends

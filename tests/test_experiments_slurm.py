@@ -32,6 +32,7 @@ def _info(folder):
     return json.loads((folder / "cell.json").read_text())
 
 
+@pytest.mark.long
 def test_tiny_experiment_on_slurm_scancel_and_resume(tmp_path):
     runs = tmp_path / "runs"
     exp = runs / "tiny"

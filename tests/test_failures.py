@@ -152,6 +152,7 @@ def test_a_run_that_loses_its_router_says_so_and_exits(tmp_path):
 RECEIVERS = {"transitions": 2, "credit": 4, "policy": 2, "eval": 1, "potential": 1, "metrics": 1, "control": 6}
 
 
+@pytest.mark.long
 def test_fuzzed_messages_on_every_key_are_all_counted_and_the_run_finishes_ok(tmp_path):
     run, budget = "fuzz", 6000
     proc, endpoint = _up(tmp_path, run, f"run.steps={budget}", "zenoh.auth=none")   # the fuzzer's raw session

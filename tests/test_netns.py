@@ -163,6 +163,7 @@ def _private_copy(src: Path, dst: Path, roles: list[str]) -> Path:
 
 
 @pytest.mark.skipif(_needs_root_and_ip() is not None, reason=_needs_root_and_ip() or "")
+@pytest.mark.long
 def test_a_run_over_a_lab_network_survives_a_cut_actor_and_refuses_an_intruder(tmp_path, capsys):
     t_start = time.monotonic()
     lab = Lab()

@@ -61,6 +61,7 @@ def _run(tmp_path, name, *overrides):
 
 
 @pytest.mark.system
+@pytest.mark.long
 def test_sync_rounds_at_exactly_the_boundaries_with_a_slow_labeler_and_async_drifts(tmp_path):
     # configs/smoke.yaml: initial exploration 400, K = 300; T = 1300 → rounds at 400, 700, 1000
     initial, k, steps = 400, 300, 1300
@@ -84,6 +85,7 @@ def test_sync_rounds_at_exactly_the_boundaries_with_a_slow_labeler_and_async_dri
 
 
 @pytest.mark.system
+@pytest.mark.long
 def test_the_trainer_keeps_filling_its_reservoir_while_a_round_waits(tmp_path):
     rows, _ = _run(tmp_path, "slow", "labeler.delay_s=10", "potential.schedule=async", "run.steps=6000")
     pending = [(t, v) for t, v in rows[("potential_trainer", "labels/round_pending")]]
