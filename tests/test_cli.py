@@ -25,7 +25,7 @@ def test_the_entry_point_works_outside_the_checkout(tmp_path):
     assert r.returncode == 0, r.stderr[-2000:]
     assert "steps: 1000" in r.stdout and "services that would start" in r.stdout
     r = _cli("experiment", "cpu", "--dry-run", "--runs-dir", str(tmp_path / "runs"), cwd=tmp_path)   # a packaged spec
-    assert r.returncode == 0 and "cells" in r.stdout, r.stdout[-2000:] + r.stderr[-2000:]
+    assert r.returncode == 0 and "new         button-press/sparse/seed-0" in r.stdout, r.stdout[-2000:] + r.stderr[-2000:]
     r = _cli("plot", "--runs-dir", str(tmp_path / "runs"), cwd=tmp_path)
     assert r.returncode == 2 and "make plot RUN=<run>" in r.stderr
     r = _cli("evl", cwd=tmp_path)
