@@ -121,6 +121,7 @@ def test_launcher_killed_leaves_no_service_and_no_step_past_the_budget(tmp_path)
 
 
 # ----------------------------------------------------------------------------- router loss
+@pytest.mark.long
 def test_a_run_that_loses_its_router_says_so_and_exits(tmp_path):
     """Run B on run A's router (warned at start); A ends, B's services and launcher fail 'router lost'."""
     a, endpoint = _up(tmp_path, "owner", "run.method=dense", "run.steps=700", "zenoh.auth=none")

@@ -29,6 +29,7 @@ def _wait(pred, timeout):
     return wait_for(pred, timeout, every=0.5)
 
 
+@pytest.mark.long
 def test_killed_services_are_restarted_and_no_label_is_lost(tmp_path):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     run = "faults"
