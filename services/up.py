@@ -733,12 +733,10 @@ class Launcher:
                     self.restarted(k)
                     self._write_pids()
             rec.write()
-            if resuming and ("learner", "learner/env_steps") in rec.latest:
+            if resuming and self.env_steps > 0:         # the resumed learner's first Credit
                 resuming = False
-                print(f"resumed from {rec.get('learner/env_steps', 'learner', 0):.0f} env steps: replay "
-                      f"{rec.get('replay/size', 'learner', 0):.0f} transitions, policy "
-                      f"v{rec.get('learner/policy_version', 'learner', 0):.0f}, Φ "
-                      f"v{rec.get('potential/version', 'learner', 0):.0f}", flush=True)
+                print(f"resumed from {self.env_steps} env steps (the learner's checkpoint in "
+                      f"{self.run_dir / 'checkpoints'}; a memory replay starts empty)", flush=True)
             lost = bus.router_lost_since
             if progress.due() or (lost is not None and lost != shown_lost):     # a lost router is shown at once
                 shown_lost = lost
