@@ -48,8 +48,9 @@ def keep(experiment: Path, results: Path) -> list[Path]:
         for name in ("config.yaml", "summary.json", "cell.json"):
             f = dest / name
             if f.exists():
-                text = f.read_text()
-                f.write_text(text.replace(str(cell.resolve()), f"runs/{experiment.name}/{rel}"))
+                text = f.read_text().replace(str(cell.resolve()), f"runs/{experiment.name}/{rel}")
+                # any other path inside the folder that holds runs/ (the checkout's runs/.credentials, …)
+                f.write_text(text.replace(str(experiment.resolve().parent.parent) + "/", ""))
         copied.append(rel)
     for name in EXPERIMENT_FILES:
         if (experiment / name).exists():

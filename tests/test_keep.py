@@ -30,3 +30,14 @@ def test_keep_copies_finished_cells_small_files_only(tmp_path):
         ["cell.json", "config.yaml", "metrics.csv", "summary.json"]
     assert (out / "spec.yaml").exists() and not (out / "button-press/vlm-pbrs/seed-2").exists()
     assert keep(exp, tmp_path / "results") == []                      # unchanged: nothing copied again
+
+
+def test_kept_files_name_no_path_of_this_machine(tmp_path):
+    exp = tmp_path / "runs" / "exp"
+    cell = _cell(exp, "button-press/sparse/seed-0", "ok")
+    (cell / "config.yaml").write_text(f"run:\n  folder: {cell.resolve()}\nzenoh:\n  credentials: "
+                                      f"{(tmp_path / 'runs' / '.credentials').resolve()}\n")
+    keep(exp, tmp_path / "results")
+    text = (tmp_path / "results" / "exp" / "button-press/sparse/seed-0" / "config.yaml").read_text()
+    assert str(tmp_path) not in text
+    assert "folder: runs/exp/button-press/sparse/seed-0" in text and "credentials: runs/.credentials" in text

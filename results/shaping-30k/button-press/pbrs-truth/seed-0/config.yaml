@@ -20,7 +20,7 @@ zenoh:
   multicast_scouting: false
   router_timeout_s: 30.0
   router_connect: []
-  credentials: /work/main/runs/.credentials
+  credentials: runs/.credentials
   access_control: true
   auth: credentials
 env:
