@@ -69,13 +69,6 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
         if final:              # the final snapshot, for `make eval` (the learner may train on after it)
             save_atomic({"policy": pi.state_dict(), "env_steps": w.env_steps, "version": w.version,
                          "result": result}, cfg.run_dir() / "checkpoints" / FINAL_POLICY)
-        if video_due(cfg.eval, w.env_steps, final):
-            try:
-                path, frames, _ = record_video(cfg, pi, cfg.run_dir() / "videos" / f"eval-{w.env_steps:08d}")
-                result["eval/video_frames"] = float(frames)
-                log.info("video of evaluation episode 0 at %d env steps: %s (%d frames)", w.env_steps, path, frames)
-            except Exception as e:  # noqa: BLE001 — a video is a view of the run: its failure is logged, not fatal
-                log.error("no video at %d env steps: %s: %s", w.env_steps, type(e).__name__, e)
         for values in episodes:                # one row per episode in metrics.csv, at the snapshot's step
             bus.metrics(w.env_steps, values, block=True, with_rejected=False)
         result["eval/policy_version"] = float(w.meta.get("policy_version", w.version))
@@ -85,6 +78,12 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
         bus.metrics(w.env_steps, result, block=True)
         log.info("eval at %d env steps (%s updates): discounted return %.3f, success %.2f", w.env_steps,
                  w.meta.get("updates", "?"), result["eval/return_discounted"], result["eval/success_rate"])
+        if video_due(cfg.eval, w.env_steps, final):    # after the figures: the launcher waits on those, not this
+            try:
+                path, frames, _ = record_video(cfg, pi, cfg.run_dir() / "videos" / f"eval-{w.env_steps:08d}")
+                log.info("video of evaluation episode 0 at %d env steps: %s (%d frames)", w.env_steps, path, frames)
+            except Exception as e:  # noqa: BLE001 — a video is a view of the run: its failure is logged, not fatal
+                log.error("no video at %d env steps: %s: %s", w.env_steps, type(e).__name__, e)
 
     try:
         if newest is not None:
