@@ -20,12 +20,11 @@ from pathlib import Path
 import torch
 
 from common.config import ConfigError, load_config
-from common.cores.evaluator import EVAL_SEED_OFFSET, evaluate
+from common.cores.evaluator import EVAL_SEED_OFFSET, FINAL_POLICY, evaluate
 from common.durable import UnreadableFile, read_checked
 from common.envs import TaskEnv
 from common.sac import Actor
 
-FINAL_POLICY = "eval-policy-final.pt"       # written by services/evaluator.py at the budget's evaluation
 
 
 def policy_state(run_dir: Path, which: str) -> tuple[dict, str]:

@@ -17,7 +17,7 @@ import torch
 
 from common import keys
 from common.config import Config
-from common.cores.evaluator import EVAL_SEED_OFFSET, EvalSchedule, eval_steps, evaluate
+from common.cores.evaluator import EVAL_SEED_OFFSET, FINAL_POLICY, EvalSchedule, eval_steps, evaluate
 from common.durable import save_atomic
 from common.envs import TaskEnv
 from common.messages import Weights
@@ -28,7 +28,6 @@ from common.transport import Bus
 from common.weights import check_weights, state_dict_of, weights_template
 
 log = logging.getLogger("evaluator")
-FINAL_POLICY = "eval-policy-final.pt"     # the policy the evaluation at the budget evaluated
 
 
 def video_due(settings, env_steps: int, final: bool) -> bool:

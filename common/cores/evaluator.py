@@ -48,6 +48,7 @@ class EvalSchedule:
         self.last = env_steps
 
 
+FINAL_POLICY = "eval-policy-final.pt"   # checkpoints/: the policy the evaluation at the budget evaluated (make eval)
 EVAL_SEED_OFFSET = 10_007      # evaluation episodes never share a start state with the actors' (seed + 0, 1, …)
 
 
