@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 # torch is pinned: on a CPU-only machine this pin picks the CPU wheel where one is provided;
 # on a GPU machine the same pin installs the CUDA build from PyPI.  It must lie inside
 # pyproject.toml's torch range (>=2.4,<2.14; the upper bound is this pin's minor release, the
-# newest that common/sac_fast.py's private torch calls are tested on): move both together.
+# newest that common/algo/sac_fast.py's private torch calls are tested on): move both together.
 TORCH  ?= torch==2.13.0
 STAMP  := $(VENV)/.installed
 # the console entry point (services/cli.py): the same commands as these targets, from any directory
@@ -81,9 +81,9 @@ tasks: $(STAMP)
 	@$(CLI) tasks
 
 # The expert check of every Meta-World v3 task outside the paper's four (or TASKS="reach-v3 push-v3"):
-# picks each task's oracle rule and writes common/metaworld_oracle_check.json (a few minutes on a CPU)
+# picks each task's oracle rule and writes common/envs/metaworld_oracle_check.json (a few minutes on a CPU)
 tasks-check: $(STAMP)
-	$(PY) -m common.tasks --check $(TASKS)
+	$(PY) -m common.envs.catalog --check $(TASKS)
 
 # the whole suite: the unit tests on every worker (as test-fast, at full fuzzing depth), then the system tests
 # one at a time (whole runs that time themselves must not share the cores); fails if either part failed

@@ -1,5 +1,5 @@
 """What credentials and the router's access control cost a run: env steps/s and the label round trip,
-with ``zenoh.credentials`` on (Zenoh user/password per role + the ACL from common/keys.py TOPOLOGY) and
+with ``zenoh.credentials`` on (Zenoh user/password per role + the ACL from common/protocol/keys.py TOPOLOGY) and
 off, side by side.
 
     python bench/auth.py [--steps 2000] [--rounds 2] [--profile smoke]

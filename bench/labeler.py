@@ -39,9 +39,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from common.config import LabelerSettings, load_config  # noqa: E402
-from common.labeling import PairBatch  # noqa: E402
-from common.vlm.openai_backend import OpenAIBackend  # noqa: E402
-
+from common.labeling.backend import PairBatch  # noqa: E402
+from common.labeling.vlm.openai_backend import OpenAIBackend  # noqa: E402
 
 
 @contextlib.contextmanager
@@ -50,7 +49,7 @@ def stub_server_process():
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    proc = subprocess.Popen([sys.executable, "-m", "common.vlm.stub_server", "--port", str(port)],
+    proc = subprocess.Popen([sys.executable, "-m", "testing.stub_server", "--port", str(port)],
                             cwd=Path(__file__).resolve().parent.parent, stdout=subprocess.DEVNULL)
     try:
         deadline = time.monotonic() + 30
@@ -150,13 +149,13 @@ def distinct(b: PairBatch) -> PairBatch:
 
 
 def bench_service(n_queries: int, size: int) -> None:
-    from common import keys
-    from common.config import ZenohSettings
-    from common.messages import LabelReply, LabelRequest
-    from common.transport import Bus, zenoh_config
-    from services import labeler
-
     import zenoh
+
+    from common.bus.transport import Bus, zenoh_config
+    from common.config import ZenohSettings
+    from common.protocol import keys
+    from common.protocol.messages import LabelReply, LabelRequest
+    from services import labeler
 
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -214,8 +213,8 @@ def bench_transformers(n: int, size: int, max_tokens: int, batch: int) -> None:
     try:
         import torch
 
-        from common.vlm.tiny_model import build_tiny_qwen3_vl
-        from common.vlm.transformers_backend import TransformersBackend
+        from common.labeling.vlm.transformers_backend import TransformersBackend
+        from testing.tiny_model import build_tiny_qwen3_vl
     except ImportError as e:
         print(f"transformers backend: skipped ({e}); pip install 'vlm-pbrs[transformers]'")
         return

@@ -68,11 +68,11 @@ def side(args: argparse.Namespace) -> float:
     """labels/s of one case, with the modules of the tree ``args.side``."""
     sys.path.insert(0, args.side)
     from common.config import LabelerSettings
-    from common.labeling import PairBatch
+    from common.labeling.backend import PairBatch
 
     frames = np.load(args.frames)
     if args.kind == "openai":
-        from common.vlm.openai_backend import OpenAIBackend
+        from common.labeling.vlm.openai_backend import OpenAIBackend
 
         be = OpenAIBackend(LabelerSettings(backend="openai", base_url=args.url, concurrency=args.conc, cache_path=""))
         try:
@@ -96,10 +96,10 @@ def service(args, frames, LabelerSettings, PairBatch) -> float:
 
     import zenoh
 
-    from common import keys
+    from common.bus.transport import Bus, zenoh_config
     from common.config import ZenohSettings, load_config
-    from common.messages import LabelReply, LabelRequest
-    from common.transport import Bus, zenoh_config
+    from common.protocol import keys
+    from common.protocol.messages import LabelReply, LabelRequest
     from services import labeler
 
     with socket.socket() as s:

@@ -24,11 +24,12 @@ sys.path.insert(0, str(ROOT))
 
 import zenoh  # noqa: E402
 
-from common import keys  # noqa: E402
+from common.bus.transport import Bus, zenoh_config  # noqa: E402
 from common.config import dump_config, load_config  # noqa: E402
-from common.labeling import PairBatch, make_backend  # noqa: E402
-from common.messages import LabelReply, LabelRequest  # noqa: E402
-from common.transport import Bus, zenoh_config  # noqa: E402
+from common.labeling import make_backend  # noqa: E402
+from common.labeling.backend import PairBatch  # noqa: E402
+from common.protocol import keys  # noqa: E402
+from common.protocol.messages import LabelReply, LabelRequest  # noqa: E402
 
 
 def main() -> None:

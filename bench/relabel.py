@@ -8,7 +8,7 @@ images, in alternating rounds in one process; the ratio is what the design targe
 
 ``--paper``: for r_ψ = the CNN at 300 px (Meta-World) and ResNet-18 at 360 px (Franka Kitchen),
 Table 2: (a) the raw forward, img/s, on a batch already on the device; (b) a full relabel, img/s
-and seconds, of ``--images`` images through :class:`common.preference.Potential` (on CUDA:
+and seconds, of ``--images`` images through :class:`common.algo.preference.Potential` (on CUDA:
 pinned double buffers, copies overlapping compute) read from a memory-mapped uint8 file of
 ``--store`` distinct images, cycled when ``--images`` is larger (so the file is page-cached: the
 case of a disk-backed replay whose working set the page cache holds).  Where fewer than
@@ -28,7 +28,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from common.preference import Potential, PreferenceCNN, build_preference_model  # noqa: E402
+from common.algo.preference import Potential, PreferenceCNN, build_preference_model  # noqa: E402
 
 PAPER_IMAGES = 200_000  # the paper's replay size (Table "Hyperparameters of SAC")
 PAPER_MODELS = (("cnn", 300), ("resnet18", 360))  # Table 2: Meta-World CNN at 300 px, Kitchen ResNet-18 at 360 px
@@ -47,7 +47,7 @@ def fill(buf, n: int, size: int, chunk: int = 50, episode_steps: int = 500) -> N
         start[0] = t % episode_steps == 0
         trunc = np.zeros(chunk, bool)
         trunc[-1] = (t + chunk) % episode_steps == 0
-        from common.replay import Transitions
+        from common.data.replay import Transitions
 
         buf.add(f"actor-{c % 2}", Transitions(obs, act, z, obs, np.zeros(chunk, bool), trunc, np.full(chunk, ep),
                                               start, img, img[:1] if start[0] else img[:0]))
@@ -134,7 +134,7 @@ def main() -> None:
     if a.paper:
         paper_scale(a)
         return
-    from common.replay import ReplayBuffer, Transitions  # the replay's own relabel path
+    from common.data.replay import ReplayBuffer  # the replay's own relabel path
 
     buf = ReplayBuffer(a.capacity, 39, 4, (a.size, a.size, 3), gamma=0.99)
     fill(buf, int(a.capacity * 1.25), a.size)          # wrapped: relabel must cover every slot

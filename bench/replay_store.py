@@ -35,7 +35,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from common.replay import ReplayBuffer, Transitions
+from common.data.replay import ReplayBuffer, Transitions
 
 OBS, ACT, CHUNK, EPISODE = 39, 4, 50, 500
 
@@ -75,7 +75,7 @@ def fill(buf: ReplayBuffer, n: int, px: int, seed: int = 0) -> None:
 def sac_and_step(threads: int, batch: int):
     import torch
 
-    from common.sac import SAC
+    from common.algo.sac import SAC
 
     torch.set_num_threads(threads)
     sac = SAC(OBS, ACT, -np.ones(ACT, np.float32), np.ones(ACT, np.float32), hidden=256, layers=3, seed=0)

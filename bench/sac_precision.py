@@ -3,7 +3,7 @@
     python bench/sac_precision.py [--steps 8000] [--seeds 0,1] [--threads 1]
 
 ``reduced`` runs the SAC update's fp32 matmuls at the device's fast precision (bfloat16 products
-on AMX / AVX512-BF16 CPUs, TF32 on CUDA; common/sac.py).  It is ~1.8x faster per update on such
+on AMX / AVX512-BF16 CPUs, TF32 on CUDA; common/algo/sac.py).  It is ~1.8x faster per update on such
 a CPU (``bench/sac_updates.py``), and about 3 significant digits per product are lost.  This runs
 the project's SAC (the paper's 3x256 networks and batch 512) on Gymnasium's Pendulum-v1, a dense-
 reward task SAC solves in a few thousand steps, with each precision from the same seed, and prints
@@ -25,7 +25,8 @@ import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from common.sac import SAC, check_matmul_precision  # noqa: E402
+from common.algo.sac import SAC  # noqa: E402
+from common.algo.sac_nets import check_matmul_precision  # noqa: E402
 
 
 def run(precision: str, seed: int, steps: int, batch: int, random_steps: int = 1000) -> dict:

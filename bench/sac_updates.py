@@ -5,9 +5,9 @@
 Contenders, all at obs_dim 39, act_dim 4 (Meta-World), 3x256 ReLU networks, the same batch size
 and the same torch thread count, on random transitions in a preallocated buffer:
 
-  ours           common.sac.SAC (impl="manual": batched twin critics, hand-written backward
+  ours           common.algo.sac.SAC (impl="manual": batched twin critics, hand-written backward
                  pass into preallocated buffers, fused Adam)
-  ours-autograd  common.sac.SAC (impl="autograd": batched twin critics + frozen critic in the
+  ours-autograd  common.algo.sac.SAC (impl="autograd": batched twin critics + frozen critic in the
                  actor step, fused Adam, plain autograd)
   plain          a straightforward torch SAC update, written below: two separate nn.Sequential
                  critics, autograd through the critics' weights in the actor step, default Adam,
@@ -15,7 +15,7 @@ and the same torch thread count, on random transitions in a preallocated buffer:
   ours-masked    (CPU) ours with the actor step's d/d(action) backpropagated through both critics
                  with a zero-padded dq (ours up to 2026-12-14, and ours on CUDA) instead of each
                  row through its min critic only
-  ours-eager     (CUDA only) common.sac.SAC without CUDA graphs (``cuda_graphs=False``); on CUDA
+  ours-eager     (CUDA only) common.algo.sac.SAC without CUDA graphs (``cuda_graphs=False``); on CUDA
                  ``ours`` replays the update as CUDA graphs
   sb3            Stable-Baselines3 SAC ``train(gradient_steps=...)`` at net_arch [256, 256, 256]
                  (its own replay-buffer sampling included), if stable_baselines3 is importable
@@ -49,7 +49,8 @@ import torch.nn.functional as F
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from common.sac import SAC, check_matmul_precision, matmul_precision  # noqa: E402
+from common.algo.sac import SAC  # noqa: E402
+from common.algo.sac_nets import check_matmul_precision, matmul_precision  # noqa: E402
 
 OBS_DIM, ACT_DIM, HIDDEN, LAYERS = 39, 4, 256, 3
 

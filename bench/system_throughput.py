@@ -37,13 +37,13 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import zenoh  # noqa: E402
 
-from common import keys  # noqa: E402
+from common.algo.sac_nets import Actor  # noqa: E402
+from common.bus.transport import zenoh_config  # noqa: E402
 from common.config import ZenohSettings, dump_config, load_config  # noqa: E402
 from common.cores.actor import ChunkWriter, VecActor  # noqa: E402
 from common.envs import TaskEnv  # noqa: E402
-from common.messages import Credit, TransitionChunk, Weights, decode, encode  # noqa: E402
-from common.sac import Actor  # noqa: E402
-from common.transport import zenoh_config  # noqa: E402
+from common.protocol import keys  # noqa: E402
+from common.protocol.messages import Credit, TransitionChunk, Weights, decode, encode  # noqa: E402
 
 
 def _warm(envs: list[TaskEnv], rng: np.random.Generator) -> None:

@@ -16,9 +16,9 @@ from typing import Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from common import keys
-from common.methods import METHODS, Method, MethodName
-from configs import CONFIG_DIR          # the data package: found in a checkout and in an installed copy
+from common.algo.methods import METHODS, Method, MethodName
+from common.protocol import keys
+from configs import CONFIG_DIR  # the data package: found in a checkout and in an installed copy
 
 
 class ConfigError(ValueError):
@@ -62,7 +62,7 @@ class ZenohSettings(_Section):
     router_connect: list[str] = []
     # the folder `make credentials` made (deploy/security.md); empty: no authentication (loopback).
     # Set: every session logs in as its service's role, the router admits only those users and,
-    # with access_control, lets each role do only what common/keys.py TOPOLOGY says (common/acl.py)
+    # with access_control, lets each role do only what common/protocol/keys.py TOPOLOGY says (common/protocol/acl.py)
     credentials: str = ""
     access_control: bool = True
     # credentials (the default): with no zenoh.credentials, a launcher that starts its own router makes (once)
@@ -89,7 +89,7 @@ class ZenohSettings(_Section):
 
 class RunSettings(_Section):
     name: str = "default"                # the run's Zenoh namespace pbrs/<name>/ and its folder
-    method: MethodName = "vlm-pbrs"      # common/methods.py: what each method means
+    method: MethodName = "vlm-pbrs"      # common/algo/methods.py: what each method means
     steps: int = Field(1_000_000, gt=0)   # env-step budget (paper: 1M training steps)
     seed: int = 0
     runs_dir: str = "runs"
@@ -119,9 +119,9 @@ class EnvSettings(_Section):
     goal: str = ""
     # episode length: 0 is the task's own (500 Meta-World, 280 Kitchen, 50 Fetch); a user's env must give it
     episode_steps: int = Field(0, ge=0)
-    camera: str = ""            # a camera of the MuJoCo model by name; empty: the family's fixed one (common/envs.py)
-    obs_bound: float = Field(0.0, ge=0)   # |state| an actor may send (common/provenance.py); 0: the task table's
-    # --- a user's own Gymnasium env (env.task=user; common/user_env.py, README "Bring your own task") ---
+    camera: str = ""            # a camera of the MuJoCo model by name; empty: the family's fixed one (common/envs/)
+    obs_bound: float = Field(0.0, ge=0)   # |state| an actor may send (common/protocol/provenance.py); 0: the task table's
+    # --- a user's own Gymnasium env (env.task=user; common/envs/user.py, README "Bring your own task") ---
     id: str = ""                # a registered Gymnasium id (module:Id-v0 imports the module registering it)
     entry_point: str = ""       # or module:Class
     kwargs: dict[str, Any] = {}  # passed to gymnasium.make / the class
@@ -156,36 +156,9 @@ class ActorSettings(_Section):
         return self
 
 
-NOISE_FIELDS = ("accuracy", "order_bias", "no_preference_rate", "first_image_bias")
-
-
-def calibrated_noise(lab: "LabelerSettings", task: str):
-    """The oracle noise of ``labeler.profile`` / ``labeler.stats`` for ``task``, or None; a ValueError
-    when the combination is wrong (a VLM backend, both set, or hand-set noise fields beside them)."""
-    from common.oracle import noise_from_stats, table1_noise
-
-    if lab.profile == "none" and lab.stats is None:
-        return None
-    what = "labeler.profile" if lab.profile != "none" else "labeler.stats"
-    if lab.backend != "oracle":
-        raise ValueError(f"{what} calibrates the oracle backend; labeler.backend is {lab.backend!r}")
-    if lab.profile != "none" and lab.stats is not None:
-        raise ValueError("labeler.profile and labeler.stats both set: give one")
-    # (against the defaults, not the fields set: a service reads its run's whole config back from disk)
-    hand_set = [f for f in NOISE_FIELDS if getattr(lab, f) != type(lab).model_fields[f].default]
-    if hand_set:
-        raise ValueError(f"{what} sets the oracle's noise; do not set labeler.{hand_set[0]} too")
-    if lab.stats is not None:
-        if len(lab.stats) != 4:
-            raise ValueError("labeler.stats must be [prefers image 1, prefers image 2, no preference, accuracy], "
-                             f"got {len(lab.stats)} numbers")
-        return noise_from_stats(*lab.stats)
-    return table1_noise(task)
-
-
 class LabelerSettings(_Section):
     # oracle: privileged state, accuracy a; vllm: in-process engine (GPU); openai: any OpenAI-compatible
-    # chat-completions server; transformers: a local model via transformers (CPU or GPU). See common/vlm/.
+    # chat-completions server; transformers: a local model via transformers (CPU or GPU). See common/labeling/vlm/.
     backend: Literal["oracle", "vllm", "openai", "transformers"] = "oracle"
     name: str = "default"                  # labeler namespace: runs naming the same labeler share it
     external: bool = False                 # true: runs use a standalone labeler (`make labeler`); none is started
@@ -193,7 +166,7 @@ class LabelerSettings(_Section):
     order_bias: float = Field(0.0, ge=0.0, le=1.0)           # oracle: answers "image 2" regardless, this often
     no_preference_rate: float = Field(0.0, ge=0.0, le=1.0)   # oracle: answers "no preference" regardless
     first_image_bias: float = Field(0.0, ge=0.0, le=1.0)     # oracle: answers "image 1" regardless
-    # oracle as a simulated VLM (common/oracle.py, noise_from_stats): "table1" — per task, the noise that
+    # oracle as a simulated VLM (common/labeling/oracle.py, noise_from_stats): "table1" — per task, the noise that
     # reproduces the paper's Table 1 (Ovis2-16B on Meta-World, Qwen3-VL-8B on Kitchen); or `stats`: the
     # [prefers image 1, prefers image 2, no preference, accuracy] a label study measured for your VLM
     profile: Literal["none", "table1"] = "none"
@@ -257,7 +230,7 @@ class LabelerSettings(_Section):
         if self.backend == "openai" and self.base_url and not self.base_url.startswith(("http://", "https://")):
             raise ValueError(f"labeler.base_url must start with http:// or https:// (got {self.base_url!r})")
         if self.backend != "oracle" and not self.external:   # only a VLM labeler reads the template
-            from common.vlm.prompts import TemplateError, check_choice
+            from common.labeling.vlm.prompts import TemplateError, check_choice
 
             try:
                 check_choice(self.prompt_template)
@@ -278,14 +251,14 @@ class PotentialSettings(_Section):
     loss: Literal["ce", "mae"] = "ce"             # Eq. 3 / Eq. 4
     # sync: Algorithm 1 — collection pauses at each round's env step until r_ψ is trained and the whole
     # buffer relabelled; async: the actors never wait (throughput; falls behind with a slow VLM).
-    # common/schedule.py says when rounds happen.
+    # common/algo/schedule.py says when rounds happen.
     schedule: Literal["sync", "async"] = "sync"
     model: Literal["cnn", "resnet18"] = "cnn"     # Table 2: CNN (Meta-World), ResNet-18 (Franka Kitchen)
-    # reference: RL-VLM-F's image CNN exactly (ReLU convs, one Linear; common/preference.py says which
+    # reference: RL-VLM-F's image CNN exactly (ReLU convs, one Linear; common/algo/preference.py says which
     # reading of Table 2's "output activation: sigmoid" it follows); mlp: the earlier Linear(·→256) head
     head: Literal["reference", "mlp"] = "reference"
     # How r_ψ is trained each round — not given in the paper, which takes its values from RL-VLM-F; the
-    # reference's own regimen is the default (docs/fidelity.md cites its lines; common/preference.py
+    # reference's own regimen is the default (docs/fidelity.md cites its lines; common/algo/preference.py
     # fit_preferences). reference: up to max_epochs shuffled passes over the whole of 𝓓, stopping after
     # a pass whose training accuracy exceeds stop_accuracy (RL-VLM-F run.sh Meta-World reward_update=10,
     # train_PEBBLE.py's 0.97); fixed: 𝒩_r = updates_per_round random minibatches (this project's earlier).
@@ -298,7 +271,7 @@ class PotentialSettings(_Section):
     # members of r_ψ, each on its own batches; Φ = λ·mean_i σ(f_i) (RL-VLM-F, PEBBLE: ensemble_size 3)
     ensemble: int = Field(3, ge=1)
     # ours, off by default (the reference has no augmentation): random shifts of up to this many pixels
-    # of every training image (DrQ-style; common/preference.py shift_images)
+    # of every training image (DrQ-style; common/algo/preference.py shift_images)
     augment_shift: int = Field(0, ge=0)
     # what the Bradley–Terry loss compares (Eq. 3): sigmoid, σ(f) of the bounded output (our reading of Table
     # 2's "output activation: sigmoid", as RL-VLM-F's tanh); logit, f itself (σ only in Φ = λσ(f))
@@ -307,7 +280,7 @@ class PotentialSettings(_Section):
     standardize: bool = False
     reservoir_size: int = Field(20_000, ge=2)     # image buffer 𝓘, uniform over all seen images
     torch_threads: int = Field(1, ge=1)
-    # (D_obj, D_grip): the distances at which the truth potential's progress is 0 (common/pbrs.py
+    # (D_obj, D_grip): the distances at which the truth potential's progress is 0 (common/algo/pbrs.py
     # truth_progress; run.method=pbrs-truth, and the trainer's comparison of r_ψ with it). Empty: measured
     # (mean distances at 5 seeded resets) — for pbrs-truth by the launcher before any service starts, into
     # the run's config.yaml as it does a user env's sizes; for a labelled method by its trainer at start.
@@ -347,7 +320,7 @@ class SACSettings(_Section):
     # disk: a run that ends ok deletes its replay/ (54 GB at the paper's settings; only a restart reads it);
     # true keeps it. A failed or interrupted run always keeps it, for the run's resumption.
     keep_replay: bool = False
-    # fp32 matmuls of the SAC update (common/sac.py). ieee: exact fp32. reduced: the device's fast fp32
+    # fp32 matmuls of the SAC update (common/algo/sac.py). ieee: exact fp32. reduced: the device's fast fp32
     # matmul: bfloat16 products with fp32 sums on a CPU with AMX or AVX512-BF16 (the launcher refuses it
     # on one without), TF32 on CUDA. Weights, Adam and all elementwise maths stay fp32.
     matmul_precision: Literal["ieee", "reduced"] = "ieee"
@@ -359,7 +332,7 @@ class EvalSettings(_Section):
     episodes: int = Field(10, ge=1)
     # at the budget the launcher waits up to this long for the evaluation at run.steps before it stops
     final_wait_s: float = Field(300.0, ge=0)
-    # a video of evaluation episode 0 (runs/<RUN>/videos/, common/video.py): at the final evaluation, and
+    # a video of evaluation episode 0 (runs/<RUN>/videos/, common/cores/video.py): at the final evaluation, and
     # with video_every also at each of its multiples; false: none
     video: bool = True
     video_every: int | None = Field(None, ge=1)
@@ -416,6 +389,8 @@ class Config(_Section):
         if lab.order_bias + lab.no_preference_rate + lab.first_image_bias > 1:
             raise ValueError("labeler.order_bias + labeler.no_preference_rate + labeler.first_image_bias must be <= 1")
         if lab.profile != "none" or lab.stats is not None:
+            from common.labeling.oracle import calibrated_noise
+
             calibrated_noise(lab, self.env.task)      # the profile's or the statistics' noise, checked now
         if lab.order == "both" and self.potential.queries_per_round % 2:
             raise ValueError(f"labeler.order=both asks each pair twice: potential.queries_per_round (M, in VLM calls) "

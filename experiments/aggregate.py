@@ -323,7 +323,8 @@ def iqm_ci(scores: np.ndarray, reps: int = DEFAULT_REPS, seed: int = 0,
     ``get_interval_estimates`` with ``metrics.aggregate_iqm`` per column. Its stratified bootstrap resamples
     runs within each column, so each column's interval is that of its own runs. NaN runs are dropped per
     column first, which needs equal counts: columns with unequal counts are estimated one at a time."""
-    from rliable import library as rly, metrics   # imports arch/statsmodels: ~1 s, so only when asked
+    from rliable import library as rly  # imports arch/statsmodels: ~1 s, so only when asked
+    from rliable import metrics
 
     a = np.asarray(scores, float)
     a = a.reshape(len(a), -1)

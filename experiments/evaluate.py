@@ -19,12 +19,11 @@ from pathlib import Path
 
 import torch
 
+from common.algo.sac_nets import Actor
 from common.config import ConfigError, load_config
 from common.cores.evaluator import EVAL_SEED_OFFSET, FINAL_POLICY, evaluate
 from common.durable import UnreadableFile, read_checked
 from common.envs import TaskEnv
-from common.sac import Actor
-
 
 
 def policy_state(run_dir: Path, which: str) -> tuple[dict, str]:
@@ -71,7 +70,7 @@ def main(argv: list[str] | None = None) -> int:
         env.close()
     out = {"run": cfg.run.name, "policy": what, "episodes": episodes, **result}
     if a.video:
-        from common.video import record_video
+        from common.cores.video import record_video
 
         path, frames, _ = record_video(cfg, pi, a.run / "eval-episode0")
         out["video"], out["video_frames"] = str(path), frames

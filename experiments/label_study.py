@@ -41,11 +41,11 @@ from pathlib import Path
 
 import numpy as np
 
-from common import keys
 from common.config import Config, ConfigError, load_config, resolve_profile
 from common.envs import TASKS, TaskEnv, task_spec
-from common.messages import LabelReply, LabelRequest
-from common.oracle import NO_PREFERENCE, TABLE1, preference, truth_mapping, truth_vector
+from common.labeling.oracle import NO_PREFERENCE, TABLE1, preference, truth_mapping, truth_vector
+from common.protocol import keys
+from common.protocol.messages import LabelReply, LabelRequest
 from common.runtime import ServiceFailure
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -127,7 +127,7 @@ def load_answers(path: Path) -> dict[tuple[int, int], tuple[int, bool, str]]:
 def query(cfg: Config, task: str, s: StudySet, todo: np.ndarray, answers_path: Path, batch: int,
           labeler: str, timeout_s: float, alive=lambda: True) -> int:
     """Ask the labeler for every pair of ``todo``, ``batch`` per query, appending each answer as it comes."""
-    from common.transport import Bus
+    from common.bus.transport import Bus
 
     bus = Bus(cfg.zenoh, f"label-study.{task}", "potential_trainer")
     _cut_partial_line(answers_path)
@@ -381,7 +381,7 @@ def start_labeler(cfg: Config, profile: str, overrides: list[str], log_path: Pat
 
 def _listening(proc: subprocess.Popen, endpoint: str, timeout_s: float) -> bool:
     """Until the labeler's router listens (True), or the labeler ends or the time is up (False)."""
-    from common.transport import endpoint_free
+    from common.bus.transport import endpoint_free
 
     deadline = time.monotonic() + timeout_s
     while proc.poll() is None and time.monotonic() < deadline:

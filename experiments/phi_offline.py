@@ -6,13 +6,13 @@ every n-th episode from a noisy scripted expert) is simulated once without rende
 step's MuJoCo state and truth. Then label rounds are replayed as the trainer runs them — round k at
 env step b_k = initial + k·K, M pairs drawn uniformly from the frames seen so far, labelled by the
 oracle (a = 1 unless told), 𝓓 growing — and r_ψ is trained after each round with the regimen under
-test (common/preference.py ``fit_preferences``, the trainer's own code). Only the frames a round
+test (common/algo/preference.py ``fit_preferences``, the trainer's own code). Only the frames a round
 samples are rendered (a state is set and drawn), so a 30,000-step schedule costs ~1,000 renders.
 
-After each round r_ψ is scored on held-out expert trajectories (``common.phi_quality``: ρ against
+After each round r_ψ is scored on held-out expert trajectories (``common.algo.phi_quality``: ρ against
 time, its ceiling), and on the round's new pairs before training on them (``new_pairs_accuracy``),
 and its saturation is measured (median |f| on the held-out images, the share of them with Φ within
-0.01 of 0 or λ, and the share of held-out steps where Φ changes by less than 1e-3; common.phi_quality
+0.01 of 0 or λ, and the share of held-out steps where Φ changes by less than 1e-3; common.algo.phi_quality
 ``saturation``).
 
     python -m experiments.phi_offline --task button-press --seeds 0 1 2 --set potential.regimen=fixed
@@ -32,11 +32,18 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from common.algo.phi_quality import (
+    FLAT_STEPS,
+    HELDOUT_SEED_OFFSET,
+    MEDIAN_ABS_F,
+    SATURATED,
+    PhiQuality,
+    preference_scores,
+)
+from common.algo.preference import build_preference_model, calibrate, fit_preferences, preference_accuracy
+from common.algo.schedule import round_step
 from common.config import Config, load_config
-from common.oracle import preference, truth_mapping
-from common.phi_quality import FLAT_STEPS, HELDOUT_SEED_OFFSET, MEDIAN_ABS_F, SATURATED, PhiQuality, preference_scores
-from common.preference import build_preference_model, calibrate, fit_preferences, preference_accuracy
-from common.schedule import round_step
+from common.labeling.oracle import preference, truth_mapping
 
 
 @dataclass

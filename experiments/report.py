@@ -29,8 +29,16 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 from matplotlib.colors import to_rgb  # noqa: E402
 
-from experiments.aggregate import (DEFAULT_REPS, DEFAULT_SNAP, METHOD_ORDER, RETURN, SUCCESS,  # noqa: E402
-                                   SUCCESS_THRESHOLD, Aggregate, aggregate)
+from experiments.aggregate import (  # noqa: E402
+    DEFAULT_REPS,
+    DEFAULT_SNAP,
+    METHOD_ORDER,
+    RETURN,
+    SUCCESS,
+    SUCCESS_THRESHOLD,
+    Aggregate,
+    aggregate,
+)
 
 # One colour per method in every figure (the paper draws VLM-PBRS in green); other methods take the rest.
 METHOD_COLORS = {"sparse": "#1f77b4", "dense": "#ff7f0e", "rl-vlm-f": "#d62728", "vlm-pbrs": "#2ca02c",

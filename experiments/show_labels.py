@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from common.oracle import NO_PREFERENCE, preference, truth_mapping
+from common.labeling.oracle import NO_PREFERENCE, preference, truth_mapping
 from experiments.label_study import LABEL_NAMES, draw_pairs
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -33,8 +33,8 @@ from typing import Any
 
 import yaml
 
+from common.algo.methods import METHODS
 from common.config import Config, ConfigError, load_config, read_yaml_mapping
-from common.methods import METHODS
 
 SPEC_KEYS = {"name", "profile", "budget", "tasks", "goals", "methods", "seeds", "axes", "overrides", "labeler",
              "parallel", "slurm", "notes"}

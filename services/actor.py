@@ -19,15 +19,15 @@ import time
 
 import torch
 
-from common import keys
+from common.algo.sac_nets import Actor
+from common.bus.transport import Bus, LatestWeights
 from common.config import Config, ConfigError
 from common.cores.actor import ChunkWriter, VecActor, env_seeds
 from common.envs import TaskEnv
-from common.messages import Credit, MessageRejected
+from common.protocol import keys
+from common.protocol.messages import Credit, MessageRejected
+from common.protocol.weights import state_dict_of, weights_template
 from common.runtime import Every, drain, fault_point, service_main
-from common.sac import Actor
-from common.transport import Bus, LatestWeights
-from common.weights import state_dict_of, weights_template
 
 log = logging.getLogger("actor")
 
@@ -39,7 +39,7 @@ def join_config(run: str, router: str, credentials: str = "") -> Config:
     import tempfile
 
     from common.config import ZenohSettings, load_config
-    from common.messages import RunInfo
+    from common.protocol.messages import RunInfo
 
     bus = Bus(ZenohSettings(connect=[router], credentials=credentials), "", "actor")
     try:
@@ -84,7 +84,7 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
     policy_version = 0
     credit: queue.Queue[dict[str, int]] = queue.Queue()     # the learner's acks (stream -> seq), from Zenoh's thread
     learner_up = threading.Event()
-    learner = bus.follow("learner")      # one learner's Credit at a time (common/provenance.py)
+    learner = bus.follow("learner")      # one learner's Credit at a time (common/protocol/provenance.py)
 
     def on_credit(msg: Credit) -> None:
         problem = learner.admit("learner", msg.incarnation)

@@ -26,7 +26,7 @@ COMMANDS = {
     "experiment": ("experiments.run", "main"),
     "plot": ("experiments.run_plot", "main"),
     "eval": ("experiments.evaluate", "main"),
-    "tasks": ("common.tasks", "main"),
+    "tasks": ("common.envs.catalog", "main"),
     "label-study": ("experiments.label_study", "main"),
     "keep": ("experiments.keep", "main"),
     "credentials": ("services.credentials", "main"),

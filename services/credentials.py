@@ -4,7 +4,7 @@
 
 writes into the folder (0700; every file 0600) one ``<role>.json`` per role (user ``pbrs-<role>``,
 a random password), ``dictionary.txt`` for the router, and ``router.json5`` (or ``--router-config``):
-a zenohd config with that dictionary and the access control generated from common/keys.py
+a zenohd config with that dictionary and the access control generated from common/protocol/keys.py
 TOPOLOGY. Running it again makes new passwords for every role (rotation: restart the router and
 the services afterwards). Runs use it with ``zenoh.credentials=<folder>``; deploy/security.md.
 ``--check`` only checks a folder: every role's file and the dictionary there and private.
@@ -15,8 +15,8 @@ from __future__ import annotations
 import argparse
 import sys
 
-from common import credentials
-from common.acl import ROLES, username
+from common.bus import credentials
+from common.protocol.acl import ROLES, username
 
 
 def main(argv: list[str] | None = None) -> int:

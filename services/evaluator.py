@@ -15,17 +15,17 @@ import threading
 
 import torch
 
-from common import keys
+from common.algo.sac_nets import Actor
+from common.bus.transport import Bus
 from common.config import Config
 from common.cores.evaluator import EVAL_SEED_OFFSET, FINAL_POLICY, EvalSchedule, eval_steps, evaluate
+from common.cores.video import record_video
 from common.durable import save_atomic
 from common.envs import TaskEnv
-from common.messages import Weights
+from common.protocol import keys
+from common.protocol.messages import Weights
+from common.protocol.weights import check_weights, state_dict_of, weights_template
 from common.runtime import fault_point, service_main
-from common.video import record_video
-from common.sac import Actor
-from common.transport import Bus
-from common.weights import check_weights, state_dict_of, weights_template
 
 log = logging.getLogger("evaluator")
 
@@ -50,7 +50,7 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
     # room for every snapshot of the run (and a restarted learner's repeats): none is dropped
     snapshots: queue.Queue[Weights] = bus.subscribe_queue(
         key, Weights, maxsize=len(eval_steps(cfg.eval.every_steps, cfg.run.steps)) + 8)
-    learner = bus.follow("learner")      # snapshots of one learner at a time (common/provenance.py)
+    learner = bus.follow("learner")      # snapshots of one learner at a time (common/protocol/provenance.py)
     newest = bus.request(key, None, Weights, timeout_s=2.0)     # a restarted evaluator: the one it may have missed
     schedule = EvalSchedule()
 

@@ -7,10 +7,10 @@ batch (a VLM engine batches them together). Malformed queries get an error reply
 counted; a failing backend answers an error, and the asking trainer retries.
 
 Backends (``labeler.backend``): ``oracle`` (privileged state), and the VLM backends ``vllm``,
-``openai``, ``transformers`` (common/vlm/), which sit behind the persistent label cache — a
+``openai``, ``transformers`` (common/labeling/vlm/), which sit behind the persistent label cache — a
 cached pair never reaches them — and are given only the images, the task and the goal text: the
 privileged truth arrays are blanked (NaN) before the backend sees the batch. Per-run metrics
-(labels/s, latency, parse failures, label distribution, order bias): common/vlm/stats.py.
+(labels/s, latency, parse failures, label distribution, order bias): common/labeling/vlm/stats.py.
 
 Standalone (``make labeler``): ``--router`` also runs the Zenoh router in this process on
 ``zenoh.router_listen`` (unless one already listens there), so runs on this machine connect to
@@ -27,16 +27,16 @@ import threading
 import time
 from pathlib import Path
 
-from common import keys
+from common.bus.transport import Bus, Responder, endpoint_free
 from common.config import Config
 from common.cores.labeler import LabelerCore
 from common.durable import write_atomic
 from common.labeling import make_backend
-from common.messages import LabelRequest, Metrics
+from common.labeling.vlm.base import BackendUnavailable
+from common.labeling.vlm.prompts import TemplateError
+from common.protocol import keys
+from common.protocol.messages import LabelRequest, Metrics
 from common.runtime import EXIT_CONFIG, Every, fault_point, service_main
-from common.transport import Bus, Responder, endpoint_free
-from common.vlm.base import BackendUnavailable
-from common.vlm.prompts import TemplateError
 
 log = logging.getLogger("labeler")
 MAX_PENDING = 1024     # label queries waiting for the backend (each up to M image pairs)

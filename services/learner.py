@@ -15,14 +15,14 @@ import threading
 
 import torch
 
-from common import keys
+from common.bus.transport import Bus, LatestWeights
 from common.config import Config
 from common.cores.learner import LearnerCore, preference_model
-from common.messages import TransitionChunk
-from common.provenance import chunk_on_its_key
+from common.protocol import keys
+from common.protocol.messages import TransitionChunk
+from common.protocol.provenance import chunk_on_its_key
+from common.protocol.weights import weights_template
 from common.runtime import Every, drain, fault_point, service_main
-from common.transport import Bus, LatestWeights
-from common.weights import weights_template
 
 log = logging.getLogger("learner")
 

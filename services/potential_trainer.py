@@ -6,7 +6,7 @@ is lost), the new potential versions published and served to late joiners. The l
 waits on a worker thread, so the loop keeps filling 𝓘 while a slow VLM answers; under ``sync`` the
 learner holds collection at the round's env step meanwhile (common/cores/learner.py).
 
-At start it renders the held-out expert trajectory once (common/phi_quality.py): every potential
+At start it renders the held-out expert trajectory once (common/algo/phi_quality.py): every potential
 version is scored on it, and ``potential/progress_spearman`` and ``potential/heldout_accuracy`` go
 out with the round's metrics at the round's env step.
 """
@@ -22,16 +22,16 @@ from concurrent.futures import Future, ThreadPoolExecutor
 
 import torch
 
-from common import keys
+from common.algo.phi_quality import CEILING, PhiQuality
+from common.bus.transport import Bus
 from common.config import Config
 from common.cores.potential import TrainerCore
-from common.experts import NoExpert
-from common.messages import Credit, LabelReply, LabelRequest, TransitionChunk
-from common.phi_quality import CEILING, PhiQuality
-from common.provenance import chunk_on_its_key
-from common.label_log import RoundLog
+from common.envs.experts import NoExpert
+from common.labeling.label_log import RoundLog
+from common.protocol import keys
+from common.protocol.messages import Credit, LabelReply, LabelRequest, TransitionChunk
+from common.protocol.provenance import chunk_on_its_key
 from common.runtime import EXIT_CONFIG, Every, ServiceFailure, drain, fault_point, service_main
-from common.transport import Bus
 
 log = logging.getLogger("potential_trainer")
 REFUSED = "label_request:"     # how the labeler's refusal of a malformed request begins (common/cores/labeler.py)

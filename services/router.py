@@ -15,10 +15,10 @@ import argparse
 import logging
 import threading
 
-from common import keys
+from common.bus.transport import Bus
 from common.config import Config
+from common.protocol import keys
 from common.runtime import service_main
-from common.transport import Bus
 
 log = logging.getLogger("router")
 

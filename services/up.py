@@ -24,8 +24,8 @@ import queue
 import signal
 import subprocess
 import sys
-import threading
 import tempfile
+import threading
 import time
 import traceback
 from collections.abc import Callable
@@ -34,17 +34,34 @@ from pathlib import Path
 
 import yaml
 
-from common import credentials, keys
-from common.acl import ROLES
+from common.bus import credentials
+from common.bus.transport import Bus, endpoint_free
 from common.config import Config, RunSettings, dump_config, resolve_profile, router_mismatch
-from common.messages import Control, Credit, MessageRejected, Metrics, RunInfo
-from common.provenance import Pins, metrics_on_its_key
+from common.data.replay import remove_store, store_problem, store_settings
 from common.durable import disk_problem, free_bytes, write_atomic
-from common.replay import remove_store, store_problem, store_settings
-from common.runtime import (EXIT_CONFIG, EXIT_CRASH, EXIT_DISK, EXIT_INTERRUPTED, EXIT_NAMES, EXIT_OK,
-                            EXIT_ROUTER_LOST, FATAL_MARK, Every, ServiceFailure, add_config_args, config_from_args,
-                            drain, exit_code_for, hard_exit, setup_logging, stop_event)
-from common.transport import Bus, endpoint_free
+from common.protocol import keys
+from common.protocol.acl import ROLES
+from common.protocol.messages import Control, Credit, MessageRejected, Metrics, RunInfo
+from common.protocol.provenance import Pins, metrics_on_its_key
+from common.runtime import (
+    EXIT_CONFIG,
+    EXIT_CRASH,
+    EXIT_DISK,
+    EXIT_INTERRUPTED,
+    EXIT_NAMES,
+    EXIT_OK,
+    EXIT_ROUTER_LOST,
+    FATAL_MARK,
+    Every,
+    ServiceFailure,
+    add_config_args,
+    config_from_args,
+    drain,
+    exit_code_for,
+    hard_exit,
+    setup_logging,
+    stop_event,
+)
 
 log = logging.getLogger("up")
 MAX_RESTARTS = 3          # crashes of one service before the run fails
@@ -153,7 +170,7 @@ class Recorder:
 
 class BudgetClock:
     """The run's env steps, against its budget: from the learner's Credit alone, and only what it could
-    have acknowledged (never a single unauthenticated figure: common/provenance.py).
+    have acknowledged (never a single unauthenticated figure: common/protocol/provenance.py).
 
     A Credit is taken only from the learner incarnation followed (``pins``: the first heard; the next
     once the launcher restarted the learner or its token went away), and only if its ``env_steps`` fit
@@ -297,13 +314,13 @@ def preflight(cfg: Config) -> list[str]:
     if cfg.sac.matmul_precision != "ieee":   # the learner this launcher starts runs here, on cfg's device
         import torch
 
-        from common.sac import check_matmul_precision
+        from common.algo.sac_nets import check_matmul_precision
         try:
             check_matmul_precision(cfg.sac.matmul_precision, torch.device(cfg.resolved_device()))
         except ValueError as e:
             problems.append(f"sac.matmul_precision: {e}")
     if cfg.uses_labels and not cfg.labeler.external and cfg.labeler.backend == "openai":
-        from common.vlm.openai_backend import probe       # the server is reached before any service starts
+        from common.labeling.vlm.openai_backend import probe  # the server is reached before any service starts
 
         problem = probe(cfg.labeler)
         if problem:
@@ -496,11 +513,11 @@ def default_credentials(cfg: Config) -> str | None:
 
 
 def _check_user_env(cfg: Config) -> str | None:
-    """A user's own env (env.task=user; common/user_env.py) before any service starts: built once, reset,
+    """A user's own env (env.task=user; common/envs/user.py) before any service starts: built once, reset,
     stepped through its success and truth hooks, rendered; its observation and action sizes written
     into ``cfg`` (so into the run's config.yaml, which the learner reads them from). The problem, naming
     the env or the hook, or None (also for every other task: nothing to check)."""
-    from common.user_env import check_user_task
+    from common.envs.catalog import check_user_task
 
     try:
         line = check_user_task(cfg)

@@ -145,11 +145,36 @@ def zenoh_router():
     """A Zenoh router on a free loopback port, multicast off; yields its endpoint."""
     import zenoh
 
+    from common.bus.transport import zenoh_config
     from common.config import ZenohSettings
-    from common.transport import zenoh_config
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     settings = ZenohSettings(connect=[endpoint], router_listen=[endpoint])
+    router = zenoh.open(zenoh_config(settings, mode="router", listen=[endpoint]))
+    yield settings
+    router.close()
+
+
+# ------------------------------------------------------------------ a credentials folder and its router
+
+@pytest.fixture(scope="module")
+def creds(tmp_path_factory):
+    from common.bus import credentials
+
+    folder = tmp_path_factory.mktemp("acl") / "credentials"
+    credentials.write_credentials(folder, ["tcp/127.0.0.1:7447"])
+    return folder
+
+
+@pytest.fixture()
+def secure_router(creds):
+    import zenoh
+
+    from common.bus.transport import zenoh_config
+    from common.config import ZenohSettings
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    settings = ZenohSettings(connect=[endpoint], router_listen=[endpoint], credentials=str(creds), router_timeout_s=2)
     router = zenoh.open(zenoh_config(settings, mode="router", listen=[endpoint]))
     yield settings
     router.close()

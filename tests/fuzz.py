@@ -14,8 +14,18 @@ import random
 import msgpack
 import numpy as np
 
-from common.messages import (Control, Credit, LabelReply, LabelRequest, Message, Metrics, RunInfo, TransitionChunk,
-                             Weights, encode)
+from common.protocol.messages import (
+    Control,
+    Credit,
+    LabelReply,
+    LabelRequest,
+    Message,
+    Metrics,
+    RunInfo,
+    TransitionChunk,
+    Weights,
+    encode,
+)
 
 
 def valid_examples(run: str = "r") -> dict[type[Message], Message]:

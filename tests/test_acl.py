@@ -1,4 +1,4 @@
-"""Roles, credentials and the router's access control (common/acl.py, common/credentials.py): the
+"""Roles, credentials and the router's access control (common/protocol/acl.py, common/bus/credentials.py): the
 generated block against TOPOLOGY, then real routers on loopback that refuse what it does not allow."""
 
 import json
@@ -9,12 +9,13 @@ import time
 import pytest
 import zenoh
 
-from common import acl, credentials, keys
+from common.bus import credentials
+from common.bus.transport import Bus, zenoh_config
 from common.config import ConfigError, ZenohSettings, load_config
-from common.messages import Control, RunInfo, Weights, encode
+from common.protocol import acl, keys
+from common.protocol.messages import Control, RunInfo, Weights, encode
 from common.runtime import ServiceFailure
-from common.transport import Bus, zenoh_config
-from tests.conftest import free_port, raw_client, wait_for
+from tests.conftest import raw_client, wait_for
 
 # Waits on Zenoh and timeouts more than it computes: `make test-fast` runs these modules on a worker of their
 # own (xdist group "net"), beside the workers that compute, so the waits overlap the work.
@@ -131,13 +132,6 @@ def test_a_row_that_says_no_kind_of_use_is_an_error():
 
 # ------------------------------------------------------------------ the credentials folder
 
-@pytest.fixture(scope="module")
-def creds(tmp_path_factory):
-    folder = tmp_path_factory.mktemp("acl") / "credentials"
-    credentials.write_credentials(folder, ["tcp/127.0.0.1:7447"])
-    return folder
-
-
 def test_credentials_are_private_one_user_per_role_and_rotate(tmp_path):
     folder = tmp_path / "credentials"
     written = credentials.write_credentials(folder, ["tcp/0.0.0.0:7447"])
@@ -192,15 +186,6 @@ def test_credentials_need_client_sessions_and_one_router():
 
 
 # ------------------------------------------------------------------ real routers on loopback
-
-@pytest.fixture()
-def secure_router(creds):
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    settings = ZenohSettings(connect=[endpoint], router_listen=[endpoint], credentials=str(creds), router_timeout_s=2)
-    router = zenoh.open(zenoh_config(settings, mode="router", listen=[endpoint]))
-    yield settings
-    router.close()
-
 
 def _client(endpoint: str, user: str | None = None, password: str | None = None) -> zenoh.Session:
     return raw_client(endpoint, user, password)

@@ -7,9 +7,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from common.methods import METHODS
-from experiments.aggregate import (RETURN, SUCCESS, aggregate, auc, first_step, interpolate, iqm_ci, make_grid,
-                                   mean_sem)
+from common.algo.methods import METHODS
+from experiments.aggregate import RETURN, SUCCESS, aggregate, auc, first_step, interpolate, iqm_ci, make_grid, mean_sem
 from experiments.report import METHOD_COLORS, main, report
 
 REPS = 300      # bootstrap resamples: enough for the tests, fast

@@ -7,14 +7,14 @@ from dataclasses import dataclass, field
 import numpy as np
 import pytest
 
+from common.algo.sac_nets import cpu_has_bf16
+from common.algo.schedule import round_step
 from common.config import load_config
 from common.cores.actor import ChunkWriter
 from common.cores.evaluator import EvalSchedule, eval_steps, next_eval_step
 from common.cores.learner import LearnerCore
 from common.cores.potential import TrainerCore
-from common.sac import cpu_has_bf16
-from common.messages import LabelReply, TransitionChunk, decode
-from common.schedule import round_step
+from common.protocol.messages import LabelReply, TransitionChunk, decode
 
 
 @dataclass
@@ -198,8 +198,8 @@ def test_policy_cadence(tmp_path):
 
 def test_sync_gate_holds_collection_at_b_n_until_the_relabel(tmp_path):
     from common.cores.learner import preference_model
-    from common.messages import Weights
-    from common.weights import tensors_of
+    from common.protocol.messages import Weights
+    from common.protocol.weights import tensors_of
 
     cfg = _cfg(tmp_path, "potential.channels=[4,4,4,4]")
     clock = Clock()
@@ -241,7 +241,7 @@ def test_an_evaluation_step_holds_collection_only_for_the_updates_owed(tmp_path)
 
 # ----------------------------------------------------------------------------- potential trainer core
 def test_label_rounds_at_b_n_on_the_learners_clock(tmp_path):
-    from common.messages import Credit
+    from common.protocol.messages import Credit
 
     cfg = _cfg(tmp_path, "potential.channels=[4,4,4,4]", "potential.updates_per_round=2")
     core = TrainerCore(cfg, "test")
@@ -270,7 +270,7 @@ def test_label_rounds_at_b_n_on_the_learners_clock(tmp_path):
 
 def test_a_debiased_round_asks_half_the_pairs_and_the_budget_counts_calls(tmp_path):
     """labeler.order=both: M and N are VLM calls, each pair costs two (it is asked in both orders)."""
-    from common.messages import Credit
+    from common.protocol.messages import Credit
 
     cfg = _cfg(tmp_path, "potential.channels=[4,4,4,4]", "labeler.order=both", "potential.queries_per_round=10",
                "potential.query_budget=25", "potential.updates_per_round=1")
@@ -291,7 +291,7 @@ def test_a_debiased_round_asks_half_the_pairs_and_the_budget_counts_calls(tmp_pa
 
 
 def test_no_round_at_or_past_the_budget(tmp_path):
-    from common.messages import Credit
+    from common.protocol.messages import Credit
 
     cfg = _cfg(tmp_path, "potential.channels=[4,4,4,4]", "run.steps=400")
     core = TrainerCore(cfg, "test")
@@ -317,8 +317,8 @@ def _drive(core, chunks):
     chunk, relabel, update, take an evaluation snapshot — until nothing moves. The snapshots' (env
     step, gradient updates behind it)."""
     from common.cores.learner import preference_model
-    from common.messages import Weights
-    from common.weights import tensors_of
+    from common.protocol.messages import Weights
+    from common.protocol.weights import tensors_of
 
     snapshots, todo, idle = [], list(chunks), 0
     while idle < 3:
@@ -379,7 +379,7 @@ def test_no_core_imports_zenoh_or_the_transport():
     import sys
 
     code = ("import sys, common.cores.actor, common.cores.learner, common.cores.potential, common.cores.labeler, "
-            "common.cores.evaluator; bad = [m for m in ('zenoh', 'common.transport') if m in sys.modules]; "
+            "common.cores.evaluator; bad = [m for m in ('zenoh', 'common.bus.transport') if m in sys.modules]; "
             "print(bad); sys.exit(1 if bad else 0)")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert proc.returncode == 0, proc.stdout + proc.stderr

@@ -1,4 +1,4 @@
-"""Defence in depth behind the access control (common/provenance.py): one test per attack of a
+"""Defence in depth behind the access control (common/protocol/provenance.py): one test per attack of a
 session on a shared network — each sends well-formed messages — and what the services now do with it.
 The logic is tested on the pure cores with plain values; Zenoh (loopback routers started here, with
 credentials where they matter) only where the transport's part is the point."""
@@ -8,18 +8,26 @@ import time
 import numpy as np
 import pytest
 
-from common import keys
+from common.bus.transport import Bus, LatestWeights
 from common.config import load_config
 from common.cores.learner import LearnerCore
 from common.cores.potential import TrainerCore
-from common.messages import (Control, Credit, LabelReply, LabelRequest, MessageRejected, Metrics, TransitionChunk,
-                             Weights, encode)
-from common.provenance import Pins, chunk_on_its_key, chunk_problem
 from common.envs import task_spec
-from common.transport import Bus, LatestWeights
+from common.protocol import keys
+from common.protocol.messages import (
+    Control,
+    Credit,
+    LabelReply,
+    LabelRequest,
+    MessageRejected,
+    Metrics,
+    TransitionChunk,
+    Weights,
+    encode,
+)
+from common.protocol.provenance import Pins, chunk_on_its_key, chunk_problem
 from services.up import BudgetClock, Launcher, MetricsGate, Recorder
 from tests.conftest import wait_for
-from tests.test_acl import creds, secure_router  # noqa: F401 — the credentials folder and its router
 
 # Waits on Zenoh and timeouts more than it computes: `make test-fast` runs these modules on a worker of their
 # own (xdist group "net"), beside the workers that compute, so the waits overlap the work.
@@ -358,7 +366,7 @@ def test_pins_follow_one_incarnation_per_name_until_it_leaves():
 
 
 def test_counters_in_metrics_must_be_counts_and_a_restarted_process_keeps_its_predecessors_counts(tmp_path):
-    from services.up import MetricsGate, Recorder
+    from services.up import Recorder
 
     gate, rec = MetricsGate(), Recorder(tmp_path)
     key = keys.metrics(RUN, "learner")

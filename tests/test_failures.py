@@ -14,14 +14,23 @@ import numpy as np
 import pytest
 import zenoh
 
-from common import keys
+from common.bus.transport import zenoh_config
 from common.config import ZenohSettings
+from common.protocol import keys
+from common.protocol.messages import (
+    Control,
+    Credit,
+    LabelRequest,
+    MessageRejected,
+    Metrics,
+    TransitionChunk,
+    Weights,
+    decode,
+    encode,
+)
 from common.runtime import EXIT_ROUTER_LOST
-from common.messages import (Control, Credit, LabelRequest, MessageRejected, Metrics, TransitionChunk, Weights,
-                             decode, encode)
-from common.transport import zenoh_config
-from tests import fuzz
 from services.down import alive as _alive
+from tests import fuzz
 from tests.conftest import free_port
 from tests.conftest import metric_values as _metric
 from tests.conftest import run_pids as _pids

@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 import zenoh
 
-from common import keys
+from common.bus.transport import zenoh_config
 from common.config import ZenohSettings
-from common.transport import zenoh_config
+from common.protocol import keys
 from tests.conftest import free_port, wait_for
 from tests.conftest import metric_values as _metric
 from tests.conftest import run_pids as _pids

@@ -1,10 +1,10 @@
-"""Each label round in TensorBoard (common/label_log.py): the pairs' image with a verdict bar per pair,
+"""Each label round in TensorBoard (common/labeling/label_log.py): the pairs' image with a verdict bar per pair,
 and the table of labels, truth and answers — read back from the event file."""
 
 import numpy as np
 
-from common.label_log import BAR, COLOURS, RoundLog, round_grid, round_table, truths
-from common.messages import LabelReply, LabelRequest
+from common.labeling.label_log import BAR, COLOURS, RoundLog, round_grid, round_table, truths
+from common.protocol.messages import LabelReply, LabelRequest
 
 NEAR, FAR = [0.1, 0.1], [0.9, 0.1]       # obj_to_goal, grip_to_obj
 

@@ -9,8 +9,8 @@ import pytest
 from common.config import LabelerSettings
 from common.cores.labeler import LabelerCore, both_orders, mirrored
 from common.labeling import make_backend
-from common.messages import LabelRequest, decode, encode
-from common.oracle import NO_PREFERENCE, preference, truth_mapping
+from common.labeling.oracle import NO_PREFERENCE, preference, truth_mapping
+from common.protocol.messages import LabelRequest, decode, encode
 
 
 def _request(truth0, truth1, order, run="r"):
@@ -79,7 +79,7 @@ def test_a_request_and_a_single_order_request_share_one_backend_call():
         name, uses_truth = "spy", True
 
         def label(self, batch):
-            from common.labeling import Labels
+            from common.labeling.backend import Labels
             calls.append(len(batch.goal))
             return Labels([1] * len(batch.goal))       # "image 2", always
 

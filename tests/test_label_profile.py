@@ -1,4 +1,4 @@
-"""The simulated VLM calibrated to label statistics (common.oracle.noise_from_stats, the paper's
+"""The simulated VLM calibrated to label statistics (common.labeling.oracle.noise_from_stats, the paper's
 Table 1 as ``labeler.profile=table1``): its labels reproduce the statistics they were derived from."""
 
 import math
@@ -7,8 +7,17 @@ import numpy as np
 import pytest
 
 from common.config import ConfigError, load_config
-from common.labeling import PairBatch, make_backend
-from common.oracle import NO_PREFERENCE, TABLE1, Oracle, OracleNoise, noise_from_stats, preference, table1_noise
+from common.labeling import make_backend
+from common.labeling.backend import PairBatch
+from common.labeling.oracle import (
+    NO_PREFERENCE,
+    TABLE1,
+    Oracle,
+    OracleNoise,
+    noise_from_stats,
+    preference,
+    table1_noise,
+)
 
 N_UNORDERED = 10_000       # 20,000 ordered pairs per task: both orders of each
 

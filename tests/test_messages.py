@@ -4,8 +4,20 @@ import msgpack
 import numpy as np
 import pytest
 
-from common.messages import (MESSAGE_TYPES, Control, Credit, LabelReply, LabelRequest, MessageRejected, Metrics,
-                             RunInfo, TransitionChunk, Weights, decode, encode)
+from common.protocol.messages import (
+    MESSAGE_TYPES,
+    Control,
+    Credit,
+    LabelReply,
+    LabelRequest,
+    MessageRejected,
+    Metrics,
+    RunInfo,
+    TransitionChunk,
+    Weights,
+    decode,
+    encode,
+)
 
 
 def chunk(n=3, k=1, size=8) -> TransitionChunk:

@@ -331,10 +331,10 @@ def _probe(endpoint: str, creds: str, run: str, out: str) -> None:
     """Logged in as an actor: every Credit, policy and Control on the run's keys, with its time."""
     import zenoh
 
-    from common import keys
+    from common.bus.transport import zenoh_config
     from common.config import ZenohSettings
-    from common.messages import Control, Credit, Weights, decode
-    from common.transport import zenoh_config
+    from common.protocol import keys
+    from common.protocol.messages import Control, Credit, Weights, decode
 
     session = zenoh.open(zenoh_config(ZenohSettings(connect=[endpoint], credentials=creds), role="actor"))
     lock, stop = threading.Lock(), threading.Event()
@@ -372,8 +372,8 @@ def _intrude(endpoint: str, actor_json: str, run: str, out: str, budget: str) ->
     budget = int(budget)
     import zenoh
 
-    from common import keys
-    from common.messages import Control, Credit, Metrics, Weights, encode
+    from common.protocol import keys
+    from common.protocol.messages import Control, Credit, Metrics, Weights, encode
 
     def client(user: str | None = None, password: str | None = None) -> zenoh.Session:
         return raw_client(endpoint, user, password, timeout_ms=3000)

@@ -123,7 +123,7 @@ def test_an_empty_or_corrupt_checkpoint_is_named_never_an_eoferror(tmp_path):
 
 
 def test_a_truncated_label_round_is_named_when_the_trainer_resumes(tmp_path):
-    from common.replay import PreferenceDataset
+    from common.data.replay import PreferenceDataset
 
     d = PreferenceDataset(tmp_path)
     img = np.zeros((2, 8, 8, 3), np.uint8)
@@ -189,8 +189,8 @@ def test_make_up_with_an_absent_vlm_server_exits_2_before_any_service_starts(tmp
 
 
 def test_the_preflight_probe_accepts_a_live_server_and_names_a_refused_key(monkeypatch):
-    from common.vlm.openai_backend import probe
-    from common.vlm.stub_server import StubChatServer
+    from common.labeling.vlm.openai_backend import probe
+    from testing.stub_server import StubChatServer
 
     with StubChatServer() as srv:
         cfg = load_config("smoke", overrides=["labeler.backend=openai", f"labeler.base_url={srv.url}"])

@@ -1,4 +1,4 @@
-"""common.oracle: the paper's ground-truth preference rule and the noisy oracle built on it."""
+"""common.labeling.oracle: the paper's ground-truth preference rule and the noisy oracle built on it."""
 
 import math
 import os
@@ -8,7 +8,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import numpy as np
 import pytest
 
-from common.oracle import NO_PREFERENCE, Oracle, OracleNoise, preference
+from common.labeling.oracle import NO_PREFERENCE, Oracle, OracleNoise, preference
 
 pytestmark = pytest.mark.xdist_group("envs")     # expert_truths steps the envs that conftest.py task_envs shares
 
@@ -267,7 +267,7 @@ def test_oracle_prefers_the_later_expert_frame(expert_truths, task):
 
 def _fetch_scripted_truths(task, episodes=10, render=False):
     """The truth of every frame of ``episodes`` seeded runs of the Fetch scripted controller
-    (common.experts.FetchExpert), each to its first goal state or the 50-step end; how many reached it."""
+    (common.envs.experts.FetchExpert), each to its first goal state or the 50-step end; how many reached it."""
     from common.envs import TaskEnv
 
     out, reached = [], 0
@@ -290,7 +290,7 @@ def _fetch_scripted_truths(task, episodes=10, render=False):
 @pytest.mark.parametrize("task", ["fetch-reach-v4", "fetch-push-v4", "fetch-pick-and-place-v4"])
 def test_oracle_prefers_the_later_scripted_frame_on_fetch(task):
     """The oracle's rule on Fetch (||achieved − desired goal||, then the gripper to the object) prefers
-    the later frame of a scripted run (common.experts.FetchExpert, 10 seeded episodes to the goal) in
+    the later frame of a scripted run (common.envs.experts.FetchExpert, 10 seeded episodes to the goal) in
     >= 90 % of the decided pairs — measured 1.00 (Reach), 0.92 (Push: its controller first rises off
     the table, moving away from the block for a couple of frames), 1.00 (PickAndPlace) — and in >= 95 %
     of the pairs the block's progress decides (1.00 on all three)."""

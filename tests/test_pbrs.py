@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from common.pbrs import potential, shaped_reward
+from common.algo.pbrs import potential, shaped_reward
 
 
 def test_potential_is_lambda_sigmoid_and_zero_at_terminal():

@@ -1,4 +1,4 @@
-"""Φ quality, live (common/phi_quality.py): Spearman's ρ between r_ψ and progress along a held-out
+"""Φ quality, live (common/algo/phi_quality.py): Spearman's ρ between r_ψ and progress along a held-out
 expert trajectory, and the held-out preference accuracy — by hand, then on a TrainerCore trained on
 real button-press renders with oracle labels of accuracy a = 1 and a = 0.5, without Zenoh."""
 
@@ -8,15 +8,24 @@ import numpy as np
 import pytest
 import torch
 
+from common.algo.phi_quality import (
+    ACCURACY,
+    MAX_IMAGES,
+    SPEARMAN,
+    PhiQuality,
+    average_ranks,
+    heldout_accuracy,
+    preference_scores,
+    spearman,
+    truth_pairs,
+    truth_wins,
+)
+from common.algo.preference import build_preference_model
 from common.config import load_config
 from common.cores.actor import ChunkWriter
 from common.cores.potential import TrainerCore
-from common.messages import Credit, LabelReply, TransitionChunk, decode
-from common.oracle import NO_PREFERENCE, Oracle, OracleNoise, preference, truth_mapping
-from common.phi_quality import (ACCURACY, MAX_IMAGES, SPEARMAN, PhiQuality, average_ranks, heldout_accuracy, truth_wins,
-                                preference_scores, spearman, truth_pairs)
-from common.preference import build_preference_model
-
+from common.labeling.oracle import NO_PREFERENCE, Oracle, OracleNoise, preference, truth_mapping
+from common.protocol.messages import Credit, LabelReply, TransitionChunk, decode
 
 
 # ----------------------------------------------------------------------------- Spearman by hand
@@ -39,7 +48,7 @@ def test_ties_get_average_ranks_as_scipy():
     rx, ry = np.array([1.5, 1.5, 3, 4]) - 2.5, np.array([1, 2.5, 2.5, 4]) - 2.5
     assert spearman(x, y) == pytest.approx((rx * ry).sum() / np.sqrt((rx ** 2).sum() * (ry ** 2).sum()))
     try:
-        import scipy.stats as scipy_stats        # here, not at collection: every test worker would pay for it
+        import scipy.stats as scipy_stats  # here, not at collection: every test worker would pay for it
     except ImportError:                          # the hand-computed cases above still ran
         scipy_stats = None
     if scipy_stats is not None:
@@ -243,13 +252,16 @@ class _Brightness(torch.nn.Module):
 
 def test_new_pairs_accuracy_is_r_psi_on_the_rounds_labels_before_training_on_them(tmp_path):
     from common.cores.potential import NEW_PAIRS
-    from common.messages import LabelRequest
+    from common.protocol.messages import LabelRequest
 
     core = TrainerCore(_cfg(tmp_path), "test")
     size = core.cfg.env.image_size
     levels = np.array([10, 200, 50, 120, 90, 30], np.uint8)              # image 0 of each pair
     others = np.array([60, 100, 20, 250, 180, 40], np.uint8)             # image 1
-    img = lambda v: np.broadcast_to(v[:, None, None, None], (len(v), size, size, 3)).copy()
+
+    def img(v):
+        return np.broadcast_to(v[:, None, None, None], (len(v), size, size, 3)).copy()
+
     request = LabelRequest(run="core", request_id="r", task="button-press", goal="Press a button.",
                            images0=img(levels), images1=img(others), truth0=np.zeros((6, 2), np.float32),
                            truth1=np.zeros((6, 2), np.float32), env_step=0)
@@ -271,7 +283,7 @@ def test_new_pairs_accuracy_is_r_psi_on_the_rounds_labels_before_training_on_the
 
 def test_r_psi_is_compared_with_the_truth_potential_on_the_reservoir_once_per_version(tmp_path):
     """potential/truth_pair_agreement and potential/truth_spearman: r_ψ on 𝓘's images against their truth."""
-    from common.phi_quality import TRUTH_AGREEMENT, TRUTH_SPEARMAN
+    from common.algo.phi_quality import TRUTH_AGREEMENT, TRUTH_SPEARMAN
 
     core = TrainerCore(_cfg(tmp_path, 0, "potential.truth_scale=[1.0, 1.0]"), "test")
     size = core.cfg.env.image_size
@@ -292,7 +304,7 @@ def test_r_psi_is_compared_with_the_truth_potential_on_the_reservoir_once_per_ve
 
 
 def test_saturation_counts_flat_and_saturated_steps():
-    from common.phi_quality import FLAT_STEPS, MEDIAN_ABS_F, SATURATED, saturation
+    from common.algo.phi_quality import FLAT_STEPS, MEDIAN_ABS_F, SATURATED, saturation
 
     f = np.array([-20.0, -19.0, 0.0, 0.5, 30.0])          # Φ = 0.9σ(f): ≈0, ≈0, 0.45, 0.56, ≈0.9
     s = saturation(f, 0.9)

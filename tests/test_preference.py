@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from common.preference import Potential, PreferenceCNN, bradley_terry_ce, preference_accuracy, preference_mae
+from common.algo.preference import Potential, PreferenceCNN, bradley_terry_ce, preference_accuracy, preference_mae
 
 
 def test_bt_ce_hand_computed():
@@ -77,14 +77,16 @@ def test_cnn_learns_a_preference_from_labels():
     for _ in range(150):
         x0, x1, y = batch(32)
         loss = bradley_terry_ce(net(x0), net(x1), y)
-        opt.zero_grad(); loss.backward(); opt.step()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
     x0, x1, y = batch(200)
     with torch.no_grad():
         assert preference_accuracy(net(x0), net(x1), y) > 0.9
 
 
 def test_resnet18_scores_images_and_has_resnet18_depth():
-    from common.preference import PreferenceResNet18, build_preference_model
+    from common.algo.preference import PreferenceResNet18, build_preference_model
 
     net = build_preference_model(64, (), (), (), "resnet18")
     assert isinstance(net, PreferenceResNet18)
@@ -116,14 +118,14 @@ def test_reference_cnn_matches_rl_vlm_f_layer_for_layer():
 
 
 def test_resnet18_has_torchvisions_resnet18_layout():
-    from common.preference import PreferenceResNet18
+    from common.algo.preference import PreferenceResNet18
 
     net = PreferenceResNet18(64)
     assert sum(p.numel() for p in net.parameters()) == 11_177_025   # torchvision resnet18(num_classes=1)
 
 
 def test_the_loss_sees_the_sigmoid_output_and_phi_is_lambda_sigma():
-    from common.preference import loss_scores
+    from common.algo.preference import loss_scores
 
     net = PreferenceCNN(48, channels=(8, 8, 16, 16))
     f = torch.tensor([-2.0, 0.0, 3.0])
@@ -185,7 +187,7 @@ def _brightness_pairs(n, rng):
 
 
 def _fit(model, i0, i1, y, **kw):
-    from common.preference import fit_preferences
+    from common.algo.preference import fit_preferences
 
     opt = torch.optim.SGD(model.parameters(), lr=50.0)
     args = dict(regimen="reference", batch_size=8, updates=5, max_epochs=10, stop_accuracy=0.97, loss="ce",
@@ -217,7 +219,7 @@ def test_reference_regimen_runs_every_pass_when_the_labels_cannot_be_fit():
 
 
 def test_fixed_regimen_takes_its_n_r_updates_and_an_ensemble_member_each_its_own_batches():
-    from common.preference import PreferenceEnsemble
+    from common.algo.preference import PreferenceEnsemble
 
     i0, i1, y = _brightness_pairs(32, np.random.default_rng(1))
     stats = _fit(_Brightness(), i0, i1, y, regimen="fixed", updates=7)
@@ -238,7 +240,7 @@ def test_fixed_regimen_takes_its_n_r_updates_and_an_ensemble_member_each_its_own
 
 
 def test_an_ensembles_potential_is_lambda_times_the_mean_of_its_members_sigmoids():
-    from common.preference import Potential, PreferenceEnsemble, build_preference_model
+    from common.algo.preference import Potential, PreferenceEnsemble, build_preference_model
 
     torch.manual_seed(0)
     ens = build_preference_model(48, [5, 3, 3, 3], [4, 4, 4, 4], [3, 2, 2, 2], ensemble=3)
@@ -258,7 +260,7 @@ def test_an_ensembles_potential_is_lambda_times_the_mean_of_its_members_sigmoids
 
 
 def test_random_shifts_move_each_image_by_at_most_pad_pixels():
-    from common.preference import shift_images
+    from common.algo.preference import shift_images
 
     img = np.zeros((64, 16, 16, 3), np.uint8)
     img[:, 8, 8] = 255                                        # one bright pixel in the middle
@@ -273,7 +275,7 @@ def test_random_shifts_move_each_image_by_at_most_pad_pixels():
 def test_loss_on_logit_compares_f_itself_and_sigmoid_the_bounded_output():
     """Eq. 3 on f (σ only in Φ) against Eq. 3 on σ(f): with f = ±3 the first loss is log(1 + e^−6), the second
     log(1 + e^−(σ(3) − σ(−3)))."""
-    from common.preference import fit_preferences
+    from common.algo.preference import fit_preferences
 
     class Fixed(torch.nn.Module):
         bounded_scores = True
@@ -299,7 +301,7 @@ def test_loss_on_logit_compares_f_itself_and_sigmoid_the_bounded_output():
 
 
 def test_standardized_potential_keeps_the_order_and_centres_f_on_the_seen_images():
-    from common.preference import Potential, Standardized, build_preference_model, calibrate, members_of
+    from common.algo.preference import Potential, Standardized, build_preference_model, calibrate, members_of
 
     torch.manual_seed(0)
     net = build_preference_model(48, [5, 3, 3, 3], [4, 4, 4, 4], [3, 2, 2, 2], ensemble=2, standardize=True)

@@ -6,7 +6,7 @@ import subprocess
 import msgpack
 import numpy as np
 
-from common.messages import LabelRequest, Metrics, decode, encode
+from common.protocol.messages import LabelRequest, Metrics, decode, encode
 
 
 def _request(run="r", env_step=0):

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from common.replay import ReplayBuffer, Transitions
+from common.data.replay import ReplayBuffer, Transitions
 
 IMG = (4, 4, 3)
 

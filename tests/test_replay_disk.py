@@ -4,7 +4,7 @@ across a close/reopen, and after a crash that threw away everything since the la
 import numpy as np
 import pytest
 
-from common.replay import ReplayBuffer, Transitions
+from common.data.replay import ReplayBuffer, Transitions
 
 IMG = (6, 6, 3)
 OBS, ACT = 5, 2
@@ -154,7 +154,7 @@ def test_disk_buffer_keeps_the_large_arrays_in_files(tmp_path):
 
 
 def test_a_finished_runs_store_is_removed_whole_and_nothing_else_is(tmp_path):
-    from common.replay import remove_store
+    from common.data.replay import remove_store
 
     store = tmp_path / "replay"
     disk = disk_buffer(store)
@@ -182,8 +182,8 @@ def _live_obs(core) -> np.ndarray:
 
 def test_a_killed_learner_reopens_every_acknowledged_transition_and_takes_the_rest_again(tmp_path):
     from common.cores.learner import LearnerCore, preference_model
-    from common.messages import Weights
-    from common.weights import tensors_of
+    from common.protocol.messages import Weights
+    from common.protocol.weights import tensors_of
     from tests.test_cores import _chunks
 
     cfg = _core_cfg(tmp_path, "sac.updates_per_step=1", "potential.channels=[4,4,4,4]")
@@ -248,7 +248,7 @@ def test_a_chunk_partly_in_the_replay_at_the_kill_gets_only_its_rest_taken(tmp_p
 
 
 def test_after_a_machine_crash_only_a_flushed_commit_is_reopened(tmp_path, monkeypatch):
-    import common.replay
+    import common.data.replay
 
     streams = Streams(3)
     disk = disk_buffer(tmp_path)
@@ -257,13 +257,13 @@ def test_after_a_machine_crash_only_a_flushed_commit_is_reopened(tmp_path, monke
     n = disk.size
     disk.commit({"flushed": True}, durable=True)
     disk.close()
-    monkeypatch.setattr(common.replay, "boot_id", lambda: "another boot")
+    monkeypatch.setattr(common.data.replay, "boot_id", lambda: "another boot")
     disk = disk_buffer(tmp_path)              # flushed to the disk: kept across a reboot
     assert disk.size == n and disk.extra == {"flushed": True}
     add(disk, *streams.chunk())
     disk.commit({"flushed": False})
     disk.close()
-    monkeypatch.setattr(common.replay, "boot_id", lambda: "a third boot")
+    monkeypatch.setattr(common.data.replay, "boot_id", lambda: "a third boot")
     disk = disk_buffer(tmp_path)              # only in the page cache of a boot that is gone: starts empty
     assert disk.size == 0 and disk.extra is None
     add(disk, *streams.chunk())
@@ -276,7 +276,7 @@ def test_a_store_larger_than_the_free_disk_is_refused_before_the_run_starts(tmp_
     import shutil
 
     from common.config import load_config
-    from common.replay import store_bytes, store_settings
+    from common.data.replay import store_bytes, store_settings
     from services.up import preflight
 
     cfg = load_config("smoke", overrides=["sac.replay_storage=disk", f"run.runs_dir={tmp_path}", "run.name=big",

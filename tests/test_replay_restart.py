@@ -13,8 +13,8 @@ from pathlib import Path
 
 import pytest
 
-from common import keys
-from common.messages import Credit, decode
+from common.protocol import keys
+from common.protocol.messages import Credit, decode
 from tests.conftest import free_port, raw_client, wait_for
 from tests.conftest import metric_values as _metric
 from tests.conftest import run_pids as _pids

@@ -1,4 +1,4 @@
-"""Tests of common/sac.py: networks, squashing, target, Polyak, frozen critic, learning, checkpoints.
+"""Tests of common/algo/sac.py: networks, squashing, target, Polyak, frozen critic, learning, checkpoints.
 
 Small networks throughout (the maths does not depend on the width); no timing assertions.
 """
@@ -14,12 +14,11 @@ import pytest
 import torch
 import torch.nn as nn
 
-from common import sac as sac_mod
-from common import sac_fast
-from common.sac import (
+from common.algo import sac_fast, sac_nets
+from common.algo.sac import SAC
+from common.algo.sac_nets import (
     LOG_STD_MAX,
     LOG_STD_MIN,
-    SAC,
     Actor,
     LazyMetrics,
     TwinQ,
@@ -511,7 +510,7 @@ def test_graph_start_up_check_accepts_the_same_step_and_rejects_a_wrong_one():
 
 
 # ------------------------------------------------------------------------ reduced matmul precision
-needs_bf16 = pytest.mark.skipif(not sac_mod.cpu_has_bf16(), reason="this CPU has no bfloat16 matmul units")
+needs_bf16 = pytest.mark.skipif(not sac_nets.cpu_has_bf16(), reason="this CPU has no bfloat16 matmul units")
 
 
 @needs_bf16
@@ -555,14 +554,14 @@ def test_reduced_precision_is_scoped_to_the_update():
     x, w = torch.randn(256, 256, generator=g), torch.randn(256, 256, generator=g)
     exact = (x.double() @ w.double()).float()
     torch.testing.assert_close(x @ w, exact, rtol=1e-5, atol=1e-4)   # a matmul after it is exact fp32 again
-    with sac_mod.matmul_precision(torch.device("cpu"), "bf16"):
+    with sac_nets.matmul_precision(torch.device("cpu"), "bf16"):
         assert not torch.allclose(x @ w, exact, rtol=1e-5, atol=1e-4)  # (and this check can tell)
 
 
 def test_matmul_precision_refusals(monkeypatch):
     with pytest.raises(ValueError, match="'ieee' or 'reduced'"):
         make_sac(matmul_precision="bf16")
-    monkeypatch.setattr(sac_mod, "cpu_has_bf16", lambda: False)
+    monkeypatch.setattr(sac_nets, "cpu_has_bf16", lambda: False)
     with pytest.raises(ValueError, match="AVX512-BF16"):
         make_sac(matmul_precision="reduced")
     assert make_sac(matmul_precision="ieee").matmul_precision == "ieee"
@@ -574,9 +573,9 @@ def test_launcher_refuses_reduced_precision_where_the_learner_cannot_run_it(monk
 
     cfg = load_config("smoke", overrides=["sac.matmul_precision=reduced", "run.device=cpu"])
     assert cfg.sac.matmul_precision == "reduced"
-    monkeypatch.setattr(sac_mod, "cpu_has_bf16", lambda: False)
+    monkeypatch.setattr(sac_nets, "cpu_has_bf16", lambda: False)
     assert any(p.startswith("sac.matmul_precision:") and "AVX512-BF16" in p for p in preflight(cfg))
-    monkeypatch.setattr(sac_mod, "cpu_has_bf16", lambda: True)
+    monkeypatch.setattr(sac_nets, "cpu_has_bf16", lambda: True)
     assert not any("matmul_precision" in p for p in preflight(cfg))
     with pytest.raises(Exception, match="matmul_precision"):
         load_config("smoke", overrides=["sac.matmul_precision=bf16"])

@@ -13,9 +13,9 @@ from pathlib import Path
 
 import pytest
 
-from common.messages import Metrics
-from common.schedule import first_round, round_step, rounds_in_run
-from common.transport import Bus
+from common.algo.schedule import first_round, round_step, rounds_in_run
+from common.bus.transport import Bus
+from common.protocol.messages import Metrics
 from tests.conftest import free_port, wait_for
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from common.replay import PreferenceDataset
+from common.data.replay import PreferenceDataset
 from experiments.show_labels import main, sheet
 
 

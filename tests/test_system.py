@@ -107,8 +107,8 @@ def test_evaluator_rows_and_no_rejections(smoke_run):
 
 
 def test_topology_is_what_the_services_declare(smoke_run):
-    """common/keys.py TOPOLOGY against the keys each service of a real vlm-pbrs run declared."""
-    from common.keys import CONSUMING, PRODUCING, TOPOLOGY, topology_link
+    """common/protocol/keys.py TOPOLOGY against the keys each service of a real vlm-pbrs run declared."""
+    from common.protocol.keys import CONSUMING, PRODUCING, TOPOLOGY, topology_link
 
     run_dir, _, _ = smoke_run
     files = sorted((run_dir.parent / "wiring").glob("*.json"))

@@ -8,8 +8,18 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import numpy as np
 import pytest
 
-from common.envs import (METAWORLD_V3, RULES_BY_FAMILY, TASKS, TRUTH_RULES, MissingGoal, TaskEnv, TaskSpec,
-                         UnknownTask, oracle_check_table, task_spec)
+from common.envs import (
+    METAWORLD_V3,
+    RULES_BY_FAMILY,
+    TASKS,
+    TRUTH_RULES,
+    MissingGoal,
+    TaskEnv,
+    TaskSpec,
+    UnknownTask,
+    oracle_check_table,
+    task_spec,
+)
 
 # Outside the paper's four, with a scripted expert that reaches the goal in < 60 steps (fast).
 FAST_GENERIC = ["reach-v3", "button-press-topdown-v3", "faucet-open-v3"]
@@ -139,8 +149,8 @@ def test_generic_metaworld_task_has_the_papers_episode_structure():
 
 
 def test_vectorised_agreement_is_the_oracles_rule():
-    from common.oracle import NO_PREFERENCE, preference
-    from common.tasks import later_frame_agreement
+    from common.envs.catalog import later_frame_agreement
+    from common.labeling.oracle import NO_PREFERENCE, preference
 
     rng = np.random.default_rng(3)
     obj = np.round(rng.uniform(0, 0.01, 60), 4)          # many ties within the tolerance
@@ -164,8 +174,8 @@ def test_vectorised_agreement_is_the_oracles_rule():
 def test_expert_check_on_tasks_outside_the_papers_four(env_name):
     """The task builds, renders with every marker hidden, its expert reaches the goal, and the oracle
     prefers the later expert frame in >= 90 % of the pairs whose object state differs; the stored
-    table (common/metaworld_oracle_check.json) holds the rule this check picks."""
-    from common.tasks import PASS_AGREEMENT, check_task
+    table (common/envs/metaworld_oracle_check.json) holds the rule this check picks."""
+    from common.envs.catalog import PASS_AGREEMENT, check_task
 
     row = check_task(env_name)
     assert row["renders_markers_hidden"] and row["expert_successes"] == "2/2", row
@@ -194,9 +204,9 @@ OTHER_MW = sorted(f"{b}-v3" for b in METAWORLD_V3 if f"{b}-v3" not in PAPER_MW)
 def test_every_metaworld_task_builds_renders_without_markers_and_has_its_expert_check(env_name):
     """Every Meta-World v3 task outside the paper's four (make test; the inner loop: three): it builds,
     steps and renders with every marker absent from the picture, and the stored expert check
-    (common/metaworld_oracle_check.json) says the oracle prefers the later expert frame in >= 90 % of
+    (common/envs/metaworld_oracle_check.json) says the oracle prefers the later expert frame in >= 90 % of
     >= 100 object-decided pairs — or the task is in CHECK_FAILURES with its reason."""
-    from common.tasks import PASS_AGREEMENT, _markers_hidden
+    from common.envs.catalog import PASS_AGREEMENT, _markers_hidden
 
     with TaskEnv(task_spec(f"metaworld-{env_name}", "Do the task."), image_size=32, seed=0) as env:
         _, image, _ = env.reset()
@@ -214,7 +224,7 @@ def test_every_metaworld_task_builds_renders_without_markers_and_has_its_expert_
 
 def test_a_degenerate_reported_distance_is_passed_over_by_the_check():
     """door-open's env reports obj_to_target = 0 always; the check orders rules and must not pick it."""
-    from common.tasks import check_task
+    from common.envs.catalog import check_task
 
     row = check_task("door-open-v3", episodes=1)
     assert row["rules"]["mw-reported"]["object_pairs"] == 0
@@ -223,7 +233,7 @@ def test_a_degenerate_reported_distance_is_passed_over_by_the_check():
 
 def test_stored_table_rows_are_consistent():
     table = oracle_check_table()
-    assert table, "common/metaworld_oracle_check.json: make tasks-check writes it"
+    assert table, "common/envs/metaworld_oracle_check.json: make tasks-check writes it"
     for name, row in table.items():
         assert name.endswith("-v3") and name[:-3] in METAWORLD_V3
         if "error" in row:
@@ -235,7 +245,7 @@ def test_stored_table_rows_are_consistent():
 
 
 def test_make_tasks_lists_every_task(capsys):
-    from common.tasks import main
+    from common.envs.catalog import main
 
     assert main([]) == 0
     out = capsys.readouterr().out
@@ -254,13 +264,13 @@ def test_make_tasks_lists_every_task(capsys):
 
 
 def test_config_warns_when_the_oracle_rule_is_unchecked_or_failed(monkeypatch):
-    import common.envs as envs
+    import common.envs.spec as spec
     from common.config import load_config
 
-    monkeypatch.setattr(envs, "oracle_check_table", lambda: {"reach-v3": {"rule": "mw-reported", "passed": False}})
+    monkeypatch.setattr(spec, "oracle_check_table", lambda: {"reach-v3": {"rule": "mw-reported", "passed": False}})
     cfg = load_config(overrides=["env.task=metaworld-reach-v3", "env.goal=Reach the goal."])
     assert any("failed the expert check" in w for w in cfg.warnings())
-    monkeypatch.setattr(envs, "oracle_check_table", lambda: {})
+    monkeypatch.setattr(spec, "oracle_check_table", lambda: {})
     assert any("not checked" in w for w in cfg.warnings())
     assert not any("expert check" in w for w in load_config().warnings())
 
@@ -278,7 +288,7 @@ def test_pbrs_env_passes_gymnasiums_env_checker(task):
     """One task of each family: metaworld, kitchen, fetch, user (the worked example)."""
     from gymnasium.utils.env_checker import check_env
 
-    from common.gym_env import PBRSEnv
+    from common.envs.gym_env import PBRSEnv
 
     if task == "user":
         from common.config import load_config
@@ -300,7 +310,7 @@ def test_pbrs_env_passes_gymnasiums_env_checker(task):
 
 @pytest.mark.parametrize("task", ["drawer-open", "light-switch"])
 def test_reset_with_a_seed_is_reproducible(task):
-    from common.gym_env import PBRSEnv
+    from common.envs.gym_env import PBRSEnv
 
     def episode(env, seed, n=15):
         obs, info = env.reset(seed=seed)
@@ -326,11 +336,11 @@ def test_reset_with_a_seed_is_reproducible(task):
 
 
 def test_pbrs_env_with_standard_wrappers():
+    from dataclasses import replace
+
     import gymnasium as gym
 
-    import common.gym_env  # noqa: F401 — registers PBRS/Task-v0
-
-    from dataclasses import replace
+    import common.envs.gym_env  # noqa: F401 — registers PBRS/Task-v0
 
     short = replace(task_spec("button-press"), episode_steps=60)    # as env.episode_steps=60 makes it (spec_of)
     env = gym.wrappers.RecordEpisodeStatistics(
@@ -348,7 +358,7 @@ def test_pbrs_env_with_standard_wrappers():
 
 
 def test_a_generic_metaworld_task_gets_the_metaworld_prompt_without_a_warning(caplog):
-    from common.vlm.prompts import PromptLibrary, get_template
+    from common.labeling.vlm.prompts import PromptLibrary, get_template
 
     with caplog.at_level("WARNING", logger="labeler.prompts"):
         template = PromptLibrary().template_for("metaworld-reach-v3")
@@ -431,7 +441,7 @@ def test_fetch_episode_structure_truth_and_hidden_goal_marker():
             assert step.reward == float(success) and step.success == success and step.terminated is False
             assert step.dense_reward == pytest.approx(-step.truth["obj_to_goal"])
             assert step.truncated == (t == 11)
-            # within the bounds a receiver accepts (common/provenance.py chunk_problem: the task table's)
+            # within the bounds a receiver accepts (common/protocol/provenance.py chunk_problem: the task table's)
             low, high = spec.dense_reward_range
             assert np.abs(obs).max() < spec.obs_bound and low <= step.dense_reward <= high
             assert 0 <= min(step.truth.values()) and max(step.truth.values()) < spec.obs_bound

@@ -7,10 +7,10 @@ import time
 import numpy as np
 import pytest
 
-from common import keys
+from common.bus.transport import Bus, LatestWeights
 from common.config import load_config
-from common.messages import LabelReply, LabelRequest, Metrics, Weights, encode
-from common.transport import Bus, LatestWeights
+from common.protocol import keys
+from common.protocol.messages import LabelReply, LabelRequest, Metrics, Weights, encode
 from tests.conftest import wait_for
 
 # Waits on Zenoh and timeouts more than it computes: `make test-fast` runs these modules on a worker of their

@@ -4,11 +4,11 @@ expert's successful episodes on every paper task, stored and shaped by the repla
 import numpy as np
 import pytest
 
+from common.algo.pbrs import OBJECT_WEIGHT, TruthPotential, truth_progress
+from common.algo.phi_quality import spearman
 from common.config import ConfigError, load_config
 from common.cores.learner import LearnerCore
-from common.pbrs import OBJECT_WEIGHT, TruthPotential, truth_progress
-from common.phi_quality import spearman
-from common.replay import ReplayBuffer, Transitions
+from common.data.replay import ReplayBuffer, Transitions
 from tests.test_cores import _chunks
 
 PAPER_TASKS = ["button-press", "door-open", "drawer-open", "window-open", "microwave", "light-switch", "top-burner"]

@@ -15,13 +15,13 @@ import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from common import keys
+from common.algo.preference import build_preference_model
+from common.bus.transport import Bus, LatestWeights
 from common.config import ConfigError, load_config, preference_model_problem
-from common.messages import MESSAGE_TYPES, MessageRejected, Weights, decode, encode
-from common.preference import build_preference_model
+from common.protocol import keys
+from common.protocol.messages import MESSAGE_TYPES, MessageRejected, Weights, decode, encode
+from common.protocol.weights import weights_template
 from common.runtime import EXIT_CONFIG, EXIT_CRASH, EXIT_OK, EXIT_ORPHANED, EXIT_ROUTER_LOST
-from common.transport import Bus, LatestWeights
-from common.weights import weights_template
 from tests import fuzz
 from tests.conftest import free_port, wait_for
 
@@ -46,7 +46,7 @@ def test_a_rejection_keeps_no_caller_frame_alive():
     import gc
     import weakref
 
-    from common.messages import LabelRequest
+    from common.protocol.messages import LabelRequest
 
     class Query:
         pass
@@ -143,13 +143,14 @@ def test_weights_checked_against_the_model_and_followed_across_incarnations(zeno
 
 
 def test_weights_template_matches_what_the_learner_publishes():
-    from common.sac import SAC, Actor
+    from common.algo.sac import SAC
+    from common.algo.sac_nets import Actor
 
     low, high = -np.ones(4, np.float32), np.ones(4, np.float32)
     sac = SAC(39, 4, low, high, hidden=8, layers=2, device="cpu")
     msg = Weights(kind="policy", version=1, tensors={k: v.numpy() for k, v in sac.policy_state_dict().items()})
     back = decode(encode(msg), Weights)
-    from common.weights import check_weights
+    from common.protocol.weights import check_weights
 
     assert check_weights(back, "policy", weights_template(Actor(39, 4, low, high, 8, 2).state_dict())) is None
 
@@ -311,7 +312,7 @@ def test_dry_run_prints_config_and_services_and_starts_nothing(tmp_path, capsys)
 def test_a_chunk_arriving_after_a_later_one_is_taken_not_dropped():
     """Chunk 0 sent before the learner subscribed arrives again after chunk 1: it was once dropped
     as a duplicate (and acknowledged with chunk 1), so 25 acknowledged steps were lost."""
-    from common.delivery import FirstDelivery, SeqSet
+    from common.protocol.delivery import FirstDelivery, SeqSet
     from tests.test_messages import chunk
 
     d = FirstDelivery()

@@ -1,4 +1,4 @@
-"""A user's own Gymnasium env (common/user_env.py): config, the launcher's check before any service
+"""A user's own Gymnasium env (common/envs/user.py): config, the launcher's check before any service
 starts, hooks that cannot work stop the run naming the hook, and the worked example."""
 
 import os
@@ -11,7 +11,8 @@ import pytest
 
 from common.config import ConfigError, load_config
 from common.envs import TaskEnv
-from common.user_env import UserEnvError, check_user_task
+from common.envs.catalog import check_user_task
+from common.envs.spec import UserEnvError
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -135,7 +136,7 @@ def test_the_worked_example_renders_its_pad_without_its_marker():
 
 
 def test_env_kwargs_reach_the_constructor_and_a_user_task_gets_the_generic_prompt(caplog):
-    from common.vlm.prompts import FAMILY_TEMPLATE, PromptLibrary, get_template
+    from common.labeling.vlm.prompts import FAMILY_TEMPLATE, PromptLibrary, get_template
 
     cfg = config(EXAMPLE + ["env.kwargs={size: 64}"])
     assert cfg.env.kwargs == {"size": 64}

@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 import torch
 
+from common.algo.sac_nets import Actor
 from common.config import load_config
 from common.cores.actor import ChunkWriter, VecActor, env_seeds
 from common.cores.learner import LearnerCore
 from common.envs import Step, TaskEnv
-from common.messages import TransitionChunk, decode, stream_name
-from common.sac import Actor
+from common.protocol.messages import TransitionChunk, decode, stream_name
 
 pytestmark = pytest.mark.xdist_group("vec")     # one worker builds the module's rollouts (the `runs` fixture)
 

@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 
 from common.config import LabelerSettings, load_config
-from common.labeling import PairBatch
-from common.messages import LabelReply, LabelRequest, MessageRejected, decode, encode
-from common.vlm.base import Answer, VLMBackend
-from common.vlm.cache import CachedBackend, LabelCache
-from common.vlm.stats import LabelerStats
+from common.labeling.backend import PairBatch
+from common.labeling.vlm.base import Answer, VLMBackend
+from common.labeling.vlm.cache import CachedBackend, LabelCache
+from common.labeling.vlm.stats import LabelerStats
+from common.protocol.messages import LabelReply, LabelRequest, MessageRejected, decode, encode
 
 
 class Scripted(VLMBackend):
@@ -125,7 +125,7 @@ def test_labeler_blinds_the_truth_and_fills_task_and_run():
 
         def label(self, batch):
             got["batch"] = batch
-            from common.labeling import Labels
+            from common.labeling.backend import Labels
 
             n = len(batch.goal)
             return Labels([0] * n, ["the answer is 0"] * n, parsed=[True] * n, cached=[False] * n, failed=[False] * n)

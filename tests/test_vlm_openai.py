@@ -7,15 +7,16 @@ import time
 import numpy as np
 import pytest
 
-from common import keys
+from common.bus.transport import Bus
 from common.config import LabelerSettings, load_config
-from common.labeling import PairBatch, make_backend
-from common.messages import LabelReply, LabelRequest, Metrics
-from common.transport import Bus
-from common.vlm import BackendUnavailable
-from common.vlm.images import data_url
-from common.vlm.openai_backend import OpenAIBackend
-from common.vlm.stub_server import Reply, StubChatServer, completion, images_in
+from common.labeling import make_backend
+from common.labeling.backend import PairBatch
+from common.labeling.vlm import BackendUnavailable
+from common.labeling.vlm.images import data_url
+from common.labeling.vlm.openai_backend import OpenAIBackend
+from common.protocol import keys
+from common.protocol.messages import LabelReply, LabelRequest, Metrics
+from testing.stub_server import Reply, StubChatServer, completion, images_in
 
 # Waits on Zenoh and timeouts more than it computes: `make test-fast` runs these modules on a worker of their
 # own (xdist group "net"), beside the workers that compute, so the waits overlap the work.
@@ -204,7 +205,7 @@ def test_concurrency_is_bounded():
 
 
 def test_an_image_held_twice_in_a_batch_is_encoded_once_and_sent_in_every_pair(monkeypatch):
-    import common.vlm.openai_backend as ob
+    import common.labeling.vlm.openai_backend as ob
 
     encoded = []
     monkeypatch.setattr(ob, "data_url", lambda img, level: encoded.append(img.tobytes()) or data_url(img, level))
@@ -224,9 +225,9 @@ def test_an_image_held_twice_in_a_batch_is_encoded_once_and_sent_in_every_pair(m
 
 
 def test_behind_the_cache_each_image_is_hashed_once(tmp_path, monkeypatch):
-    import common.vlm.cache as cache_module
-    import common.vlm.images as images
-    import common.vlm.openai_backend as ob
+    import common.labeling.vlm.cache as cache_module
+    import common.labeling.vlm.images as images
+    import common.labeling.vlm.openai_backend as ob
 
     hashed = []
 
@@ -337,10 +338,10 @@ def test_pngs_are_sent_at_the_configured_zlib_level_and_stay_lossless(level):
     assert (len(idat) > raw) == (level == 0)                  # level 0: stored, larger than the pixels
 
 
-# ---------------------------------------------------------------- the http:// transport (common/vlm/http11.py)
+# ---------------------------------------------------------------- the http:// transport (common/labeling/vlm/http11.py)
 
 def test_plain_http_goes_through_the_stdlib_transport_and_https_through_httpx():
-    from common.vlm.http11 import StdlibTransport
+    from common.labeling.vlm.http11 import StdlibTransport
 
     plain = OpenAIBackend(settings("http://127.0.0.1:9/v1"))
     tls = OpenAIBackend(settings("https://api.example.invalid/v1"))

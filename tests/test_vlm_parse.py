@@ -2,7 +2,7 @@
 
 import pytest
 
-from common.vlm.parse import parse_label
+from common.labeling.vlm.parse import parse_label
 
 NONE = None   # "no label"
 

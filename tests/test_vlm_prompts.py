@@ -7,7 +7,7 @@ import pytest
 
 from common.config import ConfigError, load_config
 from common.envs import TASKS
-from common.vlm.prompts import PROMPT_DIR, PromptLibrary, TemplateError, get_template, load_template
+from common.labeling.vlm.prompts import PROMPT_DIR, PromptLibrary, TemplateError, get_template, load_template
 
 PAPER = Path(__file__).resolve().parents[2] / "shared" / "paper" / "vlm-pbrs.tex"
 

@@ -11,13 +11,13 @@ import pytest
 pytest.importorskip("transformers", reason="the transformers backend needs: pip install 'vlm-pbrs[transformers]'")
 pytest.importorskip("PIL", reason="the transformers backend needs pillow")
 
-from common import keys  # noqa: E402
+from common.bus.transport import Bus  # noqa: E402
 from common.config import LabelerSettings, load_config  # noqa: E402
-from common.labeling import PairBatch  # noqa: E402
-from common.messages import LabelReply, LabelRequest, Metrics  # noqa: E402
-from common.transport import Bus  # noqa: E402
-from common.vlm.base import Query  # noqa: E402
-from common.vlm.tiny_model import build_tiny_qwen3_vl  # noqa: E402
+from common.labeling.backend import PairBatch  # noqa: E402
+from common.labeling.vlm.base import Query  # noqa: E402
+from common.protocol import keys  # noqa: E402
+from common.protocol.messages import LabelReply, LabelRequest, Metrics  # noqa: E402
+from testing.tiny_model import build_tiny_qwen3_vl  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -33,7 +33,7 @@ def pairs(n, task="microwave", goal="Open the microwave door.", size=48):
 
 
 def test_two_images_and_the_prompt_go_through_the_real_processor_and_generate(tiny_model):
-    from common.vlm.transformers_backend import TransformersBackend
+    from common.labeling.vlm.transformers_backend import TransformersBackend
 
     path, ids = tiny_model
     be = TransformersBackend(LabelerSettings(backend="transformers", model=str(path), device="cpu", max_tokens=12,
@@ -98,7 +98,7 @@ def test_service_counts_the_random_models_answers_as_no_label(tiny_model, zenoh_
 def test_presence_penalty_lowers_only_tokens_already_generated():
     import torch
 
-    from common.vlm.transformers_backend import _presence_penalty
+    from common.labeling.vlm.transformers_backend import _presence_penalty
 
     proc = _presence_penalty(prompt_len=2, penalty=1.5)
     ids = torch.tensor([[5, 6, 7, 7]])          # prompt 5 6, generated 7 7

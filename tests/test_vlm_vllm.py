@@ -5,11 +5,19 @@ import numpy as np
 import pytest
 
 from common.config import LabelerSettings
-from common.labeling import PairBatch, make_backend
-from common.vlm.base import BackendUnavailable, Query
-from common.vlm.prompts import PromptLibrary
-from common.vlm.vllm_backend import (INSTALL_HINT, QWEN_IMAGE, build_inputs, engine_kwargs, placeholder_for,
-                                     sampling_kwargs, vllm_missing_reason)
+from common.labeling import make_backend
+from common.labeling.backend import PairBatch
+from common.labeling.vlm.base import BackendUnavailable, Query
+from common.labeling.vlm.prompts import PromptLibrary
+from common.labeling.vlm.vllm_backend import (
+    INSTALL_HINT,
+    QWEN_IMAGE,
+    build_inputs,
+    engine_kwargs,
+    placeholder_for,
+    sampling_kwargs,
+    vllm_missing_reason,
+)
 
 MISSING = vllm_missing_reason()
 

@@ -5,7 +5,7 @@ A core knows nothing of processes, Zenoh, loops, timers or signals: it is given 
 and metrics as values. The shell in ``services/<name>.py`` owns the transport and the loop and
 wires the two together. So the protocol logic — replay-ratio accounting, credit, re-sends, label
 rounds — is tested in milliseconds (tests/test_cores.py). No module here imports ``zenoh`` or
-``common.transport``.
+``common.bus.transport``.
 
   learner.LearnerCore           replay 𝓑, SAC on R', Φ relabel, the sync gate, evaluation snapshots, credit,
                                 policy cadence

@@ -19,8 +19,8 @@ from collections.abc import Callable
 
 import numpy as np
 
-from common.messages import TransitionChunk, encode, stream_name
-from common.oracle import truth_vector
+from common.labeling.oracle import truth_vector
+from common.protocol.messages import TransitionChunk, encode, stream_name
 
 NO_IMAGE = np.zeros((0, 0, 3), np.uint8)     # sparse and dense render nothing
 
@@ -163,7 +163,7 @@ class VecActor:
     the same row alone in the last bit: ~1e-8 on the actions).
 
     ``envs``: objects with ``reset() -> (obs, image, truth)``, ``step(action) -> Step``, ``action_low``,
-    ``action_high`` (``common.envs.TaskEnv``); ``policy``: a ``common.sac.Actor``."""
+    ``action_high`` (``common.envs.TaskEnv``); ``policy``: a ``common.algo.sac.Actor``."""
 
     def __init__(self, envs: list, writers: list[ChunkWriter], seeds: list[int], policy):
         if not (len(envs) == len(writers) == len(seeds) >= 1):

@@ -4,7 +4,7 @@
 preference). Every query pending when the backend is free goes to it as one batch (a VLM engine
 batches them together). The VLM backends are given only the images, the task and the goal text:
 the privileged truth arrays are blanked (NaN) before the backend sees the batch; the truth is kept
-here only for the agreement metric (common/vlm/stats.py).
+here only for the agreement metric (common/labeling/vlm/stats.py).
 """
 
 from __future__ import annotations
@@ -13,11 +13,11 @@ import time
 
 import numpy as np
 
-from common import keys
-from common.labeling import PairBatch
-from common.messages import LabelReply, LabelRequest, MessageRejected
-from common.oracle import NO_PREFERENCE, preference, truth_mapping
-from common.vlm.stats import LabelerStats
+from common.labeling.backend import PairBatch
+from common.labeling.oracle import NO_PREFERENCE, preference, truth_mapping
+from common.labeling.vlm.stats import LabelerStats
+from common.protocol import keys
+from common.protocol.messages import LabelReply, LabelRequest, MessageRejected
 
 
 def mirrored(y: int) -> int:

@@ -29,19 +29,19 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from common.algo.methods import potential_scale
+from common.algo.pbrs import TruthPotential
+from common.algo.preference import Potential, build_preference_model
+from common.algo.sac import SAC
+from common.algo.schedule import max_rounds, round_step
 from common.config import Config
 from common.cores.evaluator import next_eval_step
-from common.delivery import FirstDelivery, SeqSet
-from common.messages import Credit, TransitionChunk, Weights
-from common.methods import potential_scale
-from common.pbrs import TruthPotential
-from common.preference import Potential, build_preference_model
-from common.provenance import Pins, chunk_problem
-from common.replay import ReplayBuffer, store_settings
+from common.data.replay import ReplayBuffer, store_settings
 from common.durable import read_checked, save_atomic
-from common.sac import SAC
-from common.schedule import max_rounds, round_step
-from common.weights import state_dict_of, tensors_of
+from common.protocol.delivery import FirstDelivery, SeqSet
+from common.protocol.messages import Credit, TransitionChunk, Weights
+from common.protocol.provenance import Pins, chunk_problem
+from common.protocol.weights import state_dict_of, tensors_of
 
 log = logging.getLogger("learner")
 
@@ -54,7 +54,7 @@ def preference_model(cfg: Config) -> torch.nn.Module:
 
 
 def potential_from_weights(w: Weights, cfg: Config, device: str) -> Potential:
-    """VLM-PBRS: Φ = λσ(r_ψ) (Eq. 5); RL-VLM-F: the learned reward σ(r_ψ) itself (common/methods.py)."""
+    """VLM-PBRS: Φ = λσ(r_ψ) (Eq. 5); RL-VLM-F: the learned reward σ(r_ψ) itself (common/algo/methods.py)."""
     return potential_from_state(state_dict_of(w), cfg, device)
 
 
@@ -85,7 +85,7 @@ class LearnerCore:
         self.policy_msg: Weights | None = None        # the newest policy (served to late joiners)
         self._published_at = -1                       # sac.updates when the newest policy was made
         self.delivery = FirstDelivery(window=cfg.actors.max_unacked_chunks)   # a stream's sender's bounded lag
-        # one process per actor name (common/provenance.py); the shell releases a name when its token goes
+        # one process per actor name (common/protocol/provenance.py); the shell releases a name when its token goes
         self.streams = Pins()
         self.refused = {"bounds": 0, "impostor": 0, "window": 0}   # chunks refused whole, by why
         self.over_budget = 0                          # env steps that arrived after run.steps: dropped
@@ -203,7 +203,7 @@ class LearnerCore:
         """Take a chunk (or hold it behind the gate); the reason it is refused, or None.
 
         Refused whole: shapes other than this run's; anything outside the task's declared bounds (a
-        sparse reward r ∉ {0, 1}, a state past the task's bound, …: common/provenance.py); a chunk
+        sparse reward r ∉ {0, 1}, a state past the task's bound, …: common/protocol/provenance.py); a chunk
         under an actor name whose earlier process is still up (another incarnation: an impostor, or a
         successor whose predecessor's token has not gone yet — its re-sends come again)."""
         b = self.buffer

@@ -1,7 +1,7 @@
 """The potential trainer's logic: image reservoir 𝓘, label rounds, preference set 𝓓, r_ψ training.
 
 Algorithm 1, lines 9–17: at the end of the initial exploration and then every K env steps
-(common/schedule.py; the clock is the learner's Credit, so a restarted trainer keeps it), sample M
+(common/algo/schedule.py; the clock is the learner's Credit, so a restarted trainer keeps it), sample M
 image pairs (σ⁰, σ¹) uniformly from 𝓘, get labels y for them, store (σ⁰, σ¹, y) in 𝓓 (persisted
 in the run folder before anything else happens), train r_ψ for 𝒩_r minibatches with the
 Bradley–Terry cross-entropy (Eq. 3; or MAE, Eq. 4), and make the new weights. Querying stops at
@@ -10,7 +10,7 @@ the budget N. A restarted trainer reloads 𝓓 and r_ψ from the run folder.
 The shell (services/potential_trainer.py) asks the labeler for the request ``make_request``
 returns, on a worker thread, and hands the reply to ``complete_round``.
 
-Φ quality (common/phi_quality.py): given a held-out expert trajectory (``phi_quality``, which the
+Φ quality (common/algo/phi_quality.py): given a held-out expert trajectory (``phi_quality``, which the
 shell renders once at start), every new version is scored on it — ρ(r_ψ, progress) and the held-out
 preference accuracy — into ``quality``, which the shell reports once per version.
 """
@@ -25,17 +25,17 @@ import uuid
 import numpy as np
 import torch
 
+from common.algo.phi_quality import ACCURACY, SPEARMAN, TRUTH_IMAGES, PhiQuality, preference_scores, truth_agreement
+from common.algo.preference import build_preference_model, calibrate, fit_preferences, preference_accuracy
+from common.algo.schedule import first_round, round_step
 from common.config import Config
-from common.delivery import FirstDelivery
-from common.messages import Credit, LabelReply, LabelRequest, MessageRejected, TransitionChunk, Weights
-from common.oracle import preference, truth_mapping
-from common.phi_quality import ACCURACY, SPEARMAN, TRUTH_IMAGES, PhiQuality, preference_scores, truth_agreement
-from common.preference import build_preference_model, calibrate, fit_preferences, preference_accuracy
-from common.provenance import Pins, chunk_problem
-from common.replay import PreferenceDataset, Reservoir
+from common.data.replay import PreferenceDataset, Reservoir
 from common.durable import read_checked, save_atomic
-from common.schedule import first_round, round_step
-from common.weights import tensors_of
+from common.labeling.oracle import preference, truth_mapping
+from common.protocol.delivery import FirstDelivery
+from common.protocol.messages import Credit, LabelReply, LabelRequest, MessageRejected, TransitionChunk, Weights
+from common.protocol.provenance import Pins, chunk_problem
+from common.protocol.weights import tensors_of
 
 log = logging.getLogger("potential_trainer")
 
@@ -64,12 +64,12 @@ class TrainerCore:
         self.next_round_at = first_round(cfg.sac.initial_exploration_steps, p.label_every_steps)   # async only
         self.task = cfg.task_spec()       # with env.goal: a task outside the paper's table
         self.goal = self.task.goal
-        self.streams = Pins()           # one process per actor name, as the learner (common/provenance.py)
+        self.streams = Pins()           # one process per actor name, as the learner (common/protocol/provenance.py)
         self.learner = Pins()           # the one learner whose Credit is the clock
         self.refused = 0                # chunks refused whole (bounds, impostors)
         # labels/truth_agreement, computed here from the pairs this trainer asked and the truth it holds
         # for them (not the labeler's own figure): among decisive labels y ∈ {0, 1} of pairs whose truth
-        # has a preference (common/oracle.py ``preference``), the fraction that agrees with it
+        # has a preference (common/labeling/oracle.py ``preference``), the fraction that agrees with it
         self.truth_agree, self.truth_decisive = 0, 0
         self.stats: dict[str, float] = {}    # the latest round's figures (r_ψ's training, new-pairs accuracy)
         self.label_counts = {0: 0, 1: 0, -1: 0, "none": 0}   # "none": the answer held no label
@@ -230,7 +230,7 @@ class TrainerCore:
 
     def train(self) -> None:
         """Train r_ψ on the whole of 𝓓 for this round (Eq. 3 or 4), as ``potential.regimen`` says
-        (common/preference.py ``fit_preferences``); −1 labels are excluded by the loss."""
+        (common/algo/preference.py ``fit_preferences``); −1 labels are excluded by the loss."""
         i0, i1, y = self.dataset.arrays()
         p = self.cfg.potential
         self.stats.update(fit_preferences(

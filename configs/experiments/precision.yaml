@@ -1,4 +1,4 @@
-# Does SAC learn the same with its matmuls in bfloat16 (sac.matmul_precision=reduced, common/sac.py)?
+# Does SAC learn the same with its matmuls in bfloat16 (sac.matmul_precision=reduced, common/algo/sac.py)?
 # SAC on the dense Meta-World reward of reach, CPU scale, one seed, exact fp32 against reduced.
 #   make experiment SPEC=configs/experiments/precision.yaml
 name: precision

@@ -1,0 +1,156 @@
+"""The credentials folder (``make credentials``, ``zenoh.credentials``): who may connect, as which role.
+
+One file per role, ``<role>.json`` — ``{"user": "pbrs-<role>", "password": "…"}`` — read by that
+role's services; ``dictionary.txt`` — every role's ``user:password``, one a line (Zenoh's
+``transport.auth.usrpwd.dictionary_file``) — read by the router; ``router.json5`` — a zenohd
+config with that dictionary and the access control (common/protocol/acl.py), the drop-in for
+``python -m services.router`` with ``zenoh.credentials`` set. Every file is the owner's only
+(mode 0600, the folder 0700); a file that others may read is refused, as ssh refuses a key.
+
+A machine needs only the files of what runs there (deploy/security.md): an actor's machine
+``actor.json``, the router's machine ``dictionary.txt``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import secrets
+import stat
+from pathlib import Path
+from typing import Any
+
+from common.config import ConfigError
+from common.durable import write_atomic
+from common.protocol.acl import ROLES, access_control, username
+
+DICTIONARY = "dictionary.txt"
+ROUTER_CONFIG = "router.json5"
+PASSWORD_BYTES = 32          # secrets.token_urlsafe: 43 characters, no ':' (the dictionary's separator)
+
+
+class CredentialsError(ConfigError):
+    """A credentials folder or file that is missing, unreadable, malformed or readable by others."""
+
+
+def role_file(role: str) -> str:
+    username(role)                # an unknown role is a ValueError naming the roles
+    return f"{role}.json"
+
+
+def _folder(folder: str | Path) -> Path:
+    path = Path(folder).expanduser()
+    if not path.is_dir():
+        raise CredentialsError(f"zenoh.credentials: no credentials folder {path} (`make credentials` makes one; "
+                               "deploy/security.md)")
+    return path
+
+
+def _private(path: Path, what: str) -> Path:
+    if not path.is_file():
+        raise CredentialsError(f"credentials folder {path.parent} has no {path.name} ({what}); `make credentials` "
+                               f"writes it — copy it from the machine where it was made (deploy/security.md)")
+    mode = stat.S_IMODE(path.stat().st_mode)
+    if mode & 0o077:
+        raise CredentialsError(f"{path} is readable by others (mode {mode:04o}): chmod 600 {path}")
+    return path
+
+
+def role_credentials(folder: str | Path, role: str) -> tuple[str, str]:
+    """The user and password a service of ``role`` connects with, from ``<folder>/<role>.json``."""
+    path = _private(_folder(folder) / role_file(role), f"the {role} role's user and password")
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise CredentialsError(f"cannot read {path}: {e}") from None
+    user, password = (data.get("user"), data.get("password")) if isinstance(data, dict) else (None, None)
+    if not (isinstance(user, str) and user and isinstance(password, str) and password):
+        raise CredentialsError(f"{path}: expected {{\"user\": \"{username(role)}\", \"password\": \"…\"}}")
+    return user, password
+
+
+def dictionary_file(folder: str | Path) -> Path:
+    """The router's user/password dictionary, as an absolute path (Zenoh reads it when the router opens)."""
+    return _private(_folder(folder) / DICTIONARY, "the router's user/password dictionary").resolve()
+
+
+def missing(folder: str | Path, roles: list[str] | tuple[str, ...], router: bool) -> list[str]:
+    """What a machine starting ``roles`` (and the router, if ``router``) lacks in ``folder``: each
+    problem named, empty when nothing does (the launcher checks before anything starts)."""
+    problems = []
+    checks = [lambda r=r: role_credentials(folder, r) for r in dict.fromkeys(roles)]
+    if router:
+        checks.append(lambda: dictionary_file(folder))
+    for check in checks:
+        try:
+            check()
+        except CredentialsError as e:
+            problems.append(str(e))
+            if "no credentials folder" in str(e):
+                break
+    return problems
+
+
+def router_settings(folder: str | Path, acl: bool = True) -> dict[str, Any]:
+    """The router's config entries (Zenoh config paths → values) that admit only the roles' users
+    and, with ``acl``, let each do only what TOPOLOGY says (common/protocol/acl.py)."""
+    out: dict[str, Any] = {"transport/auth/usrpwd/dictionary_file": str(dictionary_file(folder))}
+    if acl:
+        out["access_control"] = access_control()
+    return out
+
+
+def client_settings(folder: str | Path, role: str) -> dict[str, Any]:
+    """A session's config entries that log it in as ``role``."""
+    user, password = role_credentials(folder, role)
+    return {"transport/auth/usrpwd/user": user, "transport/auth/usrpwd/password": password}
+
+
+def _write_private(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` readable by the owner only, replacing it at once (a service that
+    reads it meanwhile sees the old file or the new one, never half of one)."""
+    write_atomic(path, text, mode=0o600)
+
+
+def _nested(settings: dict[str, Any]) -> dict[str, Any]:
+    tree: dict[str, Any] = {}
+    for dotted, value in settings.items():
+        node = tree
+        *parents, leaf = dotted.split("/")
+        for p in parents:
+            node = node.setdefault(p, {})
+        node[leaf] = value
+    return tree
+
+
+def router_config_text(folder: str | Path, listen: list[str], acl: bool = True) -> str:
+    """A zenohd config (JSON5) for a router that admits the folder's users, with the access control."""
+    conf = {"mode": "router", "listen": {"endpoints": list(listen)}, "scouting": {"multicast": {"enabled": False}},
+            **_nested(router_settings(folder, acl))}
+    return ("// The run's Zenoh router with per-role credentials and access control, generated by\n"
+            "// `make credentials` (python -m services.credentials) from common/protocol/keys.py TOPOLOGY: do not edit,\n"
+            "// generate again. zenohd -c <this file>; see deploy/security.md.\n" + json.dumps(conf, indent=2) + "\n")
+
+
+def write_credentials(folder: str | Path, listen: list[str], router_config: str | Path | None = None,
+                      acl: bool = True) -> dict[str, Path]:
+    """Make (or remake, with new passwords: rotation) every role's credentials in ``folder``, the
+    router's dictionary and its zenohd config (``router_config``, default ``<folder>/router.json5``).
+    Returns what was written, by name."""
+    path = Path(folder).expanduser()
+    path.mkdir(parents=True, exist_ok=True)
+    os.chmod(path, 0o700)
+    written: dict[str, Path] = {}
+    lines = []
+    for role in ROLES:
+        user, password = username(role), secrets.token_urlsafe(PASSWORD_BYTES)
+        _write_private(path / role_file(role), json.dumps({"user": user, "password": password}) + "\n")
+        written[role] = path / role_file(role)
+        lines.append(f"{user}:{password}\n")
+    _write_private(path / DICTIONARY, "".join(lines))
+    written["dictionary"] = path / DICTIONARY
+    target = Path(router_config).expanduser() if router_config else path / ROUTER_CONFIG
+    target.parent.mkdir(parents=True, exist_ok=True)
+    _write_private(target, router_config_text(path, listen, acl))
+    written["router_config"] = target
+    return written
