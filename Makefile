@@ -20,7 +20,7 @@ PROFILE_ARG := $(if $(PROFILE),--profile $(PROFILE)) $(if $(DRY_RUN),--dry-run)
 
 export MUJOCO_GL ?= egl
 
-.PHONY: test-long eval tasks tasks-check up down router credentials test test-fast smoke experiment plot keep label-study show-labels bench bench-system bench-learner bench-relabel bench-labeler labeler install clean
+.PHONY: lint test-long eval tasks tasks-check up down router credentials test test-fast smoke experiment plot keep label-study show-labels bench bench-system bench-learner bench-relabel bench-labeler labeler install clean
 
 # First use: a few minutes of installing, said step by step (pip's own progress bars on a terminal).
 $(STAMP): pyproject.toml
@@ -97,11 +97,15 @@ test: $(STAMP)
 test-long: $(STAMP)
 	$(PY) -m pytest -q -m long
 
+# pyflakes, pycodestyle's defaults and import order over the whole tree ([tool.ruff] in pyproject.toml)
+lint: $(STAMP)
+	$(PY) -m ruff check .
+
 # the inner loop: everything but the whole-system runs (pytest-xdist). Tests marked xdist_group("envs") share one
 # worker, so the simulators they share are built once; the "net" group (tests that mostly wait on Zenoh and
 # timeouts) runs on a worker of its own, so one worker more than cores: its waits overlap the others' work.
 TEST_WORKERS ?= $(shell echo $$(( $$(nproc 2>/dev/null || echo 1) + 1 )))
-test-fast: $(STAMP)
+test-fast: lint
 	PBRS_TEST_PROFILE=fast $(PY) -m pytest -q -m "not system" -n $(TEST_WORKERS) --dist loadgroup
 
 # The paper's label study (Table 1) for a labeler: TASK=<task>|all, BACKEND=oracle|vllm|openai|transformers,

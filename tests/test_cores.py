@@ -165,7 +165,7 @@ def test_duplicates_are_dropped_but_acknowledged_again(tmp_path):
     c0, c1 = _chunks(cfg, 2)
     for c in (c0, c1, c0, c1):
         assert core.ingest(c) is None
-    assert core.env_steps == 50 and core.buffer.size == 50 and core.delivery.duplicates == 2
+    assert core.env_steps == 50 and core.buffer.size == 50 and core.admission.duplicates == 2
     assert core.credit(force=True).acked == {"actor-0/inc": 1}
 
 

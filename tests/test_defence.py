@@ -167,11 +167,11 @@ def test_a_forged_chunk_with_a_huge_reward_is_refused_whole_and_counted(tmp_path
     assert core.ingest(_chunk(core, seq=0)) is None
     forged = _chunk(core, seq=1, reward=np.full(5, 1e9, np.float32))
     problem = core.ingest(forged)
-    assert "sparse reward 1e+09" in problem and core.refused["bounds"] == 1
+    assert "sparse reward 1e+09" in problem and core.admission.refused["bounds"] == 1
     assert core.env_steps == 5 and core.buffer.size == 5                 # nothing of it in 𝓑
     # a well-formed chunk under actor-0's name from another process, while actor-0 is up: refused
     problem = core.ingest(_chunk(core, seq=0, incarnation="impostor"))
-    assert "still up" in problem and core.refused["impostor"] == 1 and core.env_steps == 5
+    assert "still up" in problem and core.admission.refused["impostor"] == 1 and core.env_steps == 5
     core.streams.left("actor-0")              # actor-0's token went away: its restart is taken
     assert core.ingest(_chunk(core, seq=0, incarnation="restarted")) is None and core.env_steps == 10
     assert core.report({}, 0.0)["learner/refused_out_of_bounds"] == 1
@@ -187,10 +187,10 @@ def test_chunks_far_ahead_on_a_genuine_stream_are_refused_and_its_real_chunks_al
         forged = _chunk(core, seq=1000 + k, first_unacked=1000 + k)
         assert "outside its window" in core.ingest(forged)
     assert "outside its window" in core.ingest(_chunk(core, seq=1, first_unacked=500))   # a floor past what was taken
-    assert core.refused["window"] == 11 and core.env_steps == 5
+    assert core.admission.refused["window"] == 11 and core.env_steps == 5
     for seq in range(1, 40):                                              # actor-0 goes on, acknowledged as it goes
         assert core.ingest(_chunk(core, seq=seq, first_unacked=seq)) is None
-    assert core.delivery.duplicates == 0 and core.env_steps == 5 * 40
+    assert core.admission.duplicates == 0 and core.env_steps == 5 * 40
     assert core.report({}, 0.0)["learner/refused_outside_window"] == 11
     # a new stream (another actor, or a learner restarted without its replay) anchors wherever it starts
     assert core.ingest(_chunk(core, actor="actor-1", incarnation="a1", seq=950, first_unacked=950)) is None
@@ -226,7 +226,7 @@ def test_values_outside_the_tasks_declared_bounds_are_refused(tmp_path, field, v
     bad.reshape(-1)[3] = value
     problem = core.ingest(chunk.model_copy(update={field: bad}))
     assert problem is not None and says in problem, problem
-    assert core.env_steps == 0 and core.refused["bounds"] == 1
+    assert core.env_steps == 0 and core.admission.refused["bounds"] == 1
 
 
 def test_the_sparse_reward_is_zero_or_one_and_says_success_and_images_are_uint8(tmp_path):
@@ -389,3 +389,35 @@ def test_counters_in_metrics_must_be_counts_and_a_restarted_process_keeps_its_pr
     assert offer(4.0, incarnation="i2") is None                   # the restarted learner counts from 0 again
     assert gate.refused == 4 and rec.total("messages/rejected") == 5.0 + 4.0
     rec.close()
+
+
+def test_one_admission_gate_for_the_learner_and_the_trainer(tmp_path):
+    """The learner and the potential trainer refuse the same forged chunk for the same reason, through the one
+    ChunkAdmission; the trainer checks only the image shape it stores, the learner every shape."""
+    from common.cores.potential import TrainerCore
+    from common.protocol.admission import ChunkAdmission
+
+    cfg = _cfg(tmp_path, "run.method=vlm-pbrs")
+    learner, trainer = LearnerCore(cfg, "test"), TrainerCore(cfg, "test")
+    assert isinstance(learner.admission, ChunkAdmission) and isinstance(trainer.admission, ChunkAdmission)
+    forged = _chunk(learner, seq=0, reward=np.full(5, 7.0, np.float32))
+    a, b = learner.ingest(forged), trainer.ingest(forged)
+    assert a == b and "sparse reward" in a
+    assert learner.admission.refused["bounds"] == trainer.admission.refused["bounds"] == 1
+    wrong = _chunk(learner, seq=1, next_image=np.zeros((5, 4, 4, 3), np.uint8),
+                   start_images=np.zeros((1, 4, 4, 3), np.uint8))
+    assert "do not match this run's" in learner.ingest(wrong) and "do not match this run's" in trainer.ingest(wrong)
+    assert learner.admission.refused["shape"] == trainer.admission.refused["shape"] == 1
+    genuine = _chunk(learner, seq=2)
+    assert learner.ingest(genuine) is None and trainer.ingest(genuine) is None
+    assert learner.ingest(genuine) is None and trainer.ingest(genuine) is None       # a re-send: taken once
+    assert learner.admission.duplicates == trainer.admission.duplicates == 1
+    assert trainer.report()["potential/refused_chunks"] == 2
+
+
+def test_admission_names_the_fields_it_checks():
+    from common.envs import task_spec
+    from common.protocol.admission import ChunkAdmission
+
+    with pytest.raises(ValueError, match="only obs, action, image"):
+        ChunkAdmission(task_spec("button-press"), 1, {"reward": (1,)})

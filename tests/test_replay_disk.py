@@ -217,7 +217,7 @@ def test_a_killed_learner_reopens_every_acknowledged_transition_and_takes_the_re
     assert not again.buffer.relabel_pending
     for c in chunks:                        # the actor re-sends what was not acknowledged (and more, late)
         assert again.ingest(c) is None
-    assert again.delivery.duplicates == 4 and again.env_steps == again.buffer.size == 150
+    assert again.admission.duplicates == 4 and again.env_steps == again.buffer.size == 150
     np.testing.assert_array_equal(_live_obs(again), np.concatenate([c.obs for c in chunks]))
     again.update()
     sampled = again.buffer.episode_id[again.buffer.last_sampled]

@@ -179,7 +179,7 @@ def test_the_learner_takes_every_stream_of_one_actor_process_and_links_their_epi
     for chunks in zip(*streams):                       # interleaved, as they arrive
         for c in chunks:
             assert core.ingest(c) is None
-    assert core.refused == {"bounds": 0, "impostor": 0, "window": 0} and core.env_steps == N * FLUSHED
+    assert core.admission.refused_total == 0 and core.env_steps == N * FLUSHED
     while core.can_update():                           # nothing is owed before the initial exploration steps
         core.update()
     credit = core.credit(force=True)
@@ -190,4 +190,4 @@ def test_the_learner_takes_every_stream_of_one_actor_process_and_links_their_epi
     assert np.array_equal(b.next_obs[b.prev[linked]], b.obs[linked])    # s' of the predecessor is s: its own stream
     # an environment this run's actors do not have (envs_per_actor = 3: 0, 1, 2) is refused whole
     problem = core.ingest(streams[0][0].model_copy(update={"env": N, "seq": 99}))
-    assert "environment 3 of actor-1" in problem and core.refused["bounds"] == 1 and b.size == N * FLUSHED
+    assert "environment 3 of actor-1" in problem and core.admission.refused["bounds"] == 1 and b.size == N * FLUSHED

@@ -38,9 +38,9 @@ from common.config import Config
 from common.cores.evaluator import next_eval_step
 from common.data.replay import ReplayBuffer, store_settings
 from common.durable import read_checked, save_atomic
-from common.protocol.delivery import FirstDelivery, SeqSet
+from common.protocol.admission import ChunkAdmission
+from common.protocol.delivery import SeqSet
 from common.protocol.messages import Credit, TransitionChunk, Weights
-from common.protocol.provenance import Pins, chunk_problem
 from common.protocol.weights import state_dict_of, tensors_of
 
 log = logging.getLogger("learner")
@@ -74,6 +74,14 @@ class LearnerCore:
         obs_dim, act_dim, store = st["obs_dim"], st["act_dim"], st["folder"]
         self.buffer = ReplayBuffer(st["capacity"], obs_dim, act_dim, st["image_shape"], s.gamma, cfg.run.seed,
                                    reward_mode=cfg.method.reward_mode, folder=store, slack=st["slack"])
+        # every chunk's gate (common/protocol/admission.py): shapes, the task's bounds, one process per actor name
+        # (the shell releases a name when its token goes), the sender's bounded lag (actors.max_unacked_chunks)
+        b = self.buffer
+        self.admission = ChunkAdmission(
+            self.task, cfg.actors.envs_per_actor,
+            {"obs": b.obs.shape[1:], "action": b.action.shape[1:], "image": b.image_shape},
+            window=cfg.actors.max_unacked_chunks, max_rows=b.slack if b.folder is not None else None)
+        self.streams = self.admission.streams
         self.sac = SAC(obs_dim, act_dim, -np.ones(act_dim, np.float32), np.ones(act_dim, np.float32),
                        hidden=s.hidden, layers=s.layers, actor_lr=s.actor_lr,
                        critic_lr=s.critic_lr, alpha_lr=s.alpha_lr, init_temperature=s.init_temperature,
@@ -84,10 +92,6 @@ class LearnerCore:
         self.policy_version = 0
         self.policy_msg: Weights | None = None        # the newest policy (served to late joiners)
         self._published_at = -1                       # sac.updates when the newest policy was made
-        self.delivery = FirstDelivery(window=cfg.actors.max_unacked_chunks)   # a stream's sender's bounded lag
-        # one process per actor name (common/protocol/provenance.py); the shell releases a name when its token goes
-        self.streams = Pins()
-        self.refused = {"bounds": 0, "impostor": 0, "window": 0}   # chunks refused whole, by why
         self.over_budget = 0                          # env steps that arrived after run.steps: dropped
         self.sync = cfg.uses_labels and cfg.potential.schedule == "sync"
         self.max_rounds = max_rounds(cfg.potential.query_budget, cfg.potential.queries_per_round)
@@ -158,7 +162,7 @@ class LearnerCore:
         taken = {stream: SeqSet.from_state(st) for stream, st in saved["trained"].items()}
         for stream, seq, floor, _ in self.pending:
             taken.setdefault(stream, SeqSet()).add(seq, floor)
-        self.delivery.restore(taken)
+        self.admission.delivery.restore(taken)
         if self.buffer.version > 0 and not self.cfg.method.potential_scale == "truth":
             # Φ for the transitions still to come: the stored version's potential
             p = read_checked(self._potential_file(self.buffer.version),
@@ -206,28 +210,10 @@ class LearnerCore:
         sparse reward r ∉ {0, 1}, a state past the task's bound, …: common/protocol/provenance.py); a chunk
         under an actor name whose earlier process is still up (another incarnation: an impostor, or a
         successor whose predecessor's token has not gone yet — its re-sends come again)."""
-        b = self.buffer
-        if (chunk.next_image.shape[1:] != b.image_shape or chunk.obs.shape[1] != b.obs.shape[1]
-                or chunk.action.shape[1] != b.action.shape[1]):
-            return (f"chunk shapes obs {chunk.obs.shape[1:]}, action {chunk.action.shape[1:]}, "
-                    f"image {chunk.next_image.shape[1:]} do not match this run's "
-                    f"{b.obs.shape[1:]}, {b.action.shape[1:]}, {b.image_shape}")
-        problem = chunk_problem(chunk, self.task, self.cfg.actors.envs_per_actor)
+        problem = self.admission.check(chunk)
         if problem is not None:
-            self.refused["bounds"] += 1
-            return f"chunk {chunk.stream}/{chunk.seq}: {problem}"
-        problem = self.streams.admit(chunk.actor, chunk.incarnation)
-        if problem is not None:
-            self.refused["impostor"] += 1
-            return f"chunk {chunk.stream}/{chunk.seq}: {problem}"
-        if self.buffer.folder is not None and chunk.steps > self.buffer.slack:
-            self.refused["bounds"] += 1
-            return f"chunk {chunk.stream}/{chunk.seq}: {chunk.steps} rows, more than actors.chunk_steps allows"
-        problem = self.delivery.outside(chunk)
-        if problem is not None:         # numbers no genuine sender of this stream can have: never the new floor
-            self.refused["window"] += 1
             return problem
-        if not self.delivery.is_new(chunk):
+        if not self.admission.is_new(chunk):
             return None                 # a re-send we already have: the next Credit acknowledges it again
         done = self.partial.get((chunk.stream, chunk.seq), 0)
         if done:                        # partly in 𝓑 before a restart (its rest was held): the rest
@@ -403,14 +389,14 @@ class LearnerCore:
                   "learner/env_steps": float(self.env_steps), "replay/size": float(self.buffer.size),
                   "potential/version": float(self.buffer.version), "learner/relabels": float(self.buffer.relabels),
                   "learner/policy_version": float(self.policy_version),
-                  "learner/duplicate_chunks": float(self.delivery.duplicates),
+                  "learner/duplicate_chunks": float(self.admission.duplicates),
                   "learner/steps_over_budget": float(self.over_budget),
                   "learner/gate_wait_s": self._waited("gate"), "learner/eval_wait_s": self._waited("eval"),
                   "learner/eval_snapshots": float(self.eval_count),
                   "learner/held_chunks": float(len(self.held)),
-                  "learner/refused_out_of_bounds": float(self.refused["bounds"]),
-                  "learner/refused_impostor": float(self.refused["impostor"]),
-                  "learner/refused_outside_window": float(self.refused["window"]),
+                  "learner/refused_out_of_bounds": float(self.admission.refused["bounds"] + self.admission.refused["shape"]),
+                  "learner/refused_impostor": float(self.admission.refused["impostor"]),
+                  "learner/refused_outside_window": float(self.admission.refused["window"]),
                   "replay/restored": float(self.restored_size), "replay/sampled_restored": self._sampled_restored,
                   "replay/commits": float(self.commits[False] + self.commits[True]),
                   "replay/commit_ms": self._commit_ms(False), "replay/checkpoint_commit_ms": self._commit_ms(True)}

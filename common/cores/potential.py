@@ -32,9 +32,9 @@ from common.config import Config
 from common.data.replay import PreferenceDataset, Reservoir
 from common.durable import read_checked, save_atomic
 from common.labeling.oracle import preference, truth_mapping
-from common.protocol.delivery import FirstDelivery
+from common.protocol.admission import ChunkAdmission
 from common.protocol.messages import Credit, LabelReply, LabelRequest, MessageRejected, TransitionChunk, Weights
-from common.protocol.provenance import Pins, chunk_problem
+from common.protocol.provenance import Pins
 from common.protocol.weights import tensors_of
 
 log = logging.getLogger("potential_trainer")
@@ -59,14 +59,15 @@ class TrainerCore:
         self.version = 0
         self.weights: Weights | None = None
         self.env_steps = 0              # the run's clock: env steps the learner has taken (its Credit)
-        self.delivery = FirstDelivery()
         self.sync = p.schedule == "sync"
         self.next_round_at = first_round(cfg.sac.initial_exploration_steps, p.label_every_steps)   # async only
         self.task = cfg.task_spec()       # with env.goal: a task outside the paper's table
         self.goal = self.task.goal
-        self.streams = Pins()           # one process per actor name, as the learner (common/protocol/provenance.py)
+        # every chunk's gate, as the learner's (common/protocol/admission.py): the image shape 𝓘 stores, the
+        # task's bounds, one process per actor name
+        self.admission = ChunkAdmission(self.task, cfg.actors.envs_per_actor, {"image": self.reservoir.images.shape[1:]})
+        self.streams = self.admission.streams
         self.learner = Pins()           # the one learner whose Credit is the clock
-        self.refused = 0                # chunks refused whole (bounds, impostors)
         # labels/truth_agreement, computed here from the pairs this trainer asked and the truth it holds
         # for them (not the labeler's own figure): among decisive labels y ∈ {0, 1} of pairs whose truth
         # has a preference (common/labeling/oracle.py ``preference``), the fraction that agrees with it
@@ -87,14 +88,10 @@ class TrainerCore:
     # ------------------------------------------------------------------ inputs
     def ingest(self, chunk: TransitionChunk) -> str | None:
         """The chunk's images into 𝓘; the reason it is refused, or None."""
-        if chunk.next_image.shape[1:] != self.reservoir.images.shape[1:]:
-            return f"image shape {chunk.next_image.shape[1:]}, this run uses {self.reservoir.images.shape[1:]}"
-        problem = (chunk_problem(chunk, self.task, self.cfg.actors.envs_per_actor)
-                   or self.streams.admit(chunk.actor, chunk.incarnation))
+        problem = self.admission.check(chunk)
         if problem is not None:
-            self.refused += 1
-            return f"chunk {chunk.stream}/{chunk.seq}: {problem}"
-        if not self.delivery.is_new(chunk):
+            return problem
+        if not self.admission.is_new(chunk):
             return None
         self.reservoir.offer(chunk.start_images, chunk.start_truth)     # 𝓘 ← 𝓘 ∪ {I}
         self.reservoir.offer(chunk.next_image, chunk.next_truth)
@@ -254,7 +251,7 @@ class TrainerCore:
                 "labels/image1": float(c[0]), "labels/image2": float(c[1]),
                 "labels/no_preference": float(c[-1]), "labels/no_label": float(c["none"]),
                 "potential/reservoir": float(self.reservoir.size), "potential/images_seen": float(self.reservoir.seen),
-                "potential/refused_chunks": float(self.refused),
+                "potential/refused_chunks": float(self.admission.refused_total),
                 **({"labels/truth_agreement": self.truth_agree / self.truth_decisive} if self.truth_decisive else {})}
 
     def version_metrics(self) -> dict[str, float]:
