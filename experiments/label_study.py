@@ -43,7 +43,7 @@ import numpy as np
 
 from common.config import Config, ConfigError, load_config, resolve_profile
 from common.envs import TASKS, TaskEnv, task_spec
-from common.labeling.oracle import NO_PREFERENCE, TABLE1, preference, truth_mapping, truth_vector
+from common.labeling.oracle import NO_PREFERENCE, TABLE1, pair_truth, truth_vector
 from common.protocol import keys
 from common.protocol.messages import LabelReply, LabelRequest
 from common.runtime import ServiceFailure
@@ -104,8 +104,10 @@ def ordered_pairs(n: int = IMAGES) -> np.ndarray:
 
 
 def ground_truth(truth: np.ndarray, pairs: np.ndarray, tol: float) -> np.ndarray:
-    return np.array([preference(truth_mapping(truth[i]), truth_mapping(truth[j]), same_state_tol=tol)
-                     for i, j in pairs])
+    out = pair_truth(truth[pairs[:, 0]], truth[pairs[:, 1]], tol)
+    if None in out:
+        raise ValueError("the label study needs every image's truth (an oracle's distances)")
+    return np.array(out)
 
 
 # ----------------------------------------------------------------------------- answers, resumable

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from common.labeling.oracle import NO_PREFERENCE, preference, truth_mapping
+from common.labeling.oracle import NO_PREFERENCE, pair_truth
 from experiments.label_study import LABEL_NAMES, draw_pairs
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -26,6 +26,16 @@ ROOT = Path(__file__).resolve().parent.parent
 
 def rounds(run_dir: Path) -> list[Path]:
     return sorted((run_dir / "preferences").glob("round-*.npz"))
+
+
+def same_state_tol(run_dir: Path) -> float:
+    """The run's labeler.same_state_tol (its config.yaml), so the verdicts here are labels/truth_agreement's."""
+    from common.config import load_config
+
+    path = run_dir / "config.yaml"
+    if not path.exists():
+        raise SystemExit(f"error: {run_dir} has no config.yaml: the verdicts need the run's labeler.same_state_tol")
+    return load_config("paper", [path]).labeler.same_state_tol
 
 
 def sheet(run_dir: Path, round_index: int | None = None, max_pairs: int = 20, out: Path | None = None) -> Path:
@@ -44,11 +54,10 @@ def sheet(run_dir: Path, round_index: int | None = None, max_pairs: int = 20, ou
         parsed = d["parsed"] if "parsed" in d else np.ones(len(y), bool)
         env_step = int(d["env_step"]) if "env_step" in d and int(d["env_step"]) >= 0 else None
     rows, right = [], 0
-    for k in range(min(len(y), max_pairs)):
-        try:
-            truth = preference(truth_mapping(t0[k]), truth_mapping(t1[k]))
-        except ValueError:
-            truth = None          # a VLM run's truth that was not recorded
+    n = min(len(y), max_pairs)
+    truths = pair_truth(t0[:n], t1[:n], same_state_tol(run_dir))     # None: a VLM run's truth not recorded
+    for k in range(n):
+        truth = truths[k]
         label = int(y[k])
         mark = ("" if truth is None or not parsed[k] or label == NO_PREFERENCE
                 else " ✓" if label == truth else " ✗")

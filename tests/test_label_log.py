@@ -3,7 +3,8 @@ and the table of labels, truth and answers — read back from the event file."""
 
 import numpy as np
 
-from common.labeling.label_log import BAR, COLOURS, RoundLog, round_grid, round_table, truths
+from common.labeling.label_log import BAR, COLOURS, RoundLog, round_grid, round_table
+from common.labeling.oracle import pair_truth
 from common.protocol.messages import LabelReply, LabelRequest
 
 NEAR, FAR = [0.1, 0.1], [0.9, 0.1]       # obj_to_goal, grip_to_obj
@@ -23,7 +24,7 @@ def _round():
 
 def test_the_grid_shows_each_pair_and_marks_it_against_the_truth():
     request, reply = _round()
-    truth = truths(request.truth0, request.truth1)
+    truth = pair_truth(request.truth0, request.truth1, 1e-3)
     assert truth == [0, 0, 1, -1]
     grid = round_grid(request.images0, request.images1, reply.labels, reply.parsed, truth)
     h = 6 + BAR + 2
@@ -40,7 +41,7 @@ def test_a_round_reaches_tensorboard(tmp_path):
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     request, reply = _round()
-    log = RoundLog(tmp_path / "labels")
+    log = RoundLog(tmp_path / "labels", 1e-3)
     log.write(request, reply, 400)
     log.close()
     acc = EventAccumulator(str(tmp_path / "labels"), size_guidance={"images": 0, "tensors": 0})
@@ -49,3 +50,10 @@ def test_a_round_reaches_tensorboard(tmp_path):
     texts = acc.Tensors("labels/answers_text/text_summary") if "labels/answers_text/text_summary" in acc.Tags()["tensors"] \
         else acc.Tensors("labels/answers/text_summary")
     assert texts[0].step == 400 and b"wrong" in texts[0].tensor_proto.string_val[0]
+
+
+def test_pair_truth_follows_the_tolerance_and_names_a_missing_truth():
+    near, nearish = [0.100, 0.5], [0.105, 0.1]     # obj_to_goal 5 mm apart; the second's gripper is closer
+    assert pair_truth([near], [nearish], 1e-3) == [0]          # the object moved: it decides
+    assert pair_truth([near], [nearish], 1e-2) == [1]          # "the same" object state: the gripper decides
+    assert pair_truth([[np.nan, np.nan]], [near], 1e-3) == [None]   # a VLM run's unrecorded truth

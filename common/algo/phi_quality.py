@@ -51,7 +51,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from common.labeling.oracle import NO_PREFERENCE, preference
+from common.labeling.oracle import NO_PREFERENCE, pair_truth, preference
 
 log = logging.getLogger("phi_quality")
 
@@ -163,7 +163,6 @@ def truth_agreement(scores: np.ndarray, truth: np.ndarray, *, same_state_tol: fl
     (over up to ``pairs`` random pairs the rule decides; a tie ½) and, given the truth potential's
     ``scale``, Spearman's ρ with λ·p(s) (λ does not change ranks). Empty with fewer than 2 images."""
     from common.algo.pbrs import truth_progress
-    from common.labeling.oracle import truth_mapping
 
     n = len(scores)
     if n < 2:
@@ -171,9 +170,9 @@ def truth_agreement(scores: np.ndarray, truth: np.ndarray, *, same_state_tol: fl
     rng = np.random.default_rng(seed)
     a, b = rng.integers(0, n, size=(2, pairs))
     keep = a != b
-    rows = [(i, j, preference(truth_mapping(truth[i]), truth_mapping(truth[j]), same_state_tol=same_state_tol))
-            for i, j in zip(a[keep], b[keep])]
-    rows = [r for r in rows if r[2] != NO_PREFERENCE]
+    a, b = a[keep], b[keep]
+    rows = [(i, j, y) for i, j, y in zip(a, b, pair_truth(truth[a], truth[b], same_state_tol))
+            if y is not None and y != NO_PREFERENCE]
     out = {}
     if rows:
         i, j, y = (np.asarray(c, np.int64) for c in zip(*rows))

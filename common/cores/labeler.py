@@ -14,7 +14,7 @@ import time
 import numpy as np
 
 from common.labeling.backend import PairBatch
-from common.labeling.oracle import NO_PREFERENCE, preference, truth_mapping
+from common.labeling.oracle import NO_PREFERENCE, pair_truth
 from common.labeling.vlm.stats import LabelerStats
 from common.protocol import keys
 from common.protocol.messages import LabelReply, LabelRequest, MessageRejected
@@ -106,13 +106,7 @@ class LabelerCore:
 
     def truth_preferences(self, request: LabelRequest) -> list[int | None]:
         """The privileged preference of each pair, for the truth-agreement metric only."""
-        out: list[int | None] = []
-        for a, b in zip(request.truth0, request.truth1):
-            try:
-                out.append(preference(truth_mapping(a), truth_mapping(b), same_state_tol=self.same_state_tol))
-            except ValueError:
-                out.append(None)
-        return out
+        return pair_truth(request.truth0, request.truth1, self.same_state_tol)
 
     def report(self, runs: set[str], rejected: int, now: float) -> dict[str, tuple[int, dict[str, float]]]:
         """Per run: the run's env step of its latest query (the metrics' step) and its labeler metrics."""

@@ -31,7 +31,7 @@ from common.algo.schedule import first_round, round_step
 from common.config import Config
 from common.data.replay import PreferenceDataset, Reservoir
 from common.durable import read_checked, save_atomic
-from common.labeling.oracle import preference, truth_mapping
+from common.labeling.oracle import pair_truth
 from common.protocol.admission import ChunkAdmission
 from common.protocol.messages import Credit, LabelReply, LabelRequest, MessageRejected, TransitionChunk, Weights
 from common.protocol.provenance import Pins
@@ -182,14 +182,10 @@ class TrainerCore:
         """Add a round to labels/truth_agreement: each decisive label y against the truth's preference for
         (σ⁰, σ¹) as this trainer asked it (``truth0``, ``truth1``; a reply of ``order=both`` says its
         labels of the pairs in that order too)."""
-        tol = self.cfg.labeler.same_state_tol
         parsed = reply.parsed or [True] * len(reply.labels)
-        for y, ok, t0, t1 in zip(reply.labels, parsed, request.truth0, request.truth1):
-            if not ok or y not in (0, 1):
-                continue
-            try:
-                truth = preference(truth_mapping(t0), truth_mapping(t1), same_state_tol=tol)
-            except ValueError:         # a truth that is no distance: not counted
+        truths = pair_truth(request.truth0, request.truth1, self.cfg.labeler.same_state_tol)
+        for y, ok, truth in zip(reply.labels, parsed, truths):
+            if not ok or y not in (0, 1) or truth is None:     # no label, or a truth that is no distance
                 continue
             if truth in (0, 1):
                 self.truth_decisive += 1

@@ -13,21 +13,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from common.labeling.oracle import NO_PREFERENCE, preference, truth_mapping
+from common.labeling.oracle import NO_PREFERENCE, pair_truth
 
 BAR = 4               # pixels of the verdict bar under each pair
 COLOURS = {"right": (40, 180, 60), "wrong": (220, 40, 40), "none": (150, 150, 150), "tie": (60, 90, 220)}
 NAMES = {0: "image 1", 1: "image 2", NO_PREFERENCE: "no preference"}
-
-
-def truths(truth0: np.ndarray, truth1: np.ndarray) -> list[int | None]:
-    out: list[int | None] = []
-    for a, b in zip(truth0, truth1):
-        try:
-            out.append(preference(truth_mapping(a), truth_mapping(b)))
-        except ValueError:
-            out.append(None)            # no privileged state recorded
-    return out
 
 
 def verdict(label: int, parsed: bool, truth: int | None) -> str:
@@ -67,8 +57,9 @@ def round_table(labels, parsed, truth, answers, max_chars: int = 300) -> str:
 class RoundLog:
     """A TensorBoard writer for label rounds, opened at the first round (nothing written without one)."""
 
-    def __init__(self, folder):
+    def __init__(self, folder, same_state_tol: float):
         self.folder, self._writer, self.failed = folder, None, False
+        self.same_state_tol = same_state_tol        # the run's labeler.same_state_tol: the truth's verdicts
 
     def write(self, request, reply, env_step: int) -> None:
         if self.failed:
@@ -79,7 +70,7 @@ class RoundLog:
 
                 self._writer = SummaryWriter(str(self.folder))
             parsed = reply.parsed or [True] * len(reply.labels)
-            truth = truths(request.truth0, request.truth1)
+            truth = pair_truth(request.truth0, request.truth1, self.same_state_tol)
             grid = round_grid(request.images0, request.images1, reply.labels, parsed, truth)
             self._writer.add_image("labels/pairs", grid, env_step, dataformats="HWC")
             self._writer.add_text("labels/answers", round_table(reply.labels, parsed, truth, reply.answers), env_step)

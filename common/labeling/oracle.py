@@ -102,6 +102,20 @@ def preference(truth0: Mapping[str, float], truth1: Mapping[str, float], *,
     return NO_PREFERENCE
 
 
+def pair_truth(truth0, truth1, same_state_tol: float) -> list[int | None]:
+    """Each pair's ground-truth label under the oracle's rule (``preference``), with the run's
+    ``labeler.same_state_tol`` (no default: every reader passes the run's); None for a pair whose truth is no
+    distance (a VLM run that recorded none: NaN). The one definition the trainer's and the labeler's
+    truth agreement, the label study and both label pictures use."""
+    out: list[int | None] = []
+    for a, b in zip(truth0, truth1):
+        try:
+            out.append(preference(truth_mapping(a), truth_mapping(b), same_state_tol=same_state_tol))
+        except ValueError:
+            out.append(None)
+    return out
+
+
 @dataclass(frozen=True)
 class OracleNoise:
     accuracy: float = 1.0            # a: each 0/1 label flipped with probability 1 − a
