@@ -81,9 +81,9 @@ tasks: $(STAMP)
 	@$(CLI) tasks
 
 # The expert check of every Meta-World v3 task outside the paper's four (or TASKS="reach-v3 push-v3"):
-# picks each task's oracle rule and writes common/envs/metaworld_oracle_check.json (a few minutes on a CPU)
+# picks each task's oracle rule into runs/tasks-check/ (ARGS=--update-table: the stored common/envs/metaworld_oracle_check.json)
 tasks-check: $(STAMP)
-	$(PY) -m common.envs.catalog --check $(TASKS)
+	$(PY) -m common.envs.catalog --check $(TASKS) $(ARGS)
 
 # the whole suite: the unit tests on every worker (as test-fast, at full fuzzing depth), then the system tests
 # one at a time (whole runs that time themselves must not share the cores); fails if either part failed

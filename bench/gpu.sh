@@ -17,7 +17,7 @@
 #      run's summary.json and metrics.csv
 # Everything printed is also written to runs/gpu-check-<time>/gpu-check.log.
 #
-# Without network: bring the project's Python dependencies as wheels (see README, "GPU check"):
+# Without network: bring the project's Python dependencies as wheels (see docs/benchmarks.md, "GPU check"):
 #   (on a machine with network, same Python version and platform)
 #   pip download -d wheels -e '.[test,bench]'   # or: pip download -d wheels -r requirements.txt
 #   (on the GPU machine, whose PyTorch with CUDA is already installed)

@@ -6,7 +6,7 @@
 Each task is a ``TaskEnv`` as an actor builds it (markers hidden, shadows and antialiasing off,
 MUJOCO_GL=egl unless set): ``steps`` random-action ``env.step`` calls without images (resets at each
 episode end not counted), then ``frames`` renders of the current state at each size (one renderer
-per size, after a few warm-up frames). The worked example (``user``) is the README's
+per size, after a few warm-up frames). The worked example (``user``) is docs/tasks.md's
 examples/point_reach.py, built through the config as ``make up`` builds it. One process, one core;
 on a shared machine the figures move with the load, so run it twice.
 """

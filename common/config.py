@@ -18,6 +18,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from common.algo.methods import METHODS, Method, MethodName
 from common.protocol import keys
+from common.run_dir import RunDir
 from configs import CONFIG_DIR  # the data package: found in a checkout and in an installed copy
 
 
@@ -121,7 +122,7 @@ class EnvSettings(_Section):
     episode_steps: int = Field(0, ge=0)
     camera: str = ""            # a camera of the MuJoCo model by name; empty: the family's fixed one (common/envs/)
     obs_bound: float = Field(0.0, ge=0)   # |state| an actor may send (common/protocol/provenance.py); 0: the task table's
-    # --- a user's own Gymnasium env (env.task=user; common/envs/user.py, README "Bring your own task") ---
+    # --- a user's own Gymnasium env (env.task=user; common/envs/user.py, docs/tasks.md "Bring your own task") ---
     id: str = ""                # a registered Gymnasium id (module:Id-v0 imports the module registering it)
     entry_point: str = ""       # or module:Class
     kwargs: dict[str, Any] = {}  # passed to gymnasium.make / the class
@@ -468,6 +469,11 @@ class Config(_Section):
     def run_dir(self) -> Path:
         return Path(self.run.folder) if self.run.folder else Path(self.run.runs_dir) / self.run.name
 
+    @property
+    def files(self) -> RunDir:
+        """Every file of this run's folder by name (common/run_dir.py)."""
+        return RunDir(self.run_dir())
+
 
 # the paper's; Fetch and a user's env (not in the paper): the newer, general one
 VLM_BY_FAMILY = {"metaworld": "AIDC-AI/Ovis2-16B", "kitchen": "Qwen/Qwen3-VL-8B-Instruct",
@@ -552,6 +558,18 @@ def parse_override(item: str) -> tuple[str, Any]:
     except yaml.YAMLError:
         value = raw
     return key.strip(), value
+
+
+def profile_reason(profile: str | None = None) -> str:
+    """Which profile a config is built from, and why — the launcher says it at start."""
+    chosen = resolve_profile(profile)
+    if profile:
+        return f"profile {chosen} (asked for)"
+    if os.environ.get("PBRS_PROFILE"):
+        return f"profile {chosen} (from $PBRS_PROFILE)"
+    if chosen == "paper":
+        return "profile paper (the paper's values: the default where CUDA is present; PROFILE=cpu for CPU scale)"
+    return "profile cpu (CPU scale: the default without CUDA; PROFILE=paper for the paper's values)"
 
 
 def resolve_profile(profile: str | None = None) -> str:

@@ -1,1 +1,1 @@
-"""Worked examples (README, "Bring your own task")."""
+"""Worked examples (docs/tasks.md, "Bring your own task")."""

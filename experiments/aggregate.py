@@ -36,6 +36,8 @@ import numpy as np
 import pandas as pd
 import yaml
 
+from common.run_dir import RunDir
+
 RETURN = "eval/return_discounted"          # the paper's y-axis: discounted return on the sparse reward
 SUCCESS = "eval/success_rate"
 CURVE_METRICS = (RETURN, SUCCESS)
@@ -182,12 +184,13 @@ def _cell_from_path(exp_dir: Path, folder: Path) -> tuple[str, str, int, dict[st
 def load_cell(exp_dir: Path, folder: Path) -> Cell:
     """One cell folder: what it is (cell.json), whether it counts (summary.json) and its evaluations."""
     rel = str(folder.relative_to(exp_dir))
-    info = _read_json(folder / "cell.json")
-    summary = _read_json(folder / "summary.json")
+    files = RunDir(folder)
+    info = _read_json(files.cell)
+    summary = _read_json(files.summary)
     if info is None:
         task, method, seed, axes = _cell_from_path(exp_dir, folder)
         return Cell(folder, rel, task, method, seed, axes, None, "no cell.json", "the cell was never started")
-    cfg = _read_yaml(folder / "config.yaml") or _read_yaml(folder / "cell.yaml") or {}
+    cfg = _read_yaml(files.config) or _read_yaml(files.cell_config) or {}
     budget = info.get("budget", (summary or {}).get("budget", (cfg.get("run") or {}).get("steps")))
     every = (cfg.get("eval") or {}).get("every_steps")
     cell = Cell(folder, rel, str(info.get("task")), str(info.get("method")), int(info.get("seed", -1)),
@@ -200,10 +203,10 @@ def load_cell(exp_dir: Path, folder: Path) -> Cell:
     cell.reason = str(summary.get("reason", "") or "")
     if cell.status != "ok":
         return cell
-    if not (folder / "metrics.csv").exists():
+    if not files.metrics.exists():
         cell.status, cell.reason = "no metrics", "summary ok but no metrics.csv"
         return cell
-    cell.evals, cell.episodes = read_evals(folder / "metrics.csv")
+    cell.evals, cell.episodes = read_evals(files.metrics)
     if RETURN not in cell.evals:
         cell.status, cell.reason = "no evaluations", f"summary ok but metrics.csv has no {RETURN} rows"
     return cell
@@ -213,7 +216,7 @@ def find_cells(exp_dir: Path) -> list[Cell]:
     """Every cell under the experiment: each folder with a cell.json, and each ``seed-<n>`` folder (one
     without cell.json is listed, as never started). Sorted by path."""
     exp_dir = Path(exp_dir)
-    folders = {p.parent for p in exp_dir.rglob("cell.json")}
+    folders = {p.parent for p in exp_dir.rglob(RunDir(".").cell.name)}
     folders |= {p for p in exp_dir.rglob("seed-*") if p.is_dir()}
     folders = {f for f in folders if "analysis" not in f.relative_to(exp_dir).parts}
     return [load_cell(exp_dir, f) for f in sorted(folders)]

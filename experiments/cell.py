@@ -9,7 +9,7 @@ Both executors start cells this way, so a cell behaves the same on a laptop and 
   - the cell's config is the spec's for it; a folder made from a different config (the spec
     changed) is refused, never mixed;
   - a finished cell (summary ``ok`` at its budget) is not run again; an unfinished one resumes from
-    its checkpoints (learner, r_ψ, 𝓓: see README "When something fails");
+    its checkpoints (learner, r_ψ, 𝓓: see docs/operations.md "When something fails");
   - its own Zenoh router on a free port; runs that use labels reach the experiment's shared labeler
     through it (``zenoh.router_connect``, the endpoint the labeler wrote to ``labeler.endpoint``);
     when that file names another endpoint (the labeler job restarted on another node or port), the
@@ -35,6 +35,7 @@ import yaml
 
 from common.config import dump_config
 from common.durable import write_atomic
+from common.run_dir import RunDir
 from experiments.spec import Cell, Spec, SpecError, config_hash, load_spec
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -82,7 +83,7 @@ def state(spec: Spec, cell: Cell, exp_dir: Path) -> str:
         return "running"
     summary = _summary(folder)
     if summary is None:
-        return "interrupted" if (folder / "metrics.csv").exists() else "new"
+        return "interrupted" if RunDir(folder).metrics.exists() else "new"
     if summary.get("status") == "ok" and summary.get("env_steps", 0) >= summary.get("budget", 1):
         return "done"
     return summary.get("status", "failed")
@@ -133,7 +134,7 @@ def run_cell(exp_dir: Path, cell_path: str, labeler_wait_s: float) -> int:
     if spec.shares_labeler(cell):
         wait_for_endpoint(endpoint_file, labeler_wait_s)
     shared = _read_endpoint(endpoint_file) if spec.shares_labeler(cell) else None
-    info_path = folder / "cell.json"
+    info_path = RunDir(folder).cell
     while True:
         code, moved = _attempt(spec, cell, scale, folder, info_path, shared, endpoint_file)
         if moved is None:
@@ -170,7 +171,7 @@ def _attempt(spec: Spec, cell: Cell, scale: float, folder: Path, info_path: Path
                  "profile": spec.profile, "config_hash": digest, "shared_labeler": shared is not None,
                  "attempts": [*info.get("attempts", []), attempt]})
     write_atomic(info_path, json.dumps(info, indent=2))
-    cfg_path = folder / "cell.yaml"          # the cell's whole config; the launcher copies it to config.yaml
+    cfg_path = RunDir(folder).cell_config          # the cell's whole config; the launcher copies it to config.yaml
     dump_config(cfg, cfg_path)
     cmd = [sys.executable, "-m", "services.up", "--profile", spec.profile, "--config", str(cfg_path)]
     proc = subprocess.Popen(cmd, cwd=ROOT, env=dict(os.environ, PYTHONUNBUFFERED="1"), preexec_fn=die_with_parent)
@@ -213,7 +214,7 @@ def _read_endpoint(path: Path) -> tuple[str, int] | None:
 
 def _summary(folder: Path) -> dict | None:
     try:
-        return json.loads((folder / "summary.json").read_text())
+        return json.loads(RunDir(folder).summary.read_text())
     except (OSError, ValueError):
         return None
 

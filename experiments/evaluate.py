@@ -21,22 +21,23 @@ import torch
 
 from common.algo.sac_nets import Actor
 from common.config import ConfigError, load_config
-from common.cores.evaluator import EVAL_SEED_OFFSET, FINAL_POLICY, evaluate
+from common.cores.evaluator import EVAL_SEED_OFFSET, evaluate
 from common.durable import UnreadableFile, read_checked
 from common.envs import TaskEnv
+from common.run_dir import RunDir
 
 
 def policy_state(run_dir: Path, which: str) -> tuple[dict, str]:
     """The policy's state dict from ``run_dir``'s checkpoints, and what it is (for the report)."""
     load = lambda p: torch.load(p, map_location="cpu", weights_only=False)    # noqa: E731
     if which == "final":
-        path = run_dir / "checkpoints" / FINAL_POLICY
+        path = RunDir(run_dir).final_policy
         if not path.exists():
             raise FileNotFoundError(f"{path}: no evaluation at the budget was saved (an unfinished run, or one "
                                     f"from before this file existed): --checkpoint learner takes the learner's")
         state = read_checked(path, load, "the final evaluation's policy")
         return state["policy"], f"the policy evaluated at {state['env_steps']} env steps (v{state['version']})"
-    path = run_dir / "checkpoints" / "learner.pt"
+    path = RunDir(run_dir).learner_checkpoint
     if not path.exists():
         raise FileNotFoundError(f"{path}: the learner saved no checkpoint in this run")
     state = read_checked(path, load, "the learner's checkpoint")
@@ -50,11 +51,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--checkpoint", choices=("final", "learner"), default="final")
     ap.add_argument("--video", action="store_true", help="also write episode 0's video into the run's folder")
     a = ap.parse_args(argv)
-    if not (a.run / "config.yaml").exists():
+    if not RunDir(a.run).config.exists():
         print(f"error: {a.run} has no config.yaml: not a run's folder (runs/<RUN>/)", file=sys.stderr)
         return 2
     try:
-        cfg = load_config("paper", [a.run / "config.yaml"])
+        cfg = load_config("paper", [RunDir(a.run).config])
         state, what = policy_state(a.run, a.checkpoint)
     except (ConfigError, FileNotFoundError, UnreadableFile) as e:
         print(f"error: {e}", file=sys.stderr)

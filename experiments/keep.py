@@ -19,7 +19,10 @@ import shutil
 import sys
 from pathlib import Path
 
-CELL_FILES = ("cell.json", "summary.json", "metrics.csv", "config.yaml")
+from common.run_dir import RunDir
+
+_F = RunDir(".")          # the names only
+CELL_FILES = tuple(p.name for p in (_F.cell, _F.summary, _F.metrics, _F.config))
 FINISHED = ("ok", "failed")
 EXPERIMENT_FILES = ("spec.yaml", "experiment.yaml")
 
@@ -28,24 +31,24 @@ def keep(experiment: Path, results: Path) -> list[Path]:
     """Copy every finished cell's small files; the cells copied (relative to the experiment folder)."""
     experiment, out = Path(experiment), Path(results) / Path(experiment).name
     copied = []
-    for summary in sorted(experiment.rglob("summary.json")):
+    for summary in sorted(experiment.rglob(_F.summary.name)):
         cell = summary.parent
         try:
             finished = json.loads(summary.read_text()).get("status") in FINISHED
         except (OSError, ValueError):
             finished = False
-        if not finished or not (cell / "cell.json").exists():
+        if not finished or not RunDir(cell).cell.exists():
             continue
         rel = cell.relative_to(experiment)
         dest = out / rel
-        if (dest / "summary.json").exists() and (dest / "summary.json").read_bytes() == summary.read_bytes():
+        if RunDir(dest).summary.exists() and RunDir(dest).summary.read_bytes() == summary.read_bytes():
             continue
         dest.mkdir(parents=True, exist_ok=True)
         for name in CELL_FILES:
             if (cell / name).exists():
                 shutil.copy2(cell / name, dest / name)
         # this machine's paths of the run folder, as the repository-relative runs/<experiment>/<cell>
-        for name in ("config.yaml", "summary.json", "cell.json"):
+        for name in (_F.config.name, _F.summary.name, _F.cell.name):
             f = dest / name
             if f.exists():
                 text = f.read_text().replace(str(cell.resolve()), f"runs/{experiment.name}/{rel}")

@@ -23,6 +23,8 @@ from pathlib import Path
 
 import matplotlib
 
+from common.run_dir import RunDir
+
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
@@ -280,7 +282,7 @@ def phi_quality_rows(agg: Aggregate) -> pd.DataFrame:
     on the images seen, the held-out flat-step share. Empty for runs without a trainer."""
     rows = []
     for c in agg.used:
-        m = pd.read_csv(c.path / "metrics.csv")
+        m = pd.read_csv(RunDir(c.path).metrics)
         m = m[m.source == "potential_trainer"]
         ceiling = m[m.metric == PHI_CEILING].value
         wide = (m[m.metric.isin(list(PHI_METRICS))].pivot_table(index="env_step", columns="metric", values="value",

@@ -37,6 +37,7 @@ from pathlib import Path
 
 import yaml
 
+from common.run_dir import RunDir
 from experiments.cell import ROOT, die_with_parent, state
 from experiments.spec import Cell, Spec, SpecError, load_spec, scaled
 
@@ -65,7 +66,7 @@ def prepare(spec: Spec, runs_dir: Path, scale: float, executor: str) -> Path:
 
 def _cell_progress(exp_dir: Path, cell: Cell) -> tuple[int, float | None]:
     """(env steps, last eval success rate) from the tail of the cell's metrics.csv."""
-    path = exp_dir / cell.path / "metrics.csv"
+    path = RunDir(exp_dir / cell.path).metrics
     steps, success = 0, None
     try:
         with open(path, "rb") as f:

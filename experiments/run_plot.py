@@ -23,6 +23,8 @@ from pathlib import Path
 
 import matplotlib
 
+from common.run_dir import RunDir
+
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import pandas as pd  # noqa: E402
@@ -59,7 +61,7 @@ class NoMetrics(Exception):
 
 
 def load(run_dir: Path) -> pd.DataFrame:
-    path = run_dir / "metrics.csv"
+    path = RunDir(run_dir).metrics
     if not path.exists():
         raise NoMetrics(f"{run_dir} has no metrics.csv: not a run's folder (runs/<RUN>/, written by make up)")
     rows = pd.read_csv(path)
@@ -100,7 +102,7 @@ def plot_run(run_dir: Path) -> tuple[Path, Path]:
             ax.text(0.5, 0.5, "no such metrics in this run", ha="center", va="center", transform=ax.transAxes,
                     color="gray")
     fig.suptitle(f"run {run_dir.name}")
-    png, csv = run_dir / "plot.png", run_dir / "plot.csv"
+    png, csv = RunDir(run_dir).plot_png, RunDir(run_dir).plot_csv
     fig.savefig(png, dpi=110)
     plt.close(fig)
     rows.to_csv(csv, index=False)
@@ -112,7 +114,7 @@ def what_exists(runs_dir: Path) -> tuple[list[str], list[str]]:
     folders = sorted(p for p in runs_dir.iterdir() if p.is_dir() and not p.name.startswith(".")) \
         if runs_dir.is_dir() else []
     return ([p.name for p in folders if (p / "experiment.yaml").exists() or (p / "spec.yaml").exists()],
-            [p.name for p in folders if (p / "metrics.csv").exists()])
+            [p.name for p in folders if RunDir(p).metrics.exists()])
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -127,7 +129,7 @@ def main(argv: list[str] | None = None) -> int:
               f"  experiments in {a.runs_dir}/: {', '.join(experiments) or '(none)'}\n"
               f"  runs in {a.runs_dir}/: {', '.join(runs) or '(none)'}", file=sys.stderr)
         return 2
-    if a.experiment is not None and (a.experiment / "metrics.csv").exists() \
+    if a.experiment is not None and RunDir(a.experiment).metrics.exists() \
             and not (a.experiment / "experiment.yaml").exists():
         print(f"{a.experiment} is one run (make up), not an experiment: its page", file=sys.stderr)
         a.run = a.experiment

@@ -19,20 +19,21 @@ from pathlib import Path
 import numpy as np
 
 from common.labeling.oracle import NO_PREFERENCE, pair_truth
+from common.run_dir import RunDir
 from experiments.label_study import LABEL_NAMES, draw_pairs
 
 ROOT = Path(__file__).resolve().parent.parent
 
 
 def rounds(run_dir: Path) -> list[Path]:
-    return sorted((run_dir / "preferences").glob("round-*.npz"))
+    return sorted(RunDir(run_dir).preferences.glob("round-*.npz"))
 
 
 def same_state_tol(run_dir: Path) -> float:
     """The run's labeler.same_state_tol (its config.yaml), so the verdicts here are labels/truth_agreement's."""
     from common.config import load_config
 
-    path = run_dir / "config.yaml"
+    path = RunDir(run_dir).config
     if not path.exists():
         raise SystemExit(f"error: {run_dir} has no config.yaml: the verdicts need the run's labeler.same_state_tol")
     return load_config("paper", [path]).labeler.same_state_tol

@@ -15,6 +15,8 @@ import signal
 import time
 from pathlib import Path
 
+from common.run_dir import RunDir
+
 
 def _cmdline(pid: int) -> list[bytes]:
     return Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
@@ -46,7 +48,7 @@ def _listed(pids_file: Path) -> list[tuple[str, int]]:
 def targets(root: Path, runs_dir: Path, run: str | None) -> list[tuple[str, str, int]]:
     """(run, service, pid) of every live process to stop, launchers first."""
     found: dict[int, tuple[str, str, int]] = {}
-    files = [runs_dir / run / "pids"] if run else sorted(runs_dir.glob("*/pids"))
+    files = [RunDir(runs_dir / run).pids] if run else sorted(runs_dir.glob(f"*/{RunDir('.').pids.name}"))
     for f in files:
         if f.exists():
             for name, pid in _listed(f):

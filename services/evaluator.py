@@ -18,7 +18,7 @@ import torch
 from common.algo.sac_nets import Actor
 from common.bus.transport import Bus
 from common.config import Config
-from common.cores.evaluator import EVAL_SEED_OFFSET, FINAL_POLICY, EvalSchedule, eval_steps, evaluate
+from common.cores.evaluator import EVAL_SEED_OFFSET, EvalSchedule, eval_steps, evaluate
 from common.cores.video import record_video
 from common.durable import save_atomic
 from common.envs import TaskEnv
@@ -67,7 +67,7 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
         final = w.env_steps >= cfg.run.steps
         if final:              # the final snapshot, for `make eval` (the learner may train on after it)
             save_atomic({"policy": pi.state_dict(), "env_steps": w.env_steps, "version": w.version,
-                         "result": result}, cfg.run_dir() / "checkpoints" / FINAL_POLICY)
+                         "result": result}, cfg.files.final_policy)
         for values in episodes:                # one row per episode in metrics.csv, at the snapshot's step
             bus.metrics(w.env_steps, values, block=True, with_rejected=False)
         result["eval/policy_version"] = float(w.meta.get("policy_version", w.version))
@@ -79,7 +79,7 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
                  w.meta.get("updates", "?"), result["eval/return_discounted"], result["eval/success_rate"])
         if video_due(cfg.eval, w.env_steps, final):    # after the figures: the launcher waits on those, not this
             try:
-                path, frames, _ = record_video(cfg, pi, cfg.run_dir() / "videos" / f"eval-{w.env_steps:08d}")
+                path, frames, _ = record_video(cfg, pi, cfg.files.videos / f"eval-{w.env_steps:08d}")
                 log.info("video of evaluation episode 0 at %d env steps: %s (%d frames)", w.env_steps, path, frames)
             except Exception as e:  # noqa: BLE001 — a video is a view of the run: its failure is logged, not fatal
                 log.error("no video at %d env steps: %s: %s", w.env_steps, type(e).__name__, e)

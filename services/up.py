@@ -36,13 +36,14 @@ import yaml
 
 from common.bus import credentials
 from common.bus.transport import Bus, endpoint_free
-from common.config import Config, RunSettings, dump_config, resolve_profile, router_mismatch
+from common.config import Config, RunSettings, dump_config, profile_reason, resolve_profile, router_mismatch
 from common.data.replay import remove_store, store_problem, store_settings
 from common.durable import disk_problem, free_bytes, write_atomic
 from common.protocol import keys
 from common.protocol.acl import ROLES
 from common.protocol.messages import Control, Credit, MessageRejected, Metrics, RunInfo
 from common.protocol.provenance import Pins, metrics_on_its_key
+from common.run_dir import RunDir
 from common.runtime import (
     EXIT_CONFIG,
     EXIT_CRASH,
@@ -116,7 +117,7 @@ class Recorder:
     so no file I/O runs on Zenoh's thread."""
 
     def __init__(self, run_dir: Path):
-        self.path = run_dir / "metrics.csv"
+        self.path = RunDir(run_dir).metrics
         new = not self.path.exists() or self.path.stat().st_size == 0     # never rows without the header
         self._file = open(self.path, "a", newline="")
         self._csv = csv.writer(self._file)
@@ -124,7 +125,7 @@ class Recorder:
             self._csv.writerow(["wall_time", "env_step", "source", "metric", "value"])
         from torch.utils.tensorboard import SummaryWriter
 
-        self._tb = SummaryWriter(str(run_dir / "tensorboard"))
+        self._tb = SummaryWriter(str(RunDir(run_dir).tensorboard))
         self.latest: dict[tuple[str, str], float] = {}
         self._by_incarnation: dict[tuple[str, str, str], float] = {}   # PER_INCARNATION counters, every process's
         self.steps: dict[tuple[str, str], int] = {}     # (source, metric) -> the highest env step reported
@@ -276,16 +277,16 @@ class MetricsGate:
 def _children(cfg: Config, cfg_path: Path, run_dir: Path) -> list[Child]:
     base = [sys.executable, "-m"]
     conf = ["--profile", "paper", "--config", str(cfg_path)]
-    logs = run_dir / "logs"
-    kids = [Child("router", base + ["services.router", *conf, "--owner", cfg.run.name], logs / "router.log")]
+    files = RunDir(run_dir)
+    kids = [Child("router", base + ["services.router", *conf, "--owner", cfg.run.name], files.log("router"))]
     if cfg.uses_labels:   # sparse and dense learn no r_ψ: no labeler, no trainer
         if not cfg.labeler.external:   # external: a shared labeler (`make labeler`) already answers
-            kids.append(Child("labeler", base + ["services.labeler", *conf], logs / "labeler.log"))
+            kids.append(Child("labeler", base + ["services.labeler", *conf], files.log("labeler")))
         kids.append(Child("potential_trainer", base + ["services.potential_trainer", *conf],
-                          logs / "potential_trainer.log"))
-    kids += [Child("learner", base + ["services.learner", *conf], logs / "learner.log"),
-             Child("evaluator", base + ["services.evaluator", *conf], logs / "evaluator.log")]
-    kids += [Child(f"actor-{i}", base + ["services.actor", *conf, "--index", str(i)], logs / f"actor-{i}.log")
+                          files.log("potential_trainer")))
+    kids += [Child("learner", base + ["services.learner", *conf], files.log("learner")),
+             Child("evaluator", base + ["services.evaluator", *conf], files.log("evaluator"))]
+    kids += [Child(f"actor-{i}", base + ["services.actor", *conf, "--index", str(i)], files.log(f"actor-{i}"))
              for i in range(cfg.actors.count)]
     return kids
 
@@ -341,7 +342,7 @@ def _router_holder(runs_dir: Path, endpoint: str) -> str | None:
         try:
             launcher = int(pids.read_text().split()[1])
             os.kill(launcher, 0)
-            listen = yaml.safe_load((pids.parent / "config.yaml").read_text())["zenoh"]["router_listen"]
+            listen = yaml.safe_load(RunDir(pids.parent).config.read_text())["zenoh"]["router_listen"]
         except (OSError, ValueError, IndexError, KeyError, TypeError, yaml.YAMLError):
             continue
         if endpoint in listen:
@@ -458,11 +459,12 @@ def main(argv: list[str] | None = None) -> int:
     if cfg.run.name == "default":
         cfg.run.name = f"{cfg.env.task}-s{cfg.run.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
     run_dir = cfg.run_dir()
+    print(("# " if args.dry_run else "") + profile_reason(args.profile), flush=True)
     for w in cfg.warnings():
         print(f"warning: {w}", file=sys.stderr)
     if args.dry_run:
         print(yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False), end="")
-        kids = _children(cfg, run_dir / "config.yaml", run_dir)
+        kids = _children(cfg, RunDir(run_dir).config, run_dir)
         if not cfg.zenoh.start_router:
             kids = kids[1:]
         print("# services that would start:")
@@ -579,7 +581,7 @@ class Launcher:
     def __init__(self, cfg: Config, run_dir: Path, profile: str = "paper"):
         self.cfg, self.run_dir, self.profile = cfg, run_dir, profile
         run_dir.mkdir(parents=True, exist_ok=True)
-        self.cfg_path = run_dir / "config.yaml"
+        self.cfg_path = RunDir(run_dir).config
         dump_config(cfg, self.cfg_path)
         self.env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"), PYTHONUNBUFFERED="1")
         self.kids = _children(cfg, self.cfg_path, run_dir)
@@ -688,7 +690,7 @@ class Launcher:
         if self.router is not None:
             _shutdown([self.router], grace_s=5.0, hurry=self.hurry)
         attempt("closing metrics.csv and TensorBoard", rec.close, rec.path)
-        (run_dir / "pids").unlink(missing_ok=True)
+        RunDir(run_dir).pids.unlink(missing_ok=True)
         if summary["status"] == "failed" and outcome.child is not None:
             print(f"\n--- last lines of {outcome.child.log_path}:\n" + "\n".join(outcome.child.tail()), flush=True)
         summary["replay"] = attempt("finishing the replay", lambda: self._finish_replay(summary["status"]))
@@ -696,12 +698,12 @@ class Launcher:
             summary["problems"] += problems
             if summary["status"] == "ok":
                 summary["status"], summary["reason"] = "failed", "; ".join(problems)
-        path = write_summary(summary, run_dir / "summary.json")
+        path = write_summary(summary, RunDir(run_dir).summary)
         print(_format_summary(summary), flush=True)
         if summary["status"] == "ok" and cfg.run.steps < PAPER_STEPS:
             print(f"  note: {cfg.run.steps} env steps is a demonstration budget; the paper trains {PAPER_STEPS:,} "
                   f"(profile paper), and little or no success is expected this short", flush=True)
-        if path != run_dir / "summary.json":
+        if path != RunDir(run_dir).summary:
             print(f"summary.json could not be written in {run_dir}: written to {path}", file=sys.stderr, flush=True)
         if summary["status"] == "failed" and disk:
             return EXIT_DISK
@@ -728,7 +730,7 @@ class Launcher:
         progress.now()
         shown_lost, reached = None, None
         shown = (time.monotonic(), self.env_steps)     # the last progress line's time and env steps
-        resuming = (self.run_dir / "checkpoints" / "learner.pt").exists()   # said once the learner reports
+        resuming = RunDir(self.run_dir).learner_checkpoint.exists()   # said once the learner reports
         while True:
             if self.env_steps >= cfg.run.steps:
                 reached = time.monotonic() if reached is None else reached
@@ -804,7 +806,7 @@ class Launcher:
         """`<service> <pid>` per line (the launcher first): for `make down`, and for anyone who
         wants to stop one service by hand."""
         lines = [f"launcher {os.getpid()}\n"] + [f"{k.name} {k.proc.pid}\n" for k in self.kids if k.proc]
-        (self.run_dir / "pids").write_text("".join(lines))
+        RunDir(self.run_dir).pids.write_text("".join(lines))
 
     def _summary(self, rec: Recorder, bus: Bus, wall: float, status: str, reason: str) -> dict:
         cfg, env_steps = self.cfg, self.env_steps

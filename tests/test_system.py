@@ -51,6 +51,15 @@ def test_run_reached_budget_and_wrote_its_folder(smoke_run):
     assert list((run_dir / "tensorboard").glob("events.out.tfevents.*"))
     assert (run_dir / "checkpoints" / "learner.pt").exists() and (run_dir / "checkpoints" / "potential.pt").exists()
     assert "env steps" in stdout and "labels" in stdout          # progress was shown
+    # every file and folder the run left is one RunDir names (one owner of the run folder's names)
+    from common.run_dir import RunDir
+
+    files = RunDir(run_dir)
+    named = {getattr(files, k).name for k, v in vars(RunDir).items() if isinstance(v, property)
+             and getattr(files, k).parent == run_dir}
+    assert {p.name for p in run_dir.iterdir()} <= named, sorted({p.name for p in run_dir.iterdir()} - named)
+    assert files.learner_checkpoint.exists() and files.potential_checkpoint.exists() and files.final_policy.exists()
+    assert files.log("learner").exists() and list(files.preferences.glob("round-*.npz"))
 
 
 def test_at_least_two_potential_versions_and_labels_persisted(smoke_run):
@@ -215,7 +224,7 @@ WORKED_EXAMPLE = ["env.entry_point=examples.point_reach:PointReachEnv", "env.epi
 
 @pytest.mark.parametrize("name, task_args", [
     ("fetch", ["env.task=fetch-push-v4", "env.goal=Push the black block to the goal on the table."]),
-    ("example", WORKED_EXAMPLE),                  # README "Bring your own task": examples/point_reach.py
+    ("example", WORKED_EXAMPLE),                  # docs/tasks.md "Bring your own task": examples/point_reach.py
 ])
 def test_new_family_runs_a_smoke_make_up_with_the_oracle(tmp_path, name, task_args):
     """A Fetch task and the worked example of a user's own env: a smoke-sized run, every service, the

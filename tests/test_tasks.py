@@ -187,7 +187,7 @@ def test_expert_check_on_tasks_outside_the_papers_four(env_name):
     assert task_spec(f"metaworld-{env_name}").truth_rule == row["rule"]
 
 
-# Every Meta-World v3 task outside the paper's four whose stored expert check failed, and why (README
+# Every Meta-World v3 task outside the paper's four whose stored expert check failed, and why (docs/tasks.md,
 # "Naming a task"): listed here so that none is dropped silently, and so that a change of the check's
 # outcome shows. `make tasks-check` measures them again.
 CHECK_FAILURES = {
@@ -233,7 +233,7 @@ def test_a_degenerate_reported_distance_is_passed_over_by_the_check():
 
 def test_stored_table_rows_are_consistent():
     table = oracle_check_table()
-    assert table, "common/envs/metaworld_oracle_check.json: make tasks-check writes it"
+    assert table, "common/envs/metaworld_oracle_check.json: make tasks-check ARGS=--update-table writes it"
     for name, row in table.items():
         assert name.endswith("-v3") and name[:-3] in METAWORLD_V3
         if "error" in row:
@@ -448,3 +448,22 @@ def test_fetch_episode_structure_truth_and_hidden_goal_marker():
     with TaskEnv("fetch-reach-v4", image_size=16, seed=0, render=False) as reach:
         _, _, truth = reach.reset(seed=0)
         assert truth["grip_to_obj"] == 0.0 and reach.spec.episode_steps == 50     # the gripper IS the goal's
+
+
+def test_the_expert_check_writes_outside_the_package_unless_asked(tmp_path, monkeypatch, capsys):
+    """make tasks-check measures into runs/tasks-check/ (a copy of the stored table with its rows measured
+    again); only --update-table writes the stored table in the package."""
+    import json
+
+    from common.envs import catalog
+
+    stored = open(catalog.ORACLE_CHECK_TABLE, "rb").read()
+    monkeypatch.setattr(catalog, "check_task", lambda name, episodes: {"rule": "mw-distance", "passed": True,
+                                                                         "rules": {}, "measured": "here"})
+    out = tmp_path / "check.json"
+    assert catalog.main(["--check", "reach-v3", "--out", str(out)]) == 0
+    table = json.loads(out.read_text())
+    assert table["tasks"]["reach-v3"]["measured"] == "here"
+    assert len(table["tasks"]) == len(json.loads(stored)["tasks"])        # the other rows are the stored ones
+    assert open(catalog.ORACLE_CHECK_TABLE, "rb").read() == stored       # the package is untouched
+    assert str(out) in capsys.readouterr().out

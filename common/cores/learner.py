@@ -110,7 +110,7 @@ class LearnerCore:
         self._sampled_restored = float("nan")         # share of the last batch from before the restart
         self._relabel_state: tuple[int, dict] | None = None   # the potential being relabelled in: version, weights
         self.relabel_started = 0.0
-        self.ckpt: Path = cfg.run_dir() / "checkpoints" / "learner.pt"
+        self.ckpt: Path = cfg.files.learner_checkpoint
         self.next_checkpoint = cfg.run.checkpoint_every_steps
         if cfg.method.potential_scale == "truth":    # pbrs-truth: Φ = λ·p(truth), fixed (version 1), no r_ψ
             if len(cfg.potential.truth_scale) != 2:

@@ -53,9 +53,8 @@ class TrainerCore:
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=p.lr)   # one Adam over every member
         self.reservoir = Reservoir(p.reservoir_size, (size, size, 3), cfg.run.seed + 17)
         self.rng = np.random.default_rng(cfg.run.seed + 29)
-        run_dir = cfg.run_dir()
-        self.dataset = PreferenceDataset(run_dir / "preferences")
-        self.ckpt = run_dir / "checkpoints" / "potential.pt"
+        self.dataset = PreferenceDataset(cfg.files.preferences)
+        self.ckpt = cfg.files.potential_checkpoint
         self.version = 0
         self.weights: Weights | None = None
         self.env_steps = 0              # the run's clock: env steps the learner has taken (its Credit)

@@ -39,7 +39,7 @@ def _potential(cfg):
         return ("truth", lambda frame, truth: float(phi(np.asarray([[truth["obj_to_goal"], truth["grip_to_obj"]]]))[0]))
     if not cfg.uses_labels:
         return None
-    ckpt = cfg.run_dir() / "checkpoints" / "potential.pt"
+    ckpt = cfg.files.potential_checkpoint
     if not ckpt.exists():
         return None
     from common.cores.learner import potential_from_state

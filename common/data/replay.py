@@ -134,7 +134,7 @@ def store_settings(cfg) -> dict:
     disk = s.replay_storage == "disk"
     return {"capacity": s.replay_capacity, "obs_dim": observation_dim(task, cfg.env.observation),
             "act_dim": action_dim(task), "image_shape": (size, size, 3),
-            "folder": cfg.run_dir() / "replay" if disk else None,
+            "folder": cfg.files.replay if disk else None,
             "slack": max(1024, 4 * cfg.actors.chunk_steps) if disk else 0}
 
 

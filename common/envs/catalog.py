@@ -2,8 +2,13 @@
 
     python -m common.envs.catalog                 # (make tasks) every task: family, goal text, oracle check
     python -m common.envs.catalog --check         # (make tasks-check) the expert check of every Meta-World
-                                           # v3 task outside the paper's four; writes the stored table
+                                                  # v3 task outside the paper's four, into runs/tasks-check/
     python -m common.envs.catalog --check reach-v3 push-v3      # ... of these only (the table's other rows stay)
+    python -m common.envs.catalog --check reach-v3 --update-table   # a maintainer: into the stored table
+
+The check writes a copy of the stored table with its rows measured again (``--out``, by default
+``runs/tasks-check/metaworld_oracle_check.json``), never into the installed package unless asked:
+``--update-table`` writes the stored table itself (common/envs/metaworld_oracle_check.json), to commit.
 
 Naming: the paper's seven by name (``button-press`` … ``top-burner``); any Meta-World v3 task as
 ``metaworld-<name>-v3`` (``metaworld-button-press-v3`` is the paper's ``button-press``); the
@@ -138,6 +143,12 @@ def check_task(env_name: str, *, episodes: int = 2, max_steps: int = 500, seed: 
     return row
 
 
+def oracle_check_table_file() -> dict[str, Any]:
+    """The stored table as its file holds it (``how`` and ``tasks``)."""
+    with open(ORACLE_CHECK_TABLE) as f:
+        return json.load(f)
+
+
 def write_table(rows: dict[str, dict[str, Any]], path: str = ORACLE_CHECK_TABLE) -> None:
     try:
         with open(path) as f:
@@ -191,43 +202,6 @@ def listing() -> list[tuple[str, str, str, str]]:
     return out
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m common.envs.catalog", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--check", nargs="*", metavar="NAME-v3",
-                    help="run the expert check (all Meta-World v3 tasks outside the paper's four, or these)")
-    ap.add_argument("--episodes", type=int, default=2)
-    args = ap.parse_args(argv)
-    if args.check is None:
-        rows = listing()
-        width = max(len(r[0]) for r in rows)
-        print(f"{'task':{width}}  {'family':9}  {'oracle rule: expert check':54}  goal")
-        rows = sorted(rows, key=lambda r: ("metaworld", "kitchen", "fetch", "user").index(r[1]) if r[0] not in TASKS else -1)
-        for task, family, goal, check in rows:
-            print(f"{task:{width}}  {family:9}  {check:54}  {goal}")
-        print(f"\n{len(rows)} tasks. A task outside the paper's table needs env.goal=\"<the goal in one sentence>\". "
-              f"Expert check: make tasks-check ({os.path.relpath(ORACLE_CHECK_TABLE)}; default rule "
-              f"{GENERIC_METAWORLD_RULE} where none is stored).")
-        return 0
-    paper_mw = {spec.env_name for spec in TASKS.values() if spec.family == "metaworld"}
-    names = args.check or [f"{b}-v3" for b in METAWORLD_V3 if f"{b}-v3" not in paper_mw]
-    for name in names:
-        if not name.endswith("-v3") or name[:-3] not in METAWORLD_V3:
-            print(f"not a Meta-World v3 task: {name!r}", file=sys.stderr)
-            return 2
-    for name in names:
-        row = check_task(name, episodes=args.episodes)
-        write_table({name: row})          # row by row: an interrupted sweep keeps what it measured
-        best = row.get("rules", {}).get(row["rule"], {})
-        print(f"{name:28} {str(row['rule']):12} passed={row['passed']!s:5} "
-              f"agreement={best.get('object_agreement')} pairs={best.get('object_pairs')} "
-              f"expert={row.get('expert_successes')} {row.get('error', '')} {row.get('seconds', '')}s", flush=True)
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
-
-
 # ----------------------------------------------------------------------------- the launcher's check
 
 
@@ -259,3 +233,49 @@ def check_user_task(cfg) -> str | None:
             f"{'env.truth=' + spec.user.truth if spec.user.truth else 'none (no oracle)'}, success "
             f"{'env.success=' + spec.user.success if spec.user.success else 'from info'}; checked "
             f"({CHECK_STEPS} steps: obj_to_goal {step.truth['obj_to_goal']:.3g}, success {step.success})")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m common.envs.catalog", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--check", nargs="*", metavar="NAME-v3",
+                    help="run the expert check (all Meta-World v3 tasks outside the paper's four, or these)")
+    ap.add_argument("--episodes", type=int, default=2)
+    ap.add_argument("--out", default=os.path.join("runs", "tasks-check", os.path.basename(ORACLE_CHECK_TABLE)),
+                    help="where the checked table goes (default: %(default)s; it starts as a copy of the stored one)")
+    ap.add_argument("--update-table", action="store_true", help="write the stored table in the package instead")
+    args = ap.parse_args(argv)
+    if args.check is None:
+        rows = listing()
+        width = max(len(r[0]) for r in rows)
+        print(f"{'task':{width}}  {'family':9}  {'oracle rule: expert check':54}  goal")
+        rows = sorted(rows, key=lambda r: ("metaworld", "kitchen", "fetch", "user").index(r[1]) if r[0] not in TASKS else -1)
+        for task, family, goal, check in rows:
+            print(f"{task:{width}}  {family:9}  {check:54}  {goal}")
+        print(f"\n{len(rows)} tasks. A task outside the paper's table needs env.goal=\"<the goal in one sentence>\". "
+              f"Expert check: make tasks-check ({os.path.relpath(ORACLE_CHECK_TABLE)}; default rule "
+              f"{GENERIC_METAWORLD_RULE} where none is stored).")
+        return 0
+    paper_mw = {spec.env_name for spec in TASKS.values() if spec.family == "metaworld"}
+    names = args.check or [f"{b}-v3" for b in METAWORLD_V3 if f"{b}-v3" not in paper_mw]
+    for name in names:
+        if not name.endswith("-v3") or name[:-3] not in METAWORLD_V3:
+            print(f"not a Meta-World v3 task: {name!r}", file=sys.stderr)
+            return 2
+    out = ORACLE_CHECK_TABLE if args.update_table else args.out
+    if not args.update_table:
+        os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
+        if not os.path.exists(out):
+            write_atomic(out, json.dumps(oracle_check_table_file(), indent=1) + "\n")
+    print(f"expert check of {len(names)} task(s) → {out}", flush=True)
+    for name in names:
+        row = check_task(name, episodes=args.episodes)
+        write_table({name: row}, out)     # row by row: an interrupted sweep keeps what it measured
+        best = row.get("rules", {}).get(row["rule"], {})
+        print(f"{name:28} {str(row['rule']):12} passed={row['passed']!s:5} "
+              f"agreement={best.get('object_agreement')} pairs={best.get('object_pairs')} "
+              f"expert={row.get('expert_successes')} {row.get('error', '')} {row.get('seconds', '')}s", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

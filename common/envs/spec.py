@@ -215,7 +215,7 @@ def naming_help() -> str:
             f"{METAWORLD_PREFIX}<name>-v3 (e.g. {METAWORLD_PREFIX}reach-v3, with env.goal=\"<the goal "
             f"in one sentence>\"); a Gymnasium-Robotics Fetch task as {FETCH_PREFIX}<name>-v4 "
             f"({', '.join(FETCH)}; with env.goal); or your own Gymnasium env: env.task={USER_TASK} with "
-            f"env.id=<registered id> or env.entry_point=module:Class, env.goal and hooks (README, "
+            f"env.id=<registered id> or env.entry_point=module:Class, env.goal and hooks (docs/tasks.md, "
             f"\"Bring your own task\"); `make tasks` lists them all")
 
 

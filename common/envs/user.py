@@ -1,4 +1,4 @@
-"""A user's own Gymnasium environment as a task ("Bring your own task" in the README).
+"""A user's own Gymnasium environment as a task ("Bring your own task" in docs/tasks.md).
 
     make up ARGS='env.task=user env.entry_point=examples.point_reach:PointReachEnv env.episode_steps=100
                   env.goal="Move the blue ball onto the green pad." env.success=examples.point_reach:success
