@@ -41,14 +41,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from common.config import LabelerSettings, load_config  # noqa: E402
 from common.labeling.backend import PairBatch  # noqa: E402
 from common.labeling.vlm.openai_backend import OpenAIBackend  # noqa: E402
+from common.runtime import free_port  # noqa: E402
 
 
 @contextlib.contextmanager
 def stub_server_process():
     """The stub chat-completions server in its own process (so its work does not share our GIL)."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = free_port()
     proc = subprocess.Popen([sys.executable, "-m", "testing.stub_server", "--port", str(port)],
                             cwd=Path(__file__).resolve().parent.parent, stdout=subprocess.DEVNULL)
     try:
@@ -157,9 +156,7 @@ def bench_service(n_queries: int, size: int) -> None:
     from common.protocol.messages import LabelReply, LabelRequest
     from services import labeler
 
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     zs = ZenohSettings(connect=[endpoint], router_listen=[endpoint])
     router = zenoh.open(zenoh_config(zs, mode="router", listen=[endpoint]))

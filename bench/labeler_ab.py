@@ -92,19 +92,16 @@ def side(args: argparse.Namespace) -> float:
 
 
 def service(args, frames, LabelerSettings, PairBatch) -> float:
-    import socket
-
     import zenoh
 
     from common.bus.transport import Bus, zenoh_config
     from common.config import ZenohSettings, load_config
     from common.protocol import keys
     from common.protocol.messages import LabelReply, LabelRequest
+    from common.runtime import free_port
     from services import labeler
 
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        endpoint = f"tcp/127.0.0.1:{s.getsockname()[1]}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     zs = ZenohSettings(connect=[endpoint], router_listen=[endpoint])
     router = zenoh.open(zenoh_config(zs, mode="router", listen=[endpoint]))
     with tempfile.TemporaryDirectory() as tmp:

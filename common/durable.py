@@ -39,10 +39,13 @@ def fsync_dir(folder: Path) -> None:
         os.close(fd)
 
 
-def write_atomic(path: str | Path, data: bytes | str | Callable[[IO[bytes]], None], mode: int | None = None) -> None:
+def write_atomic(path: str | Path, data: bytes | str | Callable[[IO[bytes]], None], mode: int | None = None,
+                 durable: bool = True) -> None:
     """Replace ``path`` with ``data`` (bytes, text, or a function that writes to a binary file) durably:
     a reader sees the old file or the new one, and after a crash the disk holds one of them whole.
-    ``mode``: the new file's permission bits from its creation on (e.g. 0o600 for a secret)."""
+    ``mode``: the new file's permission bits from its creation on (e.g. 0o600 for a secret).
+    ``durable=False``: the same replace without the fsyncs (a reader still sees one file whole; a power
+    cut may lose the new one) — for files rewritten often whose loss only costs time."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp")
@@ -56,7 +59,8 @@ def write_atomic(path: str | Path, data: bytes | str | Callable[[IO[bytes]], Non
             else:
                 f.write(data.encode() if isinstance(data, str) else data)
             f.flush()
-            os.fsync(f.fileno())
+            if durable:
+                os.fsync(f.fileno())
         os.replace(tmp, path)
     except OSError as e:
         tmp.unlink(missing_ok=True)             # a full disk keeps no partial temporary file
@@ -66,7 +70,8 @@ def write_atomic(path: str | Path, data: bytes | str | Callable[[IO[bytes]], Non
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
-    fsync_dir(path.parent)
+    if durable:
+        fsync_dir(path.parent)
 
 
 def save_atomic(obj: object, path: Path) -> None:

@@ -20,6 +20,7 @@ import logging
 import os
 import queue
 import signal
+import socket
 import sys
 import threading
 import time
@@ -60,6 +61,14 @@ class InjectedFault(RuntimeError):
 
 
 @functools.cache
+def free_port(host: str = "127.0.0.1") -> int:
+    """A TCP port free on ``host`` now (the OS picks it; "" is every interface). Another process may take it
+    before the caller binds it: callers that start a server on it say which port was busy when it fails."""
+    with socket.socket() as s:
+        s.bind((host, 0))
+        return s.getsockname()[1]
+
+
 def _faults() -> tuple[list[str], ...]:
     """PBRS_FAULT parsed once (fault_point runs in every service loop, the actor's once per env step)."""
     return tuple(item.split(":") for item in os.environ.get("PBRS_FAULT", "").split(",") if item)

@@ -36,6 +36,7 @@ import yaml
 from common.config import dump_config
 from common.durable import write_atomic
 from common.run_dir import RunDir
+from common.runtime import free_port
 from experiments.spec import Cell, Spec, SpecError, config_hash, load_spec
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -66,12 +67,6 @@ def experiment_spec(exp_dir: Path) -> tuple[Spec, float]:
 def run_name(spec: Spec, cell: Cell) -> str:
     """The run's Zenoh namespace: unique within everything that shares a router or a labeler."""
     return ".".join([spec.name, *cell.path.parts]).replace("/", ".")
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def state(spec: Spec, cell: Cell, exp_dir: Path) -> str:

@@ -368,7 +368,8 @@ def _paper(task: str, key: str) -> float:
 
 # ----------------------------------------------------------------------------- the command
 def start_labeler(cfg: Config, profile: str, overrides: list[str], log_path: Path) -> subprocess.Popen:
-    from experiments.cell import die_with_parent, free_port
+    from common.runtime import free_port
+    from experiments.cell import die_with_parent
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     cfg.zenoh.connect = [endpoint]

@@ -102,7 +102,7 @@ class LocalExecutor:
         self.queue.extend(cells)
 
     def _start_labeler(self) -> None:
-        from experiments.cell import free_port
+        from common.runtime import free_port
 
         endpoint_file = self.exp_dir / "labeler.endpoint"
         endpoint_file.unlink(missing_ok=True)

@@ -1,6 +1,5 @@
 import csv
 import os
-import socket
 import time
 from pathlib import Path
 
@@ -110,10 +109,7 @@ def raw_client(endpoint: str, user: str | None = None, password: str | None = No
     return zenoh.open(conf)
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from common.runtime import free_port  # noqa: E402 — one helper; the tests import it from here too
 
 
 def wait_for(pred, timeout: float = 5.0, every: float = 0.02) -> bool:

@@ -80,6 +80,8 @@ from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import NamedTuple
 
+from common.runtime import free_port
+
 PARTITION = "debug"
 _DEB_PACKAGES = ("slurm-wlm", "munge")
 
@@ -148,12 +150,6 @@ def _munge_works(socket_path: str | None) -> bool:
 
 # ----------------------------------------------------------------------------------------------
 # the cluster
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("", 0))
-        return s.getsockname()[1]
 
 
 def _hardware() -> dict[str, str]:
@@ -420,7 +416,7 @@ def single_node_slurm(workdir: Path, gpus: int = 0, cred_expire: int = 10, timeo
     with contextlib.ExitStack() as stack:
         munge_socket, munged = (None, None) if _munge_works(None) else _start_munged(workdir, stack)
         node = _short_hostname()
-        conf = _write_conf(workdir, node, _free_port(), _free_port(), munge_socket, gpus, cred_expire)
+        conf = _write_conf(workdir, node, free_port(""), free_port(""), munge_socket, gpus, cred_expire)
         env = {**os.environ, "SLURM_CONF": str(conf)}
         cluster = SlurmCluster(workdir=workdir, conf=conf, env=env, node=node, gpus=gpus)
         if munged is not None:

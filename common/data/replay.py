@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import heapq
 import logging
-import os
 import pickle
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -41,7 +40,7 @@ from typing import NamedTuple
 import numpy as np
 
 from common.algo.pbrs import shaped_reward
-from common.durable import fsync_dir, read_checked, write_atomic
+from common.durable import read_checked, write_atomic
 
 log = logging.getLogger("replay")
 
@@ -558,15 +557,8 @@ class ReplayBuffer:
                 "pool_gen": self._pool_gen, "pool_rows": len(self._pool), "pool_eids": eids, "pool_refs": refs,
                 "pool_phi": self._pool_phi[refs], "rng": self._rng.bit_generator.state, "extra": extra,
                 "durable": durable, "boot": boot_id()}
-        tmp = self.folder / (META + ".tmp")
-        with open(tmp, "wb") as f:
-            pickle.dump(meta, f, protocol=pickle.HIGHEST_PROTOCOL)
-            if durable:
-                f.flush()
-                os.fsync(f.fileno())
-        tmp.replace(self.folder / META)
-        if durable:                           # the rename itself, too
-            fsync_dir(self.folder)
+        write_atomic(self.folder / META, lambda f: pickle.dump(meta, f, protocol=pickle.HIGHEST_PROTOCOL),
+                     durable=durable)
         for p in self._freed:
             heapq.heappush(self._free, p)
         self._freed.clear()
