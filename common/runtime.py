@@ -69,6 +69,22 @@ def free_port(host: str = "127.0.0.1") -> int:
         return s.getsockname()[1]
 
 
+def endpoint_free(endpoint: str) -> bool:
+    """True unless a TCP/UDP endpoint like ``tcp/127.0.0.1:7447`` is already bound on this host."""
+    proto, _, addr = endpoint.partition("/")
+    host, _, port = addr.rpartition(":")
+    if proto not in ("tcp", "udp") or not port.isdigit():
+        return True
+    with socket.socket() as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind((host.strip("[]") or "127.0.0.1", int(port)))
+            return True
+        except OSError:
+            return False
+
+
+
 def _faults() -> tuple[list[str], ...]:
     """PBRS_FAULT parsed once (fault_point runs in every service loop, the actor's once per env step)."""
     return tuple(item.split(":") for item in os.environ.get("PBRS_FAULT", "").split(",") if item)

@@ -384,7 +384,7 @@ def start_labeler(cfg: Config, profile: str, overrides: list[str], log_path: Pat
 
 def _listening(proc: subprocess.Popen, endpoint: str, timeout_s: float) -> bool:
     """Until the labeler's router listens (True), or the labeler ends or the time is up (False)."""
-    from common.bus.transport import endpoint_free
+    from common.runtime import endpoint_free
 
     deadline = time.monotonic() + timeout_s
     while proc.poll() is None and time.monotonic() < deadline:

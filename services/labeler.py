@@ -27,7 +27,7 @@ import threading
 import time
 from pathlib import Path
 
-from common.bus.transport import Bus, Responder, endpoint_free
+from common.bus.transport import Bus, Responder
 from common.config import Config
 from common.cores.labeler import LabelerCore
 from common.durable import write_atomic
@@ -36,7 +36,7 @@ from common.labeling.vlm.base import BackendUnavailable
 from common.labeling.vlm.prompts import TemplateError
 from common.protocol import keys
 from common.protocol.messages import LabelRequest, Metrics
-from common.runtime import EXIT_CONFIG, Every, fault_point, service_main
+from common.runtime import EXIT_CONFIG, Every, endpoint_free, fault_point, service_main
 
 log = logging.getLogger("labeler")
 MAX_PENDING = 1024     # label queries waiting for the backend (each up to M image pairs)

@@ -170,7 +170,7 @@ def test_a_missing_or_readable_credentials_file_is_named(tmp_path, creds):
         zenoh_config(ZenohSettings(credentials=str(partial)), mode="router")
     problems = credentials.missing(partial, ["launcher", "actor"], router=True)
     assert len(problems) == 3 and all(n in " ".join(problems) for n in ("launcher.json", "actor.json", "dictionary.txt"))
-    from services.up import preflight
+    from common.cores.launcher import preflight
 
     cfg = load_config("smoke", overrides=[f"zenoh.credentials={partial}"])
     assert any("potential_trainer.json" in p for p in preflight(cfg))

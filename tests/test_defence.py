@@ -10,6 +10,7 @@ import pytest
 
 from common.bus.transport import Bus, LatestWeights
 from common.config import load_config
+from common.cores.launcher import BudgetClock, MetricsGate, Recorder
 from common.cores.learner import LearnerCore
 from common.cores.potential import TrainerCore
 from common.envs import task_spec
@@ -26,7 +27,7 @@ from common.protocol.messages import (
     encode,
 )
 from common.protocol.provenance import Pins, chunk_on_its_key, chunk_problem
-from services.up import BudgetClock, Launcher, MetricsGate, Recorder
+from services.up import Launcher
 from tests.conftest import wait_for
 
 # Waits on Zenoh and timeouts more than it computes: `make test-fast` runs these modules on a worker of their
@@ -366,7 +367,7 @@ def test_pins_follow_one_incarnation_per_name_until_it_leaves():
 
 
 def test_counters_in_metrics_must_be_counts_and_a_restarted_process_keeps_its_predecessors_counts(tmp_path):
-    from services.up import Recorder
+    from common.cores.launcher import Recorder
 
     gate, rec = MetricsGate(), Recorder(tmp_path)
     key = keys.metrics(RUN, "learner")

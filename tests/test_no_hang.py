@@ -154,7 +154,7 @@ def test_a_full_or_read_only_disk_is_told_from_other_errors(tmp_path):
 
 
 def test_metrics_csv_gets_its_header_even_over_an_empty_file(tmp_path):
-    from services.up import Recorder
+    from common.cores.launcher import Recorder
 
     (tmp_path / "metrics.csv").write_bytes(b"")          # what a full disk left behind
     rec = Recorder(tmp_path)

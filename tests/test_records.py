@@ -19,7 +19,7 @@ def _request(run="r", env_step=0):
 def test_one_tensorboard_tag_per_metric_and_source(tmp_path):
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-    from services.up import Recorder, evaluated_at
+    from common.cores.launcher import Recorder, evaluated_at
 
     rec = Recorder(tmp_path)
     for source, step, version in (("learner", 400, 1.0), ("potential_trainer", 400, 2.0), ("learner", 700, 2.0)):
@@ -73,7 +73,7 @@ def test_labeler_reports_each_run_at_its_latest_env_step():
 def test_code_version_is_the_commit_and_never_fails(tmp_path, monkeypatch):
     from pathlib import Path
 
-    from services.up import code_version
+    from common.cores.launcher import code_version
 
     root = Path(__file__).resolve().parent.parent
     got = code_version(root)
@@ -83,3 +83,16 @@ def test_code_version_is_the_commit_and_never_fails(tmp_path, monkeypatch):
     assert code_version(tmp_path) == "unknown"            # not a git checkout
     monkeypatch.setenv("PATH", str(tmp_path))             # no git at all
     assert code_version(root) == "unknown"
+
+
+def test_the_services_a_config_starts():
+    """services_of (the launcher core) names what the shell starts: no labeler or trainer without labels, none
+    of its own labeler with an external one, N actors."""
+    from common.config import load_config
+    from common.cores.launcher import services_of
+
+    assert services_of(load_config("smoke", overrides=["actors.count=2"])) == [
+        "router", "labeler", "potential_trainer", "learner", "evaluator", "actor-0", "actor-1"]
+    assert services_of(load_config("smoke", overrides=["run.method=sparse", "actors.count=1"])) == [
+        "router", "learner", "evaluator", "actor-0"]
+    assert "labeler" not in services_of(load_config("smoke", overrides=["labeler.external=true"]))

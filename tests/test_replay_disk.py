@@ -276,8 +276,8 @@ def test_a_store_larger_than_the_free_disk_is_refused_before_the_run_starts(tmp_
     import shutil
 
     from common.config import load_config
+    from common.cores.launcher import preflight
     from common.data.replay import store_bytes, store_settings
-    from services.up import preflight
 
     cfg = load_config("smoke", overrides=["sac.replay_storage=disk", f"run.runs_dir={tmp_path}", "run.name=big",
                                           "sac.replay_capacity=200000", "env.image_size=300"])

@@ -569,7 +569,7 @@ def test_matmul_precision_refusals(monkeypatch):
 
 def test_launcher_refuses_reduced_precision_where_the_learner_cannot_run_it(monkeypatch):
     from common.config import load_config
-    from services.up import preflight
+    from common.cores.launcher import preflight
 
     cfg = load_config("smoke", overrides=["sac.matmul_precision=reduced", "run.device=cpu"])
     assert cfg.sac.matmul_precision == "reduced"

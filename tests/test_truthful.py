@@ -206,7 +206,7 @@ def test_restarts_are_counted_by_cause(tmp_path):
 
 
 def test_check_outcome_fails_a_labelled_run_without_labels():
-    from services.up import check_outcome
+    from common.cores.launcher import check_outcome
 
     cfg = load_config("smoke")
     good = {"env_steps": 2000, "updates": 800, "policy_version": 5, "labels": 60, "potential_version": 6,

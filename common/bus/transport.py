@@ -11,7 +11,6 @@ import json
 import logging
 import os
 import queue
-import socket
 import threading
 import time
 import uuid
@@ -66,21 +65,6 @@ def zenoh_config(settings: ZenohSettings, *, mode: str | None = None, listen: li
         conf.insert_json5("listen/endpoints", json.dumps(listen))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(settings.multicast_scouting))
     return conf
-
-
-def endpoint_free(endpoint: str) -> bool:
-    """True unless a TCP/UDP endpoint like ``tcp/127.0.0.1:7447`` is already bound on this host."""
-    proto, _, addr = endpoint.partition("/")
-    host, _, port = addr.rpartition(":")
-    if proto not in ("tcp", "udp") or not port.isdigit():
-        return True
-    with socket.socket() as s:
-        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        try:
-            s.bind((host.strip("[]") or "127.0.0.1", int(port)))
-            return True
-        except OSError:
-            return False
 
 
 class Bus:

@@ -14,4 +14,7 @@ rounds — is tested in milliseconds (tests/test_cores.py). No module here impor
   labeler.LabelerCore           admission of label queries, batched answers, per-run statistics
   evaluator.eval_steps          the evaluation env steps (multiples of eval.every_steps, and the budget);
                                 ``EvalSchedule`` (each once), ``evaluate``
+  launcher                      what the launcher decides: the services a config starts, preflight, the
+                                metrics record and gate, the budget clock, the outcome check, the summary
+  video                         an evaluation episode as a video, with Φ and the reward beside it
 """
