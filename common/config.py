@@ -577,21 +577,69 @@ def resolve_profile(profile: str | None = None) -> str:
     return profile or os.environ.get("PBRS_PROFILE") or default_profile()
 
 
+def profile_path(profile: str) -> Path:
+    path = CONFIG_DIR / f"{profile}.yaml"
+    if not path.exists():
+        known = sorted(p.stem for p in CONFIG_DIR.glob("*.yaml"))
+        raise ConfigError(f"unknown profile {profile!r}; known: {', '.join(known)}")
+    return path
+
+
+def config_layers(profile: str | None = None, files: list[str | Path] = (),
+                  overrides: list[str] = ()) -> list[tuple[str, dict[str, Any]]]:
+    """What a config is built from, in order, each layer over the ones before: the profile's file, each
+    ``--config`` file, the overrides — (where it came from, its mapping)."""
+    profile = resolve_profile(profile)
+    path = profile_path(profile)
+    layers = [(f"profile {profile} ({path.relative_to(CONFIG_DIR.parent)})", read_yaml_mapping(path))]
+    layers += [(f"file {f}", read_yaml_mapping(Path(f))) for f in files]
+    for item in overrides:
+        key, value = parse_override(item)
+        tree: dict[str, Any] = {}
+        _set_path(tree, key, value)
+        layers.append((f"override {item}", tree))
+    return layers
+
+
+DERIVED = {"run.name": "derived (the task, the seed and the start time)"}
+
+
+def config_sources(cfg: Config, profile: str | None = None, files: list[str | Path] = (),
+                   overrides: list[str] = ()) -> list[tuple[str, Any, str]]:
+    """(field, value, where it came from) for every field whose value is not its default in common/config.py
+    (the paper's): the last layer that set it (``config_layers``), else "derived" — a value the config
+    derives (per method, per family, per model: ``Config``'s validator)."""
+    given: dict[str, str] = {}
+
+    def walk(node: dict[str, Any], prefix: str, where: str) -> None:
+        for k, v in node.items():
+            if isinstance(v, dict) and v and f"{prefix}{k}" not in ("env.kwargs",):
+                walk(v, f"{prefix}{k}.", where)
+            else:
+                given[f"{prefix}{k}"] = where
+
+    for where, layer in config_layers(profile, files, overrides):
+        walk(layer, "", where)
+    out = []
+    for section_name, field in type(cfg).model_fields.items():
+        section = getattr(cfg, section_name)
+        if not isinstance(section, BaseModel):
+            continue
+        for name, info in type(section).model_fields.items():
+            value = getattr(section, name)
+            default = info.get_default(call_default_factory=True)
+            if value != default:
+                key = f"{section_name}.{name}"
+                out.append((key, value, given.get(key, DERIVED.get(key, "derived (common/config.py: per method, "
+                                                                          "task family, model or another field)"))))
+    return out
+
+
 def load_config(profile: str | None = None, files: list[str | Path] = (), overrides: list[str] = ()) -> Config:
     """Build the config from profile, files and ``a.b=c`` overrides; raise ConfigError if invalid."""
     tree: dict[str, Any] = {}
-    profile = resolve_profile(profile)
-    if profile != "paper":
-        path = CONFIG_DIR / f"{profile}.yaml"
-        if not path.exists():
-            known = sorted(p.stem for p in CONFIG_DIR.glob("*.yaml"))
-            raise ConfigError(f"unknown profile {profile!r}; known: {', '.join(['paper', *known])}")
-        tree = _merge(tree, read_yaml_mapping(path))
-    for f in files:
-        tree = _merge(tree, read_yaml_mapping(Path(f)))
-    for item in overrides:
-        key, value = parse_override(item)
-        _set_path(tree, key, value)
+    for _, layer in config_layers(profile, files, overrides):
+        tree = _merge(tree, layer)
     try:
         return Config.model_validate(tree)
     except ValidationError as e:

@@ -66,7 +66,7 @@ ALIGNMENT = (
 
 
 @dataclass(eq=False)            # identity: two cells are never the same cell (and arrays don't compare)
-class Cell:
+class CellResult:
     path: Path                         # the cell folder
     rel: str                           # relative to the experiment folder
     task: str
@@ -93,18 +93,18 @@ class Cell:
 @dataclass
 class Aggregate:
     experiment: str
-    cells: list[Cell]                  # every cell found, ok or not
+    cells: list[CellResult]                  # every cell found, ok or not
     curves: pd.DataFrame
     per_seed: pd.DataFrame
     summary: pd.DataFrame
-    excluded: list[Cell]
+    excluded: list[CellResult]
     missing: list[str]                 # spec cells with no folder
     grids: dict[str, np.ndarray]       # task → grid
     alignment: str                     # ALIGNMENT filled in
     also: list[str] = field(default_factory=list)   # other experiments' folders whose cells were added
 
     @property
-    def used(self) -> list[Cell]:
+    def used(self) -> list[CellResult]:
         return [c for c in self.cells if c not in self.excluded]
 
 
@@ -181,7 +181,7 @@ def _cell_from_path(exp_dir: Path, folder: Path) -> tuple[str, str, int, dict[st
     return (parts[0] if parts else "?"), (parts[1] if len(parts) > 1 else "?"), seed, axes
 
 
-def load_cell(exp_dir: Path, folder: Path) -> Cell:
+def load_cell(exp_dir: Path, folder: Path) -> CellResult:
     """One cell folder: what it is (cell.json), whether it counts (summary.json) and its evaluations."""
     rel = str(folder.relative_to(exp_dir))
     files = RunDir(folder)
@@ -189,11 +189,11 @@ def load_cell(exp_dir: Path, folder: Path) -> Cell:
     summary = _read_json(files.summary)
     if info is None:
         task, method, seed, axes = _cell_from_path(exp_dir, folder)
-        return Cell(folder, rel, task, method, seed, axes, None, "no cell.json", "the cell was never started")
+        return CellResult(folder, rel, task, method, seed, axes, None, "no cell.json", "the cell was never started")
     cfg = _read_yaml(files.config) or _read_yaml(files.cell_config) or {}
     budget = info.get("budget", (summary or {}).get("budget", (cfg.get("run") or {}).get("steps")))
     every = (cfg.get("eval") or {}).get("every_steps")
-    cell = Cell(folder, rel, str(info.get("task")), str(info.get("method")), int(info.get("seed", -1)),
+    cell = CellResult(folder, rel, str(info.get("task")), str(info.get("method")), int(info.get("seed", -1)),
                 dict(info.get("axes") or {}), int(budget) if budget is not None else None, "missing",
                 experiment=str(info.get("experiment") or ""), eval_every=int(every) if every else None)
     if summary is None:
@@ -212,7 +212,7 @@ def load_cell(exp_dir: Path, folder: Path) -> Cell:
     return cell
 
 
-def find_cells(exp_dir: Path) -> list[Cell]:
+def find_cells(exp_dir: Path) -> list[CellResult]:
     """Every cell under the experiment: each folder with a cell.json, and each ``seed-<n>`` folder (one
     without cell.json is listed, as never started). Sorted by path."""
     exp_dir = Path(exp_dir)
@@ -349,7 +349,7 @@ def iqm_ci(scores: np.ndarray, reps: int = DEFAULT_REPS, seed: int = 0,
     return point, lo, hi
 
 
-def _final(cell: Cell, metric: str) -> tuple[float, float]:
+def _final(cell: CellResult, metric: str) -> tuple[float, float]:
     """(env step, value) of the cell's last evaluation of ``metric``: the mean of its episode rows if any."""
     steps, values = cell.evals[metric]
     step = float(steps[-1])
@@ -434,12 +434,12 @@ def method_rank(method: str) -> int:
     return METHOD_ORDER.index(method) if method in METHOD_ORDER else len(METHOD_ORDER)
 
 
-def _gap(cells: list[Cell]) -> int:
+def _gap(cells: list[CellResult]) -> int:
     gaps = [np.min(np.diff(c.evals[RETURN][0])) for c in cells if len(c.evals[RETURN][0]) > 1]
     return int(min(gaps)) if gaps else int(max(c.evals[RETURN][0][0] for c in cells))
 
 
-def _summary_row(key: tuple[str, str, str], members: list[Cell], grid: np.ndarray, curves: dict[str, np.ndarray],
+def _summary_row(key: tuple[str, str, str], members: list[CellResult], grid: np.ndarray, curves: dict[str, np.ndarray],
                  n_cells: int, n_expected: float) -> dict:
     task, method, axes = key
     row: dict[str, Any] = {"task": task, "method": method, "axes": axes, "label": group_label(method, axes),

@@ -111,7 +111,7 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
             drain(credit, core.acked)
             if not core.blocked or bus.should_stop():
                 return time.monotonic() - t0
-            for stream, s in core.resend_due():
+            for stream, s in core.resend_overdue():
                 log.info("%s: chunk %d of %s not acknowledged after %.0fs, sending again", actor_id, s, stream,
                          a.resend_after_s)
             time.sleep(0.002)

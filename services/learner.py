@@ -83,7 +83,7 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
             if reporting.due():
                 report(info, (core.sac.updates - updates_report) / reporting.elapsed_s)
                 updates_report = core.sac.updates
-            if core.checkpoint_due():
+            if core.claim_checkpoint():
                 core.checkpoint()
     finally:
         report(info, float("nan"))   # final figures, so the summary sees the last updates

@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import fcntl
 import hashlib
+import json
 import logging
 import os
 import signal
@@ -31,7 +32,7 @@ import yaml
 
 from common.bus import credentials
 from common.bus.transport import Bus
-from common.config import Config, dump_config, profile_reason, resolve_profile
+from common.config import Config, config_sources, dump_config, profile_reason, resolve_profile
 from common.cores.launcher import (
     PAPER_STEPS,
     BudgetClock,
@@ -116,10 +117,11 @@ class Child:
             return []
 
 
-def _children(cfg: Config, cfg_path: Path, run_dir: Path) -> list[Child]:
-    """A process per service of ``services_of(cfg)``, each reading the run's whole config from ``cfg_path``."""
+def _children(cfg: Config, cfg_path: Path, run_dir: Path, profile: str) -> list[Child]:
+    """A process per service of ``services_of(cfg)``, each reading the run's whole config from ``cfg_path``
+    (which sets every field; ``--profile`` names the run's profile, as ``ps`` shows it)."""
     base = [sys.executable, "-m"]
-    conf = ["--profile", "paper", "--config", str(cfg_path)]
+    conf = ["--profile", profile, "--config", str(cfg_path)]
     files = RunDir(run_dir)
     kids = []
     for name in services_of(cfg):
@@ -194,7 +196,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"warning: {w}", file=sys.stderr)
     if args.dry_run:
         print(yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False), end="")
-        kids = _children(cfg, RunDir(run_dir).config, run_dir)
+        print("# beyond the paper's values (common/config.py's defaults), and where each came from:")
+        for key, value, where in config_sources(cfg, args.profile, args.config, args.overrides):
+            print(f"#   {key} = {json.dumps(value, default=str)}   ← {where}")
+        kids = _children(cfg, RunDir(run_dir).config, run_dir, resolve_profile(args.profile))
         if not cfg.zenoh.start_router:
             kids = kids[1:]
         print("# services that would start:")
@@ -286,7 +291,7 @@ class Launcher:
         self.cfg_path = RunDir(run_dir).config
         dump_config(cfg, self.cfg_path)
         self.env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"), PYTHONUNBUFFERED="1")
-        self.kids = _children(cfg, self.cfg_path, run_dir)
+        self.kids = _children(cfg, self.cfg_path, run_dir, profile)
         self.router: Child | None = self.kids[0] if cfg.zenoh.start_router else None
         self.kids = self.kids if cfg.zenoh.start_router else self.kids[1:]
         self.budget = BudgetClock(cfg.run.steps, cfg.actors.chunk_steps, cfg.actors.max_unacked_chunks,

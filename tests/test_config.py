@@ -76,3 +76,23 @@ def test_vlm_defaults_follow_the_task_family_as_in_the_paper():
     assert oracle.model == "Qwen/Qwen3-VL-8B-Instruct" and oracle.temperature == 0.7   # untouched
     cfg = load_config("paper", overrides=["labeler.backend=openai", "labeler.base_url=http://vlm:8000/v1", "labeler.model=my-vlm"])
     assert any("no sampling defaults known" in w for w in cfg.warnings())
+
+
+def test_every_profile_is_a_file_and_dry_run_says_where_each_value_came_from(tmp_path):
+    """paper is a file like cpu and smoke; config_sources names, for every value beyond common/config.py's
+    defaults, the layer that set it (the profile file, a --config file, an override) or that it was derived."""
+    from common.config import CONFIG_DIR, config_sources
+
+    assert (CONFIG_DIR / "paper.yaml").exists()
+    assert load_config("paper").model_dump() == load_config("paper", overrides=[]).model_dump()
+    extra = tmp_path / "extra.yaml"
+    extra.write_text("sac:\n  batch_size: 128\n")
+    cfg = load_config("cpu", [extra], ["run.steps=9000", "env.task=microwave"])
+    where = {k: w for k, _, w in config_sources(cfg, "cpu", [extra], ["run.steps=9000", "env.task=microwave"])}
+    assert where["run.steps"] == "override run.steps=9000"
+    assert where["env.image_size"].startswith("profile cpu")
+    assert where["sac.batch_size"] == f"file {extra}"                 # the file over the profile's 256
+    assert where["potential.model"].startswith("derived")              # Franka Kitchen: ResNet-18
+    assert "sac.gamma" not in where                                    # the paper's value: not listed
+    assert config_sources(load_config("paper"), "paper") == [] or all(
+        w.startswith("derived") for _, _, w in config_sources(load_config("paper"), "paper"))

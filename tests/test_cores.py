@@ -107,10 +107,10 @@ def test_resend_after_a_lost_ack_is_byte_for_byte():
     assert len(sent) == 2 and w.due_for_resend() == []
     clock.t = cfg.actors.resend_after_s + 0.1          # no Credit came: both are stale
     w.acked(0)                                         # ... but chunk 0's arrives now
-    assert w.resend_due() == [1] and sent[2] == sent[1] and w.resent == 1
+    assert w.resend_overdue() == [1] and sent[2] == sent[1] and w.resent == 1
     assert w.due_for_resend() == []                    # re-sent just now: not due again yet
     clock.t += cfg.actors.resend_after_s + 0.1
-    assert w.resend_due() == [1]
+    assert w.resend_overdue() == [1]
 
 
 # ----------------------------------------------------------------------------- learner core

@@ -123,7 +123,7 @@ def test_an_empty_or_corrupt_checkpoint_is_named_never_an_eoferror(tmp_path):
 
 
 def test_a_truncated_label_round_is_named_when_the_trainer_resumes(tmp_path):
-    from common.data.replay import PreferenceDataset
+    from common.data.preferences import PreferenceDataset
 
     d = PreferenceDataset(tmp_path)
     img = np.zeros((2, 8, 8, 3), np.uint8)

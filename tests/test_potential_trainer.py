@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from common.data.replay import PreferenceDataset, Reservoir
+from common.data.preferences import PreferenceDataset, Reservoir
 
 
 def test_reservoir_is_uniform_over_everything_seen():

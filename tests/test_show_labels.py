@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from common.config import dump_config, load_config
-from common.data.replay import PreferenceDataset
+from common.data.preferences import PreferenceDataset
 from experiments.show_labels import main, sheet
 
 

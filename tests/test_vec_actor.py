@@ -164,7 +164,7 @@ def test_credit_bounded_lag_and_resends_are_per_stream():
     core.acked({s0: 1})                                              # the learner trained on stream 0's
     assert not writers[0].blocked and writers[1].blocked and core.blocked   # lockstep: stream 1 holds all back
     now[0] = 6.0
-    assert core.resend_due() == [(s1, 0), (s1, 1)] and core.resent == 2
+    assert core.resend_overdue() == [(s1, 0), (s1, 1)] and core.resent == 2
     assert sent[4:] == [sent[1], sent[3]]                            # stream 1's, byte for byte
     core.acked({s1: 0, "actor-9/other": 5})                          # another actor's stream: not ours
     assert not core.blocked and list(writers[1].outbox) == [1]

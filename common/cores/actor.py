@@ -122,7 +122,7 @@ class ChunkWriter:
         now = self._clock() if now is None else now
         return [s for s, (_, sent) in self.outbox.items() if now - sent > self.resend_after_s]
 
-    def resend_due(self, now: float | None = None) -> list[int]:
+    def resend_overdue(self, now: float | None = None) -> list[int]:
         """Send again every chunk unacknowledged for ``resend_after_s``; their seqs."""
         now = self._clock() if now is None else now
         due = self.due_for_resend(now)
@@ -233,9 +233,9 @@ class VecActor:
         (they step in lockstep)."""
         return any(w.blocked for w in self.writers)
 
-    def resend_due(self, now: float | None = None) -> list[tuple[str, int]]:
+    def resend_overdue(self, now: float | None = None) -> list[tuple[str, int]]:
         """Send again every chunk unacknowledged for ``resend_after_s``; (stream, seq) of each."""
-        return [(w.stream, s) for w in self.writers for s in w.resend_due(now)]
+        return [(w.stream, s) for w in self.writers for s in w.resend_overdue(now)]
 
     @property
     def resent(self) -> int:

@@ -196,7 +196,9 @@ class LearnerCore:
         save_atomic({"sac": self.sac.state_dict(), "env_steps": self.env_steps,
                      "policy_version": self.policy_version, "replay_inserted": self.buffer.inserted}, self.ckpt)
 
-    def checkpoint_due(self) -> bool:
+    def claim_checkpoint(self) -> bool:
+        """True once per run.checkpoint_every_steps env steps (and the next checkpoint moves on): the caller
+        that gets True writes the checkpoint."""
         if self.env_steps < self.next_checkpoint:
             return False
         self.next_checkpoint += self.cfg.run.checkpoint_every_steps

@@ -29,7 +29,7 @@ from common.algo.phi_quality import ACCURACY, SPEARMAN, TRUTH_IMAGES, PhiQuality
 from common.algo.preference import build_preference_model, calibrate, fit_preferences, preference_accuracy
 from common.algo.schedule import first_round, round_step
 from common.config import Config
-from common.data.replay import PreferenceDataset, Reservoir
+from common.data.preferences import PreferenceDataset, Reservoir
 from common.durable import read_checked, save_atomic
 from common.labeling.oracle import pair_truth
 from common.protocol.admission import ChunkAdmission
