@@ -60,13 +60,22 @@ class InjectedFault(RuntimeError):
     """Raised by ``fault_point`` when PBRS_FAULT names this service and place (tests only)."""
 
 
-@functools.cache
+_PORTS_GIVEN: set[int] = set()
+
+
 def free_port(host: str = "127.0.0.1") -> int:
-    """A TCP port free on ``host`` now (the OS picks it; "" is every interface). Another process may take it
+    """A TCP port free on ``host`` now (the OS picks it; "" is every interface), never one this process was
+    given before: the OS may hand a just-closed port out again, and two servers asked for in a row (Slurm's
+    controller and node daemon, a restarted labeler) must not collide. Another process may still take it
     before the caller binds it: callers that start a server on it say which port was busy when it fails."""
-    with socket.socket() as s:
-        s.bind((host, 0))
-        return s.getsockname()[1]
+    for _ in range(100):
+        with socket.socket() as s:
+            s.bind((host, 0))
+            port = s.getsockname()[1]
+        if port not in _PORTS_GIVEN:
+            _PORTS_GIVEN.add(port)
+            return port
+    raise OSError(f"no new free port on {host or 'every interface'} in 100 tries")
 
 
 def endpoint_free(endpoint: str) -> bool:
@@ -85,6 +94,7 @@ def endpoint_free(endpoint: str) -> bool:
 
 
 
+@functools.cache
 def _faults() -> tuple[list[str], ...]:
     """PBRS_FAULT parsed once (fault_point runs in every service loop, the actor's once per env step)."""
     return tuple(item.split(":") for item in os.environ.get("PBRS_FAULT", "").split(",") if item)

@@ -95,7 +95,6 @@ class LocalExecutor:
         self.running: dict[Cell, subprocess.Popen] = {}
         self.labeler: subprocess.Popen | None = None
         self.labeler_restarts = 0
-        self.labeler_endpoint: str | None = None
 
     def start(self, cells: list[Cell]) -> None:
         if any(self.spec.shares_labeler(c) for c in cells) and (self.labeler is None or self.labeler.poll() is not None):
@@ -107,10 +106,7 @@ class LocalExecutor:
 
         endpoint_file = self.exp_dir / "labeler.endpoint"
         endpoint_file.unlink(missing_ok=True)
-        endpoint = f"tcp/127.0.0.1:{free_port()}"
-        while endpoint == self.labeler_endpoint:      # a restarted labeler takes a new port: its cells follow it there
-            endpoint = f"tcp/127.0.0.1:{free_port()}"
-        self.labeler_endpoint = endpoint
+        endpoint = f"tcp/127.0.0.1:{free_port()}"     # a restarted labeler takes a new port: its cells follow it there
         cmd = [sys.executable, "-m", "services.labeler", "--router", "--profile", self.spec.profile,
                "--endpoint-file", str(endpoint_file), f"labeler.name={self.spec.name}-labeler",
                f"zenoh.router_listen=[{endpoint}]", f"zenoh.connect=[{endpoint}]", "run.follow_launcher=false",

@@ -253,3 +253,31 @@ def test_a_labeler_silent_past_max_silence_fails_the_round_naming_its_last_error
     assert load_config("smoke").labeler.max_silence_s == 300.0                  # oracle: max(300, 4 × 30 s)
     vlm = load_config("smoke", overrides=["labeler.backend=openai", "labeler.base_url=http://gpu:8000/v1"])
     assert vlm.labeler.max_silence_s == 3600.0                                  # 4 × 900 s
+
+
+def test_free_port_never_hands_out_the_same_port_twice(monkeypatch):
+    """The OS may give a just-closed port again; two servers asked for in a row (Slurm's controller and node
+    daemon) collided once. free_port remembers what it gave."""
+    import socket as socket_mod
+
+    from common import runtime
+
+    assert len({runtime.free_port() for _ in range(5)}) == 5          # real calls: five servers, five ports
+    ports = iter([40001, 40001, 40001, 40002])
+
+    class Fake:
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *a):
+            return False
+
+        def bind(self, addr):
+            self.port = next(ports)
+
+        def getsockname(self):
+            return ("127.0.0.1", self.port)
+
+    monkeypatch.setattr(runtime, "_PORTS_GIVEN", set())
+    monkeypatch.setattr(socket_mod, "socket", lambda *a, **k: Fake())
+    assert runtime.free_port() == 40001 and runtime.free_port() == 40002
