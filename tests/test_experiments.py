@@ -77,10 +77,27 @@ def test_every_shipped_spec_loads():
 
 
 # ----------------------------------------------------------------------------- local executor
+_STARTED: list[subprocess.Popen] = []
+
+
+@pytest.fixture(autouse=True)
+def _no_runner_outlives_its_test():
+    """A test that fails or times out (pytest-timeout) must not leave its runner going: once one ran on for
+    minutes after its test, with its cells, against the next tests' cores. Its cells and labeler end with it."""
+    yield
+    while _STARTED:
+        proc = _STARTED.pop()
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(30)
+
+
 def _runner(runs, *extra, spec=TINY):
-    return subprocess.Popen([sys.executable, "-m", "experiments.run", str(spec), "--runs-dir", str(runs),
+    proc = subprocess.Popen([sys.executable, "-m", "experiments.run", str(spec), "--runs-dir", str(runs),
                              "--every", "5", *extra], cwd=ROOT, env=ENV, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True)
+    _STARTED.append(proc)
+    return proc
 
 
 def _attempts(folder):
