@@ -37,8 +37,13 @@ from common.algo.phi_quality import (
     HELDOUT_SEED_OFFSET,
     MEDIAN_ABS_F,
     SATURATED,
+    SPEARMAN_APPROACH,
+    SPEARMAN_OBJECT,
+    TRUTH_AGREEMENT,
+    TRUTH_SPEARMAN,
     PhiQuality,
     preference_scores,
+    truth_agreement,
 )
 from common.algo.preference import build_preference_model, calibrate, fit_preferences, preference_accuracy
 from common.algo.schedule import round_step
@@ -125,10 +130,25 @@ class StateRenderer:
         self.env.close()
 
 
+POOL = 256      # exploration frames r_ψ is scored on in distribution (against the truth potential)
+
+
 def replay_rounds(cfg: Config, ex: Exploration, render: StateRenderer, heldout: list[PhiQuality], seed: int,
                   log=print) -> list[dict[str, float]]:
-    """The trainer's rounds over ``ex`` with ``cfg.potential``'s regimen; one row of figures per round."""
+    """The trainer's rounds over ``ex`` with ``cfg.potential``'s regimen; one row of figures per round.
+
+    Beside the held-out expert's figures, r_ψ is scored in distribution: on ``POOL`` frames drawn once from
+    the whole exploration, its pair agreement with the oracle's rule and its ρ with the truth potential p(s)
+    (``explore_agreement``, ``explore_rho``; the live trainer's ``labels/…`` on 𝓘). High there and low on the
+    expert says r_ψ learned the labelled frames' order and it does not carry over to states exploration never
+    reached; low on both says r_ψ does not learn the order at all."""
+    from common.envs import measure_truth_scale
+
     p = cfg.potential
+    scale = p.truth_scale or measure_truth_scale(cfg.task_spec())
+    pool = np.sort(np.random.default_rng(seed + 31).choice(len(ex.truth), size=min(POOL, len(ex.truth)),
+                                                            replace=False))
+    pool_images = render(ex, pool)
     torch.manual_seed(seed)
     model = build_preference_model(cfg.env.image_size, p.kernels, p.channels, p.strides, p.model, p.head, p.ensemble,
                                    p.standardize)
@@ -148,7 +168,9 @@ def replay_rounds(cfg: Config, ex: Exploration, render: StateRenderer, heldout: 
         y = np.array([preference(truth_mapping(ex.truth[i]), truth_mapping(ex.truth[j]), same_state_tol=tol)
                       for i, j in zip(a, b)], np.int8)
         im0, im1 = render(ex, a), render(ex, b)
-        row = {"seed": seed, "round": version + 1, "env_step": at, "labels": (version + 1) * m}
+        row = {"seed": seed, "round": version + 1, "env_step": at, "labels": (version + 1) * m,
+               # the share of this round's pairs the object decides (it moved between the two frames)
+               "object_decided_share": float(np.mean(np.abs(ex.truth[a, 0] - ex.truth[b, 0]) > tol))}
         keep = y >= 0
         if version > 0 and keep.any():      # on the round's new pairs, before training on them
             s0 = torch.from_numpy(preference_scores(model, im0[keep]))
@@ -166,7 +188,15 @@ def replay_rounds(cfg: Config, ex: Exploration, render: StateRenderer, heldout: 
             calibrate(model, render(ex, np.random.default_rng(seed + version).integers(0, at, size=256)))
         row["train_s"] = time.perf_counter() - t0
         row.update({k.split("/", 1)[1]: v for k, v in stats.items()})
-        scored = [q.metrics(preference_scores(model, q.images)) for q in heldout]
+        heldout_scores = [preference_scores(model, q.images) for q in heldout]
+        scored = [q.metrics(sc) for q, sc in zip(heldout, heldout_scores)]
+        for name, key in (("rho_approach", SPEARMAN_APPROACH), ("rho_object", SPEARMAN_OBJECT)):
+            vals = [met[key] for met in scored if np.isfinite(met[key])]
+            row[name] = float(np.mean(vals)) if vals else float("nan")
+        inside = truth_agreement(preference_scores(model, pool_images), ex.truth[pool], same_state_tol=tol,
+                                 scale=scale, seed=seed)
+        row["explore_agreement"] = inside.get(TRUTH_AGREEMENT, float("nan"))
+        row["explore_rho"] = inside.get(TRUTH_SPEARMAN, float("nan"))
         for name, key in (("rho", "potential/progress_spearman"), ("heldout_accuracy", "potential/heldout_accuracy"),
                           ("median_abs_f", MEDIAN_ABS_F), ("saturated_share", SATURATED),
                           ("flat_step_share", FLAT_STEPS)):
@@ -178,7 +208,9 @@ def replay_rounds(cfg: Config, ex: Exploration, render: StateRenderer, heldout: 
             f"(ceiling {row['rho_ceiling']:.2f}), held-out acc {row['heldout_accuracy']:.3f}, new-pairs acc "
             f"{row.get('new_pairs_accuracy', float('nan')):.3f}, train acc {row.get('train_accuracy', float('nan')):.3f}, "
             f"epochs {row.get('epochs', float('nan')):.0f}, |f| {row['median_abs_f']:.2f}, flat "
-            f"{row['flat_step_share']:.2f}, {row['train_s']:.1f}s")
+            f"{row['flat_step_share']:.2f}; approach ρ {row['rho_approach']:+.2f}, object ρ {row['rho_object']:+.2f}; "
+            f"in exploration: agreement {row['explore_agreement']:.3f}, ρ(p) {row['explore_rho']:+.3f}; "
+            f"object-decided {row['object_decided_share']:.2f}, {row['train_s']:.1f}s")
     return rows
 
 

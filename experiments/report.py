@@ -272,7 +272,8 @@ def text_table(agg: Aggregate) -> str:
 
 
 PHI_METRICS = {"potential/progress_spearman": "rho", "potential/truth_spearman": "truth_spearman",
-               "potential/heldout_flat_step_share": "flat_step_share"}
+               "potential/heldout_flat_step_share": "flat_step_share",
+               "potential/progress_spearman_approach": "rho_approach", "potential/progress_spearman_object": "rho_object"}
 PHI_CEILING = "potential/progress_spearman_ceiling"
 
 

@@ -42,6 +42,8 @@ PANELS = (
                          ("evaluator", "eval/success_rate", "success rate"))),
     Panel("Φ quality (held-out expert)", (
         ("potential_trainer", "potential/progress_spearman", "ρ(Φ, expert progress)"),
+        ("potential_trainer", "potential/progress_spearman_approach", "ρ before the object moves"),
+        ("potential_trainer", "potential/progress_spearman_object", "ρ once the object moves"),
         ("potential_trainer", "potential/progress_spearman_ceiling", "the labelling rule's ceiling"),
         ("potential_trainer", "potential/truth_spearman", "ρ(r_ψ, truth potential)")), "Spearman ρ"),
     Panel("labels", (("potential_trainer", "labels/truth_agreement", "agreement with the truth"),

@@ -262,6 +262,11 @@ def test_inverted_labels_show_in_the_trainers_own_truth_agreement(tmp_path):
     core.count_truth_agreement(request, LabelReply(request_id="q", labels=[-1] * m, backend="x"))
     core.count_truth_agreement(request, LabelReply(request_id="q", labels=inverted, backend="x", parsed=[False] * m))
     assert core.truth_decisive == 2 * m
+    # every pair's object distance differs (0.1 … 0.8 against its reverse): the object decides all of them
+    assert core.report()["labels/object_decided_share"] == 1.0
+    still = request.model_copy(update={"truth1": np.column_stack([truth0[:, 0], np.full(m, 0.2)]).astype(np.float32)})
+    core.count_truth_agreement(still, LabelReply(request_id="q", labels=[0] * m, backend="oracle"))
+    assert core.report()["labels/object_decided_share"] == pytest.approx(4 * m / (5 * m))
 
 
 # ------------------------------------------------------------------ forged Metrics and a Credit with env_steps=1e9

@@ -12,6 +12,8 @@ from common.algo.phi_quality import (
     ACCURACY,
     MAX_IMAGES,
     SPEARMAN,
+    SPEARMAN_APPROACH,
+    SPEARMAN_OBJECT,
     PhiQuality,
     average_ranks,
     heldout_accuracy,
@@ -77,6 +79,22 @@ def test_the_ceiling_is_the_rules_own_progress_rho():
     assert PhiQuality(np.zeros((5, 8, 8, 3), np.uint8), range(5), backoff).ceiling == pytest.approx(0.9)
     # pairs of one state (within the tolerance) are neither a win nor a loss
     np.testing.assert_array_equal(truth_wins(_truths([0.2, 0.2], [0.1, 0.1])), [0, 0])
+
+
+def test_phi_quality_splits_rho_where_the_object_starts_to_move():
+    # approach: the gripper nears the handle (object still); then the object moves to its goal
+    truths = _truths([0.5, 0.5, 0.5, 0.5, 0.4, 0.3, 0.2, 0.1], [0.4, 0.3, 0.2, 0.1, 0.1, 0.1, 0.1, 0.1])
+    q = PhiQuality(np.zeros((8, 8, 8, 3), np.uint8), range(8), truths)
+    np.testing.assert_array_equal(q.moved, [False] * 4 + [True] * 4)
+    # an r_ψ that learned "the gripper where the handle was": right on the approach, backwards after
+    scores = np.array([1, 2, 3, 4, 3.5, 3, 2.5, 2], float)
+    m = q.metrics(scores)
+    assert m[SPEARMAN_APPROACH] == pytest.approx(1.0) and m[SPEARMAN_OBJECT] == pytest.approx(-1.0)
+    assert -1 < m["potential/progress_spearman"] < 1
+    # a trajectory whose object never moves has no object phase to score
+    still = PhiQuality(np.zeros((4, 8, 8, 3), np.uint8), range(4), _truths([0.5] * 4, [0.4, 0.3, 0.2, 0.1]))
+    m = still.metrics(np.arange(4.0))
+    assert m[SPEARMAN_APPROACH] == pytest.approx(1.0) and np.isnan(m[SPEARMAN_OBJECT])
 
 
 def test_heldout_accuracy_of_hand_made_models():

@@ -58,6 +58,11 @@ log = logging.getLogger("phi_quality")
 SPEARMAN = "potential/progress_spearman"
 ACCURACY = "potential/heldout_accuracy"
 CEILING = "potential/progress_spearman_ceiling"
+# ρ over the held-out frames before the object moves (the approach, where the gripper decides the rule) and over
+# those after (the object's progress decides): r_ψ may order the one and not the other — what exploration reached
+SPEARMAN_APPROACH = "potential/progress_spearman_approach"
+SPEARMAN_OBJECT = "potential/progress_spearman_object"
+PHASE_MIN_FRAMES = 3
 MAX_IMAGES = 60
 MAX_PAIRS = 500
 TRUTH_IMAGES = 512
@@ -247,6 +252,9 @@ class PhiQuality:
             raise ValueError(f"{len(images)} images, {len(steps)} steps and {len(truths)} truths")
         self.images = np.ascontiguousarray(images)
         self.steps = np.asarray(steps, np.int64)          # progress along the trajectory
+        self.truths = list(truths)                        # each image's truth (obj_to_goal, grip_to_obj)
+        obj = np.array([float(t["obj_to_goal"]) for t in self.truths])
+        self.moved = np.abs(obj - obj[0]) > same_state_tol if len(obj) else np.zeros(0, bool)   # the object's phase
         self.i, self.j, self.y = truth_pairs(truths, same_state_tol=same_state_tol, max_pairs=max_pairs, seed=seed)
         self.ceiling = spearman(truth_wins(truths, same_state_tol=same_state_tol), self.steps)   # ρ of the rule itself
         self.trajectory: ExpertTrajectory | None = None   # how it was made, when from the expert
@@ -281,9 +289,13 @@ class PhiQuality:
 
     def metrics(self, scores: Sequence[float] | np.ndarray) -> dict[str, float]:
         """Both metrics for r_ψ's scores on the held-out images (NaN where undefined), and its saturation."""
-        return {SPEARMAN: spearman(scores, self.steps),                   # ρ(r_ψ, t) = ρ(Φ, t)
-                ACCURACY: heldout_accuracy(scores, self.i, self.j, self.y),
-                **saturation(scores, self.lam)}
+        scores = np.asarray(scores, np.float64)
+        out = {SPEARMAN: spearman(scores, self.steps),                    # ρ(r_ψ, t) = ρ(Φ, t)
+               ACCURACY: heldout_accuracy(scores, self.i, self.j, self.y),
+               **saturation(scores, self.lam)}
+        for key, keep in ((SPEARMAN_APPROACH, ~self.moved), (SPEARMAN_OBJECT, self.moved)):
+            out[key] = spearman(scores[keep], self.steps[keep]) if keep.sum() >= PHASE_MIN_FRAMES else float("nan")
+        return out
 
     def score(self, model: nn.Module | Callable[[np.ndarray], np.ndarray], device: str = "cpu") -> dict[str, float]:
         """Both metrics for a preference model r_ψ (an nn.Module, or any function images → scores)."""

@@ -71,6 +71,10 @@ class TrainerCore:
         # for them (not the labeler's own figure): among decisive labels y ∈ {0, 1} of pairs whose truth
         # has a preference (common/labeling/oracle.py ``preference``), the fraction that agrees with it
         self.truth_agree, self.truth_decisive = 0, 0
+        # labels/object_decided_share: of the pairs asked whose truth is known, the share where the object's
+        # distance differs between the two frames (the rule's first key decides: labels that teach r_ψ the
+        # object's progress, not only the gripper's). 0 for long says exploration never moved the object.
+        self.object_decided, self.truth_pairs = 0, 0
         self.stats: dict[str, float] = {}    # the latest round's figures (r_ψ's training, new-pairs accuracy)
         self.label_counts = {0: 0, 1: 0, -1: 0, "none": 0}   # "none": the answer held no label
         self.phi_quality = phi_quality     # the held-out expert trajectory r_ψ is scored on; None: not scored
@@ -182,7 +186,12 @@ class TrainerCore:
         (σ⁰, σ¹) as this trainer asked it (``truth0``, ``truth1``; a reply of ``order=both`` says its
         labels of the pairs in that order too)."""
         parsed = reply.parsed or [True] * len(reply.labels)
-        truths = pair_truth(request.truth0, request.truth1, self.cfg.labeler.same_state_tol)
+        tol = self.cfg.labeler.same_state_tol
+        truths = pair_truth(request.truth0, request.truth1, tol)
+        for t0, t1, truth in zip(request.truth0, request.truth1, truths):
+            if truth is not None:
+                self.truth_pairs += 1
+                self.object_decided += int(abs(float(t0[0]) - float(t1[0])) > tol)
         for y, ok, truth in zip(reply.labels, parsed, truths):
             if not ok or y not in (0, 1) or truth is None:     # no label, or a truth that is no distance
                 continue
@@ -247,7 +256,8 @@ class TrainerCore:
                 "labels/no_preference": float(c[-1]), "labels/no_label": float(c["none"]),
                 "potential/reservoir": float(self.reservoir.size), "potential/images_seen": float(self.reservoir.seen),
                 "potential/refused_chunks": float(self.admission.refused_total),
-                **({"labels/truth_agreement": self.truth_agree / self.truth_decisive} if self.truth_decisive else {})}
+                **({"labels/truth_agreement": self.truth_agree / self.truth_decisive} if self.truth_decisive else {}),
+                **({"labels/object_decided_share": self.object_decided / self.truth_pairs} if self.truth_pairs else {})}
 
     def version_metrics(self) -> dict[str, float]:
         """What the shell reports once per potential version, at its round's env step: r_ψ's training on
