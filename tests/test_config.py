@@ -96,3 +96,29 @@ def test_every_profile_is_a_file_and_dry_run_says_where_each_value_came_from(tmp
     assert "sac.gamma" not in where                                    # the paper's value: not listed
     assert config_sources(load_config("paper"), "paper") == [] or all(
         w.startswith("derived") for _, _, w in config_sources(load_config("paper"), "paper"))
+
+
+def _fidelity_rows():
+    """(config key, the default fidelity.md gives) for each table row that names one config key and one number."""
+    import re
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[1] / "docs" / "fidelity.md").read_text(encoding="utf-8")
+    for line in text.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) != 4:
+            continue
+        keys = re.findall(r"`([a-z_]+\.[a-z_]+)`", cells[1])
+        number = cells[2].split("(")[0].replace(",", "").strip()
+        if len(keys) == 1 and re.fullmatch(r"-?[0-9.]+(e-?[0-9]+)?", number):
+            yield keys[0], float(number)
+
+
+def test_the_fidelity_tables_state_the_paper_profiles_defaults():
+    # docs/fidelity.md's "default" column is what load_config("paper") holds, for every row it gives a number
+    cfg = load_config("paper").model_dump()
+    rows = list(_fidelity_rows())
+    assert len(rows) >= 12, rows           # the parser still reads the tables
+    wrong = [(k, v, cfg[k.split(".")[0]][k.split(".")[1]]) for k, v in rows
+             if float(cfg[k.split(".")[0]][k.split(".")[1]]) != v]
+    assert not wrong, f"docs/fidelity.md disagrees with the paper profile (key, doc, config): {wrong}"
