@@ -45,6 +45,7 @@ from common.cores.launcher import (
     labeler_summary,
     preflight,
     progress_line,
+    resume_line,
     services_of,
     write_summary,
 )
@@ -459,10 +460,10 @@ class Launcher:
                     self.restarted(k)
                     self._write_pids()
             rec.write()
-            if resuming and self.env_steps > 0:         # the resumed learner's first Credit
+            said = resume_line(rec, RunDir(self.run_dir).checkpoints, cfg.sac.replay_storage == "disk") if resuming else None
+            if said:                                   # the resumed learner's first report
                 resuming = False
-                print(f"resumed from {self.env_steps} env steps (the learner's checkpoint in "
-                      f"{self.run_dir / 'checkpoints'}; a memory replay starts empty)", flush=True)
+                print(said, flush=True)
             lost = bus.router_lost_since
             if progress.due() or (lost is not None and lost != shown_lost):     # a lost router is shown at once
                 shown_lost = lost

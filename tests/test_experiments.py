@@ -3,6 +3,7 @@ redoing finished cells, aggregated."""
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -141,6 +142,8 @@ def test_tiny_experiment_killed_and_resumed(tmp_path):
             assert "resumed from" in (f / "logs" / "learner.log").read_text()
         assert json.loads((f / "summary.json").read_text())["labels"] > 0     # the shared labeler answered
     assert any(f in checkpointed for f in resumed)
+    # the terminal says what the resumed run starts from (the learner's report after its restart)
+    assert re.search(r"resumed from [1-9]\d* env steps: replay \d+ transitions \(.*\), Φ v\d+", out2), out2[-4000:]
     # the report: one curve per method (2 seeds each), on the common grid
     import csv
 

@@ -96,3 +96,19 @@ def test_the_services_a_config_starts():
     assert services_of(load_config("smoke", overrides=["run.method=sparse", "actors.count=1"])) == [
         "router", "learner", "evaluator", "actor-0"]
     assert "labeler" not in services_of(load_config("smoke", overrides=["labeler.external=true"]))
+
+
+def test_the_resume_line_waits_for_the_resumed_learners_report_and_says_what_it_holds(tmp_path):
+    from common.cores.launcher import Recorder, resume_line
+
+    rec = Recorder(tmp_path)
+    assert resume_line(rec, tmp_path / "checkpoints", disk_replay=True) is None      # nothing reported yet
+    rec.offer(Metrics(source="potential_trainer", env_step=950, wall_time=1.0, values={"potential/version": 3.0}))
+    rec.write()
+    assert resume_line(rec, tmp_path / "checkpoints", disk_replay=True) is None      # not the learner's
+    rec.offer(Metrics(source="learner", env_step=950, wall_time=2.0,
+                      values={"learner/env_steps": 950.0, "replay/size": 940.0, "potential/version": 2.0}))
+    rec.write()
+    line = resume_line(rec, tmp_path / "checkpoints", disk_replay=True)
+    assert line.startswith("resumed from 950 env steps: replay 940 transitions (on disk, kept), Φ v2 "), line
+    assert "starts empty" in resume_line(rec, tmp_path / "checkpoints", disk_replay=False)

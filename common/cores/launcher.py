@@ -321,6 +321,18 @@ def progress_line(rec: Recorder, env_steps: int, budget: int, t0: float, bus, re
             f"| rejected {rec.total('messages/rejected') + bus.rejected:.0f}{router}{two}")
 
 
+def resume_line(rec: Recorder, checkpoints: Path, disk_replay: bool) -> str | None:
+    """What a resumed run starts from, once the resumed learner has reported (None before): its env steps,
+    the replay it holds and the potential version it shapes with."""
+    steps = rec.get("learner/env_steps", "learner")
+    if steps != steps:
+        return None
+    replay = rec.get("replay/size", "learner", 0)
+    where = "on disk, kept" if disk_replay else "in memory: it starts empty"
+    return (f"resumed from {steps:.0f} env steps: replay {replay:.0f} transitions ({where}), "
+            f"Φ v{rec.get('potential/version', 'learner', 0):.0f} (the learner's checkpoint in {checkpoints})")
+
+
 def _agreement(rec: Recorder) -> str:
     """The labels' agreement with the truth, as the trainer measured it on the pairs it asked."""
     agree = rec.get("labels/truth_agreement", "potential_trainer")
