@@ -6,7 +6,7 @@
       pids             the launcher's children while it runs                     logs/<service>.log
       checkpoints/     learner.pt (π, Q, 𝓑's cursor), potential.pt (r_ψ, 𝓓's count), eval-policy-final.pt
       replay/          𝓑 on disk (replay.disk)                                   preferences/   𝓓, one file per label round
-      tensorboard/     the launcher's event file; labels/: each label round      videos/        evaluation videos
+      tensorboard/     the launcher's event file; labels/, videos/ (GIFs)        videos/        evaluation videos
       plot.png, plot.csv   make plot RUN=<run>
 """
 
@@ -39,6 +39,7 @@ class RunDir:
     preferences = property(lambda self: self.root / "preferences")
     tensorboard = property(lambda self: self.root / "tensorboard")
     label_rounds = property(lambda self: self.tensorboard / "labels")
+    tensorboard_videos = property(lambda self: self.tensorboard / "videos")     # the evaluator's event file
     videos = property(lambda self: self.root / "videos")
     plot_png = property(lambda self: self.root / "plot.png")
     plot_csv = property(lambda self: self.root / "plot.csv")

@@ -79,7 +79,8 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
                  w.meta.get("updates", "?"), result["eval/return_discounted"], result["eval/success_rate"])
         if video_due(cfg.eval, w.env_steps, final):    # after the figures: the launcher waits on those, not this
             try:
-                path, frames, _ = record_video(cfg, pi, cfg.files.videos / f"eval-{w.env_steps:08d}")
+                path, frames, _ = record_video(cfg, pi, cfg.files.videos / f"eval-{w.env_steps:08d}",
+                                               tensorboard=cfg.files.tensorboard_videos, step=w.env_steps)
                 log.info("video of evaluation episode 0 at %d env steps: %s (%d frames)", w.env_steps, path, frames)
             except Exception as e:  # noqa: BLE001 — a video is a view of the run: its failure is logged, not fatal
                 log.error("no video at %d env steps: %s: %s", w.env_steps, type(e).__name__, e)

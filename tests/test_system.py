@@ -2,6 +2,7 @@
 
 import csv
 import hashlib
+import io
 import json
 import os
 import subprocess
@@ -273,6 +274,19 @@ def test_the_run_leaves_its_videos_and_make_eval_repeats_its_final_evaluation(sm
     assert len(frames) == steps == 500                                  # one frame per env step of the episode
     chart = np.asarray(frames[-1])[:, -100:]                           # Φ (green) is drawn beside the frame
     assert ((chart[..., 1] > 120) & (chart[..., 0] < 90) & (chart[..., 2] < 90)).any()
+    # TensorBoard plays each video too: an animated GIF per video, at its evaluation's env step
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    from common.cores.video import TB_EVERY, TB_TAG
+
+    tb = EventAccumulator(str(run_dir / "tensorboard" / "videos"), size_guidance={"images": 0})
+    tb.Reload()
+    shown = tb.Images(TB_TAG)
+    assert [im.step for im in shown] == list(range(1000, budget, 1000)) + [budget]
+    from PIL import Image
+
+    gif = Image.open(io.BytesIO(shown[-1].encoded_image_string))
+    assert gif.format == "GIF" and 1 < gif.n_frames <= -(-steps // TB_EVERY)      # identical frames may merge
 
     ev = subprocess.run([sys.executable, "-m", "experiments.evaluate", str(run_dir)], cwd=ROOT, capture_output=True,
                         text=True, timeout=300)

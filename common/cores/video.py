@@ -50,9 +50,37 @@ def _potential(cfg):
     return ("r_ψ v%d" % state["version"], lambda frame, truth: float(pot(frame[None])[0]))
 
 
-def record_video(cfg, pi, stem: Path) -> tuple[Path, int, dict[str, float]]:
+TB_TAG = "eval/video"
+TB_EVERY, TB_SHRINK = 2, 2      # TensorBoard's copy: every 2nd frame at half size (an animated GIF of a few MB)
+
+
+def tensorboard_video(frames: list[np.ndarray], folder: Path, step: int, tag: str = TB_TAG) -> None:
+    """``frames`` (uint8 RGB) as an animated GIF under ``tag`` at ``step`` in an event file of ``folder``:
+    TensorBoard's Images tab plays it. (torch's ``add_video`` encodes through moviepy, which this project
+    does not need; the summary it writes is this one.)"""
+    import io
+
+    from PIL import Image
+    from tensorboard.compat.proto.summary_pb2 import Summary
+    from torch.utils.tensorboard import SummaryWriter
+
+    small = [Image.fromarray(f[::TB_SHRINK, ::TB_SHRINK]) for f in frames[::TB_EVERY]]
+    buf = io.BytesIO()
+    small[0].save(buf, format="GIF", save_all=True, append_images=small[1:], duration=1000 * TB_EVERY // FPS, loop=0)
+    w, h = small[0].size
+    image = Summary.Image(height=h, width=w, colorspace=3, encoded_image_string=buf.getvalue())
+    writer = SummaryWriter(str(folder))
+    try:
+        writer._get_file_writer().add_summary(Summary(value=[Summary.Value(tag=tag, image=image)]), step)
+    finally:
+        writer.close()
+
+
+def record_video(cfg, pi, stem: Path, tensorboard: Path | None = None,
+                 step: int = 0) -> tuple[Path, int, dict[str, float]]:
     """Evaluation episode 0 of ``pi`` drawn to ``stem``.mp4/.gif: the path, its frame count (one per env step of
-    the episode) and the episode's figures."""
+    the episode) and the episode's figures. With ``tensorboard`` (a folder), also an animated GIF there at
+    ``step`` (``tensorboard_video``)."""
     from common.cores.evaluator import EVAL_SEED_OFFSET, evaluate
     from common.envs import TaskEnv
 
@@ -61,7 +89,10 @@ def record_video(cfg, pi, stem: Path) -> tuple[Path, int, dict[str, float]]:
     try:
         video = EpisodeVideo(env, cfg)
         result, _ = evaluate(env, pi, 1, cfg.sac.gamma, cfg.run.seed, on_step=video.on_step)
-        return video.write(stem), len(video.frames), result
+        path = video.write(stem)
+        if tensorboard is not None:
+            tensorboard_video(video.composed(), tensorboard, step)
+        return path, len(video.frames), result
     finally:
         env.close()
 
