@@ -5,7 +5,8 @@ non-zero exit with the traceback in the log and one ``FATAL`` line the launcher 
 leaves by ``os._exit`` so that Zenoh's threads cannot keep a broken process alive. The exit
 code says whether a restart can help (``EXIT_CRASH``, ``EXIT_ROUTER_LOST``) or not
 (``EXIT_CONFIG``: the same config fails the same way; ``EXIT_ORPHANED``: the run is over;
-``EXIT_DISK``: a full or read-only disk, named with its path and free space).
+``EXIT_DISK``: a full or read-only disk, named with its path and free space; ``EXIT_SILENT``: what the
+service depends on stopped answering for longer than its config allows, e.g. a VLM server gone).
 
 Signals: SIGTERM and SIGINT only set the stop event, and they set it from a thread of its own
 (``signal.set_wakeup_fd``), never from the handler: a handler that took the event's lock while the
@@ -41,9 +42,11 @@ EXIT_CONFIG = 2         # the config (or the install) cannot run: a restart cann
 EXIT_ROUTER_LOST = 3    # no Zenoh router for longer than zenoh.router_timeout_s
 EXIT_ORPHANED = 4       # the run's launcher is gone: the run is over
 EXIT_DISK = 5           # a full or read-only disk: a restart cannot help
+EXIT_SILENT = 6         # what the service depends on stopped answering (a labeler, its VLM server): nor can it
 EXIT_INTERRUPTED = 130  # stopped by a signal (the shell's 128 + SIGINT)
 EXIT_NAMES = {EXIT_OK: "ok", EXIT_CRASH: "crashed", EXIT_CONFIG: "config error",
               EXIT_ROUTER_LOST: "router lost", EXIT_ORPHANED: "launcher gone", EXIT_DISK: "disk full or read-only",
+              EXIT_SILENT: "no answer",
               EXIT_INTERRUPTED: "interrupted"}
 FATAL_MARK = "FATAL"    # the one log line that names a service's failure (the launcher quotes it)
 

@@ -31,7 +31,7 @@ from common.labeling.label_log import RoundLog
 from common.protocol import keys
 from common.protocol.messages import Credit, LabelReply, LabelRequest, TransitionChunk
 from common.protocol.provenance import chunk_on_its_key
-from common.runtime import EXIT_CONFIG, Every, ServiceFailure, drain, fault_point, service_main
+from common.runtime import EXIT_CONFIG, EXIT_SILENT, Every, ServiceFailure, drain, fault_point, service_main
 
 log = logging.getLogger("potential_trainer")
 REFUSED = "label_request:"     # how the labeler's refusal of a malformed request begins (common/cores/labeler.py)
@@ -71,13 +71,15 @@ def query_labels(bus: Bus, cfg: Config, request: LabelRequest, labelers: set[str
             raise ServiceFailure(f"the labeler {cfg.labeler.name!r} refuses this run's label requests "
                                  f"({refused} times): {bus.last_error}", EXIT_CONFIG)
         failures.count += 1
-        failures.last = bus.last_error or (f"no reply within labeler.timeout_s={cfg.labeler.timeout_s:.0f}s"
-                                           + ("" if labelers else f" (no labeler {cfg.labeler.name!r} is up)"))
+        unanswered = f"no reply within labeler.timeout_s={cfg.labeler.timeout_s:g}s"
+        error = bus.last_error if bus.last_error not in (None, "Timeout") else unanswered
+        failures.last = error + ("" if labelers else f" (no labeler {cfg.labeler.name!r} is up)")
         silent = time.monotonic() - t0
         if silent > cfg.labeler.max_silence_s:
-            raise ServiceFailure(f"no labels from the {cfg.labeler.backend} labeler {cfg.labeler.name!r} for "
+            server = f" (its server {cfg.labeler.base_url})" if cfg.labeler.base_url else ""
+            raise ServiceFailure(f"no labels from the {cfg.labeler.backend} labeler {cfg.labeler.name!r}{server} for "
                                  f"{silent:.0f}s (labeler.max_silence_s={cfg.labeler.max_silence_s:.0f}); "
-                                 f"last error: {failures.last}", EXIT_CONFIG)
+                                 f"last error: {failures.last}", EXIT_SILENT)
         log.warning("no labels from %s yet (%s); retrying in %.1fs", key, failures.last, delay)
         bus.stop.wait(delay)
         delay = min(delay * 2, 10.0)

@@ -63,6 +63,7 @@ from common.runtime import (
     EXIT_NAMES,
     EXIT_OK,
     EXIT_ROUTER_LOST,
+    EXIT_SILENT,
     FATAL_MARK,
     Every,
     ServiceFailure,
@@ -153,6 +154,8 @@ def _supervise(kid: Child, env: dict[str, str], own_router: bool) -> Outcome | N
         log.warning("%s exited with code 0 while the run goes on; restarting", kid.name)
     elif code == EXIT_CONFIG:
         return Outcome("failed", f"{kid.name} cannot run with this config or install: {kid.failure_line()}", kid)
+    elif code == EXIT_SILENT:
+        return Outcome("failed", f"{kid.name} stopped, a restart cannot help: {kid.failure_line()}", kid)
     elif code == EXIT_ROUTER_LOST and not own_router:
         return Outcome("failed", f"router lost: {kid.name}: {kid.failure_line()}", kid)
     elif kid.restarts >= MAX_RESTARTS:

@@ -20,7 +20,7 @@ import torch
 
 from common.config import ConfigError, load_config, router_mismatch
 from common.durable import UnreadableFile, disk_problem, read_checked, save_atomic, write_atomic
-from common.runtime import EXIT_CONFIG, EXIT_DISK, EXIT_INTERRUPTED, ServiceFailure, exit_code_for
+from common.runtime import EXIT_CONFIG, EXIT_DISK, EXIT_INTERRUPTED, EXIT_SILENT, ServiceFailure, exit_code_for
 from tests.conftest import free_port
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -247,7 +247,7 @@ def test_a_labeler_silent_past_max_silence_fails_the_round_naming_its_last_error
     t0 = time.monotonic()
     with pytest.raises(ServiceFailure) as err:
         query_labels(bus, cfg, object(), {"labeler-token"}, failures)
-    assert err.value.code == EXIT_CONFIG and time.monotonic() - t0 < 15
+    assert err.value.code == EXIT_SILENT and time.monotonic() - t0 < 15
     assert "labeler.max_silence_s=2" in str(err.value) and "http://gpu:8000/v1" in str(err.value)
     assert failures.count == bus.asked >= 2 and "Connection error" in failures.last
     assert load_config("smoke").labeler.max_silence_s == 300.0                  # oracle: max(300, 4 × 30 s)
@@ -281,3 +281,45 @@ def test_free_port_never_hands_out_the_same_port_twice(monkeypatch):
     monkeypatch.setattr(runtime, "_PORTS_GIVEN", set())
     monkeypatch.setattr(socket_mod, "socket", lambda *a, **k: Fake())
     assert runtime.free_port() == 40001 and runtime.free_port() == 40002
+
+
+@pytest.mark.system
+@pytest.mark.long
+def test_a_vlm_server_gone_mid_run_fails_the_run_naming_it(tmp_path):
+    """The VLM server answers the first rounds and then goes (its listener closed, pooled connections hung up):
+    within labeler.max_silence_s the run ends failed, exit non-zero, its reason naming the server."""
+    import json
+
+    from testing.stub_server import Reply, StubChatServer, brighter_wins
+
+    gone = threading.Event()
+
+    def respond(body):
+        return Reply(hang_up=True) if gone.is_set() else brighter_wins(body)
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with StubChatServer(respond) as srv:
+        cmd = [sys.executable, "-m", "services.up", "--profile", "smoke", "run.name=vlmgone", f"run.runs_dir={tmp_path}",
+               f"zenoh.connect=[{endpoint}]", f"zenoh.router_listen=[{endpoint}]", "labeler.name=vlmgone",
+               "labeler.backend=openai", f"labeler.base_url={srv.url}", "labeler.timeout_s=2",
+               "labeler.max_silence_s=10", "run.steps=100000", "eval.video=false"]
+        env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"), OPENAI_API_KEY="stub")
+        proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        try:
+            t0 = time.monotonic()
+            while len(srv.requests) < 20 and time.monotonic() - t0 < 300 and proc.poll() is None:
+                time.sleep(0.5)        # a round of M = 20 pairs answered
+            assert len(srv.requests) >= 20 and proc.poll() is None, proc.stdout.read()[-3000:] if proc.poll() else ""
+            gone.set()
+            srv._httpd.shutdown()
+            srv._httpd.server_close()          # new connections are refused from here on
+            out, _ = proc.communicate(timeout=240)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.communicate()
+    summary = json.loads((tmp_path / "vlmgone" / "summary.json").read_text())
+    assert proc.returncode != 0 and summary["status"] == "failed", (proc.returncode, summary, out[-3000:])
+    assert "potential_trainer" in summary["reason"] and "labeler.max_silence_s" in summary["reason"], summary
+    assert srv.url in summary["reason"], summary                  # the server, named
+    assert summary["env_steps"] < 100_000
