@@ -19,7 +19,9 @@ that no two images of a batch are equal, as in pairs from a large replay):
     ``--queries`` queries of M = 20 pairs at the configured concurrency (8) — labels/s.
 
 A revision needs the labeler's core/shell split (``services.labeler.main(cfg, args, stop)``) and the
-openai backend; older ones fail with the error, and the table says so.
+openai backend; older ones fail with the error, and the table says so. Revisions from before ``common/``
+was split into domain packages are read too: each side imports a module by its path today or, failing
+that, by its flat path then (``_module``).
 """
 
 from __future__ import annotations
@@ -64,15 +66,29 @@ def pair_batch(PairBatch, frames: np.ndarray, start: int, n: int, distinct: bool
                      task=["button-press"] * n, run=["bench"] * n)
 
 
+def _module(*paths: str):
+    """The first of ``paths`` this tree has (a module's path today, then its path before the packages)."""
+    import importlib
+
+    for path in paths:
+        try:
+            return importlib.import_module(path)
+        except ModuleNotFoundError as e:
+            if not path.startswith(e.name or "\0"):        # a module the found one imports is missing: say so
+                raise
+    raise ModuleNotFoundError(f"none of {', '.join(paths)} in this tree")
+
+
 def side(args: argparse.Namespace) -> float:
     """labels/s of one case, with the modules of the tree ``args.side``."""
     sys.path.insert(0, args.side)
     from common.config import LabelerSettings
-    from common.labeling.backend import PairBatch
+
+    PairBatch = _module("common.labeling.backend", "common.labeling").PairBatch
 
     frames = np.load(args.frames)
     if args.kind == "openai":
-        from common.labeling.vlm.openai_backend import OpenAIBackend
+        OpenAIBackend = _module("common.labeling.vlm.openai_backend", "common.vlm.openai_backend").OpenAIBackend
 
         be = OpenAIBackend(LabelerSettings(backend="openai", base_url=args.url, concurrency=args.conc, cache_path=""))
         try:
@@ -94,12 +110,15 @@ def side(args: argparse.Namespace) -> float:
 def service(args, frames, LabelerSettings, PairBatch) -> float:
     import zenoh
 
-    from common.bus.transport import Bus, zenoh_config
     from common.config import ZenohSettings, load_config
-    from common.protocol import keys
-    from common.protocol.messages import LabelReply, LabelRequest
-    from common.runtime import free_port
     from services import labeler
+
+    transport = _module("common.bus.transport", "common.transport")
+    Bus, zenoh_config = transport.Bus, transport.zenoh_config
+    keys = _module("common.protocol.keys", "common.keys")
+    messages = _module("common.protocol.messages", "common.messages")
+    LabelReply, LabelRequest = messages.LabelReply, messages.LabelRequest
+    free_port = getattr(_module("common.runtime"), "free_port", None) or _module("experiments.cell").free_port
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     zs = ZenohSettings(connect=[endpoint], router_listen=[endpoint])
