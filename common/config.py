@@ -66,6 +66,11 @@ class ZenohSettings(_Section):
     # with access_control, lets each role do only what common/protocol/keys.py TOPOLOGY says (common/protocol/acl.py)
     credentials: str = ""
     access_control: bool = True
+    # a router that other routers link to (a shared labeler's: services.labeler --router sets it): with
+    # credentials it takes the folder's link identity (link.json's zid), which a linking router's access
+    # control names — Zenoh learns a user name only from the sessions a router accepts, not from the
+    # router it connects to (common/bus/credentials.py router_settings)
+    serve_links: bool = False
     # credentials (the default): with no zenoh.credentials, a launcher that starts its own router makes (once)
     # and reuses <run.runs_dir>/.credentials, so no process of this machine joins the run unauthenticated.
     # none: no login anywhere (a warning says so) — for tests that open raw sessions to a run's router
@@ -80,11 +85,6 @@ class ZenohSettings(_Section):
                              "router, which is where credentials and access control are checked")
         if self.start_router and "connect" not in self.model_fields_set:   # the run's own router: where it listens
             object.__setattr__(self, "connect", [_local(e) for e in self.router_listen])
-        if self.credentials and self.router_connect:
-            raise ValueError("zenoh.credentials with zenoh.router_connect is not supported: Zenoh's access control "
-                             "cannot name the router this one connects to (it learns a user name only from sessions "
-                             "it accepts); connect the run to the labeler's router instead, zenoh.start_router=false "
-                             "zenoh.connect=[<its endpoint>] (deploy/security.md)")
         return self
 
 

@@ -141,7 +141,10 @@ def _maybe_router(cfg: Config) -> Bus | None:
     if busy:
         log.info("a router already listens on %s: connecting to it", ", ".join(busy))
         return None
-    router = Bus(cfg.zenoh, "", "router", mode="router", listen=cfg.zenoh.router_listen)
+    # the routers of the runs that use this labeler may link to it (an experiment's cells): with credentials it
+    # takes the link identity their access control trusts (common/bus/credentials.py router_settings)
+    zs = cfg.zenoh.model_copy(update={"serve_links": bool(cfg.zenoh.credentials)})
+    router = Bus(zs, "", "router", mode="router", listen=cfg.zenoh.router_listen)
     router.declare_token(keys.router_owner("standalone", router.zid))     # shared: runs on it are not warned
     log.info("zenoh router listening on %s", ", ".join(cfg.zenoh.router_listen))
     return router

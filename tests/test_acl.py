@@ -6,6 +6,7 @@ import stat
 import threading
 import time
 
+import numpy as np
 import pytest
 import zenoh
 
@@ -72,7 +73,7 @@ def test_generated_block_is_what_zenoh_accepts_and_denies_by_default():
     block = acl.access_control()
     assert block["enabled"] is True and block["default_permission"] == "deny"
     assert all(r["permission"] == "allow" for r in block["rules"])
-    assert {s["id"]: s["usernames"] for s in block["subjects"]} == {r: [f"pbrs-{r}"] for r in acl.ROLES}
+    assert {s["id"]: s["usernames"] for s in block["subjects"]} == {r: [f"pbrs-{r}"] for r in acl.LOGINS}
     assert all(k.startswith(keys.ROOT + "/") for r in block["rules"] for k in r["key_exprs"])
     zenoh.Config().insert_json5("access_control", json.dumps(block))    # Zenoh checks every field name
 
@@ -137,9 +138,9 @@ def test_credentials_are_private_one_user_per_role_and_rotate(tmp_path):
     written = credentials.write_credentials(folder, ["tcp/0.0.0.0:7447"])
     assert stat.S_IMODE(folder.stat().st_mode) == 0o700
     assert all(stat.S_IMODE(p.stat().st_mode) == 0o600 for p in written.values())
-    users = {r: credentials.role_credentials(folder, r) for r in acl.ROLES}
-    assert {u for u, _ in users.values()} == {f"pbrs-{r}" for r in acl.ROLES}
-    assert len({p for _, p in users.values()}) == len(acl.ROLES)
+    users = {r: credentials.role_credentials(folder, r) for r in acl.LOGINS}
+    assert {u for u, _ in users.values()} == {f"pbrs-{r}" for r in acl.LOGINS}
+    assert len({p for _, p in users.values()}) == len(acl.LOGINS)
     lines = (folder / credentials.DICTIONARY).read_text().splitlines()
     assert sorted(lines) == sorted(f"{u}:{p}" for u, p in users.values())
     conf = zenoh.Config.from_file(str(written["router_config"]))     # zenohd's drop-in parses
@@ -149,7 +150,7 @@ def test_credentials_are_private_one_user_per_role_and_rotate(tmp_path):
     assert {**loaded, "subjects": [{"id": s["id"], "usernames": s["usernames"]} for s in loaded["subjects"]]} == block
     assert json.loads(conf.get_json("transport/auth/usrpwd/dictionary_file")) == str(folder / credentials.DICTIONARY)
     credentials.write_credentials(folder, ["tcp/0.0.0.0:7447"])     # again: new passwords for every role
-    assert all(credentials.role_credentials(folder, r)[1] != users[r][1] for r in acl.ROLES)
+    assert all(credentials.role_credentials(folder, r)[1] != users[r][1] for r in acl.LOGINS)
     assert not list(folder.glob(".*.tmp"))
 
 
@@ -177,11 +178,18 @@ def test_a_missing_or_readable_credentials_file_is_named(tmp_path, creds):
     assert not any("credentials" in p for p in preflight(load_config("smoke", overrides=[f"zenoh.credentials={creds}"])))
 
 
-def test_credentials_need_client_sessions_and_one_router():
+def test_credentials_need_client_sessions_and_a_linking_router_its_login(tmp_path):
+    from common.cores.launcher import preflight
+
     with pytest.raises(ConfigError, match="zenoh.mode=client"):
         load_config("smoke", overrides=["zenoh.credentials=x", "zenoh.mode=peer"])
-    with pytest.raises(ConfigError, match="router_connect"):
-        load_config("smoke", overrides=["zenoh.credentials=x", "zenoh.router_connect=[tcp/127.0.0.1:1]"])
+    # a router that links to the shared labeler's needs the folder's link login and id (an older folder lacks them)
+    older = tmp_path / "older"
+    credentials.write_credentials(older, ["tcp/127.0.0.1:7447"])
+    (older / "link.json").unlink()
+    linking = load_config("smoke", overrides=[f"zenoh.credentials={older}", "zenoh.router_connect=[tcp/127.0.0.1:1]"])
+    assert any("link.json" in p for p in preflight(linking))
+    assert not any("link.json" in p for p in preflight(load_config("smoke", overrides=[f"zenoh.credentials={older}"])))
     assert load_config("smoke").zenoh.credentials == ""        # make up: no credentials, nothing to set up
 
 
@@ -252,3 +260,67 @@ def test_a_role_delivers_only_what_topology_lets_it(secure_router):
     finally:
         for b in (actor, other_actor, learner, launcher):
             b.close()
+
+
+def test_a_linked_router_carries_the_labelers_traffic_and_nothing_of_a_run(creds, tmp_path):
+    """A cell's router linked to the shared labeler's (zenoh.router_connect), both with the experiment's
+    credentials: the trainer on the cell's router gets its labels across the link; the link carries
+    nothing of a run's own keys; a router without the link's login is refused by the labeler's."""
+    from common.protocol.messages import LabelReply, LabelRequest
+    from tests.conftest import free_port
+
+    shared_at, cell_at = f"tcp/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{free_port()}"
+    shared = ZenohSettings(connect=[shared_at], router_listen=[shared_at], credentials=str(creds), router_timeout_s=2)
+    shared_router = shared.model_copy(update={"serve_links": True})      # as services.labeler --router makes it
+    cell = ZenohSettings(connect=[cell_at], router_listen=[cell_at], router_connect=[shared_at],
+                         credentials=str(creds), router_timeout_s=2)
+    routers = [zenoh.open(zenoh_config(shared_router, mode="router", listen=[shared_at])),
+               zenoh.open(zenoh_config(cell, mode="router", listen=[cell_at]))]
+    labeler, trainer = Bus(shared, "", "labeler"), Bus(cell, RUN, "potential_trainer")
+    stranger_on_shared = Bus(shared, RUN, "actor", "actor-0")
+    try:
+        answers = []
+        labeler.serve(keys.labeler_queries("shared"), LabelRequest,
+                      lambda req, responder: (answers.append(req.request_id),
+                                              responder.reply(LabelReply(request_id=req.request_id, labels=[1], backend="oracle"))))
+        m = 1
+        request = LabelRequest(run=RUN, request_id="q1", task="button-press", goal="Press a button.",
+                               images0=np.zeros((m, 8, 8, 3), np.uint8), images1=np.zeros((m, 8, 8, 3), np.uint8),
+                               truth0=np.zeros((m, 2), np.float32), truth1=np.zeros((m, 2), np.float32))
+        reply = None
+        t0 = time.monotonic()
+        while reply is None and time.monotonic() - t0 < 20:      # the link and the queryable come up in the background
+            reply = trainer.request(keys.labeler_queries("shared"), request, LabelReply, 1.0)
+        assert reply is not None and reply.labels == [1] and answers, "no label across the link"
+        # a run's own key does not cross: the cell's policy does not reach an actor logged in on the other router
+        got = []
+        sub = stranger_on_shared.session.declare_subscriber(keys.policy(RUN), lambda s: got.append(s))
+        time.sleep(0.5)
+        learner = Bus(cell, RUN, "learner")
+        try:
+            learner.session.put(keys.policy(RUN), b"weights")
+            time.sleep(1.0)
+        finally:
+            learner.close()
+        assert got == []
+        del sub
+        # a router whose link login is another folder's (another `make credentials`) carries nothing
+        other = tmp_path / "other"
+        credentials.write_credentials(other, [shared_at])
+        third_at = f"tcp/127.0.0.1:{free_port()}"
+        third = ZenohSettings(connect=[third_at], router_listen=[third_at], router_connect=[shared_at],
+                              credentials=str(other), router_timeout_s=2)
+        routers.append(zenoh.open(zenoh_config(third, mode="router", listen=[third_at])))
+        outsider = Bus(third, RUN, "potential_trainer")
+        try:
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < 5:
+                assert outsider.request(keys.labeler_queries("shared"), request, LabelReply, 1.0) is None
+        finally:
+            outsider.close()
+        assert answers == ["q1"] * len(answers)
+    finally:
+        for b in (labeler, trainer, stranger_on_shared):
+            b.close()
+        for r in routers:
+            r.close()

@@ -22,11 +22,12 @@ from typing import Any
 
 from common.config import ConfigError
 from common.durable import write_atomic
-from common.protocol.acl import ROLES, access_control, username
+from common.protocol.acl import LINK, LOGINS, access_control, username
 
 DICTIONARY = "dictionary.txt"
 ROUTER_CONFIG = "router.json5"
 PASSWORD_BYTES = 32          # secrets.token_urlsafe: 43 characters, no ':' (the dictionary's separator)
+LINK_ZID_BYTES = 8           # the linked router's Zenoh id: 16 hex digits
 
 
 class CredentialsError(ConfigError):
@@ -69,18 +70,35 @@ def role_credentials(folder: str | Path, role: str) -> tuple[str, str]:
     return user, password
 
 
+def link_zid(folder: str | Path) -> str:
+    """The Zenoh id a router that others link to takes (``link.json``'s ``zid``), which their access control
+    trusts with the labeler's traffic."""
+    path = _private(_folder(folder) / role_file(LINK), "the link's login and the linked router's id")
+    try:
+        zid = json.loads(path.read_text()).get("zid")
+    except (OSError, ValueError, AttributeError) as e:
+        raise CredentialsError(f"cannot read {path}: {e}") from None
+    if not (isinstance(zid, str) and len(zid) == 2 * LINK_ZID_BYTES and all(c in "0123456789abcdef" for c in zid)):
+        raise CredentialsError(f"{path}: no zid of {2 * LINK_ZID_BYTES} hex digits (made by an older "
+                               "`make credentials`? make them again)")
+    return zid
+
+
 def dictionary_file(folder: str | Path) -> Path:
     """The router's user/password dictionary, as an absolute path (Zenoh reads it when the router opens)."""
     return _private(_folder(folder) / DICTIONARY, "the router's user/password dictionary").resolve()
 
 
-def missing(folder: str | Path, roles: list[str] | tuple[str, ...], router: bool) -> list[str]:
-    """What a machine starting ``roles`` (and the router, if ``router``) lacks in ``folder``: each
-    problem named, empty when nothing does (the launcher checks before anything starts)."""
+def missing(folder: str | Path, roles: list[str] | tuple[str, ...], router: bool, link: bool = False) -> list[str]:
+    """What a machine starting ``roles`` (and the router, if ``router``; a router that links to another or
+    is linked to, if ``link``) lacks in ``folder``: each problem named, empty when nothing does (the
+    launcher checks before anything starts)."""
     problems = []
     checks = [lambda r=r: role_credentials(folder, r) for r in dict.fromkeys(roles)]
     if router:
         checks.append(lambda: dictionary_file(folder))
+    if link:
+        checks.append(lambda: link_zid(folder))
     for check in checks:
         try:
             check()
@@ -91,12 +109,24 @@ def missing(folder: str | Path, roles: list[str] | tuple[str, ...], router: bool
     return problems
 
 
-def router_settings(folder: str | Path, acl: bool = True) -> dict[str, Any]:
+def router_settings(folder: str | Path, acl: bool = True, links_to: bool = False,
+                    serves_links: bool = False) -> dict[str, Any]:
     """The router's config entries (Zenoh config paths → values) that admit only the roles' users
-    and, with ``acl``, let each do only what TOPOLOGY says (common/protocol/acl.py)."""
+    and, with ``acl``, let each do only what TOPOLOGY says (common/protocol/acl.py).
+
+    Router to router (a cell's router and the experiment's shared labeler's): the linking router
+    (``links_to``) logs in as the link user, which the other's access control lets carry the labeler's
+    traffic. The router it connects to is never named by a user name on its side (Zenoh learns one only
+    from the sessions a router accepts), so the router others link to (``serves_links``) takes the
+    folder's link id (``link_zid``) and the linking router's access control gives that id the same rights."""
     out: dict[str, Any] = {"transport/auth/usrpwd/dictionary_file": str(dictionary_file(folder))}
+    if links_to or serves_links:
+        user, password = role_credentials(folder, LINK)
+        out.update({"transport/auth/usrpwd/user": user, "transport/auth/usrpwd/password": password})
+    if serves_links:
+        out["id"] = link_zid(folder)
     if acl:
-        out["access_control"] = access_control()
+        out["access_control"] = access_control(link_zid=link_zid(folder) if links_to else None)
     return out
 
 
@@ -142,9 +172,10 @@ def write_credentials(folder: str | Path, listen: list[str], router_config: str 
     os.chmod(path, 0o700)
     written: dict[str, Path] = {}
     lines = []
-    for role in ROLES:
+    for role in LOGINS:
         user, password = username(role), secrets.token_urlsafe(PASSWORD_BYTES)
-        _write_private(path / role_file(role), json.dumps({"user": user, "password": password}) + "\n")
+        login = {"user": user, "password": password, **({"zid": secrets.token_hex(LINK_ZID_BYTES)} if role == LINK else {})}
+        _write_private(path / role_file(role), json.dumps(login) + "\n")
         written[role] = path / role_file(role)
         lines.append(f"{user}:{password}\n")
     _write_private(path / DICTIONARY, "".join(lines))

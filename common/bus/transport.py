@@ -42,7 +42,9 @@ def zenoh_config(settings: ZenohSettings, *, mode: str | None = None, listen: li
     mode = mode or settings.mode
     if settings.credentials:
         if mode == "router":
-            entries = credentials.router_settings(settings.credentials, acl=settings.access_control)
+            entries = credentials.router_settings(settings.credentials, acl=settings.access_control,
+                                                  links_to=bool(settings.router_connect),
+                                                  serves_links=settings.serve_links)
         elif role is None:
             raise ValueError("zenoh.credentials is set: a session needs its role to log in")
         else:

@@ -26,6 +26,11 @@ from common.protocol.keys import SERVICES, TOPOLOGY, Link
 INSIDE_THE_ROUTER = ("router",)      # TOPOLOGY names it, but its declarations never cross a transport
 # the roles a session connects as: every service but the router, which admits them
 ROLES = tuple(s for s in SERVICES if s not in INSIDE_THE_ROUTER)
+# A router linked to another (a cell's router to the experiment's shared labeler's, zenoh.router_connect)
+# logs in to it as this user, and each lets the other carry only the labeler's traffic: the keys of the
+# TOPOLOGY rows that name the labeler, every message, both ways (``link_permissions``).
+LINK = "link"
+LOGINS = (*ROLES, LINK)              # every user a credentials folder holds
 USER_PREFIX = "pbrs-"
 
 PUBSUB, QUERY, LIVELINESS = "pub/sub", "queryable", "liveliness"
@@ -45,8 +50,8 @@ CONSUMER_MESSAGES: dict[str, tuple[tuple[str, str], ...]] = {
 
 
 def username(role: str) -> str:
-    if role not in ROLES:
-        raise ValueError(f"unknown role {role!r}; the roles are {', '.join(ROLES)}")
+    if role not in LOGINS:
+        raise ValueError(f"unknown role {role!r}; the roles are {', '.join(LOGINS)}")
     return USER_PREFIX + role
 
 
@@ -106,11 +111,31 @@ def permissions(topology: tuple[Link, ...] = TOPOLOGY) -> dict[str, dict[tuple[s
     return out
 
 
-def access_control(topology: tuple[Link, ...] = TOPOLOGY) -> dict[str, Any]:
+def link_permissions(topology: tuple[Link, ...] = TOPOLOGY) -> dict[tuple[str, str], set[str]]:
+    """What a linked router may carry: on each TOPOLOGY row that names the labeler (its queries, its presence,
+    its metrics to the runs), every message of the row's kinds, in both flows — a link forwards the
+    producers' side one way and the consumers' the other. Nothing of a run's own keys."""
+    out: dict[tuple[str, str], set[str]] = {}
+    for link in topology:
+        if "labeler" not in {_role(n) for n in (*link.producers, *link.consumers)}:
+            continue
+        for kind in link_kinds(link):
+            for message, _ in (*PRODUCER_MESSAGES[kind], *CONSUMER_MESSAGES[kind]):
+                for flow in ("ingress", "egress"):
+                    out.setdefault((message, flow), set()).add(key_pattern(link.key))
+    return out
+
+
+LINKED_ROUTER = "linked-router"      # the subject of the router a linking router connects to (by its Zenoh id)
+
+
+def access_control(topology: tuple[Link, ...] = TOPOLOGY, link_zid: str | None = None) -> dict[str, Any]:
     """Zenoh's ``access_control`` config block: one subject per role (its user name), one rule per
-    (role, message, flow) listing the key expressions, one policy per role; everything else denied."""
+    (role, message, flow) listing the key expressions, one policy per role — the link's too; everything
+    else denied. With ``link_zid`` (a router that links to the shared labeler's), the router of that Zenoh
+    id gets the link's rules as well."""
     rules, subjects, policies = [], [], []
-    for role, allowed in permissions(topology).items():
+    for role, allowed in {**permissions(topology), LINK: link_permissions(topology)}.items():
         ids = []
         for (message, flow), key_exprs in sorted(allowed.items()):
             rule_id = f"{role}/{message}/{flow}"
@@ -121,5 +146,8 @@ def access_control(topology: tuple[Link, ...] = TOPOLOGY) -> dict[str, Any]:
             continue
         subjects.append({"id": role, "usernames": [username(role)]})
         policies.append({"id": role, "rules": ids, "subjects": [role]})
+        if role == LINK and link_zid:
+            subjects.append({"id": LINKED_ROUTER, "zids": [link_zid]})
+            policies.append({"id": LINKED_ROUTER, "rules": ids, "subjects": [LINKED_ROUTER]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
             "policies": policies}
