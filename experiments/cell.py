@@ -150,6 +150,9 @@ def _attempt(spec: Spec, cell: Cell, scale: float, folder: Path, info_path: Path
              f"zenoh.router_listen=[{endpoint}]", "zenoh.start_router=true"]
     if shared is not None:
         extra += ["labeler.external=true", f"labeler.name={spec.name}-labeler", f"zenoh.router_connect=[{shared[0]}]"]
+    login = spec.credentials(endpoint_file.parent)          # the experiment's folder holds the endpoint file
+    if login is not None:      # the experiment's own: its router, its labeler's and the link between them
+        extra.append(f"zenoh.credentials={login}")
     cfg = spec.config(cell, scale, extra)
     digest = config_hash(cfg)
     info = json.loads(info_path.read_text()) if info_path.exists() else {}

@@ -58,10 +58,24 @@ def prepare(spec: Spec, runs_dir: Path, scale: float, executor: str) -> Path:
         if float(old.get("scale", scale)) != scale:
             raise SpecError(f"{exp_dir} was run at --scale {old['scale']}, not {scale}: use a new experiment "
                             "name (or the same scale)")
+    folder = spec.credentials(exp_dir)
+    if folder is not None and not spec.overrides.get("zenoh.credentials"):
+        from common.bus.credentials import ensure_credentials
+
+        if ensure_credentials(folder, ["tcp/127.0.0.1:7447"], link=True):
+            print(f"credentials: made {folder}/ (the cells, the shared labeler and the link between their routers "
+                  "log in with it)", flush=True)
     shutil.copyfile(spec.source, exp_dir / "spec.yaml")
     meta_path.write_text(yaml.safe_dump({"name": spec.name, "scale": scale, "executor": executor,
                                          "spec": str(spec.source), "cells": len(spec.cells())}, sort_keys=False))
     return exp_dir
+
+
+def labeler_zenoh(spec: Spec, exp_dir: Path) -> list[str]:
+    """The shared labeler's login overrides: the experiment's credentials, or zenoh.auth=none where the spec
+    opts out (its router is then open, as the cells' are)."""
+    folder = spec.credentials(exp_dir)
+    return [f"zenoh.credentials={folder}"] if folder is not None else ["zenoh.auth=none"]
 
 
 def _cell_progress(exp_dir: Path, cell: Cell) -> tuple[int, float | None]:
@@ -110,7 +124,7 @@ class LocalExecutor:
         cmd = [sys.executable, "-m", "services.labeler", "--router", "--profile", self.spec.profile,
                "--endpoint-file", str(endpoint_file), f"labeler.name={self.spec.name}-labeler",
                f"zenoh.router_listen=[{endpoint}]", f"zenoh.connect=[{endpoint}]", "run.follow_launcher=false",
-               *[f"labeler.{k}={v}" for k, v in self.spec.labeler.items()]]
+               *labeler_zenoh(self.spec, self.exp_dir), *[f"labeler.{k}={v}" for k, v in self.spec.labeler.items()]]
         log = open(self.exp_dir / "labeler.log", "ab")
         self.labeler = subprocess.Popen(cmd, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
                                         preexec_fn=die_with_parent)
@@ -268,7 +282,8 @@ class SlurmExecutor:
             f"--endpoint-file {shlex.quote(str(self.exp_dir / 'labeler.endpoint'))} "
             f"labeler.name={self.spec.name}-labeler 'zenoh.router_listen=[tcp/0.0.0.0:{port}]' "
             f"'zenoh.connect=[tcp/127.0.0.1:{port}]' run.follow_launcher=false "
-            + " ".join(shlex.quote(f"labeler.{k}={v}") for k, v in self.spec.labeler.items()), ""])
+            + " ".join(shlex.quote(x) for x in [*labeler_zenoh(self.spec, self.exp_dir),
+                                                 *[f"labeler.{k}={v}" for k, v in self.spec.labeler.items()]]), ""])
 
     def _labeler_alive(self) -> bool:
         job = self.folder / "labeler.job"

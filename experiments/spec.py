@@ -104,6 +104,15 @@ class Spec:
     def config(self, cell: Cell, scale: float, extra: list[str] = ()) -> Config:
         return load_config(self.profile, [], [*self.cell_overrides(cell, scale), *extra])
 
+    def credentials(self, exp_dir: Path) -> Path | None:
+        """The folder the experiment's cells, its shared labeler and the links between their routers log in
+        with: ``<experiment>/.credentials`` (made once by ``prepare``), or the spec's own
+        ``zenoh.credentials``; None when the spec opts out (``zenoh.auth: none``)."""
+        if str(self.overrides.get("zenoh.auth", "credentials")) == "none":
+            return None
+        given = self.overrides.get("zenoh.credentials")
+        return Path(str(given)).expanduser().resolve() if given else (Path(exp_dir) / ".credentials").resolve()
+
     def shares_labeler(self, cell: Cell) -> bool:
         """Cells that use labels ask the experiment's shared labeler — unless an axis varies the
         labeler itself (e.g. labeler.accuracy), then the cell runs its own."""

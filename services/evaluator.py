@@ -70,6 +70,11 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
                          "result": result}, cfg.files.final_policy)
         for values in episodes:                # one row per episode in metrics.csv, at the snapshot's step
             bus.metrics(w.env_steps, values, block=True, with_rejected=False)
+        # the final video before the final figures: the launcher waits for those (up to eval.final_wait_s) and
+        # then stops the run, and a video still being drawn would outlast the services' stop grace; the
+        # others after, so that no evaluation's figures wait on a video
+        if final:
+            video(w)
         result["eval/policy_version"] = float(w.meta.get("policy_version", w.version))
         result["eval/updates"] = float(w.meta.get("updates", 0))
         result["eval/count"] = float(schedule.count)
@@ -77,13 +82,18 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
         bus.metrics(w.env_steps, result, block=True)
         log.info("eval at %d env steps (%s updates): discounted return %.3f, success %.2f", w.env_steps,
                  w.meta.get("updates", "?"), result["eval/return_discounted"], result["eval/success_rate"])
-        if video_due(cfg.eval, w.env_steps, final):    # after the figures: the launcher waits on those, not this
-            try:
-                path, frames, _ = record_video(cfg, pi, cfg.files.videos / f"eval-{w.env_steps:08d}",
-                                               tensorboard=cfg.files.tensorboard_videos, step=w.env_steps)
-                log.info("video of evaluation episode 0 at %d env steps: %s (%d frames)", w.env_steps, path, frames)
-            except Exception as e:  # noqa: BLE001 — a video is a view of the run: its failure is logged, not fatal
-                log.error("no video at %d env steps: %s: %s", w.env_steps, type(e).__name__, e)
+        if not final:
+            video(w)
+
+    def video(w: Weights) -> None:
+        if not video_due(cfg.eval, w.env_steps, w.env_steps >= cfg.run.steps):
+            return
+        try:
+            path, frames, _ = record_video(cfg, pi, cfg.files.videos / f"eval-{w.env_steps:08d}",
+                                           tensorboard=cfg.files.tensorboard_videos, step=w.env_steps)
+            log.info("video of evaluation episode 0 at %d env steps: %s (%d frames)", w.env_steps, path, frames)
+        except Exception as e:  # noqa: BLE001 — a video is a view of the run: its failure is logged, not fatal
+            log.error("no video at %d env steps: %s: %s", w.env_steps, type(e).__name__, e)
 
     try:
         if newest is not None:

@@ -13,7 +13,6 @@ Exit code: 0 ok, 1 failed, 2 config error (nothing started), 130 interrupted.
 from __future__ import annotations
 
 import argparse
-import fcntl
 import hashlib
 import json
 import logging
@@ -52,7 +51,6 @@ from common.cores.launcher import (
 from common.data.replay import remove_store, store_settings
 from common.durable import disk_problem, free_bytes
 from common.protocol import keys
-from common.protocol.acl import ROLES
 from common.protocol.messages import Control, Credit, MessageRejected, Metrics, RunInfo
 from common.run_dir import RunDir
 from common.runtime import (
@@ -242,13 +240,9 @@ def default_credentials(cfg: Config) -> str | None:
         return (f"this run is not authenticated: {why}; give zenoh.credentials (make credentials, "
                 f"deploy/security.md) to close it")
     folder = Path(cfg.run.runs_dir) / ".credentials"
-    folder.parent.mkdir(parents=True, exist_ok=True)
-    with open(folder.parent / ".credentials.lock", "w") as lock:    # runs starting at once make it once
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        if credentials.missing(folder, ROLES, router=True):
-            credentials.write_credentials(folder, z.router_listen)
-            print(f"credentials: made {folder}/ (per-role logins and the router's access control; later runs "
-                  f"reuse it)", flush=True)
+    if credentials.ensure_credentials(folder, z.router_listen):      # runs starting at once make it once
+        print(f"credentials: made {folder}/ (per-role logins and the router's access control; later runs "
+              f"reuse it)", flush=True)
     z.credentials = str(folder.resolve())
     return None
 

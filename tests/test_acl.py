@@ -324,3 +324,11 @@ def test_a_linked_router_carries_the_labelers_traffic_and_nothing_of_a_run(creds
             b.close()
         for r in routers:
             r.close()
+
+
+def test_the_link_id_is_one_zenoh_accepts_every_time():
+    # Zenoh refuses an id with a leading 0 (a random 16-hex-digit id has one 1 time in 16)
+    for _ in range(200):
+        zid = credentials.new_zid()
+        assert len(zid) == 2 * credentials.LINK_ZID_BYTES and zid[0] != "0"
+        zenoh.Config().insert_json5("id", json.dumps(zid))

@@ -114,6 +114,16 @@ def test_tiny_experiment_killed_and_resumed(tmp_path):
     folders = [exp / c.path for c in spec.cells()]
     pbrs = [f for f in folders if "vlm-pbrs" in str(f)]
     first = _runner(runs, "--no-report")
+    # secure by default: the shared labeler's router and every cell's log in with the experiment's credentials
+    # (the cells' routers link to the labeler's as the link user); a session without them is refused
+    assert wait_for(lambda: (exp / "labeler.endpoint").exists(), 120)
+    import zenoh
+
+    from tests.conftest import raw_client
+
+    with pytest.raises(zenoh.ZError):
+        raw_client((exp / "labeler.endpoint").read_text().strip(), timeout_ms=500)
+    assert (exp / ".credentials" / "link.json").exists()
     # killed (SIGKILL) once the sparse cells are done and a vlm-pbrs cell has a checkpoint
     ok = wait_for(lambda: any((f / "checkpoints" / "learner.pt").exists() for f in pbrs), 300)
     first.kill()
@@ -142,8 +152,10 @@ def test_tiny_experiment_killed_and_resumed(tmp_path):
             assert "resumed from" in (f / "logs" / "learner.log").read_text()
         assert json.loads((f / "summary.json").read_text())["labels"] > 0     # the shared labeler answered
     assert any(f in checkpointed for f in resumed)
-    # the terminal says what the resumed run starts from (the learner's report after its restart)
-    assert re.search(r"resumed from [1-9]\d* env steps: replay \d+ transitions \(.*\), Φ v\d+", out2), out2[-4000:]
+    # the launcher's terminal (a cell's cell.log) says what the resumed run starts from (its learner's report)
+    said = [re.search(r"resumed from [1-9]\d* env steps: replay \d+ transitions \(.*\), Φ v\d+",
+                      (f / "cell.log").read_text()) for f in resumed if f in checkpointed]
+    assert said and all(said), [(f / "cell.log").read_text()[-2000:] for f in resumed]
     # the report: one curve per method (2 seeds each), on the common grid
     import csv
 

@@ -23,6 +23,7 @@ from typing import Any
 from common.config import ConfigError
 from common.durable import write_atomic
 from common.protocol.acl import LINK, LOGINS, access_control, username
+from common.protocol.acl import ROLES as ROLES_OF_A_RUN
 
 DICTIONARY = "dictionary.txt"
 ROUTER_CONFIG = "router.json5"
@@ -78,10 +79,16 @@ def link_zid(folder: str | Path) -> str:
         zid = json.loads(path.read_text()).get("zid")
     except (OSError, ValueError, AttributeError) as e:
         raise CredentialsError(f"cannot read {path}: {e}") from None
-    if not (isinstance(zid, str) and len(zid) == 2 * LINK_ZID_BYTES and all(c in "0123456789abcdef" for c in zid)):
+    if not (isinstance(zid, str) and len(zid) == 2 * LINK_ZID_BYTES and all(c in "0123456789abcdef" for c in zid)
+            and zid[0] != "0"):
         raise CredentialsError(f"{path}: no zid of {2 * LINK_ZID_BYTES} hex digits (made by an older "
                                "`make credentials`? make them again)")
     return zid
+
+
+def new_zid() -> str:
+    """A random Zenoh id of ``LINK_ZID_BYTES`` bytes as Zenoh writes one: lower-case hex, no leading 0."""
+    return f"{secrets.randbits(8 * LINK_ZID_BYTES) | 1 << (8 * LINK_ZID_BYTES - 1):x}"
 
 
 def dictionary_file(folder: str | Path) -> Path:
@@ -136,6 +143,22 @@ def client_settings(folder: str | Path, role: str) -> dict[str, Any]:
     return {"transport/auth/usrpwd/user": user, "transport/auth/usrpwd/password": password}
 
 
+def ensure_credentials(folder: str | Path, listen: list[str], link: bool = False) -> bool:
+    """Make ``folder``'s credentials once (every login, the dictionary, the router's config) unless it has
+    them — with ``link``, the link's login and id too; several processes starting at once make it once
+    (a lock beside the folder). Whether it made them."""
+    import fcntl
+
+    path = Path(folder).expanduser()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path.parent / f"{path.name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not missing(path, ROLES_OF_A_RUN, router=True, link=link):
+            return False
+        write_credentials(path, listen)
+        return True
+
+
 def _write_private(path: Path, text: str) -> None:
     """Write ``text`` to ``path`` readable by the owner only, replacing it at once (a service that
     reads it meanwhile sees the old file or the new one, never half of one)."""
@@ -174,7 +197,7 @@ def write_credentials(folder: str | Path, listen: list[str], router_config: str 
     lines = []
     for role in LOGINS:
         user, password = username(role), secrets.token_urlsafe(PASSWORD_BYTES)
-        login = {"user": user, "password": password, **({"zid": secrets.token_hex(LINK_ZID_BYTES)} if role == LINK else {})}
+        login = {"user": user, "password": password, **({"zid": new_zid()} if role == LINK else {})}
         _write_private(path / role_file(role), json.dumps(login) + "\n")
         written[role] = path / role_file(role)
         lines.append(f"{user}:{password}\n")
