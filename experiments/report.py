@@ -300,7 +300,7 @@ def plot_phi_quality(rows: pd.DataFrame, out: Path) -> None:
     (dotted), the rule's ceiling dashed — ``phi_quality.png``."""
     tasks = sorted(rows.task.unique())
     nrows, ncols = _task_grid(len(tasks))
-    fig, axes = plt.subplots(nrows, ncols, figsize=(5 * ncols, 3.6 * nrows), squeeze=False)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(5 * ncols, 3.6 * nrows), squeeze=False, layout="constrained")
     for ax, task in zip(axes.flat, tasks):
         t = rows[rows.task == task]
         for k, (seed, g) in enumerate(sorted(t.groupby("seed"), key=lambda x: x[0])):
