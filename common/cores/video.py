@@ -89,9 +89,10 @@ def record_video(cfg, pi, stem: Path, tensorboard: Path | None = None,
     try:
         video = EpisodeVideo(env, cfg)
         result, _ = evaluate(env, pi, 1, cfg.sac.gamma, cfg.run.seed, on_step=video.on_step)
-        path = video.write(stem)
+        frames = video.composed() if video.frames else None      # drawn once, for the file and TensorBoard
+        path = video.write(stem, frames)
         if tensorboard is not None:
-            tensorboard_video(video.composed(), tensorboard, step)
+            tensorboard_video(frames, tensorboard, step)
         return path, len(video.frames), result
     finally:
         env.close()
@@ -139,13 +140,14 @@ class EpisodeVideo:
             out.append(np.concatenate([big, chart], axis=1))
         return out
 
-    def write(self, stem: Path) -> Path:
-        """Encode to ``stem``.mp4 (or .gif); the path written. Raises if no frame was recorded."""
+    def write(self, stem: Path, frames: list[np.ndarray] | None = None) -> Path:
+        """Encode to ``stem``.mp4 (or .gif); the path written. ``frames``: ``composed()``'s, when the caller
+        has them already. Raises if no frame was recorded."""
         import imageio.v2 as imageio
 
         if not self.frames:
             raise ValueError("no frames recorded: was episode 0 evaluated, and the env made with render=True?")
-        frames = self.composed()
+        frames = self.composed() if frames is None else frames
         Path(stem).parent.mkdir(parents=True, exist_ok=True)
         try:
             import imageio_ffmpeg  # noqa: F401 — the MP4 encoder
