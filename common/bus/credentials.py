@@ -22,8 +22,7 @@ from typing import Any
 
 from common.config import ConfigError
 from common.durable import write_atomic
-from common.protocol.acl import LINK, LOGINS, access_control, username
-from common.protocol.acl import ROLES as ROLES_OF_A_RUN
+from common.protocol.acl import LINK, LOGINS, ROLES, access_control, username
 
 DICTIONARY = "dictionary.txt"
 ROUTER_CONFIG = "router.json5"
@@ -153,7 +152,7 @@ def ensure_credentials(folder: str | Path, listen: list[str], link: bool = False
     path.parent.mkdir(parents=True, exist_ok=True)
     with open(path.parent / f"{path.name}.lock", "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
-        if not missing(path, ROLES_OF_A_RUN, router=True, link=link):
+        if not missing(path, ROLES, router=True, link=link):
             return False
         write_credentials(path, listen)
         return True
