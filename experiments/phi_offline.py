@@ -48,7 +48,7 @@ from common.algo.phi_quality import (
 from common.algo.preference import build_preference_model, calibrate, fit_preferences, preference_accuracy
 from common.algo.schedule import round_step
 from common.config import Config, load_config
-from common.labeling.oracle import preference, truth_mapping
+from common.labeling.oracle import object_decides, preference, truth_mapping
 
 
 @dataclass
@@ -170,7 +170,7 @@ def replay_rounds(cfg: Config, ex: Exploration, render: StateRenderer, heldout: 
         im0, im1 = render(ex, a), render(ex, b)
         row = {"seed": seed, "round": version + 1, "env_step": at, "labels": (version + 1) * m,
                # the share of this round's pairs the object decides (it moved between the two frames)
-               "object_decided_share": float(np.mean(np.abs(ex.truth[a, 0] - ex.truth[b, 0]) > tol))}
+               "object_decided_share": float(np.mean(object_decides(ex.truth[a, 0], ex.truth[b, 0], tol)))}
         keep = y >= 0
         if version > 0 and keep.any():      # on the round's new pairs, before training on them
             s0 = torch.from_numpy(preference_scores(model, im0[keep]))

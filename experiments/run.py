@@ -71,11 +71,13 @@ def prepare(spec: Spec, runs_dir: Path, scale: float, executor: str) -> Path:
     return exp_dir
 
 
-def labeler_zenoh(spec: Spec, exp_dir: Path) -> list[str]:
-    """The shared labeler's login overrides: the experiment's credentials, or zenoh.auth=none where the spec
-    opts out (its router is then open, as the cells' are)."""
+def labeler_overrides(spec: Spec, exp_dir: Path) -> list[str]:
+    """The shared labeler's overrides, for either executor: its login (the experiment's credentials, or
+    zenoh.auth=none where the spec opts out: its router is then open, as the cells' are) and the spec's
+    ``labeler:`` fields."""
     folder = spec.credentials(exp_dir)
-    return [f"zenoh.credentials={folder}"] if folder is not None else ["zenoh.auth=none"]
+    return ([f"zenoh.credentials={folder}"] if folder is not None else ["zenoh.auth=none"]) \
+        + [f"labeler.{k}={v}" for k, v in spec.labeler.items()]
 
 
 def _cell_progress(exp_dir: Path, cell: Cell) -> tuple[int, float | None]:
@@ -124,7 +126,7 @@ class LocalExecutor:
         cmd = [sys.executable, "-m", "services.labeler", "--router", "--profile", self.spec.profile,
                "--endpoint-file", str(endpoint_file), f"labeler.name={self.spec.name}-labeler",
                f"zenoh.router_listen=[{endpoint}]", f"zenoh.connect=[{endpoint}]", "run.follow_launcher=false",
-               *labeler_zenoh(self.spec, self.exp_dir), *[f"labeler.{k}={v}" for k, v in self.spec.labeler.items()]]
+               *labeler_overrides(self.spec, self.exp_dir)]
         log = open(self.exp_dir / "labeler.log", "ab")
         self.labeler = subprocess.Popen(cmd, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
                                         preexec_fn=die_with_parent)
@@ -282,8 +284,7 @@ class SlurmExecutor:
             f"--endpoint-file {shlex.quote(str(self.exp_dir / 'labeler.endpoint'))} "
             f"labeler.name={self.spec.name}-labeler 'zenoh.router_listen=[tcp/0.0.0.0:{port}]' "
             f"'zenoh.connect=[tcp/127.0.0.1:{port}]' run.follow_launcher=false "
-            + " ".join(shlex.quote(x) for x in [*labeler_zenoh(self.spec, self.exp_dir),
-                                                 *[f"labeler.{k}={v}" for k, v in self.spec.labeler.items()]]), ""])
+            + " ".join(shlex.quote(x) for x in labeler_overrides(self.spec, self.exp_dir)), ""])
 
     def _labeler_alive(self) -> bool:
         job = self.folder / "labeler.job"

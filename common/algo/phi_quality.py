@@ -51,7 +51,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from common.labeling.oracle import NO_PREFERENCE, pair_truth, preference
+from common.labeling.oracle import NO_PREFERENCE, object_decides, pair_truth, preference
 
 log = logging.getLogger("phi_quality")
 
@@ -254,7 +254,7 @@ class PhiQuality:
         self.steps = np.asarray(steps, np.int64)          # progress along the trajectory
         self.truths = list(truths)                        # each image's truth (obj_to_goal, grip_to_obj)
         obj = np.array([float(t["obj_to_goal"]) for t in self.truths])
-        self.moved = np.abs(obj - obj[0]) > same_state_tol if len(obj) else np.zeros(0, bool)   # the object's phase
+        self.moved = object_decides(obj, obj[:1], same_state_tol) if len(obj) else np.zeros(0, bool)   # its phase
         self.i, self.j, self.y = truth_pairs(truths, same_state_tol=same_state_tol, max_pairs=max_pairs, seed=seed)
         self.ceiling = spearman(truth_wins(truths, same_state_tol=same_state_tol), self.steps)   # ρ of the rule itself
         self.trajectory: ExpertTrajectory | None = None   # how it was made, when from the expert

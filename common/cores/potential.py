@@ -31,7 +31,7 @@ from common.algo.schedule import first_round, round_step
 from common.config import Config
 from common.data.preferences import PreferenceDataset, Reservoir
 from common.durable import read_checked, save_atomic
-from common.labeling.oracle import pair_truth
+from common.labeling.oracle import object_decides, pair_truth
 from common.protocol.admission import ChunkAdmission
 from common.protocol.messages import Credit, LabelReply, LabelRequest, MessageRejected, TransitionChunk, Weights
 from common.protocol.provenance import Pins
@@ -191,7 +191,7 @@ class TrainerCore:
         for t0, t1, truth in zip(request.truth0, request.truth1, truths):
             if truth is not None:
                 self.truth_pairs += 1
-                self.object_decided += int(abs(float(t0[0]) - float(t1[0])) > tol)
+                self.object_decided += int(object_decides(float(t0[0]), float(t1[0]), tol))
         for y, ok, truth in zip(reply.labels, parsed, truths):
             if not ok or y not in (0, 1) or truth is None:     # no label, or a truth that is no distance
                 continue

@@ -88,6 +88,13 @@ def _check_truth(truth: Mapping[str, float], which: str) -> tuple[float, float]:
     return values[0], values[1]
 
 
+def object_decides(obj0, obj1, same_state_tol: float):
+    """Whether the rule's first key decides a pair: the object's distance to its goal differs by more than
+    ``same_state_tol`` between the two frames (scalars or arrays of obj_to_goal). ``preference``'s first test,
+    and what labels/object_decided_share and the Φ-phase split count."""
+    return abs(obj0 - obj1) > same_state_tol
+
+
 def preference(truth0: Mapping[str, float], truth1: Mapping[str, float], *,
                same_state_tol: float = 1e-3) -> int:
     """Ground-truth label for (image 1 = truth0, image 2 = truth1): 0, 1 or NO_PREFERENCE."""
@@ -95,7 +102,7 @@ def preference(truth0: Mapping[str, float], truth1: Mapping[str, float], *,
         raise ValueError(f"same_state_tol must be a finite number >= 0, got {same_state_tol!r}")
     obj0, grip0 = _check_truth(truth0, "truth0")
     obj1, grip1 = _check_truth(truth1, "truth1")
-    if abs(obj0 - obj1) > same_state_tol:        # the object moved: its state decides
+    if object_decides(obj0, obj1, same_state_tol):       # the object moved: its state decides
         return 0 if obj0 < obj1 else 1
     if abs(grip0 - grip1) > same_state_tol:      # same object state: the gripper decides
         return 0 if grip0 < grip1 else 1
