@@ -408,6 +408,21 @@ def resolve_spec(path: Path) -> Path:
     return packaged if packaged.exists() else path
 
 
+def _only(flag: str, given: str | None, known: list, kind: type) -> list | None:
+    """``--methods a,b`` (or --tasks, --seeds) as a list of the spec's own values; SpecError on a value the
+    spec does not sweep."""
+    if not given:
+        return None
+    try:
+        only = [kind(v.strip()) for v in given.split(",") if v.strip()]
+    except ValueError:
+        raise SpecError(f"{flag}: {given!r} is not a comma-separated list of {kind.__name__}") from None
+    unknown = [v for v in only if v not in known]
+    if unknown:
+        raise SpecError(f"{flag}: {', '.join(map(str, unknown))} not in the spec's {known}")
+    return only
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(prog="python -m experiments.run", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -418,6 +433,8 @@ def main() -> int:
     ap.add_argument("--runs-dir", type=Path, default=Path("runs"))
     ap.add_argument("--every", type=float, default=30.0, help="seconds between progress lines")
     ap.add_argument("--methods", default=None, help="only these methods' cells, e.g. sparse,vlm-pbrs (part of a sweep)")
+    ap.add_argument("--tasks", default=None, help="only these tasks' cells, e.g. button-press")
+    ap.add_argument("--seeds", default=None, help="only these seeds' cells, e.g. 0,1")
     ap.add_argument("--dry-run", action="store_true", help="list the cells and their state; run nothing")
     ap.add_argument("--no-report", action="store_true", help="do not aggregate and plot at the end")
     slurm = ap.add_argument_group("slurm (override the spec's slurm section)")
@@ -428,12 +445,9 @@ def main() -> int:
     args = ap.parse_args()
     try:
         spec = load_spec(resolve_spec(args.spec))
-        if args.methods:
-            only = args.methods.split(",")
-            unknown = sorted(set(only) - set(spec.methods))
-            if unknown:
-                raise SpecError(f"--methods: {', '.join(unknown)} not in the spec's {spec.methods}")
-            spec.only_methods = only
+        spec.only_methods = _only("--methods", args.methods, spec.methods, str)
+        spec.only_tasks = _only("--tasks", args.tasks, spec.tasks, str)
+        spec.only_seeds = _only("--seeds", args.seeds, spec.seeds, int)
         if args.scale <= 0:
             raise SpecError("--scale must be > 0")
         exp_dir = prepare(spec, args.runs_dir, args.scale, args.executor)

@@ -80,6 +80,8 @@ class Spec:
     notes: str = ""
     source: str = ""                     # the file it came from
     only_methods: list[str] | None = None   # run only these methods' cells (the others stay as they are)
+    only_tasks: list[str] | None = None     # … these tasks' cells
+    only_seeds: list[int] | None = None     # … these seeds' cells
 
     def cells(self) -> list[Cell]:
         grid = list(itertools.product(*self.axes.values())) if self.axes else [()]
@@ -87,8 +89,11 @@ class Spec:
                 for t in self.tasks for m in self.methods for values in grid for s in self.seeds]
 
     def selected(self) -> list[Cell]:
-        """The cells this invocation runs (all, or those of ``only_methods``)."""
-        return [c for c in self.cells() if self.only_methods is None or c.method in self.only_methods]
+        """The cells this invocation runs: all, or those of ``only_methods``, ``only_tasks`` and ``only_seeds``."""
+        return [c for c in self.cells()
+                if (self.only_methods is None or c.method in self.only_methods)
+                and (self.only_tasks is None or c.task in self.only_tasks)
+                and (self.only_seeds is None or c.seed in self.only_seeds)]
 
     def cell_overrides(self, cell: Cell, scale: float) -> list[str]:
         """The ``section.field=value`` overrides that make ``cell``'s config (from the profile)."""

@@ -77,6 +77,26 @@ def test_every_shipped_spec_loads():
         assert spec.cells(), path
 
 
+def test_methods_tasks_and_seeds_pick_part_of_a_sweep(tmp_path):
+    """--methods, --tasks and --seeds select cells (the others stay as they are); a value the spec does not
+    sweep is refused with exit 2, naming it."""
+    spec = _spec(tmp_path, seeds=[0, 1, 2])
+
+    def dry(*flags):
+        return subprocess.run([sys.executable, "-m", "experiments.run", str(spec), "--runs-dir",
+                               str(tmp_path / "runs"), "--dry-run", *flags], cwd=ROOT, env=ENV,
+                              capture_output=True, text=True, timeout=120)
+    everything = dry()
+    assert everything.returncode == 0, everything.stderr
+    assert len(re.findall(r"seed-\d", everything.stdout)) == 2 * 3
+    part = dry("--methods", "sparse", "--seeds", "0,2", "--tasks", "button-press")
+    assert part.returncode == 0, part.stderr
+    assert re.findall(r"\S+/seed-\d", part.stdout) == ["button-press/sparse/seed-0", "button-press/sparse/seed-2"]
+    for flag, value in (("--seeds", "7"), ("--tasks", "door-open"), ("--seeds", "one")):
+        bad = dry(flag, value)
+        assert bad.returncode == 2 and flag in bad.stderr and value in bad.stderr, bad.stderr
+
+
 # ----------------------------------------------------------------------------- local executor
 _STARTED: list[subprocess.Popen] = []
 

@@ -3,7 +3,7 @@
 # with perfect oracle labels (a = 1), 3 seeds each, on button-press and drawer-open. The report gives the AUC of
 # success, first success and final success with IQM and bootstrap CIs; the target is VLM-PBRS closing at least
 # half of the AUC gap between sparse and pbrs-truth. Cells are resumable and may be run across sessions
-# (--methods, --tasks pick some).
+# (--methods, --tasks, --seeds pick some).
 #   make experiment SPEC=configs/experiments/shaping.yaml
 name: shaping
 profile: cpu
