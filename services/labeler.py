@@ -27,6 +27,7 @@ import threading
 import time
 from pathlib import Path
 
+from common.bus import credentials
 from common.bus.transport import Bus, Responder
 from common.config import Config
 from common.cores.labeler import LabelerCore
@@ -48,6 +49,8 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
         log.info("labeler.external=true: this run uses the standalone labeler %r; idle", cfg.labeler.name)
         stop.wait()      # (the launcher starts no labeler for such a run)
         return
+    if standalone:       # secure by default: the checkout's credentials, made here if this process starts the router
+        credentials.log_login(log, credentials.default_login(cfg.zenoh, cfg.run.runs_dir, starts_router=not _busy(cfg)))
     router = _maybe_router(cfg) if standalone else None
     try:
         backend = make_backend(cfg.labeler)
@@ -135,9 +138,13 @@ def _answer(core: LabelerCore, batch: list[tuple[Responder, LabelRequest, float]
         responder.reply(reply)
 
 
+def _busy(cfg: Config) -> list[str]:
+    return [e for e in cfg.zenoh.router_listen if not endpoint_free(e)]
+
+
 def _maybe_router(cfg: Config) -> Bus | None:
     """A Zenoh router in this process on zenoh.router_listen, unless something listens there already."""
-    busy = [e for e in cfg.zenoh.router_listen if not endpoint_free(e)]
+    busy = _busy(cfg)
     if busy:
         log.info("a router already listens on %s: connecting to it", ", ".join(busy))
         return None

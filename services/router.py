@@ -15,6 +15,7 @@ import argparse
 import logging
 import threading
 
+from common.bus import credentials
 from common.bus.transport import Bus
 from common.config import Config
 from common.protocol import keys
@@ -26,6 +27,8 @@ log = logging.getLogger("router")
 def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
     listen = args.listen or cfg.zenoh.router_listen
     owner = args.owner or "standalone"
+    if not args.owner:   # make router: secure by default, with the checkout's credentials (made here the first time)
+        credentials.log_login(log, credentials.default_login(cfg.zenoh, cfg.run.runs_dir, starts_router=True))
     # an owned router follows its run's launcher, later than the services (2 × grace + 2 s), so they
     # learn that their launcher is gone through this router rather than by losing it
     bus = Bus(cfg.zenoh, "", "router", stop=stop, mode="router", listen=listen, follow_launcher=args.owner,

@@ -223,27 +223,26 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def default_credentials(cfg: Config) -> str | None:
-    """Secure by default: a run that starts its own router and names no ``zenoh.credentials`` gets the
-    checkout's own, ``<run.runs_dir>/.credentials`` (made once, mode 0700/0600, reused by later runs; the
-    folder's actor.json is what an actor on another machine needs), written into ``cfg`` and so into the
-    run's config.yaml. A warning when the run stays open: ``zenoh.auth=none``, or a router it did not start
-    or one it links to another (``zenoh.router_connect``, a shared labeler's), which credentials cannot cover."""
+    """Secure by default: a run that names no ``zenoh.credentials`` logs in with the checkout's own,
+    ``<run.runs_dir>/.credentials`` (common/bus/credentials.py checkout_login: made once, mode 0700/0600,
+    reused by later runs, ``make labeler`` and ``make router``; its actor.json is what an actor on another
+    machine needs), written into ``cfg`` and so into the run's config.yaml. A run on a router it did not
+    start, or whose router links to a shared labeler's (``zenoh.router_connect``), uses that folder when it
+    exists. The warning when the run stays open: ``zenoh.auth=none``, peers, or no folder to use."""
     z = cfg.zenoh
     if z.credentials:
         return None
     if z.auth == "none":
         return ("zenoh.auth=none: this run's router admits any process that reaches it (every user of this "
                 "machine, on loopback); leave zenoh.auth at its default for per-role credentials")
-    if not z.start_router or z.router_connect or z.mode != "client":
-        why = ("it uses a router it did not start" if not z.start_router else
-               "its router links to another (zenoh.router_connect)" if z.router_connect else f"zenoh.mode={z.mode}")
-        return (f"this run is not authenticated: {why}; give zenoh.credentials (make credentials, "
-                f"deploy/security.md) to close it")
-    folder = Path(cfg.run.runs_dir) / ".credentials"
-    if credentials.ensure_credentials(folder, z.router_listen):      # runs starting at once make it once
-        print(f"credentials: made {folder}/ (per-role logins and the router's access control; later runs "
-              f"reuse it)", flush=True)
-    z.credentials = str(folder.resolve())
+    own = z.start_router and not z.router_connect
+    line = credentials.default_login(z, cfg.run.runs_dir, starts_router=own)
+    if line.startswith("not authenticated"):
+        why = (f"zenoh.mode={z.mode}" if z.mode != "client" else "it uses a router it did not start"
+               if not z.start_router else "its router links to another")
+        return f"this run is {line.replace('not authenticated: ', f'not authenticated ({why}): ', 1)}"
+    if line:
+        print(line, flush=True)
     return None
 
 

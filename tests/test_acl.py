@@ -332,3 +332,48 @@ def test_the_link_id_is_one_zenoh_accepts_every_time():
         zid = credentials.new_zid()
         assert len(zid) == 2 * credentials.LINK_ZID_BYTES and zid[0] != "0"
         zenoh.Config().insert_json5("id", json.dumps(zid))
+
+
+def test_make_labeler_is_closed_by_default_and_a_run_of_the_checkout_logs_in_to_it(tmp_path):
+    """`make labeler` given no credentials makes the checkout's folder (<runs_dir>/.credentials) and its router
+    admits only those logins; a run of the same checkout on that router (zenoh.start_router=false) uses the
+    folder without being told; a checkout with no folder is warned that it stays open."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from common.runtime import free_port
+    from services.up import default_credentials
+
+    root = Path(__file__).resolve().parent.parent
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    runs = tmp_path / "runs"
+    log = tmp_path / "labeler.log"
+    with open(log, "w") as out:
+        proc = subprocess.Popen([sys.executable, "-m", "services.labeler", "--router", "--profile", "smoke",
+                                 "labeler.name=shared", f"run.runs_dir={runs}", f"zenoh.router_listen=[{endpoint}]",
+                                 "run.follow_launcher=false"], cwd=root, stdout=out, stderr=subprocess.STDOUT)
+    try:
+        assert wait_for(lambda: "answering on" in log.read_text() or proc.poll() is not None, 120), log.read_text()
+        assert proc.poll() is None, log.read_text()
+        folder = runs / credentials.CHECKOUT
+        assert f"credentials: made {folder}/" in log.read_text()
+        assert stat.S_IMODE(folder.stat().st_mode) == 0o700
+        with pytest.raises(zenoh.ZError, match="Unable to connect"):
+            raw_client(endpoint, timeout_ms=400)
+        cfg = load_config("smoke", overrides=[f"run.runs_dir={runs}", "zenoh.start_router=false",
+                                              f"zenoh.connect=[{endpoint}]", "labeler.external=true"])
+        assert default_credentials(cfg) is None and cfg.zenoh.credentials == str(folder.resolve())
+        trainer = Bus(cfg.zenoh.model_copy(update={"router_timeout_s": 5}), "r1", "potential_trainer")
+        try:
+            assert wait_for(lambda: trainer.present(keys.labeler_alive("shared", "*")), 10)
+        finally:
+            trainer.close()
+    finally:
+        proc.terminate()
+        proc.wait(30)
+    elsewhere = load_config("smoke", overrides=[f"run.runs_dir={tmp_path / 'other'}", "zenoh.start_router=false",
+                                                f"zenoh.connect=[{endpoint}]"])
+    warning = default_credentials(elsewhere)
+    assert warning and "not authenticated (it uses a router it did not start)" in warning and "does not exist" in warning
+    assert elsewhere.zenoh.credentials == ""

@@ -24,6 +24,7 @@ from common.config import ConfigError
 from common.durable import write_atomic
 from common.protocol.acl import LINK, LOGINS, ROLES, access_control, username
 
+CHECKOUT = ".credentials"   # <run.runs_dir>/.credentials: the checkout's own folder (checkout_login)
 DICTIONARY = "dictionary.txt"
 ROUTER_CONFIG = "router.json5"
 PASSWORD_BYTES = 32          # secrets.token_urlsafe: 43 characters, no ':' (the dictionary's separator)
@@ -156,6 +157,51 @@ def ensure_credentials(folder: str | Path, listen: list[str], link: bool = False
             return False
         write_credentials(path, listen)
         return True
+
+
+def checkout_login(runs_dir: str | Path, listen: list[str], starts_router: bool) -> tuple[str, str]:
+    """Secure by default, for a process given no ``zenoh.credentials``: ``(folder, line)``.
+
+    One that starts a router (a run's launcher, ``make labeler``, ``make router``) makes the checkout's own
+    folder, ``<runs_dir>/.credentials``, the first time (``line`` says so; empty later) and logs in with it.
+    One that uses a router it did not start, or links its router to one, logs in with that folder when it is
+    complete, since that router was most likely started from this checkout (``line`` names the folder and
+    what to do when it was not). Neither: ``("", warning)`` — the process stays open."""
+    folder = Path(runs_dir).expanduser() / CHECKOUT
+    if starts_router:
+        made = ensure_credentials(folder, listen)      # several starting at once make it once
+        return str(folder.resolve()), (f"credentials: made {folder}/ (per-role logins and the router's access "
+                                       "control; later runs, make labeler and make router here reuse it)"
+                                       if made else "")
+    if not missing(folder, ROLES, router=True, link=True):
+        return str(folder.resolve()), (f"credentials: logging in with this checkout's {folder}/ (make labeler, "
+                                       "make router and every run here make and use it); a router started with "
+                                       "other credentials refuses the login: give zenoh.credentials=<its folder>, "
+                                       "or zenoh.auth=none for an open router")
+    return "", (f"not authenticated: {folder}/ does not exist yet, so there is no login to use; give "
+                "zenoh.credentials (make credentials, deploy/security.md), or start the router with make "
+                "labeler / make router from this checkout")
+
+
+def default_login(z: Any, runs_dir: str | Path, starts_router: bool) -> str:
+    """``checkout_login`` applied to ``z`` (a ZenohSettings given no ``zenoh.credentials``: a run's launcher,
+    ``make labeler``, ``make router``): sets ``z.credentials`` unless ``zenoh.auth=none`` or peers; the line
+    to show ('' for none; a warning starts with "not authenticated")."""
+    if z.credentials:
+        return ""
+    if z.auth == "none" or z.mode != "client":
+        why = "zenoh.auth=none" if z.auth == "none" else f"zenoh.mode={z.mode}"
+        return (f"not authenticated: {why}; any process that reaches the router may join (leave zenoh.auth at "
+                "its default, in client mode, for per-role credentials)")
+    folder, line = checkout_login(runs_dir, z.router_listen, starts_router)
+    z.credentials = folder
+    return line
+
+
+def log_login(log: Any, line: str) -> None:
+    """``default_login``'s line in a service's log: a warning when the process stays open."""
+    if line:
+        (log.warning if line.startswith("not authenticated") else log.info)("%s", line)
 
 
 def _write_private(path: Path, text: str) -> None:
