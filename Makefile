@@ -20,7 +20,7 @@ PROFILE_ARG := $(if $(PROFILE),--profile $(PROFILE)) $(if $(DRY_RUN),--dry-run)
 
 export MUJOCO_GL ?= egl
 
-.PHONY: lint test-long eval tasks tasks-check up down router credentials test test-fast smoke experiment plot keep label-study show-labels bench bench-system bench-learner bench-relabel bench-labeler labeler install clean
+.PHONY: lint test-long eval tasks tasks-check up down router credentials test test-fast smoke experiment plot keep label-study show-labels bench bench-system bench-learner bench-relabel bench-labeler bench-auth labeler install clean
 
 # First use: a few minutes of installing, said step by step (pip's own progress bars on a terminal).
 $(STAMP): pyproject.toml
@@ -124,7 +124,7 @@ eval: $(STAMP)
 show-labels: $(STAMP)
 	$(PY) -m experiments.show_labels $(RUN) $(if $(ROUND),--round $(ROUND))
 
-bench: bench-system bench-learner bench-relabel bench-labeler
+bench: bench-system bench-learner bench-relabel bench-labeler bench-auth
 
 bench-system: $(STAMP)
 	$(PY) bench/system_throughput.py
@@ -135,6 +135,10 @@ bench-learner: $(STAMP)
 
 bench-relabel: $(STAMP)
 	$(PY) bench/relabel.py
+
+# what credentials and the access control cost a login and a message (python bench/auth.py: whole runs, on/off)
+bench-auth: $(STAMP)
+	$(PY) bench/auth.py --micro $(ARGS)
 
 # A standalone labeler that several runs share (deploy/labeler.md). It also runs the Zenoh router
 # unless one already listens on zenoh.router_listen. Runs point to it with
