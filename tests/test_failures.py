@@ -87,28 +87,42 @@ def test_a_failing_service_fails_the_run_within_seconds(tmp_path, fault, method,
 
 
 # ----------------------------------------------------------------------------- no orphans
+def _cpu_burners(n: int) -> list[subprocess.Popen]:
+    """``n`` processes that each keep a core busy, at the run's own priority (a loaded shared machine)."""
+    return [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(n)]
+
+
 def test_launcher_killed_leaves_no_service_and_no_step_past_the_budget(tmp_path):
     # Killed when the learner's own credit (watched live here) says 200 steps are left: its
     # services step on for the seconds until they notice, past the budget if nothing held it.
-    budget = 1500
-    proc, endpoint = _up(tmp_path, "orphans", "run.method=dense", f"run.steps={budget}", "run.launcher_grace_s=3",
-                         "zenoh.auth=none")      # the test's own session watches the Credit
+    # The kill lands on a machine loaded to twice its cores (burners started just before it, as a
+    # shared machine can be at any moment): every service must still be gone within grace + 10 s.
+    budget, grace = 1500, 3
+    proc, endpoint = _up(tmp_path, "orphans", "run.method=dense", f"run.steps={budget}",
+                         f"run.launcher_grace_s={grace}", "zenoh.auth=none")   # the test's own session watches the Credit
     run_dir = tmp_path / "orphans"
     session = zenoh.open(zenoh_config(ZenohSettings(connect=[endpoint])))
     credited = []
     sub = session.declare_subscriber(keys.credit("orphans"),
                                      lambda s: credited.append(decode(s.payload.to_bytes(), Credit).env_steps))
+    burners: list[subprocess.Popen] = []
     try:
-        assert _wait(lambda: credited and credited[-1] >= budget - 200, 240), credited[-3:]
+        assert _wait(lambda: credited and credited[-1] >= budget - 300, 240), credited[-3:]
+        burners = _cpu_burners(2 * (os.cpu_count() or 1))
+        assert _wait(lambda: credited[-1] >= budget - 200, 120), credited[-3:]
         pids = {k: v for k, v in _pids(run_dir).items() if k != "launcher"}
         assert len(pids) == 5, pids                     # router, learner, evaluator, 2 actors
         proc.send_signal(signal.SIGKILL)
         proc.wait()
         t_kill = time.monotonic()
-        assert _wait(lambda: not any(_alive(p) for p in pids.values()), 30), \
+        assert _wait(lambda: not any(_alive(p) for p in pids.values()), grace + 10), \
             {k: p for k, p in pids.items() if _alive(p)}
         gone_after = time.monotonic() - t_kill
+        load = os.getloadavg()[0]
     finally:
+        for b in burners:
+            b.kill()
+            b.wait()
         del sub
         session.close()
         for p in _pids(run_dir).values():
@@ -125,7 +139,8 @@ def test_launcher_killed_leaves_no_service_and_no_step_past_the_budget(tmp_path)
     slack = 2 * 2 * 25 + 25
     assert sum(actor_steps) <= budget + slack, actor_steps
     assert max(_metric(run_dir / "metrics.csv", "learner", "learner/env_steps"), default=0) <= budget
-    print(f"all {len(pids)} services gone {gone_after:.1f}s after SIGKILL of the launcher; learner stopped at "
+    print(f"all {len(pids)} services gone {gone_after:.1f}s after SIGKILL of the launcher, with "
+          f"{len(burners)} CPU burners (load {load:.1f}); learner stopped at "
           f"{learner_steps}/{budget} env steps, actors took {actor_steps}")
 
 
