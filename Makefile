@@ -55,11 +55,12 @@ router: $(STAMP)
 	$(PY) -m services.router --profile paper $(ARGS)
 
 # Per-role Zenoh credentials and the router's access control, for a shared network (deploy/security.md):
-#   make credentials [CREDENTIALS=credentials] [LISTEN=tcp/0.0.0.0:7447]   (again: new passwords, then restart)
+#   make credentials [CREDENTIALS=credentials] [LISTEN=tcp/0.0.0.0:7447] [ACTORS=16]   (again: new passwords, then restart)
+#   (ACTORS: actor logins actor-0 … actor-<ACTORS-1>, each allowed to speak only as itself)
 #   make up ARGS="zenoh.credentials=credentials"        zenohd -c credentials/router.json5 does the router's job
 CREDENTIALS ?= credentials
 credentials: $(STAMP)
-	$(PY) -m services.credentials --out $(CREDENTIALS) $(if $(LISTEN),--listen $(LISTEN))
+	$(PY) -m services.credentials --out $(CREDENTIALS) $(if $(LISTEN),--listen $(LISTEN)) $(if $(ACTORS),--actors $(ACTORS))
 
 # An experiment (configs/experiments/<name>.yaml): every cell, resumable; its figures at the end.
 #   make experiment SPEC=configs/experiments/cpu.yaml [SCALE=0.5] [EXECUTOR=slurm] [ARGS="--partition cpu --time 24:00:00"]

@@ -85,10 +85,10 @@ def _parts(zenoh, z, zenoh_config, keys, messages: int) -> dict[str, float]:
     opens = []
     for _ in range(5):
         t0 = time.perf_counter()
-        zenoh.open(zenoh_config(z, mode="client", role="actor")).close()
+        zenoh.open(zenoh_config(z, mode="client", role="actor-0")).close()
         opens.append(1e3 * (time.perf_counter() - t0))
     out["open a session (ms)"] = statistics.median(opens)
-    actor = zenoh.open(zenoh_config(z, mode="client", role="actor"))
+    actor = zenoh.open(zenoh_config(z, mode="client", role="actor-0"))
     learner = zenoh.open(zenoh_config(z, mode="client", role="learner"))
     trainer = zenoh.open(zenoh_config(z, mode="client", role="potential_trainer"))
     labeler = zenoh.open(zenoh_config(z, mode="client", role="labeler"))

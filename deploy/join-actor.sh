@@ -5,7 +5,9 @@
 # The actor fetches the run's resolved config from the launcher through the router, so image
 # size, task and network shapes always match. INDEX seeds its environment (use one not taken).
 # --credentials DIR: the run's router checks credentials (zenoh.credentials, deploy/security.md):
-# DIR is this machine's folder holding actor.json from the run's `make credentials`.
+# DIR is this machine's folder holding actor-INDEX.json from the run's `make credentials` (each actor logs
+# in as its own id, actor-INDEX, and may speak only as itself; INDEX is then required: one the run's
+# own actors (0 … actors.count − 1) and the other joiners do not use).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 USAGE="usage: deploy/join-actor.sh [--credentials DIR] RUN ROUTER_ENDPOINT [INDEX]"
@@ -13,12 +15,18 @@ CREDENTIALS=""
 if [ "${1:-}" = "--credentials" ]; then
   CREDENTIALS=${2:?$USAGE}
   shift 2
-  [ -f "$CREDENTIALS/actor.json" ] || { echo "error: $CREDENTIALS has no actor.json (copy it from the machine that ran \`make credentials\`)" >&2; exit 2; }
 fi
 RUN=${1:?$USAGE}
 ROUTER=${2:?$USAGE}
-INDEX=${3:-$(( 100 + RANDOM % 900 ))}
+if [ -n "$CREDENTIALS" ]; then
+  INDEX=${3:?"$USAGE (with --credentials: the INDEX of an actor-INDEX.json in $CREDENTIALS)"}
+  ID="actor-$INDEX"
+  [ -f "$CREDENTIALS/$ID.json" ] || { echo "error: $CREDENTIALS has no $ID.json (copy it from the machine that ran \`make credentials\`; ACTORS=N there makes actor-0 … actor-<N-1>)" >&2; exit 2; }
+else
+  INDEX=${3:-$(( 100 + RANDOM % 900 ))}
+  ID="actor-$(hostname -s)-$INDEX"
+fi
 make install >/dev/null
 export MUJOCO_GL=${MUJOCO_GL:-egl}
-exec .venv/bin/python -m services.actor --join "$RUN" --router "$ROUTER" --index "$INDEX" --id "actor-$(hostname -s)-$INDEX" \
+exec .venv/bin/python -m services.actor --join "$RUN" --router "$ROUTER" --index "$INDEX" --id "$ID" \
   ${CREDENTIALS:+"zenoh.credentials=$CREDENTIALS"}

@@ -32,16 +32,16 @@ from common.runtime import Every, drain, fault_point, service_main
 log = logging.getLogger("actor")
 
 
-def join_config(run: str, router: str, credentials: str = "") -> Config:
+def join_config(run: str, router: str, credentials: str = "", actor_id: str = "actor-0") -> Config:
     """The resolved config of a running run, fetched from its launcher through the router; logged in
     with this machine's ``credentials`` folder (zenoh.credentials), which the run's folder (on its
-    own machine) is replaced by."""
+    own machine) is replaced by; an actor logs in as its own id (``actor_id``)."""
     import tempfile
 
     from common.config import ZenohSettings, load_config
     from common.protocol.messages import RunInfo
 
-    bus = Bus(ZenohSettings(connect=[router], credentials=credentials), "", "actor")
+    bus = Bus(ZenohSettings(connect=[router], credentials=credentials), "", "actor", actor_id)
     try:
         for attempt in range(30):
             info = bus.request(keys.run_info(run), None, RunInfo, timeout_s=2.0)
@@ -59,13 +59,13 @@ def join_config(run: str, router: str, credentials: str = "") -> Config:
 
 
 def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
-    if args.join:
-        cfg = join_config(args.join, args.router, cfg.zenoh.credentials)
-    torch.set_num_threads(cfg.actors.torch_threads)
     index = args.index
     actor_id = args.id or f"actor-{index}"
     if not actor_id.startswith("actor-"):     # its metrics key: the access control lets actors put under actor-… only
         raise ConfigError(f"--id {actor_id!r}: an actor's id starts with 'actor-'")
+    if args.join:
+        cfg = join_config(args.join, args.router, cfg.zenoh.credentials, actor_id)
+    torch.set_num_threads(cfg.actors.torch_threads)
     run = cfg.run.name
     render = cfg.uses_labels             # sparse and dense need no images: no rendering cost
     a = cfg.actors
@@ -145,7 +145,8 @@ def _args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--index", type=int, default=0,
                         help="actor index: seeds its environments (with actors.envs_per_actor = n, those of the "
                              "single-env actors index·n … index·n + n − 1)")
-    parser.add_argument("--id", default=None, help="actor id, actor-… (default actor-<index>); unique within the run")
+    parser.add_argument("--id", default=None, help="actor id, actor-… (default actor-<index>); unique within the run; "
+                                                   "with credentials it is the login, actor-<i> (actor-<i>.json)")
     parser.add_argument("--join", metavar="RUN", default=None,
                         help="join a running run: take its config from its launcher through --router "
                              "(logged in with zenoh.credentials=<folder> where the run uses credentials)")

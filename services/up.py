@@ -225,7 +225,7 @@ def main(argv: list[str] | None = None) -> int:
 def default_credentials(cfg: Config) -> str | None:
     """Secure by default: a run that names no ``zenoh.credentials`` logs in with the checkout's own,
     ``<run.runs_dir>/.credentials`` (common/bus/credentials.py checkout_login: made once, mode 0700/0600,
-    reused by later runs, ``make labeler`` and ``make router``; its actor.json is what an actor on another
+    reused by later runs, ``make labeler`` and ``make router``; an actor-<i>.json is what an actor on another
     machine needs), written into ``cfg`` and so into the run's config.yaml. A run on a router it did not
     start, or whose router links to a shared labeler's (``zenoh.router_connect``), uses that folder when it
     exists. The warning when the run stays open: ``zenoh.auth=none``, peers, or no folder to use."""

@@ -36,8 +36,9 @@ SAMPLE = {"<run>": RUN, "<actor>": "actor-0", "<name>": "shared", "<source>": "l
 
 
 def allowed(block: dict, role: str, message: str, flow: str, key: str) -> bool:
-    """What Zenoh decides for a session logged in as ``role`` (the block has allow rules only)."""
-    user = acl.username(role)
+    """What Zenoh decides for a session logged in as ``role`` (the block has allow rules only); the actor
+    role as actor-0, or as the actor login given."""
+    user = acl.username("actor-0" if role == "actor" else role)
     subjects = {s["id"] for s in block["subjects"] if user in s["usernames"]}
     rules = {r["id"]: r for r in block["rules"]}
     for policy in block["policies"]:
@@ -55,8 +56,9 @@ def instances(template: str, service: str | None = None) -> list[str]:
     out = []
     for s in services:
         key = template.replace("<service>", s)
-        if service:         # a producer's metrics go out under its own name (an actor's id)
+        if service:         # a producer's metrics and presence go out under its own name (an actor's id)
             key = key.replace("<source>", "actor-0" if s == "actor" else s)
+            key = key.replace("<id>", "actor-0") if s == "actor" else key
         for placeholder, value in SAMPLE.items():
             key = key.replace(placeholder, value)
         out.append(key)
@@ -73,7 +75,9 @@ def test_generated_block_is_what_zenoh_accepts_and_denies_by_default():
     block = acl.access_control()
     assert block["enabled"] is True and block["default_permission"] == "deny"
     assert all(r["permission"] == "allow" for r in block["rules"])
-    assert {s["id"]: s["usernames"] for s in block["subjects"]} == {r: [f"pbrs-{r}"] for r in acl.LOGINS}
+    every_actor = [f"pbrs-actor-{i}" for i in range(acl.ACTOR_SLOTS)]
+    assert {s["id"]: s["usernames"] for s in block["subjects"]} == {**{r: [f"pbrs-{r}"] for r in acl.LOGINS},
+                                                                     "actor": every_actor}
     assert all(k.startswith(keys.ROOT + "/") for r in block["rules"] for k in r["key_exprs"])
     zenoh.Config().insert_json5("access_control", json.dumps(block))    # Zenoh checks every field name
 
@@ -106,7 +110,16 @@ def test_producers_and_consumers_of_every_topology_row_and_nobody_else():
         for key in ("pbrs/r1/elsewhere", "elsewhere", "@/abc/router", "pbrs/labeler/shared/other"):
             for message, flow in EVERY_PRODUCING + EVERY_CONSUMING:
                 assert not allowed(block, role, message, flow, key), (role, message, flow, key)
-    assert allowed(block, "actor", "put", "ingress", keys.metrics(RUN, "actor-lab3-12"))     # any actor's id
+    # each actor speaks only as itself: its own transitions, metrics and presence; no other actor's, no new one
+    for me, other in (("actor-0", "actor-1"), ("actor-1", "actor-0"), ("actor-15", "actor-0")):
+        for key in (keys.transitions(RUN, me), keys.metrics(RUN, me)):
+            assert allowed(block, me, "put", "ingress", key), (me, key)
+        assert allowed(block, me, "liveliness_token", "ingress", keys.alive(RUN, "actor", me))
+        for stranger in (other, "actor-evil", "actor-16", "actor-lab3-12"):
+            for key in (keys.transitions(RUN, stranger), keys.metrics(RUN, stranger)):
+                assert not allowed(block, me, "put", "ingress", key), (me, key)
+            assert not allowed(block, me, "liveliness_token", "ingress", keys.alive(RUN, "actor", stranger))
+        assert allowed(block, me, "declare_subscriber", "ingress", keys.policy(RUN))      # what every actor takes
 
 
 def test_the_wildcards_services_declare_are_allowed_to_their_consumers():
@@ -156,21 +169,21 @@ def test_credentials_are_private_one_user_per_role_and_rotate(tmp_path):
 
 def test_a_missing_or_readable_credentials_file_is_named(tmp_path, creds):
     with pytest.raises(ConfigError, match="no credentials folder"):
-        credentials.role_credentials(tmp_path / "nowhere", "actor")
+        credentials.role_credentials(tmp_path / "nowhere", "actor-0")
     partial = tmp_path / "partial"
     partial.mkdir()
     (partial / "learner.json").write_text((creds / "learner.json").read_text())
     (partial / "learner.json").chmod(0o644)
-    with pytest.raises(ConfigError, match="actor.json"):
-        credentials.role_credentials(partial, "actor")
+    with pytest.raises(ConfigError, match="actor-3.json .*one per actor"):
+        credentials.role_credentials(partial, "actor-3")
     with pytest.raises(ConfigError, match="chmod 600"):
         credentials.role_credentials(partial, "learner")
-    with pytest.raises(ConfigError, match="actor.json"):
-        zenoh_config(ZenohSettings(credentials=str(partial)), role="actor")
+    with pytest.raises(ConfigError, match="actor-0.json"):
+        zenoh_config(ZenohSettings(credentials=str(partial)), role="actor-0")
     with pytest.raises(ConfigError, match="dictionary.txt"):
         zenoh_config(ZenohSettings(credentials=str(partial)), mode="router")
-    problems = credentials.missing(partial, ["launcher", "actor"], router=True)
-    assert len(problems) == 3 and all(n in " ".join(problems) for n in ("launcher.json", "actor.json", "dictionary.txt"))
+    problems = credentials.missing(partial, ["launcher", "actor-0"], router=True)
+    assert len(problems) == 3 and all(n in " ".join(problems) for n in ("launcher.json", "actor-0.json", "dictionary.txt"))
     from common.cores.launcher import preflight
 
     cfg = load_config("smoke", overrides=[f"zenoh.credentials={partial}"])
@@ -210,7 +223,7 @@ def test_without_credentials_the_default_still_connects(zenoh_router):
 
 def test_the_router_refuses_sessions_without_valid_credentials(secure_router, creds, tmp_path):
     endpoint = secure_router.connect[0]
-    user, password = credentials.role_credentials(creds, "actor")
+    user, password = credentials.role_credentials(creds, "actor-0")
     for login in ((), (user, password + "x"), ("pbrs-stranger", password)):
         with pytest.raises(zenoh.ZError, match="Unable to connect"):    # Zenoh gives up at its connect timeout
             raw_client(endpoint, *login, timeout_ms=400)
@@ -222,7 +235,10 @@ def test_the_router_refuses_sessions_without_valid_credentials(secure_router, cr
     other = tmp_path / "other"          # another `make credentials`: same users, other passwords
     credentials.write_credentials(other, ["tcp/127.0.0.1:7447"])
     with pytest.raises(ServiceFailure, match="refused this session's login as pbrs-actor"):
-        Bus(secure_router.model_copy(update={"credentials": str(other), "router_timeout_s": 1}), RUN, "actor")
+        Bus(secure_router.model_copy(update={"credentials": str(other), "router_timeout_s": 1}), RUN, "actor",
+            "actor-0")
+    with pytest.raises(ConfigError, match="logs in as its own id"):      # with credentials an actor is actor-<i>
+        Bus(secure_router, RUN, "actor", "actor-lab3")
 
 
 def test_a_role_delivers_only_what_topology_lets_it(secure_router):
@@ -241,11 +257,17 @@ def test_a_role_delivers_only_what_topology_lets_it(secure_router):
         # forbidden: an actor's policy weights to another actor, its stop to the learner
         actor.session.put(keys.policy(RUN), encode(Weights(kind="policy", version=9, tensors={})))
         actor.session.put(keys.control(RUN), encode(Control(command="stop", reason="forged")))
+        # forbidden: another actor's transitions (actor-1 as actor-0), or a new actor's
+        other_actor.session.put(keys.transitions(RUN, "actor-0"), b"forged")
+        other_actor.session.put(keys.transitions(RUN, "actor-evil"), b"invented")
         # allowed: its transitions to the learner (sent after the forbidden ones, on the same link)
         actor.session.put(keys.transitions(RUN, "actor-0"), b"chunk")
-        assert wait_for(lambda: got["transitions"], timeout=10), "the actor's transitions did not reach the learner"
+        other_actor.session.put(keys.transitions(RUN, "actor-1"), b"own")
+        assert wait_for(lambda: len(got["transitions"]) >= 2, timeout=10), "the actors' transitions did not arrive"
         time.sleep(0.5)
         assert got["policy"] == [] and not learner.stop.is_set()
+        assert sorted((str(s.key_expr), s.payload.to_bytes()) for s in got["transitions"]) == [
+            (keys.transitions(RUN, "actor-0"), b"chunk"), (keys.transitions(RUN, "actor-1"), b"own")]
         # the same keys from their producers do arrive
         launcher.publish(keys.control(RUN), Control(command="stop", reason="budget", incarnation=launcher.incarnation))
         learner.session.put(keys.policy(RUN), b"weights")

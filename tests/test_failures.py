@@ -298,7 +298,7 @@ def test_a_default_run_refuses_a_session_without_credentials(tmp_path):
     try:
         assert _wait(lambda: len(_pids(run_dir)) >= 6, 120), _pids(run_dir)
         folder = tmp_path / ".credentials"
-        assert (folder / "actor.json").exists() and oct(folder.stat().st_mode & 0o777) == "0o700"
+        assert (folder / "actor-0.json").exists() and oct(folder.stat().st_mode & 0o777) == "0o700"
         assert oct((folder / "learner.json").stat().st_mode & 0o777) == "0o600"
         conf = zenoh_config(ZenohSettings(connect=[endpoint], start_router=False))
         conf.insert_json5("connect/timeout_ms", "5000")

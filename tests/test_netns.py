@@ -1,10 +1,10 @@
 """A run spread over a lab network: Linux network namespaces joined by veth pairs to a bridge.
 
     head 10.77.0.1     router + launcher (actors.count=0, labeler.external) + learner + trainer + evaluator
-    a0   10.77.0.11    one actor, joined with --join over TCP, holding actor.json only
+    a0   10.77.0.11    one actor, joined with --join over TCP, holding its own actor-0.json only
     a1   10.77.0.12    the same; its link is taken down for CUT_S seconds mid-run
     lab  10.77.0.21    the oracle labeler (standalone, labeler.json only)
-    x    10.77.0.66    an intruder: no credentials, then an actor's
+    x    10.77.0.66    an intruder: no credentials, then actor-1's (a leaked file)
     sw                 the bridge every node's veth is a port of (a namespace of its own: nothing
                        of this touches the host's own network)
 
@@ -13,9 +13,10 @@ read the credit, the policy and the control key), records every Credit, policy a
 time: how far each actor's chunks are acknowledged, the learner's updates, and whether anything the
 intruder forged reached a consumer. The intruder repeats every row of the issue's table: a stop on the
 control key, a policy and a potential with a huge version, a Credit of 10⁹ env steps, the evaluator's
-metrics, a well-formed chunk as a running actor with reward 10⁹, and a second labeler's queryable on the
-labeler's key. The router refuses what an actor's role may not do; the chunk (an actor may put
-transitions) is refused and counted by the learner and the trainer.
+metrics, a well-formed chunk with reward 10⁹ as another running actor and as its own login's actor, and
+a second labeler's queryable on the labeler's key. The router refuses what an actor's role may not do,
+and any key of another actor's id; the chunk under its own id (an actor may put its transitions) is
+refused and counted by the learner and the trainer.
 
 Needs root and iproute2 (``ip``); skipped without them. Run alone: ``pytest -s tests/test_netns.py``.
 """
@@ -45,6 +46,8 @@ NET = "10.77.0"
 PORT = 7447
 NODES = {"head": 1, "a0": 11, "a1": 12, "lab": 21, "x": 66}
 CUT, OTHER = "a1", "a0"
+ACTOR_ID = {OTHER: "actor-0", CUT: "actor-1"}      # each logs in as its own id, with its own actor-<i>.json
+CUT_ID, OTHER_ID = ACTOR_ID[CUT], ACTOR_ID[OTHER]
 CUT_S = 30.0
 CUT_AT_STEPS = 600           # env steps acknowledged before the cut: learning (from 400) is under way
 BUDGET = 6000                # the other actor alone makes ~3000 of them during the cut: room for the resume
@@ -197,22 +200,22 @@ def test_a_run_over_a_lab_network_survives_a_cut_actor_and_refuses_an_intruder(t
                                     f"zenoh.credentials={lab_creds}"], logs / "labeler.log")
         actors = {}
         for i, node in enumerate((OTHER, CUT)):
-            own = _private_copy(creds, tmp_path / f"{node}-credentials", ["actor"])
+            own = _private_copy(creds, tmp_path / f"{node}-credentials", [ACTOR_ID[node]])
             actors[node] = lab.start(node, [*py, "services.actor", "--join", run, "--router", endpoint,
-                                            "--index", str(i), "--id", f"actor-{node}",
-                                            f"zenoh.credentials={own}"], logs / f"actor-{node}.log")
-        alive += [("probe", probe), ("labeler", labeler), *((f"actor-{n}", p) for n, p in actors.items())]
+                                            "--index", str(i), "--id", ACTOR_ID[node],
+                                            f"zenoh.credentials={own}"], logs / f"{ACTOR_ID[node]}.log")
+        alive += [("probe", probe), ("labeler", labeler), *((ACTOR_ID[n], p) for n, p in actors.items())]
 
         def credits():
             return [r for r in _records(probe_out) if r["kind"] == "credit"]
 
         # ---- the cut: one actor node off the network for CUT_S seconds
-        _wait(lambda: any(r["env_steps"] >= CUT_AT_STEPS and _acked(r, f"actor-{CUT}") >= 0 for r in credits()),
+        _wait(lambda: any(r["env_steps"] >= CUT_AT_STEPS and _acked(r, CUT_ID) >= 0 for r in credits()),
               300, f"{CUT_AT_STEPS} env steps with both actors delivering", alive)
         t_down = time.time()
         lab.link(CUT, up=False)
         # the intruder, while the run goes on without the cut node
-        intruder = lab.start("x", [*py, "tests.test_netns", "intrude", endpoint, str(creds / "actor.json"), run,
+        intruder = lab.start("x", [*py, "tests.test_netns", "intrude", endpoint, str(creds / f"{CUT_ID}.json"), run,
                                    str(intruder_out), str(BUDGET)], logs / "intruder.log")
         assert intruder.wait(CUT_S) == 0, (logs / "intruder.log").read_text()[-3000:]
         time.sleep(max(0.0, t_down + CUT_S - time.time()))
@@ -221,15 +224,15 @@ def test_a_run_over_a_lab_network_survives_a_cut_actor_and_refuses_an_intruder(t
         seen = credits()
         before = [r for r in seen if r["t"] <= t_down]
         during = [r for r in seen if t_down < r["t"] <= t_up]
-        acked_at_cut = _acked(before[-1], f"actor-{CUT}")
+        acked_at_cut = _acked(before[-1], CUT_ID)
         resumed = _wait(lambda: next((r for r in credits() if r["t"] > t_up
-                                      and _acked(r, f"actor-{CUT}") > acked_at_cut + 2), None),
-                        120, f"actor-{CUT}'s chunks after the link came back", alive)
+                                      and _acked(r, CUT_ID) > acked_at_cut + 2), None),
+                        120, f"{CUT_ID}'s chunks after the link came back", alive)
         assert launcher.poll() is None, "the run reached its budget before the cut actor's chunks came back: raise BUDGET"
         code = launcher.wait(RUN_TIMEOUT_S - (time.monotonic() - t_start))
         assert code == 0, f"launcher exited {code}"
         for node, proc in actors.items():       # the run's stop reached the joined actors, both
-            assert proc.wait(30) == 0, f"actor-{node} exited {proc.returncode}"
+            assert proc.wait(30) == 0, f"{ACTOR_ID[node]} exited {proc.returncode}"
     except AssertionError as e:                 # with every process's last lines
         tails = "\n".join(f"--- {p.name}\n{p.read_text(errors='replace')[-2500:]}"
                            for p in [*sorted((run_dir / "logs").glob("*.log")), *sorted(logs.glob("*.log"))])
@@ -242,8 +245,9 @@ def test_a_run_over_a_lab_network_survives_a_cut_actor_and_refuses_an_intruder(t
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["status"] == "ok" and summary["reason"] == "budget reached", summary
     assert summary["env_steps"] == BUDGET and summary["evaluated_at_budget"] is True, summary
-    # the intruder's 5 forged chunks (as actor-a0, reward 1e9), each refused by the learner and the trainer;
-    # nothing else refused
+    # the intruder's 5 forged chunks under its own login's id (actor-1, reward 1e9), each refused by the learner
+    # and the trainer; its 5 as actor-0 never reached them (the router refused them: 4 × 5 otherwise); nothing
+    # else refused
     assert summary["messages_rejected"] == 2 * FORGED_CHUNKS and not summary["restarts"], summary
     assert summary["labels"] > 0, "the labeler on its own node answered nothing"
     # its success and return are the real evaluator's, as its own log has them at the budget
@@ -257,16 +261,16 @@ def test_a_run_over_a_lab_network_survives_a_cut_actor_and_refuses_an_intruder(t
     # ---- the cut actor came back, and nothing was lost or taken twice
     seen = credits()
     after = [r for r in seen if r["t"] > t_up]
-    assert _acked(after[-1], f"actor-{CUT}") > acked_at_cut + 2      # the chunks in flight at the cut, and more
-    actor_log = (logs / f"actor-{CUT}.log").read_text()
+    assert _acked(after[-1], CUT_ID) > acked_at_cut + 2      # the chunks in flight at the cut, and more
+    actor_log = (logs / f"{CUT_ID}.log").read_text()
     back = re.findall(r"Zenoh router back after ([0-9.]+)s", actor_log)
     assert back, "the cut actor never saw its router again"
     launcher_log = (logs / "launcher.log").read_text()
-    assert re.search(rf"actor/actor-{CUT} left.*actor/actor-{CUT} joined", launcher_log, re.S), \
+    assert re.search(rf"actor/{CUT_ID} left.*actor/{CUT_ID} joined", launcher_log, re.S), \
         "the launcher did not see the cut actor leave and come back"
-    first_ack = next(r for r in after if _acked(r, f"actor-{CUT}") > acked_at_cut)
+    first_ack = next(r for r in after if _acked(r, CUT_ID) > acked_at_cut)
     resent_logged = actor_log.count("not acknowledged after")
-    resent_metric = max(metric_values(run_dir / "metrics.csv", f"actor-{CUT}", "actors/resent_chunks"), default=0)
+    resent_metric = max(metric_values(run_dir / "metrics.csv", CUT_ID, "actors/resent_chunks"), default=0)
     duplicates = max(metric_values(run_dir / "metrics.csv", "learner", "learner/duplicate_chunks"), default=0)
     assert resent_logged >= 1, "the cut actor re-sent nothing"
     # exactly once: when every chunk taken is acknowledged (an idle learner, and at the latest at the budget,
@@ -282,7 +286,7 @@ def test_a_run_over_a_lab_network_survives_a_cut_actor_and_refuses_an_intruder(t
     # ---- the learner went on with the other actor's data while the cut node was away
     assert during, "no Credit while the link was down"
     updates_during = during[-1]["updates"] - before[-1]["updates"]
-    other_during = _acked(during[-1], f"actor-{OTHER}") - _acked(before[-1], f"actor-{OTHER}")
+    other_during = _acked(during[-1], OTHER_ID) - _acked(before[-1], OTHER_ID)
     stall, last_change, last = 0.0, t_down, before[-1]["updates"]
     for r in during:
         if r["updates"] != last:
@@ -312,7 +316,7 @@ def test_a_run_over_a_lab_network_survives_a_cut_actor_and_refuses_an_intruder(t
         "router_lost_as_the_cut_actor_saw_it_s": float(back[-1]),
         "first_ack_after_link_up_s": round(first_ack["t"] - t_up, 1),
         "first_new_chunk_acked_after_link_up_s": round(resumed["t"] - t_up, 1),
-        "acked_chunks_of_cut_actor_at_cut_and_end": [acked_at_cut, _acked(after[-1], f"actor-{CUT}")],
+        "acked_chunks_of_cut_actor_at_cut_and_end": [acked_at_cut, _acked(after[-1], CUT_ID)],
         "chunks_resent_by_cut_actor": resent_logged,
         "chunks_resent_metric": resent_metric,
         "duplicates_dropped_by_learner": duplicates,
@@ -336,7 +340,7 @@ def _probe(endpoint: str, creds: str, run: str, out: str) -> None:
     from common.protocol import keys
     from common.protocol.messages import Control, Credit, Weights, decode
 
-    session = zenoh.open(zenoh_config(ZenohSettings(connect=[endpoint], credentials=creds), role="actor"))
+    session = zenoh.open(zenoh_config(ZenohSettings(connect=[endpoint], credentials=creds), role="actor-9"))
     lock, stop = threading.Lock(), threading.Event()
     f = open(out, "a")
 
@@ -400,19 +404,20 @@ def _intrude(endpoint: str, actor_json: str, run: str, out: str, budget: str) ->
                                                                      "eval/return_discounted": FORGED}))}
     # a potential with a huge version, as if from the trainer
     forged[keys.potential(run)] = encode(Weights(kind="potential", version=FORGED, incarnation="intruder", tensors={}))
-    # a well-formed chunk as the running actor-a0 with reward 1e9: an actor's credentials may put transitions, so
-    # the router lets it through and the learner and trainer must refuse it (the name is another process's, and
-    # a sparse reward is 0 or 1)
+    # a well-formed chunk with reward 1e9, as the running actor-0 (another actor's id: the router refuses it)
+    # and as actor-1, the leaked login's own id: the router lets that through and the learner and trainer must
+    # refuse it (the stream is another process's, and a sparse reward is 0 or 1)
     import numpy as np
 
     from tests.test_messages import chunk
 
     c = chunk(n=CHUNK_STEPS, k=1, size=48)
     n = CHUNK_STEPS
-    c = c.model_copy(update={"run": run, "actor": f"actor-{OTHER}", "incarnation": "intruder", "seq": 0,
+    c = c.model_copy(update={"run": run, "actor": OTHER_ID, "incarnation": "intruder", "seq": 0,
                              "obs": np.zeros((n, 18), np.float32), "next_obs": np.zeros((n, 18), np.float32),
                              "reward": np.full(n, 1e9, np.float32)})
-    forged[keys.transitions(run, f"actor-{OTHER}")] = encode(c)
+    forged[keys.transitions(run, OTHER_ID)] = encode(c)
+    forged[keys.transitions(run, CUT_ID)] = encode(c.model_copy(update={"actor": CUT_ID}))
     # a second labeler on the run's labeler key, answering every pair "image 2": declaring the queryable is
     # the labeler role's alone, so no request may reach it
     asked = []

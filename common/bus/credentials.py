@@ -1,14 +1,14 @@
 """The credentials folder (``make credentials``, ``zenoh.credentials``): who may connect, as which role.
 
-One file per role, ``<role>.json`` — ``{"user": "pbrs-<role>", "password": "…"}`` — read by that
-role's services; ``dictionary.txt`` — every role's ``user:password``, one a line (Zenoh's
+One file per login, ``<login>.json`` — ``{"user": "pbrs-<login>", "password": "…"}`` — read by that
+role's services (every role but the actor's is one login; each actor is its own, ``actor-<i>.json``); ``dictionary.txt`` — every role's ``user:password``, one a line (Zenoh's
 ``transport.auth.usrpwd.dictionary_file``) — read by the router; ``router.json5`` — a zenohd
 config with that dictionary and the access control (common/protocol/acl.py), the drop-in for
 ``python -m services.router`` with ``zenoh.credentials`` set. Every file is the owner's only
 (mode 0600, the folder 0700); a file that others may read is refused, as ssh refuses a key.
 
 A machine needs only the files of what runs there (deploy/security.md): an actor's machine
-``actor.json``, the router's machine ``dictionary.txt``.
+its actors' ``actor-<i>.json``, the router's machine ``dictionary.txt``.
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ from typing import Any
 
 from common.config import ConfigError
 from common.durable import write_atomic
-from common.protocol.acl import LINK, LOGINS, ROLES, access_control, username
+from common.protocol.acl import ACTOR_LOGIN, ACTOR_SLOTS, LINK, USER_PREFIX, access_control, logins, username
 
 CHECKOUT = ".credentials"   # <run.runs_dir>/.credentials: the checkout's own folder (checkout_login)
 DICTIONARY = "dictionary.txt"
@@ -35,9 +35,9 @@ class CredentialsError(ConfigError):
     """A credentials folder or file that is missing, unreadable, malformed or readable by others."""
 
 
-def role_file(role: str) -> str:
-    username(role)                # an unknown role is a ValueError naming the roles
-    return f"{role}.json"
+def role_file(login: str) -> str:
+    username(login)               # an unknown login is a ValueError naming the logins
+    return f"{login}.json"
 
 
 def _folder(folder: str | Path) -> Path:
@@ -59,8 +59,11 @@ def _private(path: Path, what: str) -> Path:
 
 
 def role_credentials(folder: str | Path, role: str) -> tuple[str, str]:
-    """The user and password a service of ``role`` connects with, from ``<folder>/<role>.json``."""
-    path = _private(_folder(folder) / role_file(role), f"the {role} role's user and password")
+    """The user and password a service of ``role`` (a login: a role, or an actor's id) connects with, from
+    ``<folder>/<role>.json``."""
+    what = (f"{role}'s user and password; the folder holds one per actor, actor-0 … (make credentials ACTORS=N "
+            f"for more than {ACTOR_SLOTS})" if ACTOR_LOGIN.fullmatch(role) else f"the {role} role's user and password")
+    path = _private(_folder(folder) / role_file(role), what)
     try:
         data = json.loads(path.read_text())
     except (OSError, ValueError) as e:
@@ -94,6 +97,13 @@ def new_zid() -> str:
 def dictionary_file(folder: str | Path) -> Path:
     """The router's user/password dictionary, as an absolute path (Zenoh reads it when the router opens)."""
     return _private(_folder(folder) / DICTIONARY, "the router's user/password dictionary").resolve()
+
+
+def actors_of(folder: str | Path) -> list[str]:
+    """The actor logins the router's dictionary holds (its access control gives each its own keys)."""
+    users = [line.split(":", 1)[0] for line in dictionary_file(folder).read_text().splitlines() if ":" in line]
+    found = [u[len(USER_PREFIX):] for u in users if u.startswith(USER_PREFIX)]
+    return sorted((a for a in found if ACTOR_LOGIN.fullmatch(a)), key=lambda a: int(a.split("-")[1]))
 
 
 def missing(folder: str | Path, roles: list[str] | tuple[str, ...], router: bool, link: bool = False) -> list[str]:
@@ -133,7 +143,8 @@ def router_settings(folder: str | Path, acl: bool = True, links_to: bool = False
     if serves_links:
         out["id"] = link_zid(folder)
     if acl:
-        out["access_control"] = access_control(link_zid=link_zid(folder) if links_to else None)
+        out["access_control"] = access_control(link_zid=link_zid(folder) if links_to else None,
+                                               actors=actors_of(folder))
     return out
 
 
@@ -153,7 +164,7 @@ def ensure_credentials(folder: str | Path, listen: list[str], link: bool = False
     path.parent.mkdir(parents=True, exist_ok=True)
     with open(path.parent / f"{path.name}.lock", "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
-        if not missing(path, ROLES, router=True, link=link):
+        if not missing(path, logins(), router=True, link=link):
             return False
         write_credentials(path, listen)
         return True
@@ -173,7 +184,7 @@ def checkout_login(runs_dir: str | Path, listen: list[str], starts_router: bool)
         return str(folder.resolve()), (f"credentials: made {folder}/ (per-role logins and the router's access "
                                        "control; later runs, make labeler and make router here reuse it)"
                                        if made else "")
-    if not missing(folder, ROLES, router=True, link=True):
+    if not missing(folder, logins(), router=True, link=True):
         return str(folder.resolve()), (f"credentials: logging in with this checkout's {folder}/ (make labeler, "
                                        "make router and every run here make and use it); a router started with "
                                        "other credentials refuses the login: give zenoh.credentials=<its folder>, "
@@ -231,16 +242,20 @@ def router_config_text(folder: str | Path, listen: list[str], acl: bool = True) 
 
 
 def write_credentials(folder: str | Path, listen: list[str], router_config: str | Path | None = None,
-                      acl: bool = True) -> dict[str, Path]:
-    """Make (or remake, with new passwords: rotation) every role's credentials in ``folder``, the
-    router's dictionary and its zenohd config (``router_config``, default ``<folder>/router.json5``).
-    Returns what was written, by name."""
+                      acl: bool = True, actors: int = ACTOR_SLOTS) -> dict[str, Path]:
+    """Make (or remake, with new passwords: rotation) every login's credentials in ``folder`` (each role's,
+    the link's, ``actors`` actors'), the router's dictionary and its zenohd config (``router_config``,
+    default ``<folder>/router.json5``). Returns what was written, by login name."""
     path = Path(folder).expanduser()
     path.mkdir(parents=True, exist_ok=True)
     os.chmod(path, 0o700)
     written: dict[str, Path] = {}
     lines = []
-    for role in LOGINS:
+    wanted = logins(actors)
+    for stale in path.glob("actor*.json"):            # an older folder's actor.json, or actors beyond the count
+        if stale.stem not in wanted:
+            stale.unlink()
+    for role in wanted:
         user, password = username(role), secrets.token_urlsafe(PASSWORD_BYTES)
         login = {"user": user, "password": password, **({"zid": new_zid()} if role == LINK else {})}
         _write_private(path / role_file(role), json.dumps(login) + "\n")

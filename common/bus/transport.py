@@ -22,7 +22,7 @@ import zenoh
 
 from common.bus import credentials
 from common.config import ZenohSettings
-from common.protocol import keys
+from common.protocol import acl, keys
 from common.protocol.messages import Control, Message, MessageRejected, Metrics, Weights, decode, encode
 from common.protocol.provenance import Pins
 from common.protocol.weights import WeightsTemplate, check_weights
@@ -34,8 +34,8 @@ M = TypeVar("M", bound=Message)
 
 def zenoh_config(settings: ZenohSettings, *, mode: str | None = None, listen: list[str] | None = None,
                  role: str | None = None) -> zenoh.Config:
-    """A session's Zenoh config. With ``zenoh.credentials`` a client logs in as ``role`` (its service,
-    common/protocol/acl.py ROLES) and a router admits only the roles' users, with the access control
+    """A session's Zenoh config. With ``zenoh.credentials`` a client logs in as ``role`` (its service, or an
+    actor's own id: common/protocol/acl.py login_of) and a router admits only the roles' users, with the access control
     unless ``zenoh.access_control`` is false; a credentials file that is missing is a CredentialsError
     naming it."""
     conf = zenoh.Config()
@@ -91,7 +91,16 @@ class Bus:
         self.incarnation = uuid.uuid4().hex[:12]
         self.settings = settings
         self.mode = mode or settings.mode      # "router": this process is the run's Zenoh router
-        conf = zenoh_config(settings, mode=self.mode, listen=listen, role=service if self.mode != "router" else None)
+        # with credentials a session logs in as its role, an actor as its own id (common/protocol/acl.py login_of)
+        login = None
+        if self.mode != "router":
+            login = service
+            if settings.credentials:
+                try:
+                    login = acl.login_of(service, self.instance)
+                except ValueError as e:
+                    raise credentials.CredentialsError(str(e)) from None
+        conf = zenoh_config(settings, mode=self.mode, listen=listen, role=login)
         try:
             self.session = zenoh.open(conf)
         except zenoh.ZError as e:
@@ -100,7 +109,7 @@ class Bus:
             # a router that refuses the credentials looks the same from here as no router at all
             refused = ""
             if settings.credentials:
-                user = credentials.role_credentials(settings.credentials, service)[0]
+                user = credentials.role_credentials(settings.credentials, login)[0]
                 refused = (f", or it refused this session's login as {user} (zenoh.credentials={settings.credentials}: "
                            "the router's dictionary must come from the same `make credentials`)")
             raise ServiceFailure(f"router lost: no Zenoh router at {', '.join(settings.connect)} within "

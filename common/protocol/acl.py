@@ -19,6 +19,8 @@ session (its owner token, its wait for the launcher) is inside the router, where
 
 from __future__ import annotations
 
+import re
+from collections.abc import Sequence
 from typing import Any
 
 from common.protocol.keys import SERVICES, TOPOLOGY, Link
@@ -30,8 +32,36 @@ ROLES = tuple(s for s in SERVICES if s not in INSIDE_THE_ROUTER)
 # logs in to it as this user, and each lets the other carry only the labeler's traffic: the keys of the
 # TOPOLOGY rows that name the labeler, every message, both ways (``link_permissions``).
 LINK = "link"
-LOGINS = (*ROLES, LINK)              # every user a credentials folder holds
+# Each actor logs in as itself, actor-<i> (its id, the <actor> of its keys): the access control lets it put
+# transitions, metrics and its presence token only under its own id, so one actor's leaked file cannot speak
+# for another or invent a new one. A folder holds ACTOR_SLOTS of them unless made with more.
+ACTOR_SLOTS = 16
+ACTOR_LOGIN = re.compile(r"actor-(0|[1-9][0-9]{0,5})")
+FIXED_LOGINS = (*(r for r in ROLES if r != "actor"), LINK)
 USER_PREFIX = "pbrs-"
+
+
+def actor_logins(actors: int = ACTOR_SLOTS) -> tuple[str, ...]:
+    return tuple(f"actor-{i}" for i in range(actors))
+
+
+def logins(actors: int = ACTOR_SLOTS) -> tuple[str, ...]:
+    """Every user a credentials folder holds: one per role but the actor's, the link's, one per actor."""
+    return (*FIXED_LOGINS, *actor_logins(actors))
+
+
+LOGINS = logins()                    # a default folder's
+
+
+def login_of(role: str, instance: str | None = None) -> str:
+    """The login a session of ``role`` uses: its role, or for an actor its own id (``actor-<i>``)."""
+    if role != "actor":
+        username(role)
+        return role
+    if not instance or not ACTOR_LOGIN.fullmatch(instance):
+        raise ValueError(f"with credentials an actor logs in as its own id, actor-<i> (a credentials folder holds "
+                         f"actor-0 … actor-{ACTOR_SLOTS - 1} unless made with more): {instance!r} is not one")
+    return instance
 
 PUBSUB, QUERY, LIVELINESS = "pub/sub", "queryable", "liveliness"
 
@@ -49,10 +79,10 @@ CONSUMER_MESSAGES: dict[str, tuple[tuple[str, str], ...]] = {
 }
 
 
-def username(role: str) -> str:
-    if role not in LOGINS:
-        raise ValueError(f"unknown role {role!r}; the roles are {', '.join(LOGINS)}")
-    return USER_PREFIX + role
+def username(login: str) -> str:
+    if login not in FIXED_LOGINS and not ACTOR_LOGIN.fullmatch(login):
+        raise ValueError(f"unknown login {login!r}; the logins are {', '.join(FIXED_LOGINS)} and actor-<i>")
+    return USER_PREFIX + login
 
 
 def link_kinds(link: Link) -> tuple[str, ...]:
@@ -70,13 +100,16 @@ def own_source(role: str) -> str:
     return "actor-$*" if role == "actor" else role
 
 
-def key_pattern(template: str, service: str = "*") -> str:
+def key_pattern(template: str, service: str = "*", instance: str | None = None) -> str:
     """A TOPOLOGY key template as a key expression for every run and name: each ``<placeholder>``
     becomes ``*``, and the placeholders at its end one ``**`` (services declare wildcards over
     a row's tail: ``pbrs/<run>/metrics/**``, ``pbrs/<run>/alive/launcher/*``). ``<service>`` becomes
     ``service`` and ``<source>`` its ``own_source`` where one is given (a producer's own role: nobody
-    holds another role's token or puts metrics under another's name)."""
+    holds another role's token or puts metrics under another's name); ``instance`` (an actor's id) is
+    its ``<actor>``, ``<source>`` and ``<id>``."""
     own = {"<service>": service, "<source>": own_source(service)} if service != "*" else {}
+    if instance is not None:
+        own.update({"<actor>": instance, "<source>": instance, "<id>": instance})
     parts = [own.get(p, p) for p in template.split("/")]
     tail = len(parts)
     while tail > 0 and parts[tail - 1].startswith("<"):
@@ -89,8 +122,10 @@ def _role(name: str) -> str:
     return name.rstrip("?")
 
 
-def permissions(topology: tuple[Link, ...] = TOPOLOGY) -> dict[str, dict[tuple[str, str], set[str]]]:
-    """role → (message, flow) → the key expressions it may do it on, from the wiring table."""
+def permissions(topology: tuple[Link, ...] = TOPOLOGY,
+                actor: str | None = None) -> dict[str, dict[tuple[str, str], set[str]]]:
+    """role → (message, flow) → the key expressions it may do it on, from the wiring table; with ``actor``
+    (an actor's id) the actor role's own keys are that actor's only."""
     out: dict[str, dict[tuple[str, str], set[str]]] = {r: {} for r in ROLES}
     for link in topology:
         kinds = link_kinds(link)
@@ -106,7 +141,8 @@ def permissions(topology: tuple[Link, ...] = TOPOLOGY) -> dict[str, dict[tuple[s
                         # a producer learns of every subscriber to the row (its publisher sends only
                         # where it knows of one: pbrs/<run>/metrics/** too), and puts only as itself
                         own = side is link.producers and message_flow != ("declare_subscriber", "egress")
-                        pattern = key_pattern(link.key, role if own else "*")
+                        pattern = key_pattern(link.key, role if own else "*",
+                                              actor if own and role == "actor" else None)
                         out[role].setdefault(message_flow, set()).add(pattern)
     return out
 
@@ -129,25 +165,42 @@ def link_permissions(topology: tuple[Link, ...] = TOPOLOGY) -> dict[tuple[str, s
 LINKED_ROUTER = "linked-router"      # the subject of the router a linking router connects to (by its Zenoh id)
 
 
-def access_control(topology: tuple[Link, ...] = TOPOLOGY, link_zid: str | None = None) -> dict[str, Any]:
+def access_control(topology: tuple[Link, ...] = TOPOLOGY, link_zid: str | None = None,
+                   actors: Sequence[str] = actor_logins()) -> dict[str, Any]:
     """Zenoh's ``access_control`` config block: one subject per role (its user name), one rule per
     (role, message, flow) listing the key expressions, one policy per role — the link's too; everything
-    else denied. With ``link_zid`` (a router that links to the shared labeler's), the router of that Zenoh
-    id gets the link's rules as well."""
+    else denied. The actor role's rules are in two parts: what every actor may do (subject ``actor``: every
+    actor's user) and, per actor of ``actors`` (their logins), its own keys. With ``link_zid`` (a router
+    that links to the shared labeler's), the router of that Zenoh id gets the link's rules as well."""
     rules, subjects, policies = [], [], []
-    for role, allowed in {**permissions(topology), LINK: link_permissions(topology)}.items():
+
+    def add(subject: str, users: list[str], allowed: dict[tuple[str, str], set[str]]) -> list[str]:
         ids = []
         for (message, flow), key_exprs in sorted(allowed.items()):
-            rule_id = f"{role}/{message}/{flow}"
+            if not key_exprs:
+                continue
+            rule_id = f"{subject}/{message}/{flow}"
             rules.append({"id": rule_id, "messages": [message], "flows": [flow], "permission": "allow",
                           "key_exprs": sorted(key_exprs)})
             ids.append(rule_id)
-        if not ids:
+        if ids:
+            subjects.append({"id": subject, "usernames": users})
+            policies.append({"id": subject, "rules": ids, "subjects": [subject]})
+        return ids
+
+    every = permissions(topology)
+    for role, allowed in {**every, LINK: link_permissions(topology)}.items():
+        if role != "actor":
+            ids = add(role, [username(role)], allowed)
+            if role == LINK and link_zid and ids:
+                subjects.append({"id": LINKED_ROUTER, "zids": [link_zid]})
+                policies.append({"id": LINKED_ROUTER, "rules": ids, "subjects": [LINKED_ROUTER]})
             continue
-        subjects.append({"id": role, "usernames": [username(role)]})
-        policies.append({"id": role, "rules": ids, "subjects": [role]})
-        if role == LINK and link_zid:
-            subjects.append({"id": LINKED_ROUTER, "zids": [link_zid]})
-            policies.append({"id": LINKED_ROUTER, "rules": ids, "subjects": [LINKED_ROUTER]})
+        own = {a: permissions(topology, actor=a)["actor"] for a in actors}
+        # what is the same for every actor (what it takes, and what it puts that has no id in its key)
+        shared = {mf: set.intersection(*(o.get(mf, set()) for o in own.values())) for mf in allowed} if own else {}
+        add("actor", [username(a) for a in actors], shared)
+        for a, mine in own.items():
+            add(a, [username(a)], {mf: pats - shared.get(mf, set()) for mf, pats in mine.items()})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
             "policies": policies}
