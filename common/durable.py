@@ -17,6 +17,7 @@ from __future__ import annotations
 import errno
 import os
 import shutil
+import tempfile
 from collections.abc import Callable
 from pathlib import Path
 from typing import IO, TypeVar
@@ -99,13 +100,33 @@ def read_checked(path: Path, read: Callable[[Path], T], what: str = "file") -> T
 
 def free_bytes(path: str | Path) -> int | None:
     """Free bytes on the filesystem holding ``path`` (its nearest existing parent); None if unknown."""
-    p = Path(path).absolute()
-    while not p.exists() and p != p.parent:
-        p = p.parent
     try:
+        p = Path(os.fsdecode(path)).absolute()
+        while not p.exists() and p != p.parent:
+            p = p.parent
         return shutil.disk_usage(p).free
-    except OSError:
+    except (OSError, TypeError, ValueError):
         return None
+
+
+def read_only(path: str | Path) -> bool:
+    """Whether the filesystem holding ``path`` (its nearest existing folder) refuses writes as read-only now.
+    Tried, not read off the mount flags: a disk error makes ext4 (errors=remount-ro) read-only while its
+    mount still says rw."""
+    try:
+        p = Path(os.fsdecode(path)).absolute()
+        while not p.is_dir() and p != p.parent:
+            p = p.parent
+        if os.statvfs(p).f_flag & os.ST_RDONLY:
+            return True
+        fd, probe = tempfile.mkstemp(prefix=".probe-", dir=p)
+    except OSError as e:
+        return e.errno == errno.EROFS
+    except (TypeError, ValueError):
+        return False
+    os.close(fd)
+    os.unlink(probe)
+    return False
 
 
 def disk_problem(exc: BaseException, where: str | Path | None = None) -> str | None:
@@ -115,7 +136,8 @@ def disk_problem(exc: BaseException, where: str | Path | None = None) -> str | N
     while exc is not None and seen < 8:
         if isinstance(exc, OSError) and exc.errno in DISK_ERRNOS:
             where = exc.filename or where or ""
-            free = free_bytes(where) if where else None
+            where = os.fsdecode(where) if isinstance(where, (bytes, os.PathLike)) else str(where)   # TensorBoard: bytes
+            free = free_bytes(where) if where and exc.errno != errno.EROFS else None   # read-only: free space is moot
             return (f"{DISK_ERRNOS[exc.errno]}" + (f" writing {where}" if where else "")
                     + (f" ({free / 2**20:.1f} MiB free there)" if free is not None else ""))
         exc, seen = exc.__cause__ or exc.__context__, seen + 1

@@ -49,7 +49,7 @@ from common.cores.launcher import (
     write_summary,
 )
 from common.data.replay import remove_store, store_settings
-from common.durable import disk_problem, free_bytes
+from common.durable import disk_problem, free_bytes, read_only
 from common.protocol import keys
 from common.protocol.messages import Control, Credit, MessageRejected, Metrics, RunInfo
 from common.run_dir import RunDir
@@ -102,13 +102,15 @@ class Child:
     def alive(self) -> bool:
         return self.proc is not None and self.proc.poll() is None
 
-    def failure_line(self) -> str:
-        """The service's own account of why it ended (its FATAL line), else its last log line."""
+    def failure_line(self, none_written: str = "") -> str:
+        """The service's own account of why it ended (its FATAL line), else ``none_written`` followed by its
+        last log line."""
         lines = self.tail(400)
         fatal = [ln for ln in lines if f" {FATAL_MARK} " in ln]
         if fatal:
             return fatal[-1].split(f" {FATAL_MARK} ", 1)[1].strip()
-        return lines[-1].strip() if lines else "(empty log)"
+        last = lines[-1].strip() if lines else "(empty log)"
+        return f"{none_written}its last log line: {last}" if none_written else last
 
     def tail(self, n: int = LOG_TAIL) -> list[str]:
         try:
@@ -394,7 +396,7 @@ class Launcher:
         if self.router is not None:
             _shutdown([self.router], grace_s=5.0, hurry=self.hurry)
         attempt("closing metrics.csv and TensorBoard", rec.close, rec.path)
-        RunDir(run_dir).pids.unlink(missing_ok=True)
+        attempt("removing the pids file", lambda: RunDir(run_dir).pids.unlink(missing_ok=True), RunDir(run_dir).pids)
         if summary["status"] == "failed" and outcome.child is not None:
             print(f"\n--- last lines of {outcome.child.log_path}:\n" + "\n".join(outcome.child.tail()), flush=True)
         summary["replay"] = attempt("finishing the replay", lambda: self._finish_replay(summary["status"]))
@@ -474,11 +476,13 @@ class Launcher:
         the same disk): its own FATAL line, or — a SIGBUS, the memory-mapped replay's way of meeting a
         full disk — the free space where the run writes."""
         code = kid.proc.returncode
-        if code == EXIT_DISK:      # its log may be on the full disk too: the free space is said here
+        if code == EXIT_DISK:      # its log may be on the full disk too: what the disk is now is said here
             free = free_bytes(self.run_dir)
-            return Outcome("failed", f"{kid.name} stopped on a full or read-only disk"
-                           + (f" ({free / 2**20:.1f} MiB free in {self.run_dir})" if free is not None else "")
-                           + f": {kid.failure_line()}", kid, disk=True)
+            where = (f" ({self.run_dir} is on a filesystem now read-only)" if read_only(self.run_dir) else
+                     f" ({free / 2**20:.1f} MiB free in {self.run_dir})" if free is not None else "")
+            return Outcome("failed", f"{kid.name} stopped on a full or read-only disk{where}"
+                           + f": {kid.failure_line(none_written='its log is on that disk, so its own account of the error could not be written; ')}",
+                           kid, disk=True)
         if code == -signal.SIGBUS:
             folder = store_settings(self.cfg)["folder"] or self.run_dir
             free = free_bytes(folder)

@@ -397,6 +397,88 @@ def test_a_full_disk_fails_the_run_within_a_minute_with_its_summary(tmp_path, sm
     print(f"disk full: launcher exit {proc.returncode} {took:.1f}s after the disk filled; reason: {s['reason']}")
 
 
+@pytest.fixture
+def ext4_disk(tmp_path):
+    """A 160 MiB ext4 on a loop device, mounted errors=remount-ro, and how to make it fail as a disk does:
+    ``fail()`` writes to ext4's ``trigger_fs_error``, which aborts the journal and turns the filesystem
+    read-only under every open file (root only; skipped where loop mounts or that switch are missing)."""
+    image, where = tmp_path / "ext4.img", tmp_path / "disk"
+    where.mkdir()
+    with open(image, "wb") as f:
+        f.truncate(160 * 2**20)
+    steps = [["mkfs.ext4", "-q", "-F", str(image)], ["mount", "-o", "loop,errors=remount-ro", str(image), str(where)]]
+    for cmd in steps:
+        try:
+            r = subprocess.run(cmd, capture_output=True, text=True)
+        except FileNotFoundError as e:
+            pytest.skip(f"{cmd[0]} is missing ({e}): the read-only disk test needs it")
+        if r.returncode != 0:
+            pytest.skip(f"{' '.join(cmd[:2])} failed ({r.stderr.strip() or r.returncode}): the read-only disk test "
+                        "needs root and loop devices")
+    source = subprocess.run(["findmnt", "-n", "-o", "SOURCE", str(where)], capture_output=True, text=True).stdout
+    switch = Path("/sys/fs/ext4") / Path(source.strip()).name / "trigger_fs_error"
+    if not switch.exists():
+        subprocess.run(["umount", "-l", str(where)], capture_output=True)
+        pytest.skip(f"{switch} is missing: this kernel cannot be told to fail the filesystem")
+
+    def fail() -> None:
+        switch.write_text("the test's disk error\n")
+
+    def remount() -> None:
+        """Unmounted and mounted again (its journal replayed, as at the next boot): what is on the disk now,
+        not in the page cache."""
+        for cmd in (["umount", str(where)], ["mount", "-o", "loop", str(image), str(where)]):
+            r = subprocess.run(cmd, capture_output=True, text=True)
+            assert r.returncode == 0, f"{' '.join(cmd)}: {r.stderr}"
+
+    try:
+        yield where, fail, remount
+    finally:
+        subprocess.run(["umount", "-l", str(where)], capture_output=True)
+
+
+def test_a_disk_gone_read_only_fails_the_run_within_a_minute_and_keeps_what_was_saved(tmp_path, ext4_disk):
+    """The disk errors mid-run and the kernel remounts it read-only (errors=remount-ro): the run exits non-zero
+    within 60 s, saying read-only and naming the path, with its summary (or the fallback it names), no
+    service left and no restart loop; what it saved before is whole once the disk is readable again."""
+    disk, fail, remount = ext4_disk
+    proc, _ = _up(disk, "ro", "run.method=vlm-pbrs", "run.steps=100000", "run.report_every_s=1",
+                  "run.checkpoint_every_steps=400")
+    run_dir = disk / "ro"
+    try:
+        assert _wait(lambda: (run_dir / "metrics.csv").exists() and
+                     _metric(run_dir / "metrics.csv", "potential_trainer", "potential/version")
+                     and list((run_dir / "checkpoints").glob("learner*.pt")), 240)
+        pids = _pids(run_dir)
+        fail()
+        t0 = time.monotonic()
+        out = _finish(proc, 60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    took = time.monotonic() - t0
+    assert proc.returncode != 0, out[-3000:]
+    assert "read-only" in out and str(run_dir) in out, out[-3000:]
+    summary = run_dir / "summary.json"
+    if not summary.exists() or not summary.read_text():
+        assert "summary.json could not be written in " in out, out[-3000:]
+        fallback = out.split("summary.json could not be written in ")[1].split(": written to ")[1].split()[0]
+        summary = Path(fallback)
+    s = json.loads(summary.read_text())
+    assert s["status"] == "failed" and "read-only" in s["reason"] and str(run_dir) in s["reason"], s
+    assert "MiB free" not in s["reason"], s["reason"]           # the free space says nothing of a read-only disk
+    assert _services_gone(pids, 10) == {}
+    assert s["restarts"] == {}                                  # no restart loop on a read-only disk
+    remount()
+    import torch
+
+    saved = [p for p in run_dir.rglob("*") if p.is_file() and p.suffix in (".pt", ".npz")]
+    assert saved and not [p for p in saved if p.stat().st_size == 0], saved
+    for p in saved:                  # whole: each loads (each was flushed before its rename)
+        torch.load(p, weights_only=False) if p.suffix == ".pt" else np.load(p).close()
+    print(f"read-only: launcher exit {proc.returncode} {took:.1f}s after the disk failed; reason: {s['reason']}")
+
+
 def test_a_second_labeler_under_the_runs_labeler_name_is_named_in_its_problems(tmp_path):
     proc, endpoint = _up(tmp_path, "twolab", "run.method=vlm-pbrs", "run.steps=1500", "run.report_every_s=1")
     run_dir = tmp_path / "twolab"
