@@ -365,8 +365,12 @@ def small_disk(tmp_path):
         subprocess.run(["umount", "-l", str(where)], capture_output=True)
 
 
-def test_a_full_disk_fails_the_run_within_a_minute_with_its_summary(tmp_path, small_disk):
-    proc, _ = _up(small_disk, "full", "run.method=vlm-pbrs", "run.steps=100000", "run.report_every_s=1")
+@pytest.mark.parametrize("replay", ["memory", "disk"])
+def test_a_full_disk_fails_the_run_within_a_minute_with_its_summary(tmp_path, small_disk, replay):
+    """With the replay on disk its memory-mapped files are sparse: the learner meets the full disk as a SIGBUS,
+    which must read as "disk full" with the store's path, never as a crash to restart."""
+    proc, _ = _up(small_disk, "full", "run.method=vlm-pbrs", "run.steps=100000", f"sac.replay_storage={replay}",
+                  *(["run.report_every_s=1"] if replay == "memory" else ["run.report_every_s=20"]))
     run_dir = small_disk / "full"
     try:
         assert _wait(lambda: (run_dir / "metrics.csv").exists() and
