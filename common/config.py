@@ -280,6 +280,15 @@ class PotentialSettings(_Section):
     # ours, beyond the paper: Φ = λσ((f − μ)/s) with μ, s of f over the images the run has seen, set each round
     standardize: bool = False
     reservoir_size: int = Field(20_000, ge=2)     # image buffer 𝓘, uniform over all seen images
+    # ours, beyond the paper, off by default: the frames of demo_episodes noisy scripted-expert episodes
+    # (Gaussian action noise demo_noise, seeds no actor or held-out trajectory uses), rendered once at the
+    # trainer's start, which each label round draws a demo_share of its pairs' frames from — labels only,
+    # never SAC's replay. Random exploration almost never moves the object, so without them no label says
+    # which of two frames has the object further along (docs/results, 2026-12-20: Φ ranks the object's
+    # phase backwards); a task needs a scripted expert (every paper task has one).
+    demo_episodes: int = Field(0, ge=0)
+    demo_noise: float = Field(0.3, ge=0)
+    demo_share: float = Field(0.25, ge=0, le=1)
     torch_threads: int = Field(1, ge=1)
     # (D_obj, D_grip): the distances at which the truth potential's progress is 0 (common/algo/pbrs.py
     # truth_progress; run.method=pbrs-truth, and the trainer's comparison of r_ψ with it). Empty: measured

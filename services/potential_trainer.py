@@ -22,9 +22,9 @@ from concurrent.futures import Future, ThreadPoolExecutor
 
 import torch
 
-from common.algo.phi_quality import CEILING, PhiQuality
+from common.algo.phi_quality import CEILING, DemoPool, PhiQuality
 from common.bus.transport import Bus
-from common.config import Config
+from common.config import Config, ConfigError
 from common.cores.potential import TrainerCore
 from common.envs.experts import NoExpert
 from common.labeling.label_log import RoundLog
@@ -122,6 +122,16 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
     except Exception as e:  # noqa: BLE001 — a diagnostic that cannot render must not stop training
         log.error("no Φ-quality metrics this run: rendering the held-out expert trajectory of %s failed: %s: %s",
                   cfg.env.task, type(e).__name__, e)
+    if cfg.potential.demo_episodes:      # ours: the demo pool a share of every round's frames comes from
+        try:
+            core.demos = DemoPool.from_config(cfg)
+        except NoExpert as e:
+            raise ConfigError(f"potential.demo_episodes={cfg.potential.demo_episodes} needs the task's scripted "
+                              f"expert: {e}") from None
+        d = core.demos
+        log.info("demo pool: %d noisy expert episodes (action noise %.2f), %d frames, %d reached the goal; "
+                 "%.0f %% of each round's frames drawn from it (labels only); rendered in %.1fs", d.episodes,
+                 cfg.potential.demo_noise, len(d.images), d.reached_goal, 100 * cfg.potential.demo_share, d.render_s)
     if cfg.has_truth and not cfg.potential.truth_scale:    # the truth potential r_ψ is compared with
         try:
             from common.envs import measure_truth_scale

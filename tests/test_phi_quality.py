@@ -14,6 +14,7 @@ from common.algo.phi_quality import (
     SPEARMAN,
     SPEARMAN_APPROACH,
     SPEARMAN_OBJECT,
+    DemoPool,
     PhiQuality,
     average_ranks,
     heldout_accuracy,
@@ -26,6 +27,7 @@ from common.algo.preference import build_preference_model
 from common.config import load_config
 from common.cores.actor import ChunkWriter
 from common.cores.potential import TrainerCore
+from common.envs.experts import NoExpert
 from common.labeling.oracle import NO_PREFERENCE, Oracle, OracleNoise, preference, truth_mapping
 from common.protocol.messages import Credit, LabelReply, TransitionChunk, decode
 
@@ -328,3 +330,50 @@ def test_saturation_counts_flat_and_saturated_steps():
     s = saturation(f, 0.9)
     assert s[MEDIAN_ABS_F] == 19.0 and s[SATURATED] == pytest.approx(3 / 5)
     assert s[FLAT_STEPS] == pytest.approx(1 / 4)          # only −20 → −19 changes Φ by < 1e-3
+
+
+def _demo_pool(n: int, size: int) -> DemoPool:
+    """A demo pool of ``n`` frames whose pixels and truth carry their index (so a drawn frame is recognised)."""
+    images = np.broadcast_to((np.arange(n, dtype=np.uint8) + 100)[:, None, None, None], (n, size, size, 3)).copy()
+    truth = np.stack([np.arange(n, dtype=np.float32) + 5, np.zeros(n, np.float32)], axis=1)
+    return DemoPool(images=images, truth=truth, episodes=1, reached_goal=1, render_s=0.0)
+
+
+@pytest.mark.parametrize("share", [0.0, 0.25, 1.0])
+def test_a_demo_share_of_each_rounds_frames_comes_from_the_demo_pool_with_its_truth(tmp_path, share):
+    """potential.demo_share (ours): each frame of a round's pairs is a demo frame with that probability, carrying
+    its own truth (what the oracle labels); the reservoir's frames are the rest; labels/demo_frames counts them."""
+    core = TrainerCore(_cfg(tmp_path, 0, f"potential.demo_share={share}", "potential.queries_per_round=400"), "test")
+    size = core.cfg.env.image_size
+    core.reservoir.offer(np.zeros((50, size, size, 3), np.uint8), np.full((50, 2), 0.5, np.float32))   # 𝓘: dark frames
+    assert "labels/demo_frames" not in core.report()                  # no pool: nothing said
+    core.demos = _demo_pool(20, size)
+    request = core.make_request()
+    frames = np.concatenate([request.images0, request.images1])
+    truth = np.concatenate([request.truth0, request.truth1])
+    from_demo = frames[:, 0, 0, 0] >= 100
+    # each demo frame's truth is its own (pixel value − 100 + 5), each reservoir frame's the reservoir's
+    np.testing.assert_array_equal(truth[from_demo, 0], frames[from_demo, 0, 0, 0].astype(np.float32) - 95)
+    assert (truth[~from_demo] == 0.5).all()
+    assert core.report()["labels/demo_frames"] == from_demo.sum() == core.demo_frames_asked
+    n = len(frames)                                                    # 800 frames: the share within 4 sd
+    assert abs(from_demo.mean() - share) <= 4 * np.sqrt(share * (1 - share) / n) + 1e-9
+    if 0 < share < 1:
+        assert len(np.unique(frames[from_demo, 0, 0, 0])) > 10          # drawn over the whole pool
+
+
+@pytest.mark.system      # renders real rollouts
+def test_the_demo_pool_is_noisy_expert_episodes_of_the_runs_task(tmp_path):
+    cfg = _cfg(tmp_path, 3, "potential.demo_episodes=2", "potential.demo_noise=0.3")
+    pool = DemoPool.from_config(cfg)
+    assert pool.episodes == 2 and pool.images.shape[1:] == (48, 48, 3) and len(pool.images) == len(pool.truth)
+    assert len(pool.images) > 2 * 40                                   # every frame of two button-press episodes
+    assert pool.reached_goal >= 1                                      # noise 0.3 still presses the button
+    obj = pool.truth[:, 0]
+    assert obj.min() < obj.max()                                       # the button moved: the object's phase is in it
+    clean = DemoPool.from_config(_cfg(tmp_path, 3, "potential.demo_episodes=2", "potential.demo_noise=0"))
+    assert len(clean.images) != len(pool.images) or not np.array_equal(clean.images, pool.images)   # the noise acts
+    with pytest.raises(NoExpert):
+        DemoPool.from_config(load_config("smoke", overrides=[
+            "env.task=user", "env.entry_point=tests.user_hooks:LineEnv", "env.episode_steps=20",
+            "env.goal=Move the dot to the right.", "env.truth=tests.user_hooks:line_truth", "potential.demo_episodes=1"]))

@@ -51,7 +51,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from common.labeling.oracle import NO_PREFERENCE, object_decides, pair_truth, preference
+from common.labeling.oracle import NO_PREFERENCE, object_decides, pair_truth, preference, truth_vector
 
 log = logging.getLogger("phi_quality")
 
@@ -71,6 +71,7 @@ MEDIAN_ABS_F, SATURATED, FLAT_STEPS = ("potential/heldout_median_abs_f", "potent
                                       "potential/heldout_flat_step_share")
 TRUTH_AGREEMENT, TRUTH_SPEARMAN = "potential/truth_pair_agreement", "potential/truth_spearman"
 HELDOUT_SEED_OFFSET = 10_000      # the held-out rollout's seed: run.seed + this (actors use run.seed·1000 + index)
+DEMO_SEED_OFFSET = 20_000         # the k-th demo episode's (potential.demo_episodes): run.seed + this + k
 
 
 # ----------------------------------------------------------------------------- pure functions
@@ -215,21 +216,26 @@ class ExpertTrajectory:
 
 
 def render_expert_trajectory(task, image_size: int, seed: int, *, shadows: bool = False,
-                             max_images: int = MAX_IMAGES) -> ExpertTrajectory:
+                             max_images: int = MAX_IMAGES, noise: float = 0.0) -> ExpertTrajectory:
     """Roll the scripted expert from ``reset`` until it first reaches the goal (or the episode ends),
     rendering every state as the actors do (TaskEnv's camera, markers hidden); keep at most
-    ``max_images`` images, evenly spaced in time, the first (reset) and last always among them."""
+    ``max_images`` images, evenly spaced in time, the first (reset) and last always among them. ``noise``:
+    the standard deviation of Gaussian noise added to each expert action (clipped to the action space)."""
     from common.envs import TaskEnv  # MuJoCo and the simulators load here, not on import
 
     t0 = time.perf_counter()
     images, truths = [], []
     reached = False
+    rng = np.random.default_rng(seed)
     with TaskEnv(task, image_size=image_size, seed=seed, render=True, shadows=shadows) as env:
         obs, image, truth = env.reset()
         images.append(image)
         truths.append(truth)
         for _ in range(env.spec.episode_steps):
-            step = env.step(env.expert_action(obs))
+            action = env.expert_action(obs)
+            if noise > 0:
+                action = np.clip(action + rng.normal(0.0, noise, action.shape), -1.0, 1.0)
+            step = env.step(action)
             obs = step.obs
             images.append(step.image)
             truths.append(step.truth)
@@ -241,6 +247,41 @@ def render_expert_trajectory(task, image_size: int, seed: int, *, shadows: bool 
     return ExpertTrajectory(images=np.stack([images[k] for k in keep]), steps=keep,
                             truths=[truths[k] for k in keep], reached_goal=reached, length=length,
                             render_s=time.perf_counter() - t0)
+
+
+@dataclass
+class DemoPool:
+    """Frames of noisy scripted-expert episodes that label rounds draw a share of their pairs from
+    (``potential.demo_episodes``; ours): never SAC's data, only what the labeler is asked about."""
+    images: np.ndarray               # (n, H, W, 3) uint8
+    truth: np.ndarray                # (n, 2) float32: each frame's truth vector, as chunks carry it
+    episodes: int
+    reached_goal: int                # of the episodes, how many reached the goal
+    render_s: float
+
+    @classmethod
+    def from_config(cls, cfg) -> DemoPool:
+        """``potential.demo_episodes`` episodes of the run's task with action noise ``potential.demo_noise``,
+        seeds run.seed + DEMO_SEED_OFFSET + k (no actor's, not the held-out trajectory's); every frame kept.
+        NoExpert where the task has no scripted expert."""
+        p = cfg.potential
+        trajectories = [render_expert_trajectory(cfg.task_spec(), cfg.env.image_size, cfg.run.seed + DEMO_SEED_OFFSET + k,
+                                                 shadows=cfg.env.shadows, max_images=10**6, noise=p.demo_noise)
+                        for k in range(p.demo_episodes)]
+        return cls(images=np.concatenate([t.images for t in trajectories]),
+                   truth=np.array([truth_vector(tr) for t in trajectories for tr in t.truths], np.float32),
+                   episodes=len(trajectories), reached_goal=sum(t.reached_goal for t in trajectories),
+                   render_s=sum(t.render_s for t in trajectories))
+
+    def mix(self, images: np.ndarray, truth: np.ndarray, share: float,
+            rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, int]:
+        """``images`` and ``truth`` with each frame replaced, with probability ``share``, by a demo frame drawn
+        uniformly; and how many were."""
+        take = rng.random(len(images)) < share
+        k = rng.integers(0, len(self.images), int(take.sum()))
+        images, truth = images.copy(), truth.copy()
+        images[take], truth[take] = self.images[k], self.truth[k]
+        return images, truth, int(take.sum())
 
 
 class PhiQuality:

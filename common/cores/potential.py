@@ -25,7 +25,15 @@ import uuid
 import numpy as np
 import torch
 
-from common.algo.phi_quality import ACCURACY, SPEARMAN, TRUTH_IMAGES, PhiQuality, preference_scores, truth_agreement
+from common.algo.phi_quality import (
+    ACCURACY,
+    SPEARMAN,
+    TRUTH_IMAGES,
+    DemoPool,
+    PhiQuality,
+    preference_scores,
+    truth_agreement,
+)
 from common.algo.preference import build_preference_model, calibrate, fit_preferences, preference_accuracy
 from common.algo.schedule import first_round, round_step
 from common.config import Config
@@ -78,6 +86,8 @@ class TrainerCore:
         self.stats: dict[str, float] = {}    # the latest round's figures (r_ψ's training, new-pairs accuracy)
         self.label_counts = {0: 0, 1: 0, -1: 0, "none": 0}   # "none": the answer held no label
         self.phi_quality = phi_quality     # the held-out expert trajectory r_ψ is scored on; None: not scored
+        self.demos: DemoPool | None = None   # potential.demo_episodes' frames, a share of every round's (ours)
+        self.demo_frames_asked = 0
         self.quality: dict[str, float] = {}   # the latest version's Φ-quality metrics (and the scoring time)
         if self.ckpt.exists():
             state = read_checked(self.ckpt, lambda p: torch.load(p, map_location=self.device, weights_only=False),
@@ -133,9 +143,14 @@ class TrainerCore:
         m = min(p.queries_per_round, p.query_budget - c * self.dataset.count) // c      # M calls → M / c pairs
         i, j = self.reservoir.sample_pairs(m)
         r = self.reservoir
+        (images0, truth0), (images1, truth1) = (r.images[i], r.truth[i]), (r.images[j], r.truth[j])
+        if self.demos is not None and p.demo_share > 0:     # ours: a share of the frames from the demo pool
+            images0, truth0, n0 = self.demos.mix(images0, truth0, p.demo_share, self.rng)
+            images1, truth1, n1 = self.demos.mix(images1, truth1, p.demo_share, self.rng)
+            self.demo_frames_asked += n0 + n1
         return LabelRequest(run=self.cfg.run.name, request_id=uuid.uuid4().hex, task=self.cfg.env.task,
-                            goal=self.goal, images0=r.images[i], images1=r.images[j],
-                            truth0=r.truth[i], truth1=r.truth[j], env_step=self.env_steps,
+                            goal=self.goal, images0=images0, images1=images1,
+                            truth0=truth0, truth1=truth1, env_step=self.env_steps,
                             order=self.cfg.labeler.order)
 
     @staticmethod
@@ -257,7 +272,8 @@ class TrainerCore:
                 "potential/reservoir": float(self.reservoir.size), "potential/images_seen": float(self.reservoir.seen),
                 "potential/refused_chunks": float(self.admission.refused_total),
                 **({"labels/truth_agreement": self.truth_agree / self.truth_decisive} if self.truth_decisive else {}),
-                **({"labels/object_decided_share": self.object_decided / self.truth_pairs} if self.truth_pairs else {})}
+                **({"labels/object_decided_share": self.object_decided / self.truth_pairs} if self.truth_pairs else {}),
+                **({"labels/demo_frames": float(self.demo_frames_asked)} if self.demos is not None else {})}
 
     def version_metrics(self) -> dict[str, float]:
         """What the shell reports once per potential version, at its round's env step: r_ψ's training on
