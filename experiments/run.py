@@ -102,6 +102,21 @@ def _cell_progress(exp_dir: Path, cell: Cell) -> tuple[int, float | None]:
 
 
 # ----------------------------------------------------------------------------- executors
+class LabelerRestarts:
+    """The shared labeler's restarts, one rule for both executors: start (or submit) it again up to
+    ``MAX_LABELER_RESTARTS`` times, saying so; past that the experiment fails, naming where to look."""
+
+    def __init__(self, limit: int = MAX_LABELER_RESTARTS):
+        self.limit, self.used = limit, 0
+
+    def spend(self, ended: str, again: str, see: str) -> None:
+        """``ended``: what happened ("the shared labeler exited with code 1"); ``again``: what is done about it."""
+        if self.used >= self.limit:
+            raise RuntimeError(f"{ended}, {self.limit + 1} times; see {see}")
+        self.used += 1
+        print(f"{ended}: {again} ({self.used} of {self.limit}); its cells reconnect from their checkpoints", flush=True)
+
+
 class LocalExecutor:
     """Cells as subprocesses of this process, at most ``parallel`` at once; one shared labeler."""
 
@@ -110,7 +125,7 @@ class LocalExecutor:
         self.queue: deque[Cell] = deque()
         self.running: dict[Cell, subprocess.Popen] = {}
         self.labeler: subprocess.Popen | None = None
-        self.labeler_restarts = 0
+        self.restarts = LabelerRestarts()
 
     def start(self, cells: list[Cell]) -> None:
         if any(self.spec.shares_labeler(c) for c in cells) and (self.labeler is None or self.labeler.poll() is not None):
@@ -142,13 +157,8 @@ class LocalExecutor:
                 ended[cell] = proc.returncode
                 del self.running[cell]
         if self.labeler is not None and self.labeler.poll() is not None:
-            if self.labeler_restarts >= MAX_LABELER_RESTARTS:
-                raise RuntimeError(f"the shared labeler exited with code {self.labeler.returncode}, "
-                                   f"{MAX_LABELER_RESTARTS + 1} times; see {self.exp_dir / 'labeler.log'}")
-            self.labeler_restarts += 1
-            print(f"the shared labeler exited with code {self.labeler.returncode}: starting it again "
-                  f"({self.labeler_restarts} of {MAX_LABELER_RESTARTS}); its cells reconnect from their checkpoints",
-                  flush=True)
+            self.restarts.spend(f"the shared labeler exited with code {self.labeler.returncode}", "starting it again",
+                                str(self.exp_dir / "labeler.log"))
             self._start_labeler()
         while self.queue and len(self.running) < self.parallel:
             cell = self.queue.popleft()
@@ -194,7 +204,7 @@ class SlurmExecutor:
         self.folder.mkdir(exist_ok=True)
         self.arrays: dict[str, list[Cell]] = {}      # array job id -> its cells
         self.labeler_job: str | None = None
-        self.labeler_restarts = 0
+        self.restarts = LabelerRestarts()
 
     def _sbatch(self, script: Path) -> str:
         out = subprocess.run(["sbatch", "--parsable", str(script)], env=self.env, capture_output=True, text=True)
@@ -304,12 +314,8 @@ class SlurmExecutor:
                 st = state(self.spec, cell, self.exp_dir)
                 ended[cell] = 0 if st == "done" else (EXIT_INTERRUPTED if st == "interrupted" else 1)
         if self.labeler_job and self.arrays and not self._squeue(self.labeler_job):
-            if self.labeler_restarts >= MAX_LABELER_RESTARTS:
-                raise RuntimeError(f"the labeler job ended, {MAX_LABELER_RESTARTS + 1} times (last {self.labeler_job}); "
-                                   f"see {self.folder}/labeler-*.out")
-            self.labeler_restarts += 1
-            print(f"the labeler job {self.labeler_job} ended: submitting it again ({self.labeler_restarts} of "
-                  f"{MAX_LABELER_RESTARTS}); its cells reconnect from their checkpoints", flush=True)
+            self.restarts.spend(f"the labeler job {self.labeler_job} ended", "submitting it again",
+                                f"{self.folder}/labeler-*.out")
             self._submit_labeler()
         return ended
 

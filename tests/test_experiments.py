@@ -97,6 +97,17 @@ def test_methods_tasks_and_seeds_pick_part_of_a_sweep(tmp_path):
         assert bad.returncode == 2 and flag in bad.stderr and value in bad.stderr, bad.stderr
 
 
+def test_the_shared_labeler_is_restarted_a_bounded_number_of_times_by_either_executor(capsys):
+    from experiments.run import MAX_LABELER_RESTARTS, LabelerRestarts
+
+    restarts = LabelerRestarts()
+    for n in range(1, MAX_LABELER_RESTARTS + 1):
+        restarts.spend("the shared labeler exited with code 1", "starting it again", "exp/labeler.log")
+        assert f"starting it again ({n} of {MAX_LABELER_RESTARTS})" in capsys.readouterr().out
+    with pytest.raises(RuntimeError, match=rf"code 1, {MAX_LABELER_RESTARTS + 1} times; see exp/labeler.log"):
+        restarts.spend("the shared labeler exited with code 1", "starting it again", "exp/labeler.log")
+
+
 # ----------------------------------------------------------------------------- local executor
 _STARTED: list[subprocess.Popen] = []
 
