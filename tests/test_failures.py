@@ -365,6 +365,30 @@ def small_disk(tmp_path):
         subprocess.run(["umount", "-l", str(where)], capture_output=True)
 
 
+def _until_the_disk_fails(proc, run_dir: Path, fail, ready) -> tuple[str, dict[str, int], float]:
+    """Once the run has a potential version (and ``ready()``), ``fail()`` its disk; the launcher's output, the
+    run's processes as they were, and the seconds the launcher took to end after it."""
+    try:
+        assert _wait(lambda: (run_dir / "metrics.csv").exists() and
+                     _metric(run_dir / "metrics.csv", "potential_trainer", "potential/version") and ready(), 240)
+        pids = _pids(run_dir)
+        fail()
+        t0 = time.monotonic()
+        out = _finish(proc, 60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    return out, pids, time.monotonic() - t0
+
+
+def _summary_or_its_fallback(run_dir: Path, out: str) -> dict:
+    summary = run_dir / "summary.json"
+    if not summary.exists() or not summary.read_text():         # then a fallback it names
+        assert "summary.json could not be written in " in out, out[-3000:]
+        summary = Path(out.split("summary.json could not be written in ")[1].split(": written to ")[1].split()[0])
+    return json.loads(summary.read_text())
+
+
 @pytest.mark.parametrize("replay", ["memory", "disk"])
 def test_a_full_disk_fails_the_run_within_a_minute_with_its_summary(tmp_path, small_disk, replay):
     """With the replay on disk its memory-mapped files are sparse: the learner meets the full disk as a SIGBUS,
@@ -372,29 +396,18 @@ def test_a_full_disk_fails_the_run_within_a_minute_with_its_summary(tmp_path, sm
     proc, _ = _up(small_disk, "full", "run.method=vlm-pbrs", "run.steps=100000", f"sac.replay_storage={replay}",
                   *(["run.report_every_s=1"] if replay == "memory" else ["run.report_every_s=20"]))
     run_dir = small_disk / "full"
-    try:
-        assert _wait(lambda: (run_dir / "metrics.csv").exists() and
-                     _metric(run_dir / "metrics.csv", "potential_trainer", "potential/version"), 180)
-        pids = _pids(run_dir)
+
+    def fill() -> None:
         with open(small_disk / "filler", "wb") as f:        # the disk fills up
             try:
                 while True:
                     f.write(b"\0" * 2**20)
             except OSError:
                 pass
-        t0 = time.monotonic()
-        out = _finish(proc, 60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-    took = time.monotonic() - t0
+    out, pids, took = _until_the_disk_fails(proc, run_dir, fill, lambda: True)
     assert proc.returncode == 5, out[-3000:]                  # EXIT_DISK
     assert "disk full" in out and str(run_dir) in out, out[-3000:]
-    summary = run_dir / "summary.json"
-    if not summary.exists():                                   # then a fallback it names
-        fallback = out.split("summary.json could not be written in ")[1].split(": written to ")[1].split()[0]
-        summary = Path(fallback)
-    s = json.loads(summary.read_text())
+    s = _summary_or_its_fallback(run_dir, out)
     assert s["status"] == "failed" and "disk full" in s["reason"], s
     assert _services_gone(pids, 10) == {}
     assert s["restarts"] == {}                                  # no restart loop on a full disk
@@ -449,26 +462,11 @@ def test_a_disk_gone_read_only_fails_the_run_within_a_minute_and_keeps_what_was_
     proc, _ = _up(disk, "ro", "run.method=vlm-pbrs", "run.steps=100000", "run.report_every_s=1",
                   "run.checkpoint_every_steps=400")
     run_dir = disk / "ro"
-    try:
-        assert _wait(lambda: (run_dir / "metrics.csv").exists() and
-                     _metric(run_dir / "metrics.csv", "potential_trainer", "potential/version")
-                     and list((run_dir / "checkpoints").glob("learner*.pt")), 240)
-        pids = _pids(run_dir)
-        fail()
-        t0 = time.monotonic()
-        out = _finish(proc, 60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-    took = time.monotonic() - t0
+    out, pids, took = _until_the_disk_fails(proc, run_dir, fail,
+                                            lambda: list((run_dir / "checkpoints").glob("learner*.pt")))
     assert proc.returncode != 0, out[-3000:]
     assert "read-only" in out and str(run_dir) in out, out[-3000:]
-    summary = run_dir / "summary.json"
-    if not summary.exists() or not summary.read_text():
-        assert "summary.json could not be written in " in out, out[-3000:]
-        fallback = out.split("summary.json could not be written in ")[1].split(": written to ")[1].split()[0]
-        summary = Path(fallback)
-    s = json.loads(summary.read_text())
+    s = _summary_or_its_fallback(run_dir, out)
     assert s["status"] == "failed" and "read-only" in s["reason"] and str(run_dir) in s["reason"], s
     assert "MiB free" not in s["reason"], s["reason"]           # the free space says nothing of a read-only disk
     assert _services_gone(pids, 10) == {}
