@@ -383,3 +383,23 @@ def test_no_core_imports_zenoh_or_the_transport():
             "print(bad); sys.exit(1 if bad else 0)")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert proc.returncode == 0, proc.stdout + proc.stderr
+
+
+def test_the_ack_ledger_acknowledges_each_streams_contiguous_trained_prefix_and_survives_a_commit():
+    from common.protocol.delivery import AckLedger
+
+    ledger = AckLedger()
+    ledger.partial[("a/1", 2)] = 10                        # chunk 2 partly in 𝓑 …
+    for seq, updates in ((0, 5), (2, 9), (1, 7)):          # … then wholly, out of order
+        ledger.wait_for("a/1", seq, 0, updates)
+    assert ledger.partial == {}
+    assert ledger.settle(4, draining=False) is False and ledger.acked == {}
+    assert ledger.settle(5, draining=False) and ledger.acked == {"a/1": 0}
+    # FIFO: chunk 2 (9 updates) is ahead of chunk 1 (7), so 8 updates acknowledge nothing more
+    assert ledger.settle(8, draining=False) is False and ledger.acked == {"a/1": 0}
+    saved = ledger.state()
+    again = AckLedger()
+    taken = again.restore(saved)                            # what a replay commit gives back after a restart
+    assert again.acked == {"a/1": 0} and [p[1] for p in again.pending] == [2, 1]
+    assert taken["a/1"].low == 2                           # 𝓑 holds 0 (trained) and 1, 2 (pending)
+    assert again.settle(0, draining=True) and again.acked == {"a/1": 2}   # no update possible: every one goes

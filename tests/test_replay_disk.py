@@ -208,7 +208,7 @@ def test_a_killed_learner_reopens_every_acknowledged_transition_and_takes_the_re
 
     again = LearnerCore(cfg, "after")
     assert again.resumed and again.buffer.size == again.env_steps == 100 == again.restored_size
-    assert again.acked == {stream: 3} and again.buffer.version == 1
+    assert again.ledger.acked == {stream: 3} and again.buffer.version == 1
     assert again.updates_owed == updates_before      # SAC had no checkpoint: its updates are owed again
     np.testing.assert_array_equal(_live_obs(again), np.concatenate([c.obs for c in chunks[:4]]))
     for a, b in zip(phi_before, again.buffer.potentials(again.buffer.live_slots())):
@@ -234,11 +234,11 @@ def test_a_chunk_partly_in_the_replay_at_the_kill_gets_only_its_rest_taken(tmp_p
     core = LearnerCore(cfg, "before")
     for c in chunks:                        # 60 taken (10 rows of chunk 2), the rest held for the evaluation
         core.ingest(c)
-    assert core.env_steps == 60 and core.partial == {(chunks[2].stream, 2): 10}
+    assert core.env_steps == 60 and core.ledger.partial == {(chunks[2].stream, 2): 10}
     core.commit()
     del core
     again = LearnerCore(cfg, "after")
-    assert again.env_steps == again.buffer.size == 60 and again.partial == {(chunks[2].stream, 2): 10}
+    assert again.env_steps == again.buffer.size == 60 and again.ledger.partial == {(chunks[2].stream, 2): 10}
     for c in chunks:
         again.ingest(c)
     while again.can_update():

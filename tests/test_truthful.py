@@ -173,7 +173,7 @@ def test_learner_never_takes_a_step_past_the_budget(tmp_path):
         assert learner.ingest(c) is None
     assert learner.env_steps == 70 and learner.buffer.size == 70
     assert learner.over_budget == 30                        # the 3rd chunk's last 5 rows and the 4th chunk
-    assert [p[1] for p in learner.pending] == [0, 1, 2]     # the 4th never acknowledged: actors wait
+    assert [p[1] for p in learner.ledger.pending] == [0, 1, 2]     # the 4th never acknowledged: actors wait
 
 
 # ----------------------------------------------------------------------------- launcher supervision

@@ -39,7 +39,7 @@ from common.cores.evaluator import next_eval_step
 from common.data.replay import ReplayBuffer, store_settings
 from common.durable import read_checked, save_atomic
 from common.protocol.admission import ChunkAdmission
-from common.protocol.delivery import SeqSet
+from common.protocol.delivery import AckLedger
 from common.protocol.messages import Credit, TransitionChunk, Weights
 from common.protocol.weights import state_dict_of, tensors_of
 
@@ -99,11 +99,7 @@ class LearnerCore:
         self.held_since = 0.0
         self._held_by = "gate"                        # what holds them: the sync "gate" or an "eval" step
         self.waits = {"gate": 0.0, "eval": 0.0}       # time collection stood held, by what held it
-        self.acked: dict[str, int] = {}
-        # (stream, seq, sender's first unacked, updates needed before ack)
-        self.pending: deque[tuple[str, int, int, int]] = deque()
-        self.trained: dict[str, SeqSet] = {}          # per stream: chunks trained on; acks are its contiguous prefix
-        self.partial: dict[tuple[str, int], int] = {}  # (stream, seq) -> rows in 𝓑 of a chunk partly held
+        self.ledger = AckLedger()                     # what a Credit acknowledges: trained, pending, partly in
         self.commits = {False: 0, True: 0}            # replay commits (disk-backed): plain, durable (checkpoints)
         self.commit_s = {False: 0.0, True: 0.0}       # ... and their time
         self.restored_size, self._restored_episodes = 0, 0   # 𝓑 as reopened: its size, episode ids below this
@@ -154,15 +150,8 @@ class LearnerCore:
         self.env_steps, self.over_budget = saved["env_steps"], saved["over_budget"]
         self.updates_owed = saved["updates_owed"] + max(0, saved["updates"] - self.sac.updates)
         self.policy_version = max(self.policy_version, saved["policy_version"])
-        self.trained = {stream: SeqSet.from_state(st) for stream, st in saved["trained"].items()}
-        self.acked = dict(saved["acked"])
-        self.pending = deque(tuple(p) for p in saved["pending"])
-        self.partial = dict(saved["partial"])
-        # taken: what 𝓑 holds (trained, pending, partly in); held chunks were never acknowledged and come again
-        taken = {stream: SeqSet.from_state(st) for stream, st in saved["trained"].items()}
-        for stream, seq, floor, _ in self.pending:
-            taken.setdefault(stream, SeqSet()).add(seq, floor)
-        self.admission.delivery.restore(taken)
+        # what 𝓑 holds (trained, pending, partly in); held chunks were never acknowledged and come again
+        self.admission.delivery.restore(self.ledger.restore(saved))
         if self.buffer.version > 0 and not self.cfg.method.potential_scale == "truth":
             # Φ for the transitions still to come: the stored version's potential
             p = read_checked(self._potential_file(self.buffer.version),
@@ -185,9 +174,7 @@ class LearnerCore:
         t0 = time.perf_counter()
         self.buffer.commit({"env_steps": self.env_steps, "updates": self.sac.updates, "updates_owed": self.updates_owed,
                             "policy_version": self.policy_version, "over_budget": self.over_budget,
-                            "trained": {stream: st.state() for stream, st in self.trained.items()},
-                            "acked": dict(self.acked), "pending": list(self.pending), "partial": dict(self.partial)},
-                           durable=durable)
+                            **self.ledger.state()}, durable=durable)
         self.commits[durable] += 1
         self.commit_s[durable] += time.perf_counter() - t0
 
@@ -217,7 +204,7 @@ class LearnerCore:
             return problem
         if not self.admission.is_new(chunk):
             return None                 # a re-send we already have: the next Credit acknowledges it again
-        done = self.partial.get((chunk.stream, chunk.seq), 0)
+        done = self.ledger.partial.get((chunk.stream, chunk.seq), 0)
         if done:                        # partly in 𝓑 before a restart (its rest was held): the rest
             chunk = chunk.rows(done)
         if self.held:                   # behind a gate: keep the arrival order
@@ -259,12 +246,11 @@ class LearnerCore:
         self.updates_owed += learning_steps * self.cfg.sac.updates_per_step   # replay ratio 𝒩_π per env step
         key = (chunk.stream, chunk.seq)
         if head is not chunk and self.env_steps < budget:
-            self.partial[key] = self.partial.get(key, 0) + n
+            self.ledger.partial[key] = self.ledger.partial.get(key, 0) + n
             return chunk.rows(room)     # the rest waits; the chunk is acknowledged once it is in
         if head is not chunk:
             self.over_budget += chunk.steps - n
-        self.partial.pop(key, None)
-        self.pending.append((chunk.stream, chunk.seq, chunk.first_unacked, self.sac.updates + int(self.updates_owed)))
+        self.ledger.wait_for(chunk.stream, chunk.seq, chunk.first_unacked, self.sac.updates + int(self.updates_owed))
         return None
 
     def _hold(self, chunk: TransitionChunk) -> None:
@@ -337,18 +323,12 @@ class LearnerCore:
     # ------------------------------------------------------------------ outputs
     def credit(self, force: bool = False) -> Credit | None:
         """The Credit to publish: when chunks became acknowledged (their updates are done), or ``force``."""
-        changed = False
-        while self.pending and (self.pending[0][3] <= self.sac.updates or not self.can_update()):
-            stream, seq, floor, _ = self.pending.popleft()
-            trained = self.trained.setdefault(stream, SeqSet())
-            trained.add(seq, floor)
-            self.acked[stream] = trained.low      # cumulative: every chunk up to it is trained on
-            changed = True
+        changed = self.ledger.settle(self.sac.updates, draining=not self.can_update())
         if not (changed or force):
             return None
         if changed:
             self.commit()     # acknowledged only once a replay commit holds it (disk-backed)
-        return Credit(acked=dict(self.acked), env_steps=self.env_steps, updates=self.sac.updates,
+        return Credit(acked=dict(self.ledger.acked), env_steps=self.env_steps, updates=self.sac.updates,
                       incarnation=self.incarnation)
 
     def eval_snapshot(self) -> Weights | None:

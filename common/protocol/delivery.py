@@ -2,10 +2,13 @@
 
 Actors re-send every chunk the learner has not acknowledged, so a chunk may arrive twice, late or
 out of order. ``SeqSet`` remembers which numbers of one stream were taken; ``FirstDelivery``
-keeps the first copy of each chunk and counts the rest. Pure logic: no transport.
+keeps the first copy of each chunk and counts the rest; ``AckLedger`` is what the learner has trained
+on and so acknowledges. Pure logic: no transport.
 """
 
 from __future__ import annotations
+
+from collections import deque
 
 from common.protocol.messages import TransitionChunk
 
@@ -83,3 +86,51 @@ class FirstDelivery:
             self.duplicates += 1
             return False
         return True
+
+
+class AckLedger:
+    """The learner's side of delivery: what a Credit acknowledges. A chunk taken into 𝓑 waits (``pending``)
+    until SAC has done the updates its env steps owe, then joins its stream's ``trained`` set; a stream's
+    acknowledgement (``acked``) is the contiguous prefix of that set. ``partial``: chunks partly in 𝓑 (the
+    rest held behind the gate or the budget), by (stream, seq), with the rows already in."""
+
+    def __init__(self) -> None:
+        self.acked: dict[str, int] = {}
+        # (stream, seq, the sender's first unacknowledged, SAC updates needed before the acknowledgement)
+        self.pending: deque[tuple[str, int, int, int]] = deque()
+        self.trained: dict[str, SeqSet] = {}
+        self.partial: dict[tuple[str, int], int] = {}
+
+    def wait_for(self, stream: str, seq: int, first_unacked: int, updates: int) -> None:
+        """A chunk wholly in 𝓑, acknowledged once SAC has done ``updates`` updates."""
+        self.partial.pop((stream, seq), None)
+        self.pending.append((stream, seq, first_unacked, updates))
+
+    def settle(self, updates: int, draining: bool) -> bool:
+        """Acknowledge the pending chunks whose updates are done (every one when ``draining``: no update can
+        be done now); whether any acknowledgement moved."""
+        changed = False
+        while self.pending and (self.pending[0][3] <= updates or draining):
+            stream, seq, floor, _ = self.pending.popleft()
+            trained = self.trained.setdefault(stream, SeqSet())
+            trained.add(seq, floor)
+            self.acked[stream] = trained.low      # cumulative: every chunk up to it is trained on
+            changed = True
+        return changed
+
+    def state(self) -> dict:
+        """What a replay commit keeps of it."""
+        return {"trained": {stream: st.state() for stream, st in self.trained.items()},
+                "acked": dict(self.acked), "pending": list(self.pending), "partial": dict(self.partial)}
+
+    def restore(self, saved: dict) -> dict[str, SeqSet]:
+        """Back to a commit's ``state()``; what 𝓑 holds by then, per stream (trained, pending, partly in):
+        held chunks were never acknowledged, so their senders send them again."""
+        self.trained = {stream: SeqSet.from_state(st) for stream, st in saved["trained"].items()}
+        self.acked = dict(saved["acked"])
+        self.pending = deque(tuple(p) for p in saved["pending"])
+        self.partial = dict(saved["partial"])
+        taken = {stream: SeqSet.from_state(st) for stream, st in saved["trained"].items()}
+        for stream, seq, floor, _ in self.pending:
+            taken.setdefault(stream, SeqSet()).add(seq, floor)
+        return taken
