@@ -41,6 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
+from common.bus import credentials
 from common.config import Config, ConfigError, load_config, resolve_profile
 from common.envs import TASKS, TaskEnv, task_spec
 from common.labeling.oracle import NO_PREFERENCE, TABLE1, pair_truth, truth_vector
@@ -373,8 +374,11 @@ def start_labeler(cfg: Config, profile: str, overrides: list[str], log_path: Pat
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     cfg.zenoh.connect = [endpoint]
+    # closed, as every labeler's router: the study's and its labeler's sessions log in with the credentials of the
+    # study's folder (<out>/.credentials, made once), unless zenoh.auth=none opens both
+    login = ["zenoh.auth=none"] if cfg.zenoh.auth == "none" else [f"zenoh.credentials={cfg.zenoh.credentials}"]
     cmd = [sys.executable, "-m", "services.labeler", "--router", "--profile", profile, f"labeler.name={LABELER_NAME}",
-           f"zenoh.router_listen=[{endpoint}]", f"zenoh.connect=[{endpoint}]", "run.follow_launcher=false",
+           f"zenoh.router_listen=[{endpoint}]", f"zenoh.connect=[{endpoint}]", "run.follow_launcher=false", *login,
            *[o for o in overrides if o.startswith(("labeler.", "env.task="))]]
     log = open(log_path, "ab")
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, preexec_fn=die_with_parent)
@@ -465,10 +469,14 @@ def main(argv: list[str] | None = None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     labeler_proc = None
     try:
-        if args.connect:
-            for cfg in cfgs.values():
-                cfg.zenoh.connect = [args.connect]
-        else:
+        for cfg in cfgs.values():      # a labeler started here: the study's own credentials; --connect: the checkout's
+            if args.connect:
+                cfg.zenoh.connect, cfg.zenoh.start_router = [args.connect], False
+            line = credentials.default_login(cfg.zenoh, cfg.run.runs_dir if args.connect else args.out,
+                                             starts_router=not args.connect)
+            if line and cfg is cfgs[tasks[0]]:
+                print(line, file=sys.stderr if line.startswith("not authenticated") else sys.stdout, flush=True)
+        if not args.connect:
             first = cfgs[tasks[0]]
             labeler_proc = start_labeler(first, profile, [*args.overrides, f"env.task={tasks[0]}"],
                                          args.out / "labeler.log")
