@@ -399,3 +399,16 @@ def test_make_labeler_is_closed_by_default_and_a_run_of_the_checkout_logs_in_to_
     warning = default_credentials(elsewhere)
     assert warning and "not authenticated (it uses a router it did not start)" in warning and "does not exist" in warning
     assert elsewhere.zenoh.credentials == ""
+
+
+def test_a_folder_made_with_fewer_actors_is_kept_not_remade(tmp_path):
+    """`make credentials ACTORS=4` into the checkout's folder: a later run's ensure_credentials keeps its passwords
+    (remaking it would log every running service out); the actors it lacks are named by preflight instead."""
+    folder = tmp_path / credentials.CHECKOUT
+    credentials.write_credentials(folder, ["tcp/127.0.0.1:7447"], actors=4)
+    before = credentials.role_credentials(folder, "learner")
+    assert credentials.ensure_credentials(folder, ["tcp/127.0.0.1:7447"], link=True) is False
+    assert credentials.role_credentials(folder, "learner") == before
+    assert credentials.actors_of(folder) == ["actor-0", "actor-1", "actor-2", "actor-3"]
+    assert not (folder / "actor-4.json").exists()
+    assert any("actor-4.json" in p for p in credentials.missing(folder, ["actor-4"], router=False))

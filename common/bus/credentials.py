@@ -164,7 +164,7 @@ def ensure_credentials(folder: str | Path, listen: list[str], link: bool = False
     path.parent.mkdir(parents=True, exist_ok=True)
     with open(path.parent / f"{path.name}.lock", "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
-        if not missing(path, logins(), router=True, link=link):
+        if not missing(path, logins(1), router=True, link=link):   # a folder made with fewer actors is kept
             return False
         write_credentials(path, listen)
         return True
@@ -184,7 +184,7 @@ def checkout_login(runs_dir: str | Path, listen: list[str], starts_router: bool)
         return str(folder.resolve()), (f"credentials: made {folder}/ (per-role logins and the router's access "
                                        "control; later runs, make labeler and make router here reuse it)"
                                        if made else "")
-    if not missing(folder, logins(), router=True, link=True):
+    if not missing(folder, logins(1), router=True, link=True):
         return str(folder.resolve()), (f"credentials: logging in with this checkout's {folder}/ (make labeler, "
                                        "make router and every run here make and use it); a router started with "
                                        "other credentials refuses the login: give zenoh.credentials=<its folder>, "
