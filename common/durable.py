@@ -101,12 +101,18 @@ def read_checked(path: Path, read: Callable[[Path], T], what: str = "file") -> T
 def free_bytes(path: str | Path) -> int | None:
     """Free bytes on the filesystem holding ``path`` (its nearest existing parent); None if unknown."""
     try:
-        p = Path(os.fsdecode(path)).absolute()
-        while not p.exists() and p != p.parent:
-            p = p.parent
-        return shutil.disk_usage(p).free
+        return shutil.disk_usage(_nearest_folder(path)).free
     except (OSError, TypeError, ValueError):
         return None
+
+
+def _nearest_folder(path: str | Path) -> Path:
+    """``path`` (a str, bytes — TensorBoard's filenames — or Path) if it is a folder, else its nearest
+    existing parent folder."""
+    p = Path(os.fsdecode(path)).absolute()
+    while not p.is_dir() and p != p.parent:
+        p = p.parent
+    return p
 
 
 def read_only(path: str | Path) -> bool:
@@ -114,9 +120,7 @@ def read_only(path: str | Path) -> bool:
     Tried, not read off the mount flags: a disk error makes ext4 (errors=remount-ro) read-only while its
     mount still says rw."""
     try:
-        p = Path(os.fsdecode(path)).absolute()
-        while not p.is_dir() and p != p.parent:
-            p = p.parent
+        p = _nearest_folder(path)
         if os.statvfs(p).f_flag & os.ST_RDONLY:
             return True
         fd, probe = tempfile.mkstemp(prefix=".probe-", dir=p)
