@@ -289,6 +289,10 @@ class PotentialSettings(_Section):
     demo_episodes: int = Field(0, ge=0)
     demo_noise: float = Field(0.3, ge=0)
     demo_share: float = Field(0.25, ge=0, le=1)
+    # and a demo_pair_share of whole pairs with both frames from them (after the per-frame draw): a frame pair
+    # where only one is a demo frame says "further along beats not started", never which of two frames of the
+    # object's own phase is further (1 pair in 16 at demo_share 0.25)
+    demo_pair_share: float = Field(0.0, ge=0, le=1)
     torch_threads: int = Field(1, ge=1)
     # (D_obj, D_grip): the distances at which the truth potential's progress is 0 (common/algo/pbrs.py
     # truth_progress; run.method=pbrs-truth, and the trainer's comparison of r_ψ with it). Empty: measured

@@ -210,6 +210,27 @@ def _smoke_run(chunks, quality, accuracy, seed, runs_dir):
     return untrained, history
 
 
+def test_a_demo_pair_share_of_each_rounds_pairs_has_both_frames_from_the_demo_pool(tmp_path):
+    """potential.demo_pair_share (ours): a pair is replaced whole with that probability — both frames demo
+    frames, each with its own truth — and labels/demo_pairs counts them; the other pairs keep 𝓘's frames."""
+    core = TrainerCore(_cfg(tmp_path, 0, "potential.demo_share=0", "potential.demo_pair_share=0.5",
+                            "potential.queries_per_round=400"), "test")
+    size = core.cfg.env.image_size
+    core.reservoir.offer(np.zeros((50, size, size, 3), np.uint8), np.full((50, 2), 0.5, np.float32))
+    core.demos = _demo_pool(20, size)
+    r = core.make_request()
+    demo0, demo1 = r.images0[:, 0, 0, 0] >= 100, r.images1[:, 0, 0, 0] >= 100
+    np.testing.assert_array_equal(demo0, demo1)                       # whole pairs, never one frame of one
+    np.testing.assert_array_equal(r.truth0[demo0, 0], r.images0[demo0, 0, 0, 0].astype(np.float32) - 95)
+    np.testing.assert_array_equal(r.truth1[demo1, 0], r.images1[demo1, 0, 0, 0].astype(np.float32) - 95)
+    assert (r.truth0[~demo0] == 0.5).all() and (r.truth1[~demo1] == 0.5).all()
+    n = len(demo0)
+    assert abs(demo0.mean() - 0.5) <= 4 * np.sqrt(0.25 / n)
+    report = core.report()
+    assert report["labels/demo_pairs"] == demo0.sum() == core.demo_pairs_asked
+    assert report["labels/demo_frames"] == 0                           # no frame drawn one by one
+
+
 @pytest.mark.system      # renders real rollouts (the fast suite keeps the unit tests above)
 def test_the_heldout_trajectory_is_a_successful_expert_rollout(renders):
     _, q = renders

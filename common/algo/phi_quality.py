@@ -283,6 +283,19 @@ class DemoPool:
         images[take], truth[take] = self.images[k], self.truth[k]
         return images, truth, int(take.sum())
 
+    def mix_pairs(self, images0: np.ndarray, truth0: np.ndarray, images1: np.ndarray, truth1: np.ndarray,
+                  share: float, rng: np.random.Generator
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]:
+        """The pairs with each one replaced whole, with probability ``share``, by two demo frames drawn uniformly
+        (both further along than exploration gets, so the label orders the object's phase); and how many were."""
+        take = rng.random(len(images0)) < share
+        n = int(take.sum())
+        k0, k1 = rng.integers(0, len(self.images), n), rng.integers(0, len(self.images), n)
+        images0, truth0, images1, truth1 = images0.copy(), truth0.copy(), images1.copy(), truth1.copy()
+        images0[take], truth0[take] = self.images[k0], self.truth[k0]
+        images1[take], truth1[take] = self.images[k1], self.truth[k1]
+        return images0, truth0, images1, truth1, n
+
 
 class PhiQuality:
     """The held-out images and their truth; ``score(model)`` the two metrics for one r_ψ."""

@@ -88,6 +88,7 @@ class TrainerCore:
         self.phi_quality = phi_quality     # the held-out expert trajectory r_ψ is scored on; None: not scored
         self.demos: DemoPool | None = None   # potential.demo_episodes' frames, a share of every round's (ours)
         self.demo_frames_asked = 0
+        self.demo_pairs_asked = 0
         self.quality: dict[str, float] = {}   # the latest version's Φ-quality metrics (and the scoring time)
         if self.ckpt.exists():
             state = read_checked(self.ckpt, lambda p: torch.load(p, map_location=self.device, weights_only=False),
@@ -148,6 +149,10 @@ class TrainerCore:
             images0, truth0, n0 = self.demos.mix(images0, truth0, p.demo_share, self.rng)
             images1, truth1, n1 = self.demos.mix(images1, truth1, p.demo_share, self.rng)
             self.demo_frames_asked += n0 + n1
+        if self.demos is not None and p.demo_pair_share > 0:   # ours: a share of whole pairs from it
+            images0, truth0, images1, truth1, n = self.demos.mix_pairs(images0, truth0, images1, truth1,
+                                                                       p.demo_pair_share, self.rng)
+            self.demo_pairs_asked += n
         return LabelRequest(run=self.cfg.run.name, request_id=uuid.uuid4().hex, task=self.cfg.env.task,
                             goal=self.goal, images0=images0, images1=images1,
                             truth0=truth0, truth1=truth1, env_step=self.env_steps,
@@ -273,7 +278,8 @@ class TrainerCore:
                 "potential/refused_chunks": float(self.admission.refused_total),
                 **({"labels/truth_agreement": self.truth_agree / self.truth_decisive} if self.truth_decisive else {}),
                 **({"labels/object_decided_share": self.object_decided / self.truth_pairs} if self.truth_pairs else {}),
-                **({"labels/demo_frames": float(self.demo_frames_asked)} if self.demos is not None else {})}
+                **({"labels/demo_frames": float(self.demo_frames_asked),
+                    "labels/demo_pairs": float(self.demo_pairs_asked)} if self.demos is not None else {})}
 
     def version_metrics(self) -> dict[str, float]:
         """What the shell reports once per potential version, at its round's env step: r_ψ's training on
