@@ -98,6 +98,14 @@ def read_checked(path: Path, read: Callable[[Path], T], what: str = "file") -> T
                              f"move it away to go on without it") from None
 
 
+def size_text(n: float) -> str:
+    """Bytes as a person reads them: 850 kB, 12.3 MB, 2.16 GB."""
+    for unit, scale in (("GB", 1e9), ("MB", 1e6)):
+        if n >= scale:
+            return f"{n / scale:.3g} {unit}" if n < 100 * scale else f"{n / scale:.0f} {unit}"
+    return f"{n / 1e3:.0f} kB"
+
+
 def free_bytes(path: str | Path) -> int | None:
     """Free bytes on the filesystem holding ``path`` (its nearest existing parent); None if unknown."""
     try:

@@ -282,7 +282,9 @@ def service_main(name: str, main: Callable[[Config, argparse.Namespace, threadin
     except BaseException as e:  # noqa: BLE001 — every way out is reported, then the process ends
         code = exit_code_for(e)
         if code != EXIT_OK:
-            if not isinstance(e, (SystemExit, ServiceFailure)) and code != EXIT_DISK:
+            if isinstance(e, (ConfigError, UnreadableFile)):    # a message for the user, not a bug to debug
+                log.debug("%s stopped on:\n%s", name, "".join(traceback.format_exception(e)).rstrip())
+            elif not isinstance(e, (SystemExit, ServiceFailure)) and code != EXIT_DISK:
                 log.error("uncaught exception in %s:\n%s", name, "".join(traceback.format_exception(e)).rstrip())
             if code == EXIT_DISK:        # the path and the free space, not a traceback to read
                 log.error("%s %s: %s", FATAL_MARK, name, disk_problem(e))

@@ -40,6 +40,7 @@ from common.cores.launcher import (
     check_outcome,
     code_version,
     evaluated_at,
+    expected_writes,
     format_summary,
     labeler_summary,
     preflight,
@@ -49,7 +50,7 @@ from common.cores.launcher import (
     write_summary,
 )
 from common.data.replay import remove_store, store_settings
-from common.durable import disk_problem, free_bytes, read_only
+from common.durable import disk_problem, free_bytes, read_only, size_text
 from common.protocol import keys
 from common.protocol.messages import Control, Credit, MessageRejected, Metrics, RunInfo
 from common.run_dir import RunDir
@@ -311,7 +312,9 @@ class Launcher:
         print(f"run {cfg.run.name}: {cfg.run.method} on {cfg.env.task}, {cfg.actors.count} actors{envs}, {cfg.run.steps} env "
               f"steps, {cfg.env.image_size}px, "
               + (f"labeler {labeler_summary(cfg.labeler)}" if cfg.uses_labels else "no labeler") + "\n"
-              f"  folder {run_dir}   logs {run_dir / 'logs'}   router {', '.join(cfg.zenoh.router_listen)}"
+              f"  folder {run_dir} (about {size_text(sum(expected_writes(cfg).values()))} to write, "
+              f"{size_text(free_bytes(run_dir) or 0)} free)   logs {run_dir / 'logs'}   "
+              f"router {', '.join(cfg.zenoh.router_listen)}"
               + (f"   credentials {cfg.zenoh.credentials}"
                  f"{' + access control' if cfg.zenoh.access_control else ''}" if cfg.zenoh.credentials else ""),
               flush=True)

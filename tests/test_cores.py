@@ -131,6 +131,46 @@ def test_replay_ratio_is_updates_per_step_after_initial_exploration(tmp_path):
     assert credit.acked == {"actor-0/inc": 23} and credit.env_steps == 600 and credit.updates == 100
 
 
+def test_the_runs_writes_are_estimated_from_what_it_saves(tmp_path):
+    """Preflight's estimate of the run's writes (common/cores/launcher.py expected_writes): its checkpoints
+    are the size the learner's really is (twice, while one replaces the other), r_ψ's the parameters the
+    trainer builds, and the label rounds grow with the images they hold."""
+    from common.cores.launcher import _parameters, expected_writes
+
+    cfg = _cfg(tmp_path, "run.method=dense", "eval.every_steps=1000")
+    core = LearnerCore(cfg, "test")
+    for c in _chunks(cfg, 24):
+        core.ingest(c)
+    while core.can_update():
+        core.update()
+    core.checkpoint()                                     # Adam's moments exist once it has stepped
+    actual, estimate = core.ckpt.stat().st_size, expected_writes(cfg)["checkpoints"] / 2
+    assert 0.8 < actual / estimate < 1.25, (actual, estimate)
+    assert "label rounds" not in expected_writes(cfg)     # dense asks for none
+    labelled = _cfg(tmp_path, "run.method=vlm-pbrs", "run.steps=20000")
+    assert _parameters(labelled) == sum(t.numel() for t in TrainerCore(labelled, "test").model.parameters())
+    small, big = (expected_writes(_cfg(tmp_path, "run.method=vlm-pbrs", "run.steps=20000", f"env.image_size={n}"))
+                  for n in (64, 128))
+    assert 3.5 < big["label rounds"] / small["label rounds"] < 4.1           # two images a pair, 3·n² bytes each
+    assert expected_writes(labelled)["metrics and logs"] == 10 * expected_writes(_cfg(
+        tmp_path, "run.method=vlm-pbrs", "run.steps=2000"))["metrics and logs"]
+
+
+def test_a_folder_too_small_for_the_runs_writes_is_refused_before_start(tmp_path, monkeypatch):
+    from common.cores import launcher
+    from common.durable import size_text
+
+    assert [size_text(n) for n in (850, 12_345_678, 2_160_000_000, 250e9)] == ["1 kB", "12.3 MB", "2.16 GB", "250 GB"]
+    cfg = _cfg(tmp_path, "run.method=vlm-pbrs", "run.steps=20000")
+    need = sum(launcher.expected_writes(cfg).values())
+    monkeypatch.setattr("common.durable.free_bytes", lambda path: need // 2)
+    [problem] = [p for p in launcher.preflight(cfg) if "will write" in p]
+    assert problem.startswith(f"this run will write about {size_text(need)} in {cfg.files.root} (")
+    assert "label rounds" in problem and "checkpoints" in problem and f"{size_text(need // 2)} are free" in problem
+    monkeypatch.setattr("common.durable.free_bytes", lambda path: need + 1)
+    assert not [p for p in launcher.preflight(cfg) if "will write" in p]
+
+
 @pytest.mark.skipif(not cpu_has_bf16(), reason="this CPU has no bfloat16 matmul units")
 def test_learner_runs_sac_at_the_configured_matmul_precision(tmp_path):
     cfg = _cfg(tmp_path, "run.method=dense", "run.device=cpu", "sac.initial_exploration_steps=50", "sac.batch_size=8",

@@ -502,3 +502,26 @@ def test_a_second_labeler_under_the_runs_labeler_name_is_named_in_its_problems(t
     assert s["labelers_most"] == 2 and s["status"] == "failed", s
     assert any("2 labelers answered under the name 'twolab'" in p for p in s["problems"]), s["problems"]
     assert "2 LABELERS ANSWER UNDER ONE NAME" in out
+
+
+@pytest.mark.parametrize("which", ["learner", "potential"])
+def test_a_resume_from_an_empty_checkpoint_fails_naming_it_never_with_a_traceback(tmp_path, which):
+    """A checkpoint emptied by a fault outside the run (saves are flushed before their rename, so a run never
+    leaves one): resuming fails at once with exit 2, the launcher's output and summary name the file, no service
+    restarts it over and over, and no EOFError traceback is what the user reads."""
+    from common.run_dir import RunDir
+
+    first, _ = _up(tmp_path, "cut", "run.method=vlm-pbrs", "run.steps=600", "run.checkpoint_every_steps=200")
+    out = _finish(first, 300)
+    assert first.returncode == 0, out[-3000:]
+    ckpt = getattr(RunDir(tmp_path / "cut"), f"{which}_checkpoint")
+    assert ckpt.stat().st_size > 0
+    ckpt.write_bytes(b"")                                 # what a disk fault outside the run leaves
+    again, _ = _up(tmp_path, "cut", "run.method=vlm-pbrs", "run.steps=1200", "run.checkpoint_every_steps=200")
+    out = _finish(again, 300)
+    assert again.returncode != 0, out[-3000:]
+    assert f"{ckpt} is empty (0 bytes" in out, out[-3000:]
+    assert "EOFError" not in out and "Traceback" not in out, out[-3000:]
+    s = json.loads((tmp_path / "cut" / "summary.json").read_text())
+    assert s["status"] == "failed" and str(ckpt) in s["reason"], s
+    assert s["restarts"] == {}, s                         # exit 2: a restart cannot help

@@ -241,6 +241,10 @@ def preflight(cfg: Config) -> list[str]:
     problem = store_problem(cfg)     # the replay's files are sparse: a disk that fills up later is a SIGBUS
     if problem:
         problems.append(problem)
+    else:
+        problem = writes_problem(cfg)    # and all the run will write beside it
+        if problem:
+            problems.append(problem)
     if cfg.sac.matmul_precision != "ieee":   # the learner this launcher starts runs here, on cfg's device
         import torch
 
@@ -262,6 +266,69 @@ def preflight(cfg: Config) -> list[str]:
             problems.append(f"labeler.backend={cfg.labeler.backend} needs {', '.join(missing)}: "
                             f"pip install -e '.[{cfg.labeler.backend}]' (or labeler.backend=openai against a server)")
     return problems
+
+
+# metrics.csv, TensorBoard's event files, logs and videos per env step: 4.5 MB per 100k steps measured
+# (button-press, cpu profile, sparse and pbrs-truth at 100k: 4.3 and 4.9 MB), with room to spare
+LOG_BYTES_PER_STEP = 64
+
+
+def expected_writes(cfg: Config) -> dict[str, int]:
+    """About how many bytes the run will still write in its folder, by what: the replay on disk (a new store's
+    full size: its files are sparse), the label rounds 𝓓 (two images and their truth a pair, every pair the run
+    will ask for, less the rounds already there), the checkpoints (π and Q with their optimisers, r_ψ with its
+    own, twice while one is replaced), and metrics, TensorBoard and logs (LOG_BYTES_PER_STEP an env step)."""
+    from common.algo.schedule import rounds_in_run
+    from common.data.replay import META, store_bytes, store_settings
+
+    st, rd, s, p = store_settings(cfg), cfg.files, cfg.sac, cfg.potential
+    out = {}
+    if st["folder"] is not None and not (Path(st["folder"]) / META).exists():
+        out["replay"] = store_bytes(st["capacity"] + st["slack"], st["obs_dim"], st["act_dim"], st["image_shape"])
+
+    def mlp(d_in: int, d_out: int) -> int:         # common/algo/sac_nets.py mlp: layers × hidden, then out
+        return (d_in * s.hidden + s.hidden + (s.layers - 1) * (s.hidden * s.hidden + s.hidden)
+                + s.hidden * d_out + d_out)
+    obs, act = st["obs_dim"], st["act_dim"]
+    actor, twin_q = mlp(obs, 2 * act), 2 * mlp(obs + act, 1)
+    checkpoints = 4 * (3 * actor + 4 * twin_q)         # actor and Q with Adam's two moments each, Q's target
+    if cfg.uses_labels:
+        calls = 2 if cfg.labeler.order == "both" else 1
+        rounds = rounds_in_run(cfg.run.steps, s.initial_exploration_steps, p.label_every_steps, p.query_budget,
+                               p.queries_per_round)
+        pairs = min(rounds * p.queries_per_round, p.query_budget) // calls
+        image = 3 * cfg.env.image_size ** 2
+        done = sum(f.stat().st_size for f in rd.preferences.glob("round-*.npz")) if rd.preferences.is_dir() else 0
+        out["label rounds"] = max(0, pairs * (2 * image + 64) - done)   # + truth, label, answer
+        checkpoints += 4 * 3 * _parameters(cfg)       # r_ψ and its Adam moments (potential.pt)
+    out["checkpoints"] = 2 * checkpoints              # the old one until the new one is renamed over it
+    out["metrics and logs"] = LOG_BYTES_PER_STEP * cfg.run.steps
+    return out
+
+
+def _parameters(cfg: Config) -> int:
+    """r_ψ's parameter count, from one built on the CPU (under a second; torch's meta device, which would
+    allocate nothing, takes seconds to load its first time)."""
+    from common.algo.preference import build_preference_model
+
+    p = cfg.potential
+    model = build_preference_model(cfg.env.image_size, p.kernels, p.channels, p.strides, p.model, p.head,
+                                   p.ensemble, p.standardize)
+    return sum(t.numel() for t in model.parameters())
+
+
+def writes_problem(cfg: Config) -> str | None:
+    """Why the run's folder cannot hold what the run will write (``expected_writes``), or None."""
+    from common.durable import free_bytes, size_text
+
+    writes = expected_writes(cfg)
+    free, need = free_bytes(cfg.files.root), sum(writes.values())
+    if free is None or need <= free:
+        return None
+    parts = ", ".join(f"{k} {size_text(v)}" for k, v in writes.items() if v)
+    return (f"this run will write about {size_text(need)} in {cfg.files.root} ({parts}) and {size_text(free)} "
+            f"are free there: free space, put the run elsewhere (run.runs_dir), or ask for less (run.steps, "
+            f"env.image_size, potential.query_budget, sac.replay_capacity)")
 
 
 def _router_holder(runs_dir: Path, endpoint: str) -> str | None:
