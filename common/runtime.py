@@ -128,11 +128,51 @@ def exit_code_for(exc: BaseException) -> int:
 
 
 def hard_exit(code: int) -> None:
-    """Leave now, whatever threads are still running (Zenoh's are not daemons)."""
-    logging.shutdown()
-    sys.stdout.flush()
-    sys.stderr.flush()
+    """Leave now, whatever threads are still running (Zenoh's are not daemons), and whatever the streams
+    do (a reader gone: a flush that raised here once left a launcher waiting on those threads for ever)."""
+    for flush in (logging.shutdown, sys.stdout.flush, sys.stderr.flush):
+        try:
+            flush()
+        except (OSError, ValueError):
+            pass
     os._exit(code)
+
+
+class QuietWhenGone:
+    """A text stream that goes quiet, instead of raising, once what reads it is gone: ``make up | head``,
+    a ``tee`` killed, a terminal closed. A process that must finish its work (the launcher stopping its
+    services and writing its summary) cannot let a print stop it half-way."""
+
+    def __init__(self, stream):
+        self._stream = stream
+        self.gone = False
+
+    def write(self, text: str) -> int:
+        if not self.gone:
+            try:
+                return self._stream.write(text)
+            except (OSError, ValueError):     # EPIPE, EIO; or the stream closed
+                self.gone = True
+        return len(text)
+
+    def flush(self) -> None:
+        if not self.gone:
+            try:
+                self._stream.flush()
+            except (OSError, ValueError):
+                self.gone = True
+
+    def __getattr__(self, name: str):
+        return getattr(self._stream, name)
+
+
+def quiet_when_gone() -> None:
+    """stdout and stderr as ``QuietWhenGone`` streams (before logging is set up, so its handler writes
+    through them too)."""
+    for name in ("stdout", "stderr"):
+        stream = getattr(sys, name)
+        if not isinstance(stream, QuietWhenGone):
+            setattr(sys, name, QuietWhenGone(stream))
 
 
 _failsafe_armed = False

@@ -38,6 +38,7 @@ from pathlib import Path
 import yaml
 
 from common.run_dir import RunDir
+from common.runtime import quiet_when_gone
 from experiments.cell import ROOT, die_with_parent, state
 from experiments.spec import Cell, Spec, SpecError, load_spec, scaled
 
@@ -496,4 +497,5 @@ def main() -> int:
 
 
 if __name__ == "__main__":
+    quiet_when_gone()      # a sweep outlives the terminal or pipe it was started from
     raise SystemExit(main())

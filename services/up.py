@@ -71,6 +71,7 @@ from common.runtime import (
     endpoint_free,
     exit_code_for,
     hard_exit,
+    quiet_when_gone,
     setup_logging,
     stop_event,
 )
@@ -579,7 +580,9 @@ def _shutdown(kids: list[Child], grace_s: float, hurry: threading.Event | None =
 
 def cli() -> None:
     """The command line: ``main``'s exit code, and out by ``os._exit`` — Zenoh's threads are not daemons,
-    and a launcher whose run is over must not linger (after a full disk it once did for minutes)."""
+    and a launcher whose run is over must not linger (after a full disk it once did for minutes). Its
+    output may lose its reader (``make up | head``): the run goes on, and still stops as it should."""
+    quiet_when_gone()
     try:
         code = main()
     except SystemExit as e:

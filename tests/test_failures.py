@@ -525,3 +525,23 @@ def test_a_resume_from_an_empty_checkpoint_fails_naming_it_never_with_a_tracebac
     s = json.loads((tmp_path / "cut" / "summary.json").read_text())
     assert s["status"] == "failed" and str(ckpt) in s["reason"], s
     assert s["restarts"] == {}, s                         # exit 2: a restart cannot help
+
+
+def test_a_launcher_whose_output_loses_its_reader_still_runs_to_its_end(tmp_path):
+    """``make up | head``: the pipe closes after a few lines. The launcher once raised on its next print,
+    left its services running and waited for ever on Zenoh's threads (a SIGTERM then did nothing); now it
+    goes quiet and the run ends as it would have, with its summary and no process left."""
+    proc, _ = _up(tmp_path, "head", "run.method=dense", "run.steps=1000", "run.report_every_s=1")
+    for _ in range(6):                                # what `head -6` reads, then its end of the pipe closes
+        proc.stdout.readline()
+    proc.stdout.close()
+    pids = _pids(tmp_path / "head")                   # written before the first progress line
+    assert pids, "no pids file"
+    try:
+        proc.wait(timeout=300)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        pytest.fail("the launcher did not end after its output's reader went away")
+    s = json.loads((tmp_path / "head" / "summary.json").read_text())
+    assert proc.returncode == 0 and s["status"] == "ok" and s["env_steps"] >= 1000, s
+    assert _services_gone(pids, 10) == {}
