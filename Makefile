@@ -102,12 +102,13 @@ test-long: $(STAMP)
 lint: $(STAMP)
 	$(PY) -m ruff check .
 
-# the inner loop: everything but the whole-system runs (pytest-xdist). Tests marked xdist_group("envs") share one
+# the inner loop: everything but the whole-system runs and the unit tests of seconds (marked slow: every env
+# built and rendered, a model trained, a subprocess; make test runs them) (pytest-xdist). Tests marked xdist_group("envs") share one
 # worker, so the simulators they share are built once; the "net" group (tests that mostly wait on Zenoh and
 # timeouts) runs on a worker of its own, so one worker more than cores: its waits overlap the others' work.
 TEST_WORKERS ?= $(shell echo $$(( $$(nproc 2>/dev/null || echo 1) + 1 )))
 test-fast: lint
-	PBRS_TEST_PROFILE=fast $(PY) -m pytest -q -m "not system" -n $(TEST_WORKERS) --dist loadgroup
+	PBRS_TEST_PROFILE=fast $(PY) -m pytest -q -m "not system and not slow" -n $(TEST_WORKERS) --dist loadgroup
 
 # The paper's label study (Table 1) for a labeler: TASK=<task>|all, BACKEND=oracle|vllm|openai|transformers,
 # MODEL=..., ARGS="labeler.profile=table1 env.image_size=300 ..."  → runs/label-study/<task>/report.md

@@ -71,6 +71,7 @@ def roles_of(side: tuple[str, ...]) -> set[str]:
 
 # ------------------------------------------------------------------ the generated block
 
+@pytest.mark.slow
 def test_generated_block_is_what_zenoh_accepts_and_denies_by_default():
     block = acl.access_control()
     assert block["enabled"] is True and block["default_permission"] == "deny"
@@ -284,6 +285,7 @@ def test_a_role_delivers_only_what_topology_lets_it(secure_router):
             b.close()
 
 
+@pytest.mark.slow
 def test_a_linked_router_carries_the_labelers_traffic_and_nothing_of_a_run(creds, tmp_path):
     """A cell's router linked to the shared labeler's (zenoh.router_connect), both with the experiment's
     credentials: the trainer on the cell's router gets its labels across the link; the link carries
@@ -356,6 +358,7 @@ def test_the_link_id_is_one_zenoh_accepts_every_time():
         zenoh.Config().insert_json5("id", json.dumps(zid))
 
 
+@pytest.mark.slow
 def test_make_labeler_is_closed_by_default_and_a_run_of_the_checkout_logs_in_to_it(tmp_path):
     """`make labeler` given no credentials makes the checkout's folder (<runs_dir>/.credentials) and its router
     admits only those logins; a run of the same checkout on that router (zenoh.start_router=false) uses the

@@ -91,6 +91,7 @@ def test_auc_of_a_linear_curve_is_its_mean_value():
     assert math.isnan(auc(grid[:2], np.array([1.0, np.nan])))
 
 
+@pytest.mark.slow
 def test_iqm_of_known_values_and_its_interval():
     point, lo, hi = iqm_ci(np.arange(1.0, 9.0).reshape(-1, 1), reps=REPS)
     assert point[0] == pytest.approx(np.mean([3, 4, 5, 6]))    # IQM of 1..8: mean of 3..6
@@ -132,6 +133,7 @@ def _row(summary, method, axes=""):
     return r.iloc[0]
 
 
+@pytest.mark.slow
 def test_aggregate_statistics(experiment):
     agg = aggregate(experiment, reps=REPS)
     assert {c.rel for c in agg.excluded} == {"button-press/sparse/seed-3", "button-press/sparse/seed-4"}
@@ -162,6 +164,7 @@ def test_aggregate_statistics(experiment):
     assert c.loc[400.0, "n_seeds"] == 2 and c.loc[400.0, "mean"] == pytest.approx(0.8)
 
 
+@pytest.mark.slow
 def test_report_writes_every_output(experiment, tmp_path, capsys):
     path = report(experiment, tmp_path / "out", reps=REPS)
     out = tmp_path / "out"
@@ -188,6 +191,7 @@ def test_report_writes_every_output(experiment, tmp_path, capsys):
     assert "sparse" in printed and "left out: 2 cell(s)" in printed
 
 
+@pytest.mark.slow
 def test_cli_default_out_is_the_experiment_analysis_folder(tmp_path):
     exp = tmp_path / "runs" / "tiny"
     make_cell(exp, "door-open", "dense", 0, [(100, 0.1, 0.0), (200, 0.3, 1.0)], budget=200)
@@ -212,6 +216,7 @@ def test_an_experiment_with_nothing_ok_says_so(tmp_path, capsys):
     assert "no cell finished ok" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_report_draws_phi_quality_from_the_trainers_rows(tmp_path):
     """phi_quality.csv holds each ok cell's ρ per version as its metrics.csv has it, and phi_quality.png is drawn."""
     exp = tmp_path / "phi"

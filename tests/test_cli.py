@@ -16,6 +16,7 @@ def _cli(*args, cwd):
     return subprocess.run([str(CLI), *args], cwd=cwd, capture_output=True, text=True, timeout=300)
 
 
+@pytest.mark.slow
 def test_the_entry_point_works_outside_the_checkout(tmp_path):
     r = _cli(cwd=tmp_path)
     assert r.returncode == 2 and "vlm-pbrs up" in r.stdout and "vlm-pbrs eval" in r.stdout

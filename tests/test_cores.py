@@ -184,6 +184,7 @@ def test_learner_runs_sac_at_the_configured_matmul_precision(tmp_path):
     assert math.isfinite(metrics["critic_loss"]) and core.sac.updates == 1
 
 
+@pytest.mark.slow
 def test_credit_waits_for_the_chunks_updates(tmp_path):
     cfg = _cfg(tmp_path, "run.method=dense", "sac.initial_exploration_steps=50", "sac.batch_size=8")
     core = LearnerCore(cfg, "test")
@@ -280,6 +281,7 @@ def test_an_evaluation_step_holds_collection_only_for_the_updates_owed(tmp_path)
 
 
 # ----------------------------------------------------------------------------- potential trainer core
+@pytest.mark.slow
 def test_label_rounds_at_b_n_on_the_learners_clock(tmp_path):
     from common.protocol.messages import Credit
 
@@ -382,6 +384,7 @@ def _drive(core, chunks):
     return snapshots
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method, extra", [
     ("sparse", ()), ("dense", ("sac.updates_per_step=3",)),
     # the sync gate at b_n = 60 + 60n: at every evaluation step too
@@ -404,6 +407,7 @@ def test_eval_snapshots_at_exact_multiples_and_the_budget_after_the_owed_updates
     assert core.credit(force=True).acked == {"actor-0/inc": 12}     # chunk 12 holds step 310; 13 is past it
 
 
+@pytest.mark.slow
 def test_eval_snapshot_with_a_buffer_smaller_than_a_batch_does_not_wait(tmp_path):
     """Updates owed that cannot be done yet (𝓑 holds fewer transitions than a batch) do not hold
     the snapshot: they are owed on (and done by the next one), and collection goes on."""

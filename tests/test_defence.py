@@ -163,6 +163,7 @@ def test_a_forged_policy_with_the_copied_incarnation_and_a_jump_no_learner_could
 
 
 # ------------------------------------------------------------------ a TransitionChunk as actor-0 with reward 1e9
+@pytest.mark.slow
 def test_a_forged_chunk_with_a_huge_reward_is_refused_whole_and_counted(tmp_path):
     core = LearnerCore(_cfg(tmp_path, "run.method=dense"), "test")
     assert core.ingest(_chunk(core, seq=0)) is None
@@ -178,6 +179,7 @@ def test_a_forged_chunk_with_a_huge_reward_is_refused_whole_and_counted(tmp_path
     assert core.report({}, 0.0)["learner/refused_out_of_bounds"] == 1
 
 
+@pytest.mark.slow
 def test_chunks_far_ahead_on_a_genuine_stream_are_refused_and_its_real_chunks_all_trained_on(tmp_path):
     """A leaked actor credential: chunks 1,000 numbers ahead on actor-0's own stream (its incarnation read off
     the bus). They are refused and counted and never become the stream's floor, so every genuine chunk that

@@ -36,6 +36,7 @@ SUCCESS_BELOW = {"button-press": 0.02, "window-open": 0.05, "drawer-open": 0.03,
 # ----------------------------------------------------------------------------- task table
 
 
+@pytest.mark.slow
 def test_task_table_matches_the_paper():
     assert list(TASKS) == ALL
     for name, spec in TASKS.items():
@@ -48,6 +49,7 @@ def test_task_table_matches_the_paper():
     assert task_spec("door-open") is TASKS["door-open"]
 
 
+@pytest.mark.slow
 def test_unknown_task_names_the_valid_ones():
     with pytest.raises(UnknownTask) as info:
         task_spec("button-press-v3")
@@ -90,6 +92,7 @@ def _finite_truth(truth):
 # ----------------------------------------------------------------------------- construct/step/render
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("task", ALL)
 def test_constructs_resets_steps_and_renders(rendering_envs, task):
     env = _rendering_env(rendering_envs, task)
@@ -116,6 +119,7 @@ def test_constructs_resets_steps_and_renders(rendering_envs, task):
     np.testing.assert_array_equal(step.image, env.render())
 
 
+@pytest.mark.slow
 def test_step_checks_its_input():
     env = TaskEnv("button-press", image_size=SIZE, seed=0, render=False)
     try:
@@ -130,6 +134,7 @@ def test_step_checks_its_input():
         env.close()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("task", ["button-press", "microwave"])
 def test_truncated_exactly_at_episode_steps_and_never_terminated(task, task_envs):
     env = task_envs(task)
@@ -148,6 +153,7 @@ def test_truncated_exactly_at_episode_steps_and_never_terminated(task, task_envs
     assert env.step(np.zeros(env.act_dim)).truncated is False
 
 
+@pytest.mark.slow
 def test_metaworld_object_positions_change_per_episode_and_follow_the_seed():
     def positions(seed, episodes=4):
         env = TaskEnv("drawer-open", image_size=SIZE, seed=seed, render=False)
@@ -170,6 +176,7 @@ def _marker_green(image):
     return (g > 100) & (r < 60) & (b < 60)
 
 
+@pytest.mark.slow
 def test_hidden_markers_are_absent_from_the_pixels():
     # door-open shows Meta-World's green goal orb on the table; nothing else in it is that green.
     shown = TaskEnv("door-open", image_size=128, seed=3, hide_markers=False)
@@ -215,6 +222,7 @@ def _expert_rollout(env, max_steps):
     return steps
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("task", ALL)
 def test_sparse_reward_is_one_exactly_in_goal_states(state_envs, task):
     env = state_envs[task]
@@ -231,6 +239,7 @@ def test_sparse_reward_is_one_exactly_in_goal_states(state_envs, task):
     assert sum(s.reward for s in steps) >= 10
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("task", KITCHEN)
 def test_kitchen_dense_reward_and_truth_follow_their_definitions(state_envs, task):
     from gymnasium_robotics.envs.franka_kitchen.kitchen_env import OBS_ELEMENT_GOALS, OBS_ELEMENT_INDICES
@@ -280,6 +289,7 @@ def test_metaworld_dense_reward_is_the_env_reward_and_truth_its_state(state_envs
     assert 0 <= min(rewards) and max(rewards) <= 10 and max(rewards) > min(rewards)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("task", METAWORLD)
 def test_paper_observation_is_the_current_18d_frame_of_metaworlds_39d_vector(task):
     """"Each observation is 18-dimensional": hand xyz, gripper opening, object poses of this step —

@@ -69,6 +69,7 @@ def test_goals_give_each_task_its_cells_env_goal(tmp_path):
     assert by_task == {"button-press": "", "metaworld-reach-v3": "Move the gripper to the goal."}
 
 
+@pytest.mark.slow
 def test_every_shipped_spec_loads():
     specs = sorted((ROOT / "configs" / "experiments").glob("*.yaml"))
     assert specs
@@ -77,6 +78,7 @@ def test_every_shipped_spec_loads():
         assert spec.cells(), path
 
 
+@pytest.mark.slow
 def test_methods_tasks_and_seeds_pick_part_of_a_sweep(tmp_path):
     """--methods, --tasks and --seeds select cells (the others stay as they are); a value the spec does not
     sweep is refused with exit 2, naming it."""

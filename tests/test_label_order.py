@@ -45,6 +45,7 @@ def test_the_two_answers_combine_by_agreement():
     assert answers[2] == "c\n[the same pair reversed] C"
 
 
+@pytest.mark.slow
 def test_both_orders_remove_an_80_percent_second_image_bias():
     """An oracle answering "image 2" 80 % of the time regardless. Single order: 80 % "image 2", accuracy
     0.6. Both orders: what is kept is balanced and right (a biased answer can only agree with an honest

@@ -51,6 +51,7 @@ def _sigma(p, n):
     return math.sqrt(max(p * (1 - p), 1e-12) / n)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("task", list(TABLE1))
 def test_the_table1_profile_reproduces_each_column_of_the_papers_table(task):
     pairs, truth = _balanced_pairs(N_UNORDERED)

@@ -48,6 +48,7 @@ def _spin(repeat: str = "", after: str = "") -> subprocess.Popen:
     return proc
 
 
+@pytest.mark.slow
 def test_a_stop_signal_at_any_moment_of_a_spinning_wait_stops_the_loop():
     rng = random.Random(0)
     for i in range(20):
@@ -177,6 +178,7 @@ def test_openai_needs_a_base_url_and_the_router_endpoints_follow_each_other():
     assert router_mismatch(other.zenoh) is None                       # another router: the user's choice
 
 
+@pytest.mark.slow
 def test_make_up_with_an_absent_vlm_server_exits_2_before_any_service_starts(tmp_path):
     url = f"http://127.0.0.1:{free_port()}/v1"                        # nothing listens there
     proc = subprocess.run([sys.executable, "-m", "services.up", "--profile", "smoke", "run.name=novlm",

@@ -220,6 +220,7 @@ def expert_truths(task_envs):
     return out
 
 
+@pytest.mark.slow
 def test_oracle_with_accuracy_1_agrees_with_the_rule_on_expert_pairs(expert_truths):
     frames = [t for episode in expert_truths["button-press"] for t in episode]
     rng = np.random.default_rng(0)
@@ -249,6 +250,7 @@ def _later_frame_agreement(episodes):
     return object_agree / object_pairs, decided_agree / decided, object_pairs
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("task", ["button-press", "window-open", "drawer-open", "door-open",
                                   "microwave", "light-switch", "top-burner"])
 def test_oracle_prefers_the_later_expert_frame(expert_truths, task):
@@ -286,6 +288,7 @@ def _fetch_scripted_truths(task, episodes=10, render=False):
     return out, reached
 
 
+@pytest.mark.slow
 @pytest.mark.xdist_group("envs")
 @pytest.mark.parametrize("task", ["fetch-reach-v4", "fetch-push-v4", "fetch-pick-and-place-v4"])
 def test_oracle_prefers_the_later_scripted_frame_on_fetch(task):

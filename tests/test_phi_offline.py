@@ -10,6 +10,7 @@ from experiments.phi_offline import StateRenderer, explore, heldout_trajectories
 pytestmark = pytest.mark.xdist_group("envs")
 
 
+@pytest.mark.slow
 def test_a_stored_state_is_drawn_as_the_env_drew_it():
     """The offline renderer replays each episode's reset (Meta-World places the objects there) and sets the
     stored state: the images are the ones a live rollout with the same actions renders."""

@@ -44,6 +44,7 @@ def test_spearman_of_monotone_and_reversed_values():
         spearman([1, 2], [1, 2, 3])
 
 
+@pytest.mark.slow
 def test_ties_get_average_ranks_as_scipy():
     assert average_ranks([10, 20, 20, 30]).tolist() == [1.0, 2.5, 2.5, 4.0]
     assert average_ranks([3, 3, 3]).tolist() == [2.0, 2.0, 2.0]

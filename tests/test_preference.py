@@ -63,6 +63,7 @@ def test_cnn_rejects_too_small_images():
         PreferenceCNN(32)
 
 
+@pytest.mark.slow
 def test_cnn_learns_a_preference_from_labels():
     """r_ψ trained with Eq. 3 ranks brighter images higher when labels say so."""
     torch.manual_seed(0)

@@ -5,6 +5,7 @@ import subprocess
 from pathlib import Path
 
 import pandas as pd
+import pytest
 from PIL import Image
 
 from experiments.run_plot import PANELS, main, plot_run
@@ -30,6 +31,7 @@ def _fake_run(folder: Path) -> Path:
     return folder
 
 
+@pytest.mark.slow
 def test_a_runs_page_and_its_csv_hold_exactly_the_runs_rows(tmp_path):
     run = _fake_run(tmp_path / "bp")
     png, out = plot_run(run)
@@ -46,6 +48,7 @@ def test_a_runs_page_and_its_csv_hold_exactly_the_runs_rows(tmp_path):
     assert "replay/size" not in set(drawn["metric"]) and "labeler" not in set(drawn["source"])
 
 
+@pytest.mark.slow
 def test_make_plot_with_neither_names_what_there_is_and_a_run_named_as_an_experiment_gets_its_page(tmp_path, capsys):
     _fake_run(tmp_path / "runs" / "bp")
     (tmp_path / "runs" / "sweep").mkdir()
@@ -59,6 +62,7 @@ def test_make_plot_with_neither_names_what_there_is_and_a_run_named_as_an_experi
     assert "no metrics.csv" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_make_plot_without_a_name_is_an_error():
     r = subprocess.run(["make", "-s", "plot"], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert r.returncode != 0 and "make plot RUN=<run> or make plot EXP=<experiment>" in r.stderr

@@ -268,6 +268,7 @@ def test_actor_update_every(impl):
 
 
 # -------------------------------------------------------------------------------------- learning
+@pytest.mark.slow
 @pytest.mark.parametrize("impl", IMPLS)
 def test_learns_one_step_bandit(impl):
     assert_learns_one_step_bandit(impl)
@@ -321,6 +322,7 @@ def _wrong_relu_backward(monkeypatch):  # as on a torch where the call runs but 
     monkeypatch.setattr(sac_fast, "_relu_backward_", lambda grad, out: grad)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("break_fast_path", [_missing_private_api, _wrong_relu_backward])
 def test_failed_probe_falls_back_to_reference_update(break_fast_path, monkeypatch, caplog, fresh_probe):
     break_fast_path(monkeypatch)

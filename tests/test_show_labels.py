@@ -37,6 +37,7 @@ def test_a_run_without_rounds_or_a_wrong_round_says_so(tmp_path):
     assert main([str(tmp_path / "nowhere")]) == 2
 
 
+@pytest.mark.slow
 def test_the_sheet_judges_with_the_runs_same_state_tol(tmp_path, capsys):
     """Under the run's labeler.same_state_tol = 1 every pair's obj_to_goal (0.1 against 0.9) is "the same" and the
     gripper distances are equal: the truth is "no preference" for every pair, so no label is right — the verdict

@@ -4,9 +4,12 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parent.parent
 
 
+@pytest.mark.slow
 def test_dry_run_writes_the_sbatch_scripts_with_the_specs_setup_lines(tmp_path):
     spec = tmp_path / "tiny.yaml"
     spec.write_text("name: tiny\nprofile: smoke\nbudget: 1000\ntasks: [button-press]\nmethods: [sparse, vlm-pbrs]\n"

@@ -122,6 +122,7 @@ def test_a_task_outside_the_papers_table_needs_a_goal():
 # ----------------------------------------------------------------------------- a generic Meta-World task
 
 
+@pytest.mark.slow
 def test_generic_metaworld_task_has_the_papers_episode_structure():
     env = TaskEnv("metaworld-reach-v3", image_size=16, seed=0, render=False)
     try:
@@ -170,6 +171,7 @@ def test_vectorised_agreement_is_the_oracles_rule():
     assert got == want and got["object_pairs"] > 100
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("env_name", FAST_GENERIC)
 def test_expert_check_on_tasks_outside_the_papers_four(env_name):
     """The task builds, renders with every marker hidden, its expert reaches the goal, and the oracle
@@ -200,6 +202,7 @@ PAPER_MW = {spec.env_name for spec in TASKS.values() if spec.family == "metaworl
 OTHER_MW = sorted(f"{b}-v3" for b in METAWORLD_V3 if f"{b}-v3" not in PAPER_MW)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("env_name", OTHER_MW if os.environ.get("PBRS_TEST_PROFILE") != "fast" else FAST_GENERIC)
 def test_every_metaworld_task_builds_renders_without_markers_and_has_its_expert_check(env_name):
     """Every Meta-World v3 task outside the paper's four (make test; the inner loop: three): it builds,
@@ -222,6 +225,7 @@ def test_every_metaworld_task_builds_renders_without_markers_and_has_its_expert_
         assert best["object_agreement"] >= PASS_AGREEMENT and best["object_pairs"] >= 100, row
 
 
+@pytest.mark.slow
 def test_a_degenerate_reported_distance_is_passed_over_by_the_check():
     """door-open's env reports obj_to_target = 0 always; the check orders rules and must not pick it."""
     from common.envs.catalog import check_task
@@ -283,6 +287,7 @@ USER_EXAMPLE = ["env.entry_point=examples.point_reach:PointReachEnv", "env.episo
                 "env.truth=examples.point_reach:truth"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("task", ["metaworld-reach-v3", "microwave", "fetch-push-v4", "user"])
 def test_pbrs_env_passes_gymnasiums_env_checker(task):
     """One task of each family: metaworld, kitchen, fetch, user (the worked example)."""
@@ -308,6 +313,7 @@ def test_pbrs_env_passes_gymnasiums_env_checker(task):
         env.close()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("task", ["drawer-open", "light-switch"])
 def test_reset_with_a_seed_is_reproducible(task):
     from common.envs.gym_env import PBRSEnv
@@ -335,6 +341,7 @@ def test_reset_with_a_seed_is_reproducible(task):
         b.close()
 
 
+@pytest.mark.slow
 def test_pbrs_env_with_standard_wrappers():
     from dataclasses import replace
 
@@ -411,6 +418,7 @@ def test_fetch_tasks_are_named_like_metaworlds_and_their_sizes_come_from_the_tab
         load_config("smoke", overrides=["env.task=metaworld-reach-v3", "env.goal=Reach.", "env.episode_steps=501"])
 
 
+@pytest.mark.slow
 def test_fetch_episode_structure_truth_and_hidden_goal_marker():
     """Sparse reward from info["is_success"], never terminated, truncated at env.episode_steps (50 by
     default), truth from the GoalEnv's own goals, the red goal marker absent from the pixels."""

@@ -36,6 +36,7 @@ def test_truth_potential_is_in_zero_lambda_and_refuses_a_bad_scale():
             TruthPotential(0.9, bad)
 
 
+@pytest.mark.slow
 @pytest.mark.xdist_group("envs")
 @pytest.mark.parametrize("task", PAPER_TASKS)
 def test_truth_potential_rises_along_the_experts_successful_episodes(task):
@@ -142,6 +143,7 @@ def test_pbrs_truth_needs_a_truth_and_a_valid_scale(tmp_path):
         load_config("smoke", overrides=["run.method=pbrs-truth", "potential.truth_scale=[0.1]"])
 
 
+@pytest.mark.slow
 @pytest.mark.xdist_group("envs")
 def test_measure_truth_scale_is_the_mean_reset_distance():
     from common.envs import TRUTH_SCALE_SEED, TaskEnv, measure_truth_scale

@@ -233,6 +233,7 @@ def test_a_service_that_raises_exits_non_zero_with_a_fatal_line(fault, code, tmp
     assert "FATAL" in proc.stderr and "injected" in proc.stderr
 
 
+@pytest.mark.slow
 def test_a_service_whose_launcher_never_appears_exits_orphaned(zenoh_router, tmp_path):
     """A service started by hand for a run that has no launcher stops by itself (the labeler: the same
     Bus watch as every service's, without torch and a simulator to start)."""
@@ -283,6 +284,7 @@ def test_the_launcher_command_exits_with_the_config_error_code(tmp_path):
     assert not (tmp_path / "bad").exists()
 
 
+@pytest.mark.slow
 def test_a_run_whose_router_cannot_start_says_why_at_once(tmp_path):
     """The router ends with a config error before it listens: the launcher says so, naming the router's
     own reason, and exits with the config code — not a traceback after waiting for it."""

@@ -114,6 +114,7 @@ def test_a_user_env_that_draws_itself_with_dict_observations_and_info_success():
         check_user_task(config([a.replace("LineEnv", "EndsEarly") for a in LINE]))
 
 
+@pytest.mark.slow
 def test_the_launcher_stops_before_any_service_starts_naming_the_hook(tmp_path):
     cmd = [sys.executable, "-m", "services.up", "--profile", "smoke", "run.name=badhook", f"run.runs_dir={tmp_path}",
            *[a for a in EXAMPLE if not a.startswith("env.truth=")], "env.truth=tests.user_hooks:truth_raises"]
@@ -147,6 +148,7 @@ def test_env_kwargs_reach_the_constructor_and_a_user_task_gets_the_generic_promp
     assert not caplog.records
 
 
+@pytest.mark.slow
 def test_a_registered_id_wrapped_as_a_user_env_reads_success_from_info():
     """env.id (module:Id-v0 imports the registering module): Gymnasium-Robotics' FetchReach as a user's
     env — a Dict observation flattened in key order (achieved_goal 3, desired_goal 3, observation 10),

@@ -16,7 +16,8 @@ from common.cores.learner import LearnerCore
 from common.envs import Step, TaskEnv
 from common.protocol.messages import TransitionChunk, decode, stream_name
 
-pytestmark = pytest.mark.xdist_group("vec")     # one worker builds the module's rollouts (the `runs` fixture)
+pytestmark = [pytest.mark.xdist_group("vec"),   # one worker builds the module's rollouts (the `runs` fixture)
+              pytest.mark.slow]            # which takes most of a minute
 
 TASK, SIZE = "button-press", 48         # the smoke profile's image size
 EPISODE, CHUNK = 12, 5                  # short episodes: boundaries inside and across chunks
@@ -87,6 +88,7 @@ def test_env_seeds_of_a_vectorised_actor_are_those_of_the_single_actors_it_stand
         load_config("smoke", overrides=["actors.count=64", "actors.envs_per_actor=16"])
 
 
+@pytest.mark.slow
 def test_vectorised_actor_produces_the_transitions_of_single_env_actors_with_the_same_seeds(runs):
     vec, single = runs
     assert sorted(vec) == sorted(stream_name("actor-1", "inc", i) for i in range(N))

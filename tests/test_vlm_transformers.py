@@ -32,6 +32,7 @@ def pairs(n, task="microwave", goal="Open the microwave door.", size=48):
                      truth0=np.zeros((n, 2)), truth1=np.zeros((n, 2)), task=[task] * n, run=["r"] * n)
 
 
+@pytest.mark.slow
 def test_two_images_and_the_prompt_go_through_the_real_processor_and_generate(tiny_model):
     from common.labeling.vlm.transformers_backend import TransformersBackend
 
@@ -56,6 +57,7 @@ def test_two_images_and_the_prompt_go_through_the_real_processor_and_generate(ti
     assert all(isinstance(a, str) for a in out.answers)
 
 
+@pytest.mark.slow
 def test_service_counts_the_random_models_answers_as_no_label(tiny_model, zenoh_router):
     from services import labeler
 
