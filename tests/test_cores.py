@@ -163,11 +163,11 @@ def test_a_folder_too_small_for_the_runs_writes_is_refused_before_start(tmp_path
     assert [size_text(n) for n in (850, 12_345_678, 2_160_000_000, 250e9)] == ["1 kB", "12.3 MB", "2.16 GB", "250 GB"]
     cfg = _cfg(tmp_path, "run.method=vlm-pbrs", "run.steps=20000")
     need = sum(launcher.expected_writes(cfg).values())
-    monkeypatch.setattr("common.durable.free_bytes", lambda path: need // 2)
+    monkeypatch.setattr(launcher, "free_bytes", lambda path: need // 2)
     [problem] = [p for p in launcher.preflight(cfg) if "will write" in p]
     assert problem.startswith(f"this run will write about {size_text(need)} in {cfg.files.root} (")
     assert "label rounds" in problem and "checkpoints" in problem and f"{size_text(need // 2)} are free" in problem
-    monkeypatch.setattr("common.durable.free_bytes", lambda path: need + 1)
+    monkeypatch.setattr(launcher, "free_bytes", lambda path: need + 1)
     assert not [p for p in launcher.preflight(cfg) if "will write" in p]
 
 

@@ -32,7 +32,7 @@ import yaml
 from common.bus import credentials
 from common.config import Config, RunSettings, router_mismatch
 from common.data.replay import store_problem
-from common.durable import disk_problem, write_atomic
+from common.durable import disk_problem, free_bytes, size_text, write_atomic
 from common.protocol.messages import Credit, Metrics
 from common.protocol.provenance import Pins, metrics_on_its_key
 from common.run_dir import RunDir
@@ -309,18 +309,13 @@ def expected_writes(cfg: Config) -> dict[str, int]:
 def _parameters(cfg: Config) -> int:
     """r_ψ's parameter count, from one built on the CPU (under a second; torch's meta device, which would
     allocate nothing, takes seconds to load its first time)."""
-    from common.algo.preference import build_preference_model
+    from common.cores.learner import preference_model
 
-    p = cfg.potential
-    model = build_preference_model(cfg.env.image_size, p.kernels, p.channels, p.strides, p.model, p.head,
-                                   p.ensemble, p.standardize)
-    return sum(t.numel() for t in model.parameters())
+    return sum(t.numel() for t in preference_model(cfg).parameters())
 
 
 def writes_problem(cfg: Config) -> str | None:
     """Why the run's folder cannot hold what the run will write (``expected_writes``), or None."""
-    from common.durable import free_bytes, size_text
-
     writes = expected_writes(cfg)
     free, need = free_bytes(cfg.files.root), sum(writes.values())
     if free is None or need <= free:
