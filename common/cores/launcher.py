@@ -268,16 +268,19 @@ def preflight(cfg: Config) -> list[str]:
     return problems
 
 
-# metrics.csv, TensorBoard's event files, logs and videos per env step: 4.5 MB per 100k steps measured
-# (button-press, cpu profile, sparse and pbrs-truth at 100k: 4.3 and 4.9 MB), with room to spare
-LOG_BYTES_PER_STEP = 64
+# metrics.csv, TensorBoard's scalars and videos, logs per env step, measured on the cpu profile with room to
+# spare: 43–49 bytes (sparse and pbrs-truth, button-press, 100k), 200 (VLM-PBRS, door-open, 30k: the trainer's
+# figures too). The label log's pictures of each round's pairs come on top (8.0 MB against the label rounds'
+# 23 MB there): counted as large as the rounds themselves.
+LOG_BYTES_PER_STEP = 256
 
 
 def expected_writes(cfg: Config) -> dict[str, int]:
     """About how many bytes the run will still write in its folder, by what: the replay on disk (a new store's
     full size: its files are sparse), the label rounds 𝓓 (two images and their truth a pair, every pair the run
     will ask for, less the rounds already there), the checkpoints (π and Q with their optimisers, r_ψ with its
-    own, twice while one is replaced), and metrics, TensorBoard and logs (LOG_BYTES_PER_STEP an env step)."""
+    own, twice while one is replaced), the label log's pictures of the pairs, and metrics, TensorBoard and logs
+    (LOG_BYTES_PER_STEP an env step)."""
     from common.algo.schedule import rounds_in_run
     from common.data.replay import META, store_bytes, store_settings
 
@@ -300,6 +303,7 @@ def expected_writes(cfg: Config) -> dict[str, int]:
         image = 3 * cfg.env.image_size ** 2
         done = sum(f.stat().st_size for f in rd.preferences.glob("round-*.npz")) if rd.preferences.is_dir() else 0
         out["label rounds"] = max(0, pairs * (2 * image + 64) - done)   # + truth, label, answer
+        out["label log"] = out["label rounds"]          # PNG grids of the same pairs in TensorBoard: at most this
         checkpoints += 4 * 3 * _parameters(cfg)       # r_ψ and its Adam moments (potential.pt)
     out["checkpoints"] = 2 * checkpoints              # the old one until the new one is renamed over it
     out["metrics and logs"] = LOG_BYTES_PER_STEP * cfg.run.steps
