@@ -288,8 +288,8 @@ class PotentialSettings(_Section):
     # phase backwards); a task needs a scripted expert (every paper task has one).
     demo_episodes: int = Field(0, ge=0)
     demo_noise: float = Field(0.3, ge=0)
-    # half: on door-open seed 1 a quarter left Φ's object phase backwards (0.01 of the ceiling), half gave 0.79
-    # (docs/results/2026-12-20-phi-quality-and-shaping.md, "How many demo frames")
+    # half: door-open's last-5 ρ ÷ ceiling, seeds 0 and 1, was 0.61 and 0.01 with a quarter, 0.54 and 0.79 with
+    # half (docs/results/2026-12-20-phi-quality-and-shaping.md, "How many demo frames")
     demo_share: float = Field(0.5, ge=0, le=1)
     # and a demo_pair_share of whole pairs with both frames from them (after the per-frame draw): a frame pair
     # where only one is a demo frame says "further along beats not started", never which of two frames of the
