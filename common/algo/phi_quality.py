@@ -278,10 +278,15 @@ class DemoPool:
         """``images`` and ``truth`` with each frame replaced, with probability ``share``, by a demo frame drawn
         uniformly; and how many were."""
         take = rng.random(len(images)) < share
+        return (*self._replace(images, truth, take, rng), int(take.sum()))
+
+    def _replace(self, images: np.ndarray, truth: np.ndarray, take: np.ndarray,
+                 rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """Copies of ``images`` and ``truth`` with the rows ``take`` marks replaced by demo frames drawn uniformly."""
         k = rng.integers(0, len(self.images), int(take.sum()))
         images, truth = images.copy(), truth.copy()
         images[take], truth[take] = self.images[k], self.truth[k]
-        return images, truth, int(take.sum())
+        return images, truth
 
     def mix_pairs(self, images0: np.ndarray, truth0: np.ndarray, images1: np.ndarray, truth1: np.ndarray,
                   share: float, rng: np.random.Generator
@@ -289,12 +294,8 @@ class DemoPool:
         """The pairs with each one replaced whole, with probability ``share``, by two demo frames drawn uniformly
         (both further along than exploration gets, so the label orders the object's phase); and how many were."""
         take = rng.random(len(images0)) < share
-        n = int(take.sum())
-        k0, k1 = rng.integers(0, len(self.images), n), rng.integers(0, len(self.images), n)
-        images0, truth0, images1, truth1 = images0.copy(), truth0.copy(), images1.copy(), truth1.copy()
-        images0[take], truth0[take] = self.images[k0], self.truth[k0]
-        images1[take], truth1[take] = self.images[k1], self.truth[k1]
-        return images0, truth0, images1, truth1, n
+        return (*self._replace(images0, truth0, take, rng), *self._replace(images1, truth1, take, rng),
+                int(take.sum()))
 
 
 class PhiQuality:
