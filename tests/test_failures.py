@@ -369,8 +369,11 @@ def _until_the_disk_fails(proc, run_dir: Path, fail, ready) -> tuple[str, dict[s
     """Once the run has a potential version (and ``ready()``), ``fail()`` its disk; the launcher's output, the
     run's processes as they were, and the seconds the launcher took to end after it."""
     try:
-        assert _wait(lambda: (run_dir / "metrics.csv").exists() and
-                     _metric(run_dir / "metrics.csv", "potential_trainer", "potential/version") and ready(), 240)
+        ok = _wait(lambda: proc.poll() is not None or (run_dir / "metrics.csv").exists() and
+              _metric(run_dir / "metrics.csv", "potential_trainer", "potential/version") and ready(), 240)
+        if proc.poll() is not None:          # it ended before its disk failed: say how, at once
+            pytest.fail(f"the launcher exited {proc.returncode} before the disk failed:\n{_finish(proc, 5)[-3000:]}")
+        assert ok, "no potential version within 240 s"
         pids = _pids(run_dir)
         fail()
         t0 = time.monotonic()
@@ -392,8 +395,10 @@ def _summary_or_its_fallback(run_dir: Path, out: str) -> dict:
 @pytest.mark.parametrize("replay", ["memory", "disk"])
 def test_a_full_disk_fails_the_run_within_a_minute_with_its_summary(tmp_path, small_disk, replay):
     """With the replay on disk its memory-mapped files are sparse: the learner meets the full disk as a SIGBUS,
-    which must read as "disk full" with the store's path, never as a crash to restart."""
-    proc, _ = _up(small_disk, "full", "run.method=vlm-pbrs", "run.steps=100000", f"sac.replay_storage={replay}",
+    which must read as "disk full" with the store's path, never as a crash to restart. 20k steps: the preflight
+    refuses a run that would write more than the 48 MiB (100k: 119–137 MB), so this one fits and the filler
+    fills the disk under it."""
+    proc, _ = _up(small_disk, "full", "run.method=vlm-pbrs", "run.steps=20000", f"sac.replay_storage={replay}",
                   *(["run.report_every_s=1"] if replay == "memory" else ["run.report_every_s=20"]))
     run_dir = small_disk / "full"
 

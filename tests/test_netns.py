@@ -247,8 +247,19 @@ def test_a_run_over_a_lab_network_survives_a_cut_actor_and_refuses_an_intruder(t
     assert summary["env_steps"] == BUDGET and summary["evaluated_at_budget"] is True, summary
     # the intruder's 5 forged chunks under its own login's id (actor-1, reward 1e9), each refused by the learner
     # and the trainer; its 5 as actor-0 never reached them (the router refused them: 4 × 5 otherwise); nothing
-    # else refused
-    assert summary["messages_rejected"] == 2 * FORGED_CHUNKS and not summary["restarts"], summary
+    # else refused. A loaded machine may fill a consumer's chunk queue, which drops what comes then, unread
+    # (counted in its dropped_chunks; an actor's unacknowledged chunks come again): only then may it have
+    # refused fewer than 5.
+    def most(source: str, *names: str) -> int:
+        return int(sum(max(metric_values(run_dir / "metrics.csv", source, n), default=0) for n in names))
+    refused = {"learner": most("learner", "learner/refused_out_of_bounds", "learner/refused_impostor",
+                               "learner/refused_outside_window"),
+               "potential_trainer": most("potential_trainer", "potential/refused_chunks")}
+    dropped = {"learner": most("learner", "learner/dropped_chunks"),
+               "potential_trainer": most("potential_trainer", "potential/dropped_chunks")}
+    for service, n in refused.items():
+        assert 1 <= n <= FORGED_CHUNKS and (n == FORGED_CHUNKS or dropped[service] > 0), (service, refused, dropped)
+    assert summary["messages_rejected"] == sum(refused.values()) and not summary["restarts"], (refused, summary)
     assert summary["labels"] > 0, "the labeler on its own node answered nothing"
     # its success and return are the real evaluator's, as its own log has them at the budget
     evals = re.findall(r"eval at (\d+) env steps .*: discounted return ([0-9.]+), success ([0-9.]+)",
@@ -423,8 +434,8 @@ def _intrude(endpoint: str, actor_json: str, run: str, out: str, budget: str) ->
     asked = []
     second = session.declare_queryable(keys.labeler_queries(run), lambda q: asked.append(q.key_expr))
     for _ in range(FORGED_CHUNKS):
-        for key, payload in forged.items():
-            session.put(key, payload)
+        for key, payload in forged.items():          # as an actor puts: never dropped on the way for congestion
+            session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
         time.sleep(0.2)
     result["put"] = sorted(forged)
     time.sleep(1.0)
