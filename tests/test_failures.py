@@ -509,6 +509,7 @@ def test_a_second_labeler_under_the_runs_labeler_name_is_named_in_its_problems(t
     assert "2 LABELERS ANSWER UNDER ONE NAME" in out
 
 
+@pytest.mark.long          # a run, then its resume: ~70 s each, with make test-long's killed and resumed runs
 @pytest.mark.parametrize("which", ["learner", "potential"])
 def test_a_resume_from_an_empty_checkpoint_fails_naming_it_never_with_a_traceback(tmp_path, which):
     """A checkpoint emptied by a fault outside the run (saves are flushed before their rename, so a run never

@@ -23,6 +23,7 @@ ROOT = Path(__file__).resolve().parent.parent
 pytestmark = pytest.mark.system
 
 
+@pytest.mark.long          # ~70 s: a run whose learner is killed and resumed (make test-long)
 def test_sigkilled_learner_resumes_with_every_acknowledged_transition(tmp_path):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     run, chunk_steps = "replay-restart", 25                     # configs/smoke.yaml: actors.chunk_steps
