@@ -90,7 +90,7 @@ tasks-check: $(STAMP)
 # one at a time (whole runs that time themselves must not share the cores); fails if either part failed
 # make test: the unit tests, then the whole-system runs of seconds (under 15 min on 2 cores with the install).
 # make test-long: the whole-system runs of minutes (experiments killed and resumed, Slurm, network namespaces,
-# a fuzzed run, killed learners and emptied checkpoints resumed: ~25 min on 2 cores); CI (.ci/run) runs both.
+# a fuzzed run, killed learners and emptied checkpoints resumed, full disks: ~27 min on 2 cores); CI (.ci/run) runs both.
 test: $(STAMP)
 	@rc=0; $(PY) -m pytest -q -m "not system" -n $(TEST_WORKERS) --dist loadgroup || rc=1; \
 	$(PY) -m pytest -q -m "system and not long" || rc=1; exit $$rc

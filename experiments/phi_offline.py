@@ -15,8 +15,12 @@ and its saturation is measured (median |f| on the held-out images, the share of 
 0.01 of 0 or λ, and the share of held-out steps where Φ changes by less than 1e-3; common.algo.phi_quality
 ``saturation``).
 
+With ``potential.demo_episodes`` set, a share of every round's frames comes from the trainer's demo pool
+(ours, docs/fidelity.md), mixed as the live trainer mixes them: a live run without its policy's frames.
+
     python -m experiments.phi_offline --task button-press --seeds 0 1 2 --set potential.regimen=fixed
     python -m experiments.phi_offline --task window-open --steps 12000 --set potential.augment_shift=4
+    python -m experiments.phi_offline --task door-open --seeds 0 --set potential.demo_episodes=16
 
 Prints one line per round and a final table; ``--out`` writes every row as CSV.
 """
@@ -41,6 +45,7 @@ from common.algo.phi_quality import (
     SPEARMAN_OBJECT,
     TRUTH_AGREEMENT,
     TRUTH_SPEARMAN,
+    DemoPool,
     PhiQuality,
     preference_scores,
     truth_agreement,
@@ -149,6 +154,10 @@ def replay_rounds(cfg: Config, ex: Exploration, render: StateRenderer, heldout: 
     pool = np.sort(np.random.default_rng(seed + 31).choice(len(ex.truth), size=min(POOL, len(ex.truth)),
                                                             replace=False))
     pool_images = render(ex, pool)
+    # potential.demo_episodes (ours): the live trainer's fixed pool of noisy expert episodes, seeded as a run
+    # with run.seed = seed seeds it
+    demos = DemoPool.from_config(cfg.model_copy(update={"run": cfg.run.model_copy(update={"seed": seed})})) \
+        if p.demo_episodes else None
     torch.manual_seed(seed)
     model = build_preference_model(cfg.env.image_size, p.kernels, p.channels, p.strides, p.model, p.head, p.ensemble,
                                    p.standardize)
@@ -165,12 +174,17 @@ def replay_rounds(cfg: Config, ex: Exploration, render: StateRenderer, heldout: 
         if at >= min(cfg.run.steps, len(ex.truth)):
             break
         a, b = pairs.integers(0, at, size=(2, m))              # uniform over every frame seen by b_k
-        y = np.array([preference(truth_mapping(ex.truth[i]), truth_mapping(ex.truth[j]), same_state_tol=tol)
-                      for i, j in zip(a, b)], np.int8)
-        im0, im1 = render(ex, a), render(ex, b)
+        im0, im1, t0s, t1s = render(ex, a), render(ex, b), ex.truth[a], ex.truth[b]
+        if demos is not None:       # as the live trainer mixes them (common/cores/potential.py), same order
+            im0, t0s, _ = demos.mix(im0, t0s, p.demo_share, rng)
+            im1, t1s, _ = demos.mix(im1, t1s, p.demo_share, rng)
+            if p.demo_pair_share > 0:
+                im0, t0s, im1, t1s, _ = demos.mix_pairs(im0, t0s, im1, t1s, p.demo_pair_share, rng)
+        y = np.array([preference(truth_mapping(u), truth_mapping(v), same_state_tol=tol) for u, v in zip(t0s, t1s)],
+                     np.int8)
         row = {"seed": seed, "round": version + 1, "env_step": at, "labels": (version + 1) * m,
                # the share of this round's pairs the object decides (it moved between the two frames)
-               "object_decided_share": float(np.mean(object_decides(ex.truth[a, 0], ex.truth[b, 0], tol)))}
+               "object_decided_share": float(np.mean(object_decides(t0s[:, 0], t1s[:, 0], tol)))}
         keep = y >= 0
         if version > 0 and keep.any():      # on the round's new pairs, before training on them
             s0 = torch.from_numpy(preference_scores(model, im0[keep]))

@@ -392,6 +392,7 @@ def _summary_or_its_fallback(run_dir: Path, out: str) -> dict:
     return json.loads(summary.read_text())
 
 
+@pytest.mark.long          # ~30 s each, with the read-only disk and the second labeler: make test-long
 @pytest.mark.parametrize("replay", ["memory", "disk"])
 def test_a_full_disk_fails_the_run_within_a_minute_with_its_summary(tmp_path, small_disk, replay):
     """With the replay on disk its memory-mapped files are sparse: the learner meets the full disk as a SIGBUS,
@@ -459,6 +460,7 @@ def ext4_disk(tmp_path):
         subprocess.run(["umount", "-l", str(where)], capture_output=True)
 
 
+@pytest.mark.long
 def test_a_disk_gone_read_only_fails_the_run_within_a_minute_and_keeps_what_was_saved(tmp_path, ext4_disk):
     """The disk errors mid-run and the kernel remounts it read-only (errors=remount-ro): the run exits non-zero
     within 60 s, saying read-only and naming the path, with its summary (or the fallback it names), no
@@ -486,6 +488,7 @@ def test_a_disk_gone_read_only_fails_the_run_within_a_minute_and_keeps_what_was_
     print(f"read-only: launcher exit {proc.returncode} {took:.1f}s after the disk failed; reason: {s['reason']}")
 
 
+@pytest.mark.long
 def test_a_second_labeler_under_the_runs_labeler_name_is_named_in_its_problems(tmp_path):
     proc, endpoint = _up(tmp_path, "twolab", "run.method=vlm-pbrs", "run.steps=1500", "run.report_every_s=1")
     run_dir = tmp_path / "twolab"

@@ -69,3 +69,24 @@ def test_reference_regimen_orders_the_experts_progress_where_the_fixed_updates_d
     print({k: round(v, 3) for k, v in final.items()})
     assert final["reference"] > 0.6, final
     assert final["fixed 100×128"] < 0.6 and final["fixed 10×32"] < 0.6, final
+
+
+@pytest.mark.slow
+def test_offline_rounds_draw_their_frames_from_the_demo_pool_as_the_trainer_does():
+    """With potential.demo_episodes the offline rounds mix the trainer's demo pool in (ours): every frame from
+    it at demo_share 1, so the pairs are the expert's and the object decides far more of them than in random
+    exploration (button-press, smoke scale, 2 demo episodes, 3 rounds of M = 10)."""
+    base = ["env.task=button-press", "run.steps=1300", "potential.demo_episodes=2"]
+    cfg = load_config("smoke", overrides=base)
+    heldout = heldout_trajectories(cfg, 1)
+    ex = explore(cfg.task_spec(), 1300, seed=1)
+    render = StateRenderer(cfg.task_spec(), cfg.env.image_size, seed=1)
+    shares = {}
+    try:
+        for share in (0.0, 1.0):
+            rows = replay_rounds(load_config("smoke", overrides=[*base, f"potential.demo_share={share}"]), ex, render,
+                                 heldout, seed=1, log=lambda *_: None)
+            shares[share] = float(np.mean([r["object_decided_share"] for r in rows]))
+    finally:
+        render.close()
+    assert shares[1.0] > max(0.2, 2 * shares[0.0]), shares
