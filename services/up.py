@@ -39,6 +39,7 @@ from common.cores.launcher import (
     Recorder,
     check_outcome,
     code_version,
+    credentials_problems,
     evaluated_at,
     expected_writes,
     format_summary,
@@ -215,10 +216,12 @@ def main(argv: list[str] | None = None) -> int:
         for p in problems:
             print(f"error: {p}", file=sys.stderr)
         return EXIT_CONFIG if problems else EXIT_OK
-    warning = default_credentials(cfg)
-    if warning:
-        print(f"warning: {warning}", file=sys.stderr)
-    problems = preflight(cfg)
+    problems = preflight(cfg)       # before the checkout's credentials are made: a refused run leaves nothing
+    if not problems:
+        warning = default_credentials(cfg)
+        if warning:
+            print(f"warning: {warning}", file=sys.stderr)
+        problems = credentials_problems(cfg)
     if problems:
         for p in problems:
             print(f"error: {p}", file=sys.stderr)

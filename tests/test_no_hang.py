@@ -188,6 +188,7 @@ def test_make_up_with_an_absent_vlm_server_exits_2_before_any_service_starts(tmp
     assert proc.returncode == EXIT_CONFIG, proc.stderr[-2000:]
     assert f"no VLM server answers at {url}/models" in proc.stderr
     assert not (tmp_path / "novlm" / "logs").exists()                  # nothing started
+    assert not (tmp_path / ".credentials").exists()                    # nor the checkout's credentials made
 
 
 def test_the_preflight_probe_accepts_a_live_server_and_names_a_refused_key(monkeypatch):

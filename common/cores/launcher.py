@@ -220,6 +220,16 @@ class MetricsGate:
         return None
 
 
+def credentials_problems(cfg: Config) -> list[str]:
+    """With ``zenoh.credentials``: every service this launcher starts logs in, so each login's file must be there
+    (an actor: its own id's)."""
+    if not cfg.zenoh.credentials:
+        return []
+    roles = ["launcher"] + [name for name in services_of(cfg) if name != "router"]
+    return credentials.missing(cfg.zenoh.credentials, roles, router=cfg.zenoh.start_router,
+                               link=cfg.zenoh.start_router and bool(cfg.zenoh.router_connect))
+
+
 def preflight(cfg: Config) -> list[str]:
     """What would make the run fail at once, found before any service starts."""
     problems = []
@@ -234,10 +244,7 @@ def preflight(cfg: Config) -> list[str]:
                                " (another run? `make down RUN=<name>` stops one)")
                             + "; or give this run another port: zenoh.router_listen=[tcp/127.0.0.1:<port>]; "
                             "or share a standalone router: `make router` and zenoh.start_router=false")
-    if cfg.zenoh.credentials:        # every service this launcher starts logs in: its login's file must be there
-        roles = ["launcher"] + [name for name in services_of(cfg) if name != "router"]    # an actor: its own id
-        problems += credentials.missing(cfg.zenoh.credentials, roles, router=cfg.zenoh.start_router,
-                                        link=cfg.zenoh.start_router and bool(cfg.zenoh.router_connect))
+    problems += credentials_problems(cfg)
     problem = store_problem(cfg)     # the replay's files are sparse: a disk that fills up later is a SIGBUS
     if problem:
         problems.append(problem)
