@@ -258,7 +258,9 @@ def test_a_run_over_a_lab_network_survives_a_cut_actor_and_refuses_an_intruder(t
     dropped = {"learner": most("learner", "learner/dropped_chunks"),
                "potential_trainer": most("potential_trainer", "potential/dropped_chunks")}
     for service, n in refused.items():
-        assert 1 <= n <= FORGED_CHUNKS and (n == FORGED_CHUNKS or dropped[service] > 0), (service, refused, dropped)
+        assert n <= FORGED_CHUNKS and (n == FORGED_CHUNKS or dropped[service] > 0), (service, refused, dropped)
+    assert sum(refused.values()) >= FORGED_CHUNKS, (refused, dropped)   # the learner's queue (4× what actors may
+    # have in flight) has room for all 5: it refused them all, where the trainer's (64) may have been full
     assert summary["messages_rejected"] == sum(refused.values()) and not summary["restarts"], (refused, summary)
     assert summary["labels"] > 0, "the labeler on its own node answered nothing"
     # its success and return are the real evaluator's, as its own log has them at the budget
