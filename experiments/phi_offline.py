@@ -138,6 +138,26 @@ class StateRenderer:
 POOL = 256      # exploration frames r_ψ is scored on in distribution (against the truth potential)
 
 
+def mix_demos(demos: DemoPool, p, ex: Exploration, render: StateRenderer, a: np.ndarray, b: np.ndarray,
+              rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The pairs (a, b) of exploration frames with the demo pool mixed in as ``DemoPool.mix`` and ``mix_pairs``
+    mix it (the same draws of ``rng``, in the same order), rendering only the frames no demo frame replaces."""
+    take0, k0 = demos.choose(len(a), p.demo_share, rng)
+    take1, k1 = demos.choose(len(b), p.demo_share, rng)
+    pairs = demos.choose_pairs(len(a), p.demo_pair_share, rng) if p.demo_pair_share > 0 else None
+    sides = []
+    for idx, take, k, side in ((a, take0, k0, 1), (b, take1, k1, 2)):
+        drawn = ~take if pairs is None else ~take & ~pairs[0]
+        images = np.zeros((len(idx), *demos.images.shape[1:]), demos.images.dtype)
+        if drawn.any():
+            images[drawn] = render(ex, idx[drawn])
+        images, truth = demos.put(images, ex.truth[idx], take, k)
+        if pairs is not None:
+            images, truth = demos.put(images, truth, pairs[0], pairs[side])
+        sides += [images, truth]
+    return tuple(sides)
+
+
 def replay_rounds(cfg: Config, ex: Exploration, render: StateRenderer, heldout: list[PhiQuality], seed: int,
                   log=print) -> list[dict[str, float]]:
     """The trainer's rounds over ``ex`` with ``cfg.potential``'s regimen; one row of figures per round.
@@ -174,12 +194,10 @@ def replay_rounds(cfg: Config, ex: Exploration, render: StateRenderer, heldout: 
         if at >= min(cfg.run.steps, len(ex.truth)):
             break
         a, b = pairs.integers(0, at, size=(2, m))              # uniform over every frame seen by b_k
-        im0, im1, t0s, t1s = render(ex, a), render(ex, b), ex.truth[a], ex.truth[b]
-        if demos is not None:       # as the live trainer mixes them (common/cores/potential.py), same order
-            im0, t0s, _ = demos.mix(im0, t0s, p.demo_share, rng)
-            im1, t1s, _ = demos.mix(im1, t1s, p.demo_share, rng)
-            if p.demo_pair_share > 0:
-                im0, t0s, im1, t1s, _ = demos.mix_pairs(im0, t0s, im1, t1s, p.demo_pair_share, rng)
+        if demos is None:
+            im0, im1, t0s, t1s = render(ex, a), render(ex, b), ex.truth[a], ex.truth[b]
+        else:   # as the live trainer mixes them (common/cores/potential.py), same draws in the same order
+            im0, t0s, im1, t1s = mix_demos(demos, p, ex, render, a, b, rng)
         y = np.array([preference(truth_mapping(u), truth_mapping(v), same_state_tol=tol) for u, v in zip(t0s, t1s)],
                      np.int8)
         row = {"seed": seed, "round": version + 1, "env_step": at, "labels": (version + 1) * m,

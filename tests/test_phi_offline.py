@@ -90,3 +90,38 @@ def test_offline_rounds_draw_their_frames_from_the_demo_pool_as_the_trainer_does
     finally:
         render.close()
     assert shares[1.0] > max(0.2, 2 * shares[0.0]), shares
+
+
+@pytest.mark.parametrize("pair_share", [0.0, 0.3])
+def test_offline_demo_mixing_draws_only_the_frames_it_keeps_and_equals_the_trainers_mix(pair_share):
+    """``mix_demos`` gives the pairs the trainer's ``DemoPool.mix`` and ``mix_pairs`` give (same draws, same
+    order), but renders only the exploration frames no demo frame replaces."""
+    from types import SimpleNamespace
+
+    from common.algo.phi_quality import DemoPool
+    from experiments.phi_offline import mix_demos
+
+    frames = np.random.default_rng(0).integers(0, 256, (500, 4, 4, 3), dtype=np.uint8)
+    ex = SimpleNamespace(truth=np.random.default_rng(1).random((500, 2)).astype(np.float32))
+    drawn = []
+
+    def render(_ex, idx):
+        drawn.extend(map(int, idx))
+        return frames[idx]
+
+    demos = DemoPool(images=np.full((30, 4, 4, 3), 7, np.uint8) + np.arange(30, dtype=np.uint8)[:, None, None, None],
+                     truth=np.random.default_rng(2).random((30, 2)).astype(np.float32), episodes=2, reached_goal=2,
+                     render_s=0.0)
+    p = SimpleNamespace(demo_share=0.5, demo_pair_share=pair_share)
+    a, b = np.random.default_rng(3).integers(0, 500, (2, 200))
+    got = mix_demos(demos, p, ex, render, a, b, np.random.default_rng(4))
+
+    rng = np.random.default_rng(4)              # the trainer's way: every frame drawn, then replaced
+    im0, t0, _ = demos.mix(frames[a], ex.truth[a], p.demo_share, rng)
+    im1, t1, _ = demos.mix(frames[b], ex.truth[b], p.demo_share, rng)
+    if pair_share > 0:
+        im0, t0, im1, t1, _ = demos.mix_pairs(im0, t0, im1, t1, pair_share, rng)
+    for x, y in zip(got, (im0, t0, im1, t1)):
+        assert np.array_equal(x, y)
+    kept = sum(int((im == frames[i]).all()) for im, i in zip(np.concatenate([im0, im1]), np.concatenate([a, b])))
+    assert len(drawn) == kept < 0.6 * (len(a) + len(b))

@@ -273,29 +273,42 @@ class DemoPool:
                    episodes=len(trajectories), reached_goal=sum(t.reached_goal for t in trajectories),
                    render_s=sum(t.render_s for t in trajectories))
 
+    def choose(self, n: int, share: float, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """Which of ``n`` frames a demo frame replaces (each with probability ``share``) and which demo frame
+        each of them gets, drawn uniformly: ``mix`` without the images, so a caller can skip drawing the
+        frames that will be replaced."""
+        take = rng.random(n) < share
+        return take, rng.integers(0, len(self.images), int(take.sum()))
+
+    def put(self, images: np.ndarray, truth: np.ndarray, take: np.ndarray,
+            k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Copies of ``images`` and ``truth`` with the rows ``take`` marks replaced by demo frames ``k``."""
+        images, truth = images.copy(), truth.copy()
+        images[take], truth[take] = self.images[k], self.truth[k]
+        return images, truth
+
     def mix(self, images: np.ndarray, truth: np.ndarray, share: float,
             rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, int]:
         """``images`` and ``truth`` with each frame replaced, with probability ``share``, by a demo frame drawn
         uniformly; and how many were."""
-        take = rng.random(len(images)) < share
-        return (*self._replace(images, truth, take, rng), int(take.sum()))
+        take, k = self.choose(len(images), share, rng)
+        return (*self.put(images, truth, take, k), int(take.sum()))
 
-    def _replace(self, images: np.ndarray, truth: np.ndarray, take: np.ndarray,
-                 rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-        """Copies of ``images`` and ``truth`` with the rows ``take`` marks replaced by demo frames drawn uniformly."""
-        k = rng.integers(0, len(self.images), int(take.sum()))
-        images, truth = images.copy(), truth.copy()
-        images[take], truth[take] = self.images[k], self.truth[k]
-        return images, truth
+    def choose_pairs(self, n: int, share: float, rng: np.random.Generator
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Which of ``n`` pairs two demo frames replace whole (each with probability ``share``), and the demo
+        frames of each side."""
+        take = rng.random(n) < share
+        m = int(take.sum())
+        return take, rng.integers(0, len(self.images), m), rng.integers(0, len(self.images), m)
 
     def mix_pairs(self, images0: np.ndarray, truth0: np.ndarray, images1: np.ndarray, truth1: np.ndarray,
                   share: float, rng: np.random.Generator
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]:
         """The pairs with each one replaced whole, with probability ``share``, by two demo frames drawn uniformly
         (both further along than exploration gets, so the label orders the object's phase); and how many were."""
-        take = rng.random(len(images0)) < share
-        return (*self._replace(images0, truth0, take, rng), *self._replace(images1, truth1, take, rng),
-                int(take.sum()))
+        take, k0, k1 = self.choose_pairs(len(images0), share, rng)
+        return (*self.put(images0, truth0, take, k0), *self.put(images1, truth1, take, k1), int(take.sum()))
 
 
 class PhiQuality:
