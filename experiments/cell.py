@@ -37,7 +37,7 @@ from common.config import dump_config
 from common.durable import write_atomic
 from common.run_dir import RunDir
 from common.runtime import free_port
-from experiments.spec import Cell, Spec, SpecError, config_hash, load_spec
+from experiments.spec import Cell, Spec, SpecError, config_changes, config_hash, load_spec
 
 ROOT = Path(__file__).resolve().parent.parent
 EXIT_BUSY = 75            # another process runs this cell now
@@ -157,9 +157,13 @@ def _attempt(spec: Spec, cell: Cell, scale: float, folder: Path, info_path: Path
     digest = config_hash(cfg)
     info = json.loads(info_path.read_text()) if info_path.exists() else {}
     if info.get("config_hash") not in (None, digest):
+        before = RunDir(folder).cell_config
+        changes = config_changes(yaml.safe_load(before.read_text()) or {}, cfg) if before.exists() else []
         print(f"error: {folder} holds a run of another config (hash {info['config_hash']}, the spec now makes "
-              f"{digest}): use a new experiment name, or delete the folder to start this cell again",
-              file=sys.stderr)
+              f"{digest}){': ' + '; '.join(changes[:12]) if changes else ''}"
+              f"{f' (and {len(changes) - 12} more)' if len(changes) > 12 else ''}. Run it with the code and spec "
+              f"that started it (its summary.json names the code version), use a new experiment name, or delete the "
+              f"folder to start this cell again", file=sys.stderr)
         return EXIT_CHANGED, None
     attempt = {"started": time.strftime("%Y-%m-%dT%H:%M:%S"), "host": socket.gethostname(), "pid": os.getpid(),
                **({"labeler": shared[0]} if shared else {}),

@@ -128,15 +128,39 @@ def scaled(budget: int, scale: float) -> int:
     return max(1, int(round(budget * scale)))
 
 
+def _computed(d: dict) -> dict:
+    """A resolved config's dump without where it runs (name, folder, endpoints): what the run computes."""
+    d = {k: dict(v) if isinstance(v, dict) else v for k, v in d.items() if k != "zenoh"}
+    for k in ("name", "runs_dir", "folder"):
+        d.get("run", {}).pop(k, None)
+    for k in ("name", "external"):
+        d.get("labeler", {}).pop(k, None)
+    return d
+
+
 def config_hash(cfg: Config) -> str:
     """Of what the run computes: the resolved config without where it runs (name, folder, endpoints)."""
-    d = cfg.model_dump(mode="json")
-    for k in ("name", "runs_dir", "folder"):
-        d["run"].pop(k, None)
-    d.pop("zenoh", None)
-    d["labeler"].pop("name", None)
-    d["labeler"].pop("external", None)
-    return hashlib.sha256(yaml.safe_dump(d, sort_keys=True).encode()).hexdigest()[:16]
+    return hashlib.sha256(yaml.safe_dump(_computed(cfg.model_dump(mode="json")), sort_keys=True).encode()
+                          ).hexdigest()[:16]
+
+
+def config_changes(old: dict, new: Config) -> list[str]:
+    """The settings that differ between a cell's earlier config (its cell.yaml, as dumped) and ``new``, as
+    ``key: old → new`` (``(none)`` where an option did not exist then), where the run computes."""
+    changes: list[str] = []
+
+    def walk(a: object, b: object, key: str) -> None:
+        if isinstance(a, dict) and isinstance(b, dict):
+            for k in sorted(set(a) | set(b), key=str):
+                walk(a.get(k, _NONE), b.get(k, _NONE), f"{key}.{k}" if key else str(k))
+        elif a != b:
+            changes.append(f"{key}: {'(none)' if a is _NONE else a} → {'(none)' if b is _NONE else b}")
+
+    walk(_computed(old), _computed(new.model_dump(mode="json")), "")
+    return changes
+
+
+_NONE = object()
 
 
 def load_spec(path: str | Path) -> Spec:

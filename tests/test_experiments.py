@@ -241,3 +241,32 @@ def test_a_shared_labeler_that_dies_is_started_again_and_its_cells_follow_it(tmp
     assert checkpointed
     for f in checkpointed:
         assert "resumed from" in (f / "logs" / "learner.log").read_text()
+
+
+def test_a_cell_whose_spec_changed_is_refused_naming_the_settings_that_differ(tmp_path, capsys):
+    """A cell folder resumed with another config is refused (EXIT_CHANGED, nothing started), and the error
+    lists what differs from the config it was started with, a new option included — not only two hashes."""
+    from common.config import dump_config
+    from common.run_dir import RunDir
+    from experiments.cell import EXIT_CHANGED, _attempt
+    from experiments.spec import config_changes, config_hash
+
+    spec = load_spec(_spec(tmp_path))
+    cell = next(c for c in spec.cells() if c.method == "vlm-pbrs")
+    folder = tmp_path / "runs" / "tiny" / cell.path
+    folder.mkdir(parents=True)
+    cfg = spec.config(cell, 1.0, [f"run.folder={folder}"])
+    before = cfg.model_copy(update={"potential": cfg.potential.model_copy(update={"lr": 0.5})})
+    dump_config(before, RunDir(folder).cell_config)
+    started = yaml.safe_load(RunDir(folder).cell_config.read_text())
+    del started["potential"]["demo_share"]                  # an option the earlier code did not have
+    RunDir(folder).cell_config.write_text(yaml.safe_dump(started))
+    info = folder / "cell.json"
+    info.write_text(json.dumps({"config_hash": config_hash(before), "attempts": []}))
+    changes = config_changes(started, cfg)
+    assert changes == [f"potential.demo_share: (none) → {cfg.potential.demo_share}",
+                       f"potential.lr: 0.5 → {cfg.potential.lr}"]
+    code, _ = _attempt(spec, cell, 1.0, folder, info, None, folder.parent / "labeler.endpoint")
+    err = capsys.readouterr().err
+    assert code == EXIT_CHANGED and "potential.lr: 0.5 →" in err and "potential.demo_share: (none)" in err, err
+    assert json.loads(info.read_text())["attempts"] == []  # refused before an attempt was recorded
