@@ -27,6 +27,9 @@ T = TypeVar("T")
 DISK_ERRNOS = {errno.ENOSPC: "disk full", errno.EDQUOT: "disk quota exceeded", errno.EROFS: "read-only filesystem"}
 
 
+MOVE_AWAY = "; move it away to go on without it"     # the way out an UnreadableFile's message ends with
+
+
 class UnreadableFile(Exception):
     """A file a service resumes from is empty or does not parse (a write cut short by a fault)."""
 
@@ -75,10 +78,22 @@ def write_atomic(path: str | Path, data: bytes | str | Callable[[IO[bytes]], Non
         fsync_dir(path.parent)
 
 
-def save_atomic(obj: object, path: Path) -> None:
-    """``torch.save`` through ``write_atomic``: a crash never leaves a half-written checkpoint."""
+def save_atomic(obj: object, path: Path, previous: Path | None = None) -> None:
+    """``torch.save`` through ``write_atomic``: a crash never leaves a half-written checkpoint.
+    ``previous``: where the file it replaces is kept (a hard link, a copy where the filesystem has none),
+    one earlier good checkpoint for ``read_checked_or_previous`` to fall back to."""
     import torch
 
+    if previous is not None and path.exists() and path.stat().st_size > 0:
+        tmp = previous.with_name(f".{previous.name}.tmp")
+        tmp.unlink(missing_ok=True)
+        try:
+            os.link(path, tmp)
+        except OSError as e:
+            if disk_problem(e, tmp) is not None:
+                raise
+            shutil.copy2(path, tmp)
+        os.replace(tmp, previous)
     write_atomic(path, lambda f: torch.save(obj, f))
 
 
@@ -87,15 +102,31 @@ def read_checked(path: Path, read: Callable[[Path], T], what: str = "file") -> T
     does not parse (a missing file is the caller's business: FileNotFoundError passes through)."""
     size = path.stat().st_size
     if size == 0:
-        raise UnreadableFile(f"{what} {path} is empty (0 bytes: a write cut short by a full or failed disk?); "
-                             f"move it away to go on without it")
+        raise UnreadableFile(f"{what} {path} is empty (0 bytes: a write cut short by a full or failed disk?)"
+                             + MOVE_AWAY)
     try:
         return read(path)
     except (FileNotFoundError, PermissionError):
         raise
     except Exception as e:  # noqa: BLE001 — torch, numpy and pickle each raise their own kinds
-        raise UnreadableFile(f"{what} {path} ({size} bytes) cannot be read: {type(e).__name__}: {e}; "
-                             f"move it away to go on without it") from None
+        raise UnreadableFile(f"{what} {path} ({size} bytes) cannot be read: {type(e).__name__}: {e}"
+                             + MOVE_AWAY) from None
+
+
+def read_checked_or_previous(path: Path, previous: Path, read: Callable[[Path], T], what: str = "file",
+                             ) -> tuple[T, UnreadableFile | None]:
+    """``read_checked(path)``; where that file is empty or does not parse and ``previous`` (the one it replaced,
+    kept by ``save_atomic``) reads, that one, with the error that made it the choice (None: ``path`` read).
+    Both unreadable: ``path``'s ``UnreadableFile``, saying the previous one failed too."""
+    try:
+        return read_checked(path, read, what), None
+    except UnreadableFile as e:
+        if not previous.exists():
+            raise
+        try:
+            return read_checked(previous, read, f"the previous {what}"), e
+        except UnreadableFile as e2:
+            raise UnreadableFile(f"{str(e).removesuffix(MOVE_AWAY)}, and {e2}") from None
 
 
 def size_text(n: float) -> str:

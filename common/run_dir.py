@@ -32,6 +32,8 @@ class RunDir:
     logs = property(lambda self: self.root / "logs")
     checkpoints = property(lambda self: self.root / "checkpoints")
     learner_checkpoint = property(lambda self: self.checkpoints / "learner.pt")
+    # the checkpoint learner.pt replaced: a resume falls back to it when learner.pt is empty or unreadable
+    learner_checkpoint_previous = property(lambda self: self.checkpoints / "learner.prev.pt")
     potential_checkpoint = property(lambda self: self.checkpoints / "potential.pt")
     # the policy the evaluation at the budget evaluated (the evaluator writes it, make eval reads it)
     final_policy = property(lambda self: self.checkpoints / "eval-policy-final.pt")

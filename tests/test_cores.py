@@ -133,8 +133,8 @@ def test_replay_ratio_is_updates_per_step_after_initial_exploration(tmp_path):
 
 def test_the_runs_writes_are_estimated_from_what_it_saves(tmp_path):
     """Preflight's estimate of the run's writes (common/cores/launcher.py expected_writes): its checkpoints
-    are the size the learner's really is (twice, while one replaces the other), r_ψ's the parameters the
-    trainer builds, and the label rounds grow with the images they hold."""
+    are the size the learner's really is (three times: the one kept before it, and it while a new one
+    replaces it), r_ψ's the parameters the trainer builds, and the label rounds grow with the images they hold."""
     from common.cores.launcher import _parameters, expected_writes
 
     cfg = _cfg(tmp_path, "run.method=dense", "eval.every_steps=1000")
@@ -144,7 +144,7 @@ def test_the_runs_writes_are_estimated_from_what_it_saves(tmp_path):
     while core.can_update():
         core.update()
     core.checkpoint()                                     # Adam's moments exist once it has stepped
-    actual, estimate = core.ckpt.stat().st_size, expected_writes(cfg)["checkpoints"] / 2
+    actual, estimate = core.ckpt.stat().st_size, expected_writes(cfg)["checkpoints"] / 3
     assert 0.8 < actual / estimate < 1.25, (actual, estimate)
     assert "label rounds" not in expected_writes(cfg)     # dense asks for none
     labelled = _cfg(tmp_path, "run.method=vlm-pbrs", "run.steps=20000")
@@ -235,6 +235,49 @@ def test_policy_cadence(tmp_path):
     assert core.policy_msg.kind == "policy" and core.policy_msg.incarnation == "test"
     again = LearnerCore(cfg, "test2")                    # a restart resumes from the first policy's checkpoint
     assert again.resumed and again.policy_due() and again.policy().version == 2
+
+
+def test_an_empty_learner_checkpoint_resumes_from_the_one_before_it_and_says_so(tmp_path):
+    """Each checkpoint keeps the one it replaces (learner.prev.pt). A resume that finds learner.pt emptied by a
+    fault outside the run takes SAC's state from that one, names both files in its reason and reports it; the
+    replay's commit still gives the counters, and the updates since the older state are owed again. With both
+    unreadable it fails naming both."""
+    import torch
+
+    from common.durable import UnreadableFile
+
+    cfg = _cfg(tmp_path, "run.method=dense", "sac.initial_exploration_steps=0", "sac.batch_size=8",
+               "sac.updates_per_step=1", "sac.replay_storage=disk")
+    core = LearnerCore(cfg, "test")
+    chunks = _chunks(cfg, 8)
+    for c in chunks[:4]:
+        core.ingest(c)
+    while core.can_update():
+        core.update()
+    core.checkpoint()
+    first = core.sac.updates
+    assert not core.ckpt_previous.exists()               # nothing before the first
+    for c in chunks[4:]:
+        core.ingest(c)
+    while core.can_update():
+        core.update()
+    core.checkpoint()
+    assert core.sac.updates > first
+    assert torch.load(core.ckpt_previous, weights_only=False)["sac"]["updates"] == first
+    core.ckpt.write_bytes(b"")                           # what a disk fault outside the run leaves
+    again = LearnerCore(cfg, "again")
+    assert again.resumed and again.sac.updates == first
+    assert f"{core.ckpt} is empty (0 bytes" in again.fell_back and str(core.ckpt_previous) in again.fell_back
+    assert "move it away" not in again.fell_back
+    assert again.env_steps == core.env_steps             # the replay's commit: nothing acknowledged is lost
+    assert again.updates_owed == core.sac.updates - first
+    assert again.report({}, 0.0)["learner/resumed_from_previous_checkpoint"] == 1.0
+    assert LearnerCore(_cfg(tmp_path / "other", "run.method=dense"), "x").report(
+        {}, 0.0)["learner/resumed_from_previous_checkpoint"] == 0.0
+    core.ckpt_previous.write_bytes(b"junk")
+    with pytest.raises(UnreadableFile, match=r"learner.pt is empty .*, and the previous the learner's checkpoint "
+                                             r".*learner.prev.pt \(4 bytes\) cannot be read"):
+        LearnerCore(cfg, "third")
 
 
 def test_sync_gate_holds_collection_at_b_n_until_the_relabel(tmp_path):

@@ -514,10 +514,11 @@ def test_a_second_labeler_under_the_runs_labeler_name_is_named_in_its_problems(t
 
 @pytest.mark.long          # a run, then its resume: ~70 s each, with make test-long's killed and resumed runs
 @pytest.mark.parametrize("which", ["learner", "potential"])
-def test_a_resume_from_an_empty_checkpoint_fails_naming_it_never_with_a_traceback(tmp_path, which):
+def test_a_resume_from_an_empty_checkpoint_goes_on_from_the_one_before_or_fails_naming_it(tmp_path, which):
     """A checkpoint emptied by a fault outside the run (saves are flushed before their rename, so a run never
-    leaves one): resuming fails at once with exit 2, the launcher's output and summary name the file, no service
-    restarts it over and over, and no EOFError traceback is what the user reads."""
+    leaves one). The learner's keeps the one before it: the resume goes on from that one, says so in its resume
+    line and ends ok. r_ψ's has none: resuming fails at once with exit 2, the launcher's output and summary name
+    the file, and no service restarts it over and over. No EOFError traceback is what the user reads."""
     from common.run_dir import RunDir
 
     first, _ = _up(tmp_path, "cut", "run.method=vlm-pbrs", "run.steps=600", "run.checkpoint_every_steps=200")
@@ -528,10 +529,16 @@ def test_a_resume_from_an_empty_checkpoint_fails_naming_it_never_with_a_tracebac
     ckpt.write_bytes(b"")                                 # what a disk fault outside the run leaves
     again, _ = _up(tmp_path, "cut", "run.method=vlm-pbrs", "run.steps=1200", "run.checkpoint_every_steps=200")
     out = _finish(again, 300)
-    assert again.returncode != 0, out[-3000:]
-    assert f"{ckpt} is empty (0 bytes" in out, out[-3000:]
     assert "EOFError" not in out and "Traceback" not in out, out[-3000:]
     s = json.loads((tmp_path / "cut" / "summary.json").read_text())
+    if which == "learner":
+        assert again.returncode == 0 and s["status"] == "ok" and s["env_steps"] == 1200, out[-3000:]
+        assert "SAC from the previous checkpoint, learner.pt was unreadable" in out, out[-3000:]
+        log = RunDir(tmp_path / "cut").log("learner").read_text()
+        assert f"{ckpt} is empty (0 bytes" in log and "learner.prev.pt" in log, log[-3000:]
+        return
+    assert again.returncode != 0, out[-3000:]
+    assert f"{ckpt} is empty (0 bytes" in out, out[-3000:]
     assert s["status"] == "failed" and str(ckpt) in s["reason"], s
     assert s["restarts"] == {}, s                         # exit 2: a restart cannot help
 

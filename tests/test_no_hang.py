@@ -123,6 +123,29 @@ def test_an_empty_or_corrupt_checkpoint_is_named_never_an_eoferror(tmp_path):
         assert exit_code_for(e) == EXIT_CONFIG                   # a restart cannot help: the run fails naming it
 
 
+@pytest.mark.parametrize("links", [True, False])
+def test_a_checkpoint_keeps_the_one_it_replaced_for_a_resume_to_fall_back_to(tmp_path, monkeypatch, links):
+    """``save_atomic(previous=…)`` keeps the file it replaces (a hard link; a copy where the filesystem has
+    none), and ``read_checked_or_previous`` reads it when the newest is emptied, saying why."""
+    from common.durable import read_checked_or_previous
+
+    if not links:
+        def no_link(*_):
+            raise PermissionError(1, "Operation not permitted")
+        monkeypatch.setattr(os, "link", no_link)
+    ckpt, prev = tmp_path / "learner.pt", tmp_path / "learner.prev.pt"
+    load = lambda p: torch.load(p, weights_only=False)            # noqa: E731
+    save_atomic({"env_steps": 100}, ckpt, previous=prev)
+    assert not prev.exists()
+    save_atomic({"env_steps": 200}, ckpt, previous=prev)
+    assert read_checked_or_previous(ckpt, prev, load) == ({"env_steps": 200}, None)
+    assert load(prev) == {"env_steps": 100}
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["learner.prev.pt", "learner.pt"]   # no temporary left
+    ckpt.write_bytes(b"")
+    state, why = read_checked_or_previous(ckpt, prev, load, "the learner's checkpoint")
+    assert state == {"env_steps": 100} and "learner.pt is empty" in str(why)
+
+
 def test_a_truncated_label_round_is_named_when_the_trainer_resumes(tmp_path):
     from common.data.preferences import PreferenceDataset
 

@@ -112,3 +112,9 @@ def test_the_resume_line_waits_for_the_resumed_learners_report_and_says_what_it_
     line = resume_line(rec, tmp_path / "checkpoints", disk_replay=True)
     assert line.startswith("resumed from 950 env steps: replay 940 transitions (on disk, kept), Φ v2 "), line
     assert "starts empty" in resume_line(rec, tmp_path / "checkpoints", disk_replay=False)
+    assert "previous checkpoint" not in line
+    rec.offer(Metrics(source="learner", env_step=960, wall_time=3.0,
+                      values={"learner/env_steps": 960.0, "learner/resumed_from_previous_checkpoint": 1.0}))
+    rec.write()
+    assert "SAC from the previous checkpoint, learner.pt was unreadable" in resume_line(
+        rec, tmp_path / "checkpoints", disk_replay=True)

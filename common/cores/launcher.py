@@ -312,7 +312,8 @@ def expected_writes(cfg: Config) -> dict[str, int]:
         out["label rounds"] = max(0, pairs * (2 * image + 64) - done)   # + truth, label, answer
         out["label log"] = out["label rounds"]          # PNG grids of the same pairs in TensorBoard: at most this
         checkpoints += 4 * 3 * _parameters(cfg)       # r_ψ and its Adam moments (potential.pt)
-    out["checkpoints"] = 2 * checkpoints              # the old one until the new one is renamed over it
+    # the old one until the new one is renamed over it; the learner's also keeps the one before (learner.prev.pt)
+    out["checkpoints"] = 2 * checkpoints + 4 * (3 * actor + 4 * twin_q)
     out["metrics and logs"] = LOG_BYTES_PER_STEP * cfg.run.steps
     return out
 
@@ -403,8 +404,10 @@ def resume_line(rec: Recorder, checkpoints: Path, disk_replay: bool) -> str | No
         return None
     replay = rec.get("replay/size", "learner", 0)
     where = "on disk, kept" if disk_replay else "in memory: it starts empty"
+    older = ("; SAC from the previous checkpoint, learner.pt was unreadable (logs/learner.log says why)"
+             if rec.get("learner/resumed_from_previous_checkpoint", "learner", 0) else "")
     return (f"resumed from {steps:.0f} env steps: replay {replay:.0f} transitions ({where}), "
-            f"Φ v{rec.get('potential/version', 'learner', 0):.0f} (the learner's checkpoint in {checkpoints})")
+            f"Φ v{rec.get('potential/version', 'learner', 0):.0f} (the learner's checkpoint in {checkpoints}){older}")
 
 
 def _agreement(rec: Recorder) -> str:

@@ -37,7 +37,7 @@ from common.algo.schedule import max_rounds, round_step
 from common.config import Config
 from common.cores.evaluator import next_eval_step
 from common.data.replay import ReplayBuffer, store_settings
-from common.durable import read_checked, save_atomic
+from common.durable import MOVE_AWAY, read_checked, read_checked_or_previous, save_atomic
 from common.protocol.admission import ChunkAdmission
 from common.protocol.delivery import AckLedger
 from common.protocol.messages import Credit, TransitionChunk, Weights
@@ -107,6 +107,8 @@ class LearnerCore:
         self._relabel_state: tuple[int, dict] | None = None   # the potential being relabelled in: version, weights
         self.relabel_started = 0.0
         self.ckpt: Path = cfg.files.learner_checkpoint
+        self.ckpt_previous: Path = cfg.files.learner_checkpoint_previous     # the one before, kept
+        self.fell_back: str | None = None      # why the resume took ckpt_previous (ckpt empty or unreadable)
         self.next_checkpoint = cfg.run.checkpoint_every_steps
         if cfg.method.potential_scale == "truth":    # pbrs-truth: Φ = λ·p(truth), fixed (version 1), no r_ψ
             if len(cfg.potential.truth_scale) != 2:
@@ -121,8 +123,15 @@ class LearnerCore:
 
     # ------------------------------------------------------------------ state
     def _restore(self) -> bool:
-        state = read_checked(self.ckpt, lambda p: torch.load(p, map_location=self.device, weights_only=False),
-                             "the learner's checkpoint") if self.ckpt.exists() else None
+        state = None
+        if self.ckpt.exists():
+            state, fault = read_checked_or_previous(
+                self.ckpt, self.ckpt_previous, lambda p: torch.load(p, map_location=self.device, weights_only=False),
+                "the learner's checkpoint")
+            if fault is not None:   # SAC's state a checkpoint older; the replay's commit keeps the counters
+                self.fell_back = (f"{str(fault).removesuffix(MOVE_AWAY)}: SAC resumed from the previous checkpoint "
+                                  f"{self.ckpt_previous} ({state['env_steps']} env steps)")
+                log.warning("%s", self.fell_back)
         if state is not None:
             self.sac.load_state_dict(state["sac"])
             self.env_steps, self.policy_version = state["env_steps"], state["policy_version"]
@@ -181,7 +190,8 @@ class LearnerCore:
     def checkpoint(self) -> None:
         self.commit(durable=True)       # the replay first: it is never older than the SAC state
         save_atomic({"sac": self.sac.state_dict(), "env_steps": self.env_steps,
-                     "policy_version": self.policy_version, "replay_inserted": self.buffer.inserted}, self.ckpt)
+                     "policy_version": self.policy_version, "replay_inserted": self.buffer.inserted}, self.ckpt,
+                    previous=self.ckpt_previous)
 
     def claim_checkpoint(self) -> bool:
         """True once per run.checkpoint_every_steps env steps (and the next checkpoint moves on): the caller
@@ -375,6 +385,8 @@ class LearnerCore:
                   "learner/steps_over_budget": float(self.over_budget),
                   "learner/gate_wait_s": self._waited("gate"), "learner/eval_wait_s": self._waited("eval"),
                   "learner/eval_snapshots": float(self.eval_count),
+                  # 1: this resume's learner.pt was empty or unreadable and SAC took the one before it
+                  "learner/resumed_from_previous_checkpoint": float(self.fell_back is not None),
                   "learner/held_chunks": float(len(self.held)),
                   "learner/refused_out_of_bounds": float(self.admission.refused["bounds"] + self.admission.refused["shape"]),
                   "learner/refused_impostor": float(self.admission.refused["impostor"]),
