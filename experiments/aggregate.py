@@ -5,6 +5,7 @@
     agg.per_seed    the interpolated value of every seed at every grid step it reached
     agg.summary     one row per (task, method, axes): final return/success, steps to first success and to
                     success >= 0.8, AUC, IQM [95 % CI] (rliable), seeds used / cells ok / cells found
+    agg.gaps        per task, each method's share of the AUC-of-success gap between sparse and pbrs-truth
     agg.excluded    every cell left out of the statistics, with the reason (not ok, no summary, no evaluations)
     agg.missing     cells the spec asks for that have no folder
 
@@ -61,7 +62,10 @@ ALIGNMENT = (
     "the others). AUC: the trapezoid area under a seed's interpolated curve over the grid steps every seed of "
     "the group reached, divided by that x-range (so it is the curve's mean value). IQM: interquartile mean "
     "over seeds (rliable.metrics.aggregate_iqm) with a {ci:g} % percentile stratified-bootstrap confidence "
-    "interval (rliable.library.get_interval_estimates, {reps} resamples)."
+    "interval (rliable.library.get_interval_estimates, {reps} resamples); for the IQM of the first success, "
+    "a seed that never succeeded counts at its last evaluation's step (a lower bound). Share of the gap "
+    "closed: (IQM AUC of success of a method − sparse's) ÷ (pbrs-truth's − sparse's), its CI from {reps} "
+    "resamples of each group's seeds."
 )
 
 
@@ -97,6 +101,7 @@ class Aggregate:
     curves: pd.DataFrame
     per_seed: pd.DataFrame
     summary: pd.DataFrame
+    gaps: pd.DataFrame                 # gap_closed: each group's share of the sparse → pbrs-truth AUC gap
     excluded: list[CellResult]
     missing: list[str]                 # spec cells with no folder
     grids: dict[str, np.ndarray]       # task → grid
@@ -414,6 +419,7 @@ def aggregate(experiment_dir: Path, grid_step: int | None = None, snap: float = 
                     seed_rows.append((task, method, axes, c.seed, c.rel, float(grid[j]), metric, row[j]))
         summary_rows.append(_summary_row(key, members, grid, curves, len(found_here), expected.get(key, math.nan)))
     summary = pd.DataFrame(summary_rows)
+    gaps = gap_closed(summary, reps, seed, ci)
     if len(summary):
         _add_iqm(summary, reps, seed, ci)
     grid_of = {t: f"every {grid_steps[t]:,} env steps to {int(g[-1]) if len(g) else 0:,}" for t, g in grids.items()}
@@ -423,7 +429,7 @@ def aggregate(experiment_dir: Path, grid_step: int | None = None, snap: float = 
         experiment=experiment, cells=cells, also=[str(Path(o)) for o in also],
         curves=pd.DataFrame(curve_rows, columns=[*KEY, "env_step", "metric", "mean", "sem", "n_seeds"]),
         per_seed=pd.DataFrame(seed_rows, columns=[*KEY, "seed", "cell", "env_step", "metric", "value"]),
-        summary=summary, excluded=excluded, missing=missing, grids=grids,
+        summary=summary, gaps=gaps, excluded=excluded, missing=missing, grids=grids,
         alignment=ALIGNMENT.format(grid=grid_text, snap=snap, thr=SUCCESS_THRESHOLD, ci=ci * 100, reps=f"{reps:,}"))
 
 
@@ -464,11 +470,56 @@ def _summary_row(key: tuple[str, str, str], members: list[CellResult], grid: np.
         row[f"{name}_mean"], row[f"{name}_sem"] = float(mean[0]), float(sem[0])
         if name in ("first_success", "success80"):
             row[f"{name}_never"] = len(values) - int(n[0])
-    row["_scores"] = {k: per_seed[k] for k in ("final_return", "final_success", "auc_return")}
+    # for the IQM, a seed that never succeeded counts at its last evaluation's step (a lower bound: censored)
+    per_seed["first_success_censored"] = [f if np.isfinite(f) else float(s[-1])
+                                          for f, (s, _) in zip(per_seed["first_success"], succ)]
+    row["_scores"] = {k: per_seed[k] for k in IQM_OF}
     return row
 
 
-IQM_OF = ("final_return", "final_success", "auc_return")
+IQM_OF = ("final_return", "final_success", "auc_return", "auc_success", "first_success_censored")
+REFERENCES = ("sparse", "pbrs-truth")      # the AUC gap another method's share of is measured between
+
+
+def gap_closed(summary: pd.DataFrame, reps: int = DEFAULT_REPS, seed: int = 0, ci: float = 0.95) -> pd.DataFrame:
+    """Per task, the share of the gap in AUC of success between sparse SAC and the truth potential
+    (pbrs-truth) that each other group closes: (IQM_m − IQM_sparse) / (IQM_truth − IQM_sparse), IQM over each
+    group's seeds; 1 is as good as the truth potential, 0 no better than sparse, < 0 worse. Its CI: a
+    percentile bootstrap that resamples each of the three groups' seeds on its own (stratified), ``reps``
+    times. The references are the task's groups without axes. One row per other group whose task has both
+    references; none where the gap is not positive (the truth potential did no better than sparse).
+    Needs the summary's ``_scores`` (before ``_add_iqm`` pops them)."""
+    from rliable import metrics
+
+    cols = ["task", "method", "axes", "label", "n_seeds", "auc_sparse", "auc_truth", "auc_method", "gap_closed",
+            "gap_closed_lo", "gap_closed_hi", "seeds_sparse", "seeds_truth"]
+    rows = []
+    if "_scores" not in summary:
+        return pd.DataFrame(columns=cols)
+    scores = {k: sc for k, sc in zip(zip(summary["task"], summary["method"], summary["axes"]), summary["_scores"])
+              if sc is not None}
+    rng = np.random.default_rng(seed)
+    for (task, method, axes), sc in scores.items():
+        ref = [scores.get((task, m, "")) for m in REFERENCES]
+        if method in REFERENCES or None in ref:
+            continue
+        groups = [np.asarray(x["auc_success"], float) for x in (*ref, sc)]
+        groups = [g[np.isfinite(g)] for g in groups]
+        if not all(len(g) for g in groups):
+            continue
+        lo_ref, hi_ref, own = (float(metrics.aggregate_iqm(g)) for g in groups)
+        if not hi_ref > lo_ref:
+            continue
+        boot = []
+        for _ in range(reps):
+            a, b, m = (float(metrics.aggregate_iqm(rng.choice(g, len(g)))) for g in groups)
+            if b > a:
+                boot.append((m - a) / (b - a))
+        q = (1 - ci) / 2
+        lo, hi = (np.quantile(boot, [q, 1 - q]) if boot else (math.nan, math.nan))
+        rows.append([task, method, axes, group_label(method, axes), len(groups[2]), lo_ref, hi_ref, own,
+                     (own - lo_ref) / (hi_ref - lo_ref), float(lo), float(hi), len(groups[0]), len(groups[1])])
+    return pd.DataFrame(rows, columns=cols)
 
 
 def _add_iqm(summary: pd.DataFrame, reps: int, seed: int, ci: float) -> None:

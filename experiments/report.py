@@ -6,10 +6,11 @@ Writes into DIR
   curves.csv        every aggregated curve point: task, method, axes, env_step, metric, mean, sem, n_seeds
   per_seed.csv      each seed's interpolated value at every grid step it reached
   summary.csv       per (task, method, axes): final return / success, steps to first success and to
-                    success >= 0.8, AUC, IQM [95 % CI], seeds used, cells found
+                    success >= 0.8, AUC of return and of success, IQM [95 % CI] of each, seeds used, cells found
+  gap_closed.csv    per task, each method's share of the AUC-of-success gap between sparse and pbrs-truth
   curves_return.png/.pdf, curves_success.png/.pdf   one panel per task, mean ± SEM per method (and axis value)
-  iqm.png/.pdf      IQM and its bootstrap CI of final return, final success and AUC, per task
-  report.md         the figures, a table per task, how the curves were aligned, the cells left out
+  iqm.png/.pdf      IQM and its bootstrap CI of final return, final success and both AUCs, per task
+  report.md         the figures, a table per task, the gap closed, how the curves were aligned, the cells left out
 and prints a short table. ``report(experiment_dir)`` does the same from Python (the sweep runner calls it
 at the end of an experiment) and returns the report.md path.
 """
@@ -128,7 +129,7 @@ def plot_curves(agg: Aggregate, metric: str, out: Path, name: str) -> None:
 def plot_iqm(agg: Aggregate, out: Path) -> None:
     tasks = sorted(agg.grids)
     panels = (("final_return", "IQM final return"), ("final_success", "IQM final success rate"),
-              ("auc_return", "IQM AUC (return)"))
+              ("auc_return", "IQM AUC (return)"), ("auc_success", "IQM AUC (success)"))
     fig, axs = plt.subplots(len(panels), max(len(tasks), 1), squeeze=False,
                             figsize=(4.2 * max(len(tasks), 1), 1.2 + 0.45 * _max_groups(agg) * len(panels)))
     styles = line_styles(agg.summary)
@@ -179,8 +180,8 @@ def _steps(mean: float, sem: float, never: float, n: int) -> str:
     return f"{text} (never: {never}/{n})" if never and np.isfinite(mean) else text
 
 
-def _ci(p: float, lo: float, hi: float) -> str:
-    return "–" if not np.isfinite(p) else f"{_num(p)} [{_num(lo)}, {_num(hi)}]"
+def _ci(p: float, lo: float, hi: float, digits: int = 3) -> str:
+    return "–" if not np.isfinite(p) else f"{_num(p, digits)} [{_num(lo, digits)}, {_num(hi, digits)}]"
 
 
 def table_rows(agg: Aggregate, task: str) -> list[list[str]]:
@@ -190,21 +191,38 @@ def table_rows(agg: Aggregate, task: str) -> list[list[str]]:
         found = f"{n} ok / {int(g['n_cells'])} found" + (
             f" / {int(g['n_expected'])} in spec" if np.isfinite(g.get("n_expected", math.nan)) else "")
         if not n:
-            rows.append([g["label"], *["–"] * 7, found])
+            rows.append([g["label"], *["–"] * (len(HEADER) - 2), found])
             continue
+        iqm = lambda name, digits=3: _ci(*(g[f"iqm_{name}{c}"] for c in ("", "_lo", "_hi")), digits)  # noqa: E731
         rows.append([g["label"], _pm(g["final_return_mean"], g["final_return_sem"]),
                      _pm(g["final_success_mean"], g["final_success_sem"]),
                      _steps(g["first_success_mean"], g["first_success_sem"], g["first_success_never"], n),
                      _steps(g["success80_mean"], g["success80_sem"], g["success80_never"], n),
-                     _pm(g["auc_return_mean"], g["auc_return_sem"]),
-                     _ci(g["iqm_final_return"], g["iqm_final_return_lo"], g["iqm_final_return_hi"]),
-                     _ci(g["iqm_auc_return"], g["iqm_auc_return_lo"], g["iqm_auc_return_hi"]), found])
+                     _pm(g["auc_return_mean"], g["auc_return_sem"]), _pm(g["auc_success_mean"], g["auc_success_sem"]),
+                     iqm("final_success"), iqm("auc_success"), iqm("first_success_censored", 6), iqm("final_return"),
+                     iqm("auc_return"), found])
     return rows
 
 
 HEADER = ["method", "final return", "final success", "steps to first success",
-          f"steps to success ≥ {SUCCESS_THRESHOLD:g}", "AUC (return)", "IQM final return [95 % CI]",
-          "IQM AUC [95 % CI]", "seeds"]
+          f"steps to success ≥ {SUCCESS_THRESHOLD:g}", "AUC (return)", "AUC (success)",
+          "IQM final success [95 % CI]", "IQM AUC (success) [95 % CI]", "IQM first success [95 % CI]",
+          "IQM final return [95 % CI]", "IQM AUC (return) [95 % CI]", "seeds"]
+
+
+def gap_lines(agg: Aggregate) -> list[str]:
+    """The report's section on each method's share of the AUC gap between sparse and pbrs-truth."""
+    lines = ["## Share of the AUC gap closed", "",
+             "AUC of success, IQM over seeds: (method − sparse) ÷ (pbrs-truth − sparse). 1: as good as the truth "
+             "potential; 0: no better than sparse SAC. 95 % CI from resampling each group's seeds.", ""]
+    if not len(agg.gaps):
+        return [*lines, "Not measured: no task has sparse, pbrs-truth (with a larger AUC than sparse's) and "
+                        "another method, each with a finished cell.", ""]
+    rows = [[g.task, g.label, f"{g.auc_sparse:.3g} (n={g.seeds_sparse})", f"{g.auc_truth:.3g} (n={g.seeds_truth})",
+             f"{g.auc_method:.3g} (n={g.n_seeds})", _ci(g.gap_closed, g.gap_closed_lo, g.gap_closed_hi)]
+            for g in agg.gaps.itertuples()]
+    return [*lines, *_md_table(["task", "method", "sparse", "pbrs-truth", "method's", "share closed [95 % CI]"],
+                               rows), ""]
 
 
 def _md_table(header: list[str], rows: list[list[str]]) -> list[str]:
@@ -237,6 +255,7 @@ def markdown(agg: Aggregate) -> str:
                       "(per group: the grid steps all its seeds reached); final = each seed's last evaluation, "
                       f"at env steps {span['final_step_min'].min():,.0f}–{span['final_step_max'].max():,.0f}.", ""]
         lines += [*_md_table(HEADER, table_rows(agg, task)), ""]
+    lines += gap_lines(agg)
     lines += ["## Cells left out of the statistics", ""]
     if agg.excluded:
         lines += _md_table(["cell", "status", "reason"],
@@ -248,7 +267,8 @@ def markdown(agg: Aggregate) -> str:
         lines += ["## Cells in the spec with no folder", "", *(f"- {m}" for m in agg.missing), ""]
     lines += ["## Files", "", "- `curves.csv`: task, method, axes, env_step, metric, mean, sem, n_seeds",
               "- `per_seed.csv`: each seed's interpolated value at each grid step it reached",
-              "- `summary.csv`: the statistics above, unrounded", ""]
+              "- `summary.csv`: the statistics above, unrounded",
+              "- `gap_closed.csv`: each method's share of the AUC gap between sparse and pbrs-truth, unrounded", ""]
     return "\n".join(lines)
 
 
@@ -329,6 +349,7 @@ def report(experiment_dir: Path, out: Path | None = None, *, grid_step: int | No
     agg.curves.to_csv(out / "curves.csv", index=False)
     agg.per_seed.to_csv(out / "per_seed.csv", index=False)
     agg.summary.to_csv(out / "summary.csv", index=False)
+    agg.gaps.to_csv(out / "gap_closed.csv", index=False)
     if agg.used:
         plot_curves(agg, RETURN, out, "curves_return")
         plot_curves(agg, SUCCESS, out, "curves_success")

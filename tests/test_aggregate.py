@@ -235,3 +235,32 @@ def test_report_draws_phi_quality_from_the_trainers_rows(tmp_path):
     phi = pd.read_csv(out / "phi_quality.csv").sort_values(["seed", "env_step"])
     assert phi.rho.tolist() == [-0.5, 0.25, 0.5, 0.75] and phi.truth_spearman.tolist() == [-0.25, 0.125, 0.25, 0.375]
     assert (phi.ceiling == 0.9).all() and (out / "phi_quality.png").stat().st_size > 0
+
+
+@pytest.mark.slow
+def test_the_share_of_the_auc_gap_between_sparse_and_the_truth_potential(tmp_path):
+    """Known AUCs of success (a constant curve's AUC is its value): sparse 0.1, pbrs-truth 0.5 and VLM-PBRS
+    0.3 on every seed close half the gap; the report says so with its CI and writes gap_closed.csv. A task
+    without pbrs-truth gets no row. The first success's IQM counts a seed that never succeeded at its last step."""
+    exp = tmp_path / "exp"
+    exp.mkdir()
+    steps = (100, 200, 300, 400)
+    for seed in range(3):
+        for method, value in (("sparse", 0.1), ("pbrs-truth", 0.5), ("vlm-pbrs", 0.3 + 0.02 * (seed - 1))):
+            make_cell(exp, "button-press", method, seed, [(s, value, value) for s in steps])
+        make_cell(exp, "door-open", "sparse", seed, [(s, 0.0, 0.0) for s in steps])
+        make_cell(exp, "door-open", "vlm-pbrs", seed, [(s, 0.0, 1.0 if s == 400 and seed else 0.0) for s in steps])
+    agg = aggregate(exp, reps=REPS)
+    assert len(agg.gaps) == 1
+    g = agg.gaps.iloc[0]
+    assert (g.task, g.method, g.n_seeds) == ("button-press", "vlm-pbrs", 3)
+    assert (g.auc_sparse, g.auc_truth, g.auc_method) == pytest.approx((0.1, 0.5, 0.3))
+    assert g.gap_closed == pytest.approx(0.5)
+    assert 0.4 < g.gap_closed_lo <= 0.5 <= g.gap_closed_hi < 0.6           # seeds 0.28, 0.30, 0.32
+    door = _row(agg.summary[agg.summary["task"] == "door-open"], "vlm-pbrs")
+    assert door["iqm_auc_success"] == pytest.approx(np.mean([0.0, 1 / 6, 1 / 6]))   # IQM of 3 is their mean
+    assert door["iqm_first_success_censored"] == pytest.approx(400.0)              # never (at 400), 400, 400
+    path = report(exp, tmp_path / "out", reps=REPS, quiet=True)
+    md = path.read_text()
+    assert "## Share of the AUC gap closed" in md and "| button-press | vlm-pbrs | 0.1 (n=3) | 0.5 (n=3) | 0.3 (n=3) | 0.5 [" in md, md
+    assert pd.read_csv(tmp_path / "out" / "gap_closed.csv")["gap_closed"].tolist() == pytest.approx([0.5])
