@@ -295,6 +295,11 @@ class PotentialSettings(_Section):
     # where only one is a demo frame says "further along beats not started", never which of two frames of the
     # object's own phase is further (1 pair in 16 at demo_share 0.25)
     demo_pair_share: float = Field(0.0, ge=0, le=1)
+    # 0: a whole demo pair's two frames are drawn uniformly from the pool. W > 0: the second frame is one to W
+    # steps before or after the first in the same episode, so every phase of the expert's trajectory gets
+    # pairs inside it, its share as long as the phase (drawn uniformly, on drawer-open only ~1 % of a run's
+    # labelled pairs had both frames after the drawer started to move: docs/results, 2026-12-21)
+    demo_pair_window: int = Field(0, ge=0)
     torch_threads: int = Field(1, ge=1)
     # (D_obj, D_grip): the distances at which the truth potential's progress is 0 (common/algo/pbrs.py
     # truth_progress; run.method=pbrs-truth, and the trainer's comparison of r_ψ with it). Empty: measured

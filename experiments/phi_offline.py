@@ -144,7 +144,7 @@ def mix_demos(demos: DemoPool, p, ex: Exploration, render: StateRenderer, a: np.
     mix it (the same draws of ``rng``, in the same order), rendering only the frames no demo frame replaces."""
     take0, k0 = demos.choose(len(a), p.demo_share, rng)
     take1, k1 = demos.choose(len(b), p.demo_share, rng)
-    pairs = demos.choose_pairs(len(a), p.demo_pair_share, rng) if p.demo_pair_share > 0 else None
+    pairs = demos.choose_pairs(len(a), p.demo_pair_share, rng, p.demo_pair_window) if p.demo_pair_share > 0 else None
     sides = []
     for idx, take, k, side in ((a, take0, k0, 1), (b, take1, k1, 2)):
         drawn = ~take if pairs is None else ~take & ~pairs[0]

@@ -130,9 +130,11 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
                               f"expert: {e}") from None
         d = core.demos
         log.info("demo pool: %d noisy expert episodes (action noise %.2f), %d frames, %d reached the goal; "
-                 "%.0f %% of each round's frames and %.0f %% of its pairs drawn from it (labels only); rendered in "
+                 "%.0f %% of each round's frames and %.0f %% of its pairs drawn from it (labels only%s); rendered in "
                  "%.1fs", d.episodes, cfg.potential.demo_noise, len(d.images), d.reached_goal,
-                 100 * cfg.potential.demo_share, 100 * cfg.potential.demo_pair_share, d.render_s)
+                 100 * cfg.potential.demo_share, 100 * cfg.potential.demo_pair_share,
+                 f"; a pair's frames within {cfg.potential.demo_pair_window} steps of one episode"
+                 if cfg.potential.demo_pair_window else "", d.render_s)
     if cfg.has_truth and not cfg.potential.truth_scale:    # the truth potential r_ψ is compared with
         try:
             from common.envs import measure_truth_scale

@@ -92,8 +92,8 @@ def test_offline_rounds_draw_their_frames_from_the_demo_pool_as_the_trainer_does
     assert shares[1.0] > max(0.2, 2 * shares[0.0]), shares
 
 
-@pytest.mark.parametrize("pair_share", [0.0, 0.3])
-def test_offline_demo_mixing_draws_only_the_frames_it_keeps_and_equals_the_trainers_mix(pair_share):
+@pytest.mark.parametrize("pair_share,window", [(0.0, 0), (0.3, 0), (0.3, 2)])
+def test_offline_demo_mixing_draws_only_the_frames_it_keeps_and_equals_the_trainers_mix(pair_share, window):
     """``mix_demos`` gives the pairs the trainer's ``DemoPool.mix`` and ``mix_pairs`` give (same draws, same
     order), but renders only the exploration frames no demo frame replaces."""
     from types import SimpleNamespace
@@ -111,8 +111,8 @@ def test_offline_demo_mixing_draws_only_the_frames_it_keeps_and_equals_the_train
 
     demos = DemoPool(images=np.full((30, 4, 4, 3), 7, np.uint8) + np.arange(30, dtype=np.uint8)[:, None, None, None],
                      truth=np.random.default_rng(2).random((30, 2)).astype(np.float32), episodes=2, reached_goal=2,
-                     render_s=0.0)
-    p = SimpleNamespace(demo_share=0.5, demo_pair_share=pair_share)
+                     render_s=0.0, episode_of=np.repeat(np.arange(3), 10))
+    p = SimpleNamespace(demo_share=0.5, demo_pair_share=pair_share, demo_pair_window=window)
     a, b = np.random.default_rng(3).integers(0, 500, (2, 200))
     got = mix_demos(demos, p, ex, render, a, b, np.random.default_rng(4))
 
@@ -120,7 +120,7 @@ def test_offline_demo_mixing_draws_only_the_frames_it_keeps_and_equals_the_train
     im0, t0, _ = demos.mix(frames[a], ex.truth[a], p.demo_share, rng)
     im1, t1, _ = demos.mix(frames[b], ex.truth[b], p.demo_share, rng)
     if pair_share > 0:
-        im0, t0, im1, t1, _ = demos.mix_pairs(im0, t0, im1, t1, pair_share, rng)
+        im0, t0, im1, t1, _ = demos.mix_pairs(im0, t0, im1, t1, pair_share, rng, window)
     for x, y in zip(got, (im0, t0, im1, t1)):
         assert np.array_equal(x, y)
     kept = sum(int((im == frames[i]).all()) for im, i in zip(np.concatenate([im0, im1]), np.concatenate([a, b])))

@@ -232,6 +232,31 @@ def test_a_demo_pair_share_of_each_rounds_pairs_has_both_frames_from_the_demo_po
     assert report["labels/demo_frames"] == 0                           # no frame drawn one by one
 
 
+def test_a_demo_pair_window_draws_both_frames_of_a_pair_close_together_in_one_episode(tmp_path):
+    """potential.demo_pair_window W (ours): a whole demo pair's second frame is 1 to W steps from its first in
+    the same episode — never the same frame, never across episodes — and every step within W occurs."""
+    core = TrainerCore(_cfg(tmp_path, 0, "potential.demo_share=0", "potential.demo_pair_share=1",
+                            "potential.demo_pair_window=3", "potential.queries_per_round=1000"), "test")
+    size = core.cfg.env.image_size
+    core.reservoir.offer(np.zeros((50, size, size, 3), np.uint8), np.full((50, 2), 0.5, np.float32))
+    pool = _demo_pool(40, size)
+    pool.episode_of = np.repeat(np.arange(4), 10)                     # 4 episodes of 10 frames
+    core.demos = pool
+    r = core.make_request()
+    k0, k1 = r.images0[:, 0, 0, 0].astype(int) - 100, r.images1[:, 0, 0, 0].astype(int) - 100
+    assert len(k0) == 1000 and (k0 >= 0).all() and (k1 >= 0).all()   # every pair from the pool
+    assert (pool.episode_of[k0] == pool.episode_of[k1]).all()
+    gap = k1 - k0
+    assert set(np.unique(gap)) == {-3, -2, -1, 1, 2, 3}
+    assert ((k0 % 10 == 0) & (gap < 0)).sum() == 0 and ((k0 % 10 == 9) & (gap > 0)).sum() == 0   # the ends
+    far = TrainerCore(_cfg(tmp_path / "far", 0, "potential.demo_share=0", "potential.demo_pair_share=1",
+                           "potential.queries_per_round=1000"), "test")
+    far.reservoir.offer(np.zeros((50, size, size, 3), np.uint8), np.full((50, 2), 0.5, np.float32))
+    far.demos = pool
+    r = far.make_request()
+    assert (np.abs(r.images1[:, 0, 0, 0].astype(int) - r.images0[:, 0, 0, 0].astype(int)) > 3).mean() > 0.5   # W 0: uniform
+
+
 @pytest.mark.system      # renders real rollouts (the fast suite keeps the unit tests above)
 def test_the_heldout_trajectory_is_a_successful_expert_rollout(renders):
     _, q = renders
@@ -391,6 +416,8 @@ def test_the_demo_pool_is_noisy_expert_episodes_of_the_runs_task(tmp_path):
     assert pool.episodes == 2 and pool.images.shape[1:] == (48, 48, 3) and len(pool.images) == len(pool.truth)
     assert len(pool.images) > 2 * 40                                   # every frame of two button-press episodes
     assert pool.reached_goal >= 1                                      # noise 0.3 still presses the button
+    assert len(pool.episode_of) == len(pool.images) and set(pool.episode_of) == {0, 1}
+    assert (np.diff(pool.episode_of) >= 0).all()                       # each episode's frames together, in order
     obj = pool.truth[:, 0]
     assert obj.min() < obj.max()                                       # the button moved: the object's phase is in it
     clean = DemoPool.from_config(_cfg(tmp_path, 3, "potential.demo_episodes=2", "potential.demo_noise=0"))

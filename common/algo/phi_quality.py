@@ -258,6 +258,7 @@ class DemoPool:
     episodes: int
     reached_goal: int                # of the episodes, how many reached the goal
     render_s: float
+    episode_of: np.ndarray | None = None   # (n,) each frame's episode (frames in order within one)
 
     @classmethod
     def from_config(cls, cfg) -> DemoPool:
@@ -271,7 +272,8 @@ class DemoPool:
         return cls(images=np.concatenate([t.images for t in trajectories]),
                    truth=np.array([truth_vector(tr) for t in trajectories for tr in t.truths], np.float32),
                    episodes=len(trajectories), reached_goal=sum(t.reached_goal for t in trajectories),
-                   render_s=sum(t.render_s for t in trajectories))
+                   render_s=sum(t.render_s for t in trajectories),
+                   episode_of=np.concatenate([np.full(len(t.images), k) for k, t in enumerate(trajectories)]))
 
     def choose(self, n: int, share: float, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         """Which of ``n`` frames a demo frame replaces (each with probability ``share``) and which demo frame
@@ -294,20 +296,32 @@ class DemoPool:
         take, k = self.choose(len(images), share, rng)
         return (*self.put(images, truth, take, k), int(take.sum()))
 
-    def choose_pairs(self, n: int, share: float, rng: np.random.Generator
+    def choose_pairs(self, n: int, share: float, rng: np.random.Generator, window: int = 0
                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Which of ``n`` pairs two demo frames replace whole (each with probability ``share``), and the demo
-        frames of each side."""
+        frames of each side: both uniform over the pool (``window`` 0), or the first uniform and the second
+        1 to ``window`` steps from it in the same episode (``potential.demo_pair_window``)."""
         take = rng.random(n) < share
         m = int(take.sum())
-        return take, rng.integers(0, len(self.images), m), rng.integers(0, len(self.images), m)
+        k0 = rng.integers(0, len(self.images), m)
+        if window <= 0:
+            return take, k0, rng.integers(0, len(self.images), m)
+        if self.episode_of is None:
+            raise ValueError("demo_pair_window needs each frame's episode (DemoPool.episode_of)")
+        ep = self.episode_of
+        first = np.searchsorted(ep, ep[k0], side="left")          # the episode's frames: [first, last]
+        last = np.searchsorted(ep, ep[k0], side="right") - 1
+        step = rng.integers(1, window + 1, m) * rng.choice(np.array([-1, 1]), m)
+        k1 = np.where((k0 + step < first) | (k0 + step > last), k0 - step, k0 + step)   # the other way at an end
+        return take, k0, np.clip(k1, first, last)
 
     def mix_pairs(self, images0: np.ndarray, truth0: np.ndarray, images1: np.ndarray, truth1: np.ndarray,
-                  share: float, rng: np.random.Generator
+                  share: float, rng: np.random.Generator, window: int = 0
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]:
-        """The pairs with each one replaced whole, with probability ``share``, by two demo frames drawn uniformly
-        (both further along than exploration gets, so the label orders the object's phase); and how many were."""
-        take, k0, k1 = self.choose_pairs(len(images0), share, rng)
+        """The pairs with each one replaced whole, with probability ``share``, by two demo frames (both further
+        along than exploration gets, so the label orders the object's phase; ``choose_pairs`` says how they
+        are drawn); and how many were."""
+        take, k0, k1 = self.choose_pairs(len(images0), share, rng, window)
         return (*self.put(images0, truth0, take, k0), *self.put(images1, truth1, take, k1), int(take.sum()))
 
 

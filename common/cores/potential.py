@@ -151,7 +151,8 @@ class TrainerCore:
             self.demo_frames_asked += n0 + n1
         if self.demos is not None and p.demo_pair_share > 0:   # ours: a share of whole pairs from it
             images0, truth0, images1, truth1, n = self.demos.mix_pairs(images0, truth0, images1, truth1,
-                                                                       p.demo_pair_share, self.rng)
+                                                                       p.demo_pair_share, self.rng,
+                                                                       p.demo_pair_window)
             self.demo_pairs_asked += n
         return LabelRequest(run=self.cfg.run.name, request_id=uuid.uuid4().hex, task=self.cfg.env.task,
                             goal=self.goal, images0=images0, images1=images1,
