@@ -33,11 +33,11 @@ from pathlib import Path
 
 import yaml
 
-from common.config import dump_config
+from common.config import dump_config, load_config
 from common.durable import write_atomic
 from common.run_dir import RunDir
 from common.runtime import free_port
-from experiments.spec import Cell, Spec, SpecError, config_changes, config_hash, load_spec
+from experiments.spec import MISSING, Cell, Spec, SpecError, change_text, config_changes, config_hash, load_spec
 
 ROOT = Path(__file__).resolve().parent.parent
 EXIT_BUSY = 75            # another process runs this cell now
@@ -139,6 +139,14 @@ def run_cell(exp_dir: Path, cell_path: str, labeler_wait_s: float) -> int:
         shared = moved
 
 
+def _profile_value(spec: Spec, key: str) -> object:
+    """The value of ``key`` (``section.field``) in the spec's profile alone, before the spec's overrides."""
+    value: object = load_config(spec.profile).model_dump(mode="json")
+    for part in key.split("."):
+        value = value.get(part, MISSING) if isinstance(value, dict) else MISSING
+    return value
+
+
 def _attempt(spec: Spec, cell: Cell, scale: float, folder: Path, info_path: Path,
              shared: tuple[str, int] | None, endpoint_file: Path) -> tuple[int, tuple[str, int] | None]:
     """One start of the cell's run. (exit code, None) when it ended; (exit code, the labeler's new
@@ -156,16 +164,27 @@ def _attempt(spec: Spec, cell: Cell, scale: float, folder: Path, info_path: Path
     cfg = spec.config(cell, scale, extra)
     digest = config_hash(cfg)
     info = json.loads(info_path.read_text()) if info_path.exists() else {}
+    added: list[str] = []
     if info.get("config_hash") not in (None, digest):
         before = RunDir(folder).cell_config
         changes = config_changes(yaml.safe_load(before.read_text()) or {}, cfg) if before.exists() else []
-        print(f"error: {folder} holds a run of another config (hash {info['config_hash']}, the spec now makes "
-              f"{digest}){': ' + '; '.join(changes[:12]) if changes else ''}"
-              f"{f' (and {len(changes) - 12} more)' if len(changes) > 12 else ''}. Run it with the code and spec "
-              f"that started it (its summary.json names the code version), use a new experiment name, or delete the "
-              f"folder to start this cell again", file=sys.stderr)
-        return EXIT_CHANGED, None
+        if changes and all(old is MISSING and new == _profile_value(spec, key) for key, old, new in changes):
+            # only options newer code added, each at the value the profile gives it (no spec or axis sets
+            # it): a change of code, which a cell may resume across (its summary's code_version says which
+            # ran last), not of its settings
+            added = [change_text(c) for c in changes]
+            print(f"note: {folder} resumes with options its first attempts did not have: {'; '.join(added)}",
+                  file=sys.stderr)
+        else:
+            texts = [change_text(c) for c in changes]
+            print(f"error: {folder} holds a run of another config (hash {info['config_hash']}, the spec now makes "
+                  f"{digest}){': ' + '; '.join(texts[:12]) if texts else ''}"
+                  f"{f' (and {len(texts) - 12} more)' if len(texts) > 12 else ''}. Run it with the code and spec "
+                  f"that started it (its summary.json names the code version), use a new experiment name, or "
+                  f"delete the folder to start this cell again", file=sys.stderr)
+            return EXIT_CHANGED, None
     attempt = {"started": time.strftime("%Y-%m-%dT%H:%M:%S"), "host": socket.gethostname(), "pid": os.getpid(),
+               **({"added_options": added} if added else {}),
                **({"labeler": shared[0]} if shared else {}),
                **{k.lower(): os.environ[k] for k in SLURM_VARS if k in os.environ}}
     info.update({"experiment": spec.name, "task": cell.task, "method": cell.method, "seed": cell.seed,

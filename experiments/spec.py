@@ -144,23 +144,28 @@ def config_hash(cfg: Config) -> str:
                           ).hexdigest()[:16]
 
 
-def config_changes(old: dict, new: Config) -> list[str]:
-    """The settings that differ between a cell's earlier config (its cell.yaml, as dumped) and ``new``, as
-    ``key: old → new`` (``(none)`` where an option did not exist then), where the run computes."""
-    changes: list[str] = []
+MISSING = object()      # an option one of two configs lacks (config_changes)
+
+
+def config_changes(old: dict, new: Config) -> list[tuple[str, object, object]]:
+    """The settings that differ between a cell's earlier config (its cell.yaml, as dumped) and ``new``, where
+    the run computes: (key, old value, new value), ``MISSING`` for an option one side does not have."""
+    changes: list[tuple[str, object, object]] = []
 
     def walk(a: object, b: object, key: str) -> None:
         if isinstance(a, dict) and isinstance(b, dict):
             for k in sorted(set(a) | set(b), key=str):
-                walk(a.get(k, _NONE), b.get(k, _NONE), f"{key}.{k}" if key else str(k))
+                walk(a.get(k, MISSING), b.get(k, MISSING), f"{key}.{k}" if key else str(k))
         elif a != b:
-            changes.append(f"{key}: {'(none)' if a is _NONE else a} → {'(none)' if b is _NONE else b}")
+            changes.append((key, a, b))
 
     walk(_computed(old), _computed(new.model_dump(mode="json")), "")
     return changes
 
 
-_NONE = object()
+def change_text(change: tuple[str, object, object]) -> str:
+    key, a, b = change
+    return f"{key}: {'(none)' if a is MISSING else a} → {'(none)' if b is MISSING else b}"
 
 
 def load_spec(path: str | Path) -> Spec:

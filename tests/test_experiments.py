@@ -243,30 +243,60 @@ def test_a_shared_labeler_that_dies_is_started_again_and_its_cells_follow_it(tmp
         assert "resumed from" in (f / "logs" / "learner.log").read_text()
 
 
-def test_a_cell_whose_spec_changed_is_refused_naming_the_settings_that_differ(tmp_path, capsys):
+def test_a_cell_whose_spec_changed_is_refused_naming_the_settings_that_differ(tmp_path, capsys, monkeypatch):
     """A cell folder resumed with another config is refused (EXIT_CHANGED, nothing started), and the error
-    lists what differs from the config it was started with, a new option included — not only two hashes."""
+    lists what differs from the config it was started with — not only two hashes. Options that newer code
+    added, at the profile's values, are a change of code, not of settings: the cell resumes, says so and
+    records them in its attempt; set by the spec instead, they are refused like any other change."""
+    import subprocess as sp
+
     from common.config import dump_config
     from common.run_dir import RunDir
+    from experiments import cell as cell_mod
     from experiments.cell import EXIT_CHANGED, _attempt
-    from experiments.spec import config_changes, config_hash
+    from experiments.spec import MISSING, change_text, config_changes, config_hash
 
     spec = load_spec(_spec(tmp_path))
     cell = next(c for c in spec.cells() if c.method == "vlm-pbrs")
     folder = tmp_path / "runs" / "tiny" / cell.path
     folder.mkdir(parents=True)
-    cfg = spec.config(cell, 1.0, [f"run.folder={folder}"])
-    before = cfg.model_copy(update={"potential": cfg.potential.model_copy(update={"lr": 0.5})})
-    dump_config(before, RunDir(folder).cell_config)
-    started = yaml.safe_load(RunDir(folder).cell_config.read_text())
-    del started["potential"]["demo_share"]                  # an option the earlier code did not have
-    RunDir(folder).cell_config.write_text(yaml.safe_dump(started))
     info = folder / "cell.json"
-    info.write_text(json.dumps({"config_hash": config_hash(before), "attempts": []}))
-    changes = config_changes(started, cfg)
-    assert changes == [f"potential.demo_share: (none) → {cfg.potential.demo_share}",
-                       f"potential.lr: 0.5 → {cfg.potential.lr}"]
+    cfg = spec.config(cell, 1.0, [f"run.folder={folder}"])
+
+    def started_with(changed, drop):
+        dump_config(changed, RunDir(folder).cell_config)
+        started = yaml.safe_load(RunDir(folder).cell_config.read_text())
+        del started["potential"][drop]                      # an option the earlier code did not have
+        RunDir(folder).cell_config.write_text(yaml.safe_dump(started))
+        info.write_text(json.dumps({"config_hash": config_hash(changed) + "x", "attempts": []}))
+        return started
+
+    before = cfg.model_copy(update={"potential": cfg.potential.model_copy(update={"lr": 0.5})})
+    changes = config_changes(started_with(before, "demo_share"), cfg)
+    assert changes == [("potential.demo_share", MISSING, cfg.potential.demo_share), ("potential.lr", 0.5, cfg.potential.lr)]
+    assert change_text(changes[0]) == f"potential.demo_share: (none) → {cfg.potential.demo_share}"
     code, _ = _attempt(spec, cell, 1.0, folder, info, None, folder.parent / "labeler.endpoint")
     err = capsys.readouterr().err
     assert code == EXIT_CHANGED and "potential.lr: 0.5 →" in err and "potential.demo_share: (none)" in err, err
     assert json.loads(info.read_text())["attempts"] == []  # refused before an attempt was recorded
+
+    class Started(Exception):
+        pass
+
+    def no_launch(*_a, **_k):
+        raise Started
+
+    monkeypatch.setattr(sp, "Popen", no_launch)
+    assert cell_mod.subprocess is sp
+    started_with(cfg, "demo_pair_window")                  # only an added option, at the profile's value
+    with pytest.raises(Started):                          # it goes on to start the launcher
+        _attempt(spec, cell, 1.0, folder, info, None, folder.parent / "labeler.endpoint")
+    assert "resumes with options its first attempts did not have: potential.demo_pair_window: (none) → 0" in \
+        capsys.readouterr().err
+    record = json.loads(info.read_text())
+    assert not record["config_hash"].endswith("x")        # the new config's: the next resume matches it
+    assert record["attempts"][-1]["added_options"] == ["potential.demo_pair_window: (none) → 0"]
+    spec.overrides["potential.demo_pair_window"] = 4      # the same option set by the spec: a change of settings
+    started_with(cfg, "demo_pair_window")
+    code, _ = _attempt(spec, cell, 1.0, folder, info, None, folder.parent / "labeler.endpoint")
+    assert code == EXIT_CHANGED and "potential.demo_pair_window: (none) → 4" in capsys.readouterr().err
