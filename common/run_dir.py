@@ -48,3 +48,9 @@ class RunDir:
 
     def log(self, service: str) -> Path:
         return self.logs / f"{service}.log"
+
+    def run_config(self) -> Path:
+        """``config.yaml``, or FileNotFoundError saying the folder is not a run's (the tools that read a run)."""
+        if not self.config.exists():
+            raise FileNotFoundError(f"{self.root} has no config.yaml: not a run's folder (runs/<RUN>/)")
+        return self.config

@@ -51,11 +51,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--checkpoint", choices=("final", "learner"), default="final")
     ap.add_argument("--video", action="store_true", help="also write episode 0's video into the run's folder")
     a = ap.parse_args(argv)
-    if not RunDir(a.run).config.exists():
-        print(f"error: {a.run} has no config.yaml: not a run's folder (runs/<RUN>/)", file=sys.stderr)
-        return 2
     try:
-        cfg = load_config("paper", [RunDir(a.run).config])
+        cfg = load_config("paper", [RunDir(a.run).run_config()])
         state, what = policy_state(a.run, a.checkpoint)
     except (ConfigError, FileNotFoundError, UnreadableFile) as e:
         print(f"error: {e}", file=sys.stderr)

@@ -62,7 +62,7 @@ def pair_fit(run: Path, moved: float = 0.01) -> dict:
     from common.algo.phi_quality import preference_scores
     from common.cores.learner import preference_model
 
-    cfg = load_config("paper", [RunDir(run).config])
+    cfg = load_config("paper", [RunDir(run).run_config()])
     ckpt = RunDir(run).potential_checkpoint           # the folder given, wherever the run was made
     if not ckpt.exists():
         raise FileNotFoundError(f"{ckpt}: no r_ψ checkpoint (a method without labels, or no round finished)")
@@ -89,9 +89,6 @@ def main(argv: list[str] | None = None) -> int:
                     help="how far obj_to_goal must be from its median for a frame to count as moved (task units)")
     ap.add_argument("--json", action="store_true", help="print the figures as JSON")
     a = ap.parse_args(argv)
-    if not RunDir(a.run).config.exists():
-        print(f"error: {a.run} has no config.yaml: not a run's folder (runs/<RUN>/)", file=sys.stderr)
-        return 2
     try:
         out = pair_fit(a.run, a.moved)
     except (ConfigError, FileNotFoundError, UnreadableFile) as e:

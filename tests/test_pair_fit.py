@@ -55,3 +55,11 @@ def test_the_accuracy_of_the_runs_last_r_psi_on_each_kind_of_its_labels(tmp_path
     printed = capsys.readouterr().out
     assert "r_ψ v3 on its 20 decisive labels" in printed and "both moved      6 labels" in printed
     assert main([str(tmp_path / "nothing")]) == 2
+
+
+def test_the_tools_that_read_a_run_refuse_a_folder_that_is_not_one(tmp_path, capsys):
+    from experiments import evaluate
+
+    for tool in (main, evaluate.main):
+        assert tool([str(tmp_path)]) == 2
+        assert f"{tmp_path} has no config.yaml: not a run's folder" in capsys.readouterr().err
