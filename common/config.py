@@ -314,6 +314,10 @@ class PotentialSettings(_Section):
         if self.truth_scale and (len(self.truth_scale) != 2 or min(self.truth_scale) <= 0):
             raise ValueError(f"truth_scale must be two distances > 0 [D_obj, D_grip] (or empty: measured), "
                              f"got {self.truth_scale}")
+        if self.demo_pair_window and not (self.demo_episodes and self.demo_pair_share):
+            raise ValueError(f"demo_pair_window={self.demo_pair_window} draws whole demo pairs: it needs "
+                             f"demo_episodes > 0 and demo_pair_share > 0 (got {self.demo_episodes} and "
+                             f"{self.demo_pair_share}), or it does nothing")
         return self
 
 

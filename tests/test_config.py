@@ -29,6 +29,7 @@ def test_cpu_profile_shrinks_and_overrides_win():
     ("env.task=fly-to-moon", "fly-to-moon"),
     ("potential.kernels=[5,3]", "same length"),
     ("run.steps=many", "run.steps"),
+    ("potential.demo_pair_window=8", "demo_pair_window=8 draws whole demo pairs"),    # no pool, no pairs
 ])
 def test_invalid_config_names_the_field(override, field):
     with pytest.raises(ConfigError, match=field.replace(".", r"\.")):

@@ -296,7 +296,7 @@ def test_a_cell_whose_spec_changed_is_refused_naming_the_settings_that_differ(tm
     record = json.loads(info.read_text())
     assert not record["config_hash"].endswith("x")        # the new config's: the next resume matches it
     assert record["attempts"][-1]["added_options"] == ["potential.demo_pair_window: (none) → 0"]
-    spec.overrides["potential.demo_pair_window"] = 4      # the same option set by the spec: a change of settings
-    started_with(cfg, "demo_pair_window")
+    spec.overrides["potential.demo_noise"] = 0.5          # an added option the spec sets: a change of settings
+    started_with(cfg, "demo_noise")
     code, _ = _attempt(spec, cell, 1.0, folder, info, None, folder.parent / "labeler.endpoint")
-    assert code == EXIT_CHANGED and "potential.demo_pair_window: (none) → 4" in capsys.readouterr().err
+    assert code == EXIT_CHANGED and "potential.demo_noise: (none) → 0.5" in capsys.readouterr().err

@@ -235,8 +235,9 @@ def test_a_demo_pair_share_of_each_rounds_pairs_has_both_frames_from_the_demo_po
 def test_a_demo_pair_window_draws_both_frames_of_a_pair_close_together_in_one_episode(tmp_path):
     """potential.demo_pair_window W (ours): a whole demo pair's second frame is 1 to W steps from its first in
     the same episode — never the same frame, never across episodes — and every step within W occurs."""
-    core = TrainerCore(_cfg(tmp_path, 0, "potential.demo_share=0", "potential.demo_pair_share=1",
-                            "potential.demo_pair_window=3", "potential.queries_per_round=1000"), "test")
+    core = TrainerCore(_cfg(tmp_path, 0, "potential.demo_episodes=1", "potential.demo_share=0",
+                            "potential.demo_pair_share=1", "potential.demo_pair_window=3",
+                            "potential.queries_per_round=1000"), "test")      # the pool is set below
     size = core.cfg.env.image_size
     core.reservoir.offer(np.zeros((50, size, size, 3), np.uint8), np.full((50, 2), 0.5, np.float32))
     pool = _demo_pool(40, size)
