@@ -461,17 +461,6 @@ def test_eval_snapshot_with_a_buffer_smaller_than_a_batch_does_not_wait(tmp_path
     assert snapshots == [(60, 0), (120, 120), (180, 180), (200, 200)]
 
 
-def test_no_core_imports_zenoh_or_the_transport():
-    import subprocess
-    import sys
-
-    code = ("import sys, common.cores.actor, common.cores.learner, common.cores.potential, common.cores.labeler, "
-            "common.cores.evaluator; bad = [m for m in ('zenoh', 'common.bus.transport') if m in sys.modules]; "
-            "print(bad); sys.exit(1 if bad else 0)")
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
-    assert proc.returncode == 0, proc.stdout + proc.stderr
-
-
 def test_the_ack_ledger_acknowledges_each_streams_contiguous_trained_prefix_and_survives_a_commit():
     from common.protocol.delivery import AckLedger
 

@@ -1,5 +1,5 @@
 """The shape of ``common/``: no circle between its modules or its packages, hidden or not, and nothing in it
-imports the services, the experiments or the test fixtures above it.
+imports the services, the experiments or the test fixtures above it; the cores reach neither zenoh nor the bus.
 
 Every import counts, also one inside a function (the way a circle hides); only ``if TYPE_CHECKING:`` blocks
 are left out, since they never run."""
@@ -7,6 +7,7 @@ are left out, since they never run."""
 from __future__ import annotations
 
 import ast
+import functools
 from pathlib import Path
 
 import pytest
@@ -15,9 +16,9 @@ ROOT = Path(__file__).resolve().parent.parent
 ABOVE = ("services", "experiments", "testing", "tests", "bench", "examples")
 
 
-def _modules() -> dict[str, Path]:
+def _modules(roots: tuple[str, ...] = ("common",)) -> dict[str, Path]:
     out = {}
-    for path in sorted((ROOT / "common").rglob("*.py")):
+    for path in sorted(p for root in roots for p in (ROOT / root).rglob("*.py")):
         parts = path.relative_to(ROOT).with_suffix("").parts
         out[".".join(parts[:-1] if parts[-1] == "__init__" else parts)] = path
     return out
@@ -54,9 +55,29 @@ def imports_of(name: str, path: Path, modules: dict[str, Path]) -> set[str]:
     return {m for m in found if m}
 
 
-def graph() -> dict[str, set[str]]:
-    modules = _modules()
-    return {name: imports_of(name, path, modules) for name, path in modules.items()}
+@functools.lru_cache(maxsize=None)
+def graph(roots: tuple[str, ...] = ("common",)) -> dict[str, frozenset[str]]:
+    """Each module under ``roots`` → what it imports (parsed once per test process; read-only)."""
+    modules = _modules(roots)
+    return {name: frozenset(imports_of(name, path, modules)) for name, path in modules.items()}
+
+
+def reached_from(starts: list[str], g: dict[str, frozenset[str]]) -> set[str]:
+    """Every module that importing ``starts`` can run, at any depth: an import of ``a.b.c`` runs the packages
+    ``a`` and ``a.b`` first; a module outside ``g`` (zenoh, torch) is reached but not followed."""
+    seen: set[str] = set()
+    todo = list(starts)
+    while todo:
+        module = todo.pop()
+        if module in seen:
+            continue
+        seen.add(module)
+        if module not in g:
+            continue
+        for dep in g[module]:
+            parts = dep.split(".")
+            todo.extend(".".join(parts[:i]) for i in range(1, len(parts) + 1))
+    return seen
 
 
 def _circle(edges: dict[str, set[str]]) -> list[str] | None:
@@ -110,6 +131,25 @@ def test_no_package_of_common_is_in_a_circle():
                                                       and package_of(d) != package_of(m))
     circle = _circle(edges)
     assert circle is None, "packages in a circle: " + " → ".join(circle)
+
+
+CORES = ["common.cores.actor", "common.cores.learner", "common.cores.potential", "common.cores.labeler",
+         "common.cores.evaluator"]
+
+
+def test_no_core_imports_zenoh_or_the_transport():
+    """The cores are transport-free: nothing they import, at any depth and also inside a function, is zenoh
+    or the bus's transport (read from the source, so a function-level import that has not run yet counts)."""
+    reached = reached_from(CORES, graph(("common", "configs")))
+    bad = sorted(m for m in reached if m.split(".")[0] == "zenoh" or m.startswith("common.bus.transport"))
+    assert not bad, "a core reaches " + ", ".join(bad)
+
+
+def test_the_reach_follows_packages_and_stops_at_outside_modules():
+    g = {"common.a": frozenset({"common.p.b"}), "common.p": frozenset(), "common.p.b": frozenset({"zenoh.ext"}),
+         "common.c": frozenset({"zenoh"})}
+    assert reached_from(["common.a"], g) == {"common.a", "common", "common.p", "common.p.b", "zenoh", "zenoh.ext"}
+    assert "zenoh" in reached_from(["common.bus.transport"], graph())      # the real graph: the bus does reach it
 
 
 @pytest.mark.parametrize("source, expected", [
