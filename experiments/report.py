@@ -231,7 +231,7 @@ def _md_table(header: list[str], rows: list[list[str]]) -> list[str]:
             *("| " + " | ".join(map(esc, r)) + " |" for r in rows)]
 
 
-def markdown(agg: Aggregate) -> str:
+def markdown(agg: Aggregate, phi_table: pd.DataFrame | None = None) -> str:
     n_ok = len(agg.used)
     lines = [f"# Experiment {agg.experiment}", "",
              f"{len(agg.cells)} cells found, {n_ok} finished ok and counted, {len(agg.excluded)} left out"
@@ -256,6 +256,7 @@ def markdown(agg: Aggregate) -> str:
                       f"at env steps {span['final_step_min'].min():,.0f}–{span['final_step_max'].max():,.0f}.", ""]
         lines += [*_md_table(HEADER, table_rows(agg, task)), ""]
     lines += gap_lines(agg)
+    lines += phi_quality_lines(phi_table if phi_table is not None else pd.DataFrame())
     lines += ["## Cells left out of the statistics", ""]
     if agg.excluded:
         lines += _md_table(["cell", "status", "reason"],
@@ -268,7 +269,9 @@ def markdown(agg: Aggregate) -> str:
     lines += ["## Files", "", "- `curves.csv`: task, method, axes, env_step, metric, mean, sem, n_seeds",
               "- `per_seed.csv`: each seed's interpolated value at each grid step it reached",
               "- `summary.csv`: the statistics above, unrounded",
-              "- `gap_closed.csv`: each method's share of the AUC gap between sparse and pbrs-truth, unrounded", ""]
+              "- `gap_closed.csv`: each method's share of the AUC gap between sparse and pbrs-truth, unrounded",
+              *(["- `phi_quality.csv`: each cell's Φ quality per potential version; `phi_table.csv`: per seed, "
+                 "unrounded"] if phi_table is not None and len(phi_table) else []), ""]
     return "\n".join(lines)
 
 
@@ -315,6 +318,77 @@ def phi_quality_rows(agg: Aggregate) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+PHI_LAST = 5              # the versions a seed's final Φ quality is the mean of (one version swings)
+PHI_TARGET_MEAN, PHI_TARGET_MIN = 0.8, 0.5   # the project's target: mean ≥ 0.8 × ceiling, no seed below 0.5 ×,
+PHI_TARGET_SEEDS = 3                         # over at least 3 seeds
+
+
+def _f2(v: float) -> str:
+    return "–" if v is None or not np.isfinite(v) else f"{v:+.2f}"
+
+
+def phi_quality_table(rows: pd.DataFrame) -> pd.DataFrame:
+    """One row per cell (task, method, axes, seed) from ``phi_quality_rows``: its versions; ρ over its last
+    ``PHI_LAST`` versions (mean) and that ÷ the rule's ceiling; its best ρ ÷ ceiling and the env step of it,
+    and the fall from there to the last versions (a potential that rises has none; one that swings, much);
+    at its last version ρ on the approach and on the object's phase, ρ with the truth potential on the images
+    seen, and the held-out flat-step share."""
+    out = []
+    for (task, method, axes, seed), g in rows.groupby(["task", "method", "axes", "seed"], dropna=False, sort=True):
+        g = g.sort_values("env_step")
+        ceiling = float(g.ceiling.iloc[0])
+        last = g.tail(PHI_LAST)
+
+        def ratio(v: float, ceiling: float = ceiling) -> float:
+            return v / ceiling if ceiling > 0 else float("nan")
+        best = g.loc[g.rho.idxmax()] if g.rho.notna().any() else None
+        end = g.iloc[-1]
+        out.append({"task": task, "method": method, "axes": axes if isinstance(axes, str) else "", "seed": int(seed),
+                    "versions": len(g), "last_env_step": int(end.env_step), "ceiling": ceiling,
+                    "rho_last": float(last.rho.mean()), "rho_last_of_ceiling": ratio(float(last.rho.mean())),
+                    "best_of_ceiling": ratio(float(best.rho)) if best is not None else float("nan"),
+                    "best_env_step": int(best.env_step) if best is not None else -1,
+                    "fall_from_best": (ratio(float(best.rho)) - ratio(float(last.rho.mean())))
+                    if best is not None else float("nan"),
+                    "rho_approach_end": float(end.rho_approach), "rho_object_end": float(end.rho_object),
+                    "truth_spearman_end": float(end.truth_spearman), "flat_step_share_end": float(end.flat_step_share)})
+    return pd.DataFrame(out)
+
+
+def phi_quality_lines(table: pd.DataFrame) -> list[str]:
+    """The report's section: per task and method, each seed's row and the group's mean and worst seed
+    against the target."""
+    if not len(table):
+        return []
+    lines = ["## Φ quality per seed", "",
+             f"ρ: Spearman's ρ between r_ψ (so Φ) and the step along the held-out expert's trajectories, as the "
+             f"trainer measured it after each round; 'last {PHI_LAST}' is its mean over a seed's last {PHI_LAST} "
+             "versions, ÷ ceiling that divided by the ρ of the oracle rule itself (the best a potential trained "
+             "on its labels can do). Best: the seed's highest ρ ÷ ceiling and when; fall: best − last. Approach "
+             "and object's phase: ρ on the frames before and after the object first moved, at the last version; "
+             "truth ρ: against the truth potential on the images the trainer saw. A ratio can pass 1: the rule "
+             "ties frames (the same state within its tolerance) that a potential may still order. Target: mean ≥ "
+             f"{PHI_TARGET_MEAN} × ceiling over at least {PHI_TARGET_SEEDS} seeds and no seed below {PHI_TARGET_MIN} ×.",
+             ""]
+    header = ["task", "method", "seed", "versions", f"last {PHI_LAST} ρ", "÷ ceiling", "best ÷ ceiling (env step)",
+              "fall", "approach", "object's phase", "truth ρ", "flat steps"]
+    rows = []
+    for (task, method, axes), g in table.groupby(["task", "method", "axes"], sort=True):
+        label = method + (f" ({axes})" if axes else "")
+        for _, r in g.iterrows():
+            rows.append([task, label, str(r.seed), str(r.versions), _f2(r.rho_last), _f2(r.rho_last_of_ceiling),
+                         f"{_f2(r.best_of_ceiling)} ({r.best_env_step:,})", f"{r.fall_from_best:.2f}",
+                         _f2(r.rho_approach_end), _f2(r.rho_object_end), _f2(r.truth_spearman_end),
+                         f"{r.flat_step_share_end:.2f}" if np.isfinite(r.flat_step_share_end) else "–"])
+        mean, worst = g.rho_last_of_ceiling.mean(), g.rho_last_of_ceiling.min()
+        met = mean >= PHI_TARGET_MEAN and worst >= PHI_TARGET_MIN
+        verdict = ("met" if met else "missed") if len(g) >= PHI_TARGET_SEEDS else \
+            f"not read: {len(g)} seed{'s' if len(g) != 1 else ''} of {PHI_TARGET_SEEDS}"
+        rows.append([task, label, f"mean of {len(g)}", "", "", f"**{_f2(mean)}**", "", "", "", "", "",
+                     f"target {verdict} (worst seed {_f2(worst)})"])
+    return lines + _md_table(header, rows) + [""]
+
+
 def plot_phi_quality(rows: pd.DataFrame, out: Path) -> None:
     """One panel per task: each seed's ρ(Φ, progress) per version (solid) and ρ against the truth potential
     (dotted), the rule's ceiling dashed — ``phi_quality.png``."""
@@ -350,6 +424,7 @@ def report(experiment_dir: Path, out: Path | None = None, *, grid_step: int | No
     agg.per_seed.to_csv(out / "per_seed.csv", index=False)
     agg.summary.to_csv(out / "summary.csv", index=False)
     agg.gaps.to_csv(out / "gap_closed.csv", index=False)
+    table = None
     if agg.used:
         plot_curves(agg, RETURN, out, "curves_return")
         plot_curves(agg, SUCCESS, out, "curves_success")
@@ -358,8 +433,10 @@ def report(experiment_dir: Path, out: Path | None = None, *, grid_step: int | No
         if len(phi):
             phi.to_csv(out / "phi_quality.csv", index=False)
             plot_phi_quality(phi, out)
+            table = phi_quality_table(phi)
+            table.to_csv(out / "phi_table.csv", index=False)
     path = out / "report.md"
-    path.write_text(markdown(agg))
+    path.write_text(markdown(agg, table))
     if not quiet:
         print(text_table(agg))
         print(f"report: {path}")

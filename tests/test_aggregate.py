@@ -9,7 +9,7 @@ import pytest
 
 from common.algo.methods import METHODS
 from experiments.aggregate import RETURN, SUCCESS, aggregate, auc, first_step, interpolate, iqm_ci, make_grid, mean_sem
-from experiments.report import METHOD_COLORS, main, report
+from experiments.report import METHOD_COLORS, main, phi_quality_lines, phi_quality_table, report
 
 REPS = 300      # bootstrap resamples: enough for the tests, fast
 
@@ -235,6 +235,36 @@ def test_report_draws_phi_quality_from_the_trainers_rows(tmp_path):
     phi = pd.read_csv(out / "phi_quality.csv").sort_values(["seed", "env_step"])
     assert phi.rho.tolist() == [-0.5, 0.25, 0.5, 0.75] and phi.truth_spearman.tolist() == [-0.25, 0.125, 0.25, 0.375]
     assert (phi.ceiling == 0.9).all() and (out / "phi_quality.png").stat().st_size > 0
+    table = pd.read_csv(out / "phi_table.csv").sort_values("seed")
+    assert table.rho_last.tolist() == pytest.approx([-0.125, 0.625]) and table.versions.tolist() == [2, 2]
+    assert "## Φ quality per seed" in (out / "report.md").read_text()
+
+
+def _phi_rows(task, seeds_rhos, ceiling=0.8):
+    return pd.DataFrame([{"task": task, "method": "vlm-pbrs", "axes": "", "seed": seed, "env_step": 100 * (i + 1),
+                          "ceiling": ceiling, "rho": rho, "truth_spearman": rho / 2, "flat_step_share": 0.25,
+                          "rho_approach": 0.9, "rho_object": -0.5}
+                         for seed, rhos in seeds_rhos.items() for i, rho in enumerate(rhos)])
+
+
+def test_the_phi_table_reads_each_seeds_last_five_versions_against_the_ceiling_and_the_target():
+    """Known ρ per version (ceiling 0.8): seed 0 peaks at 0.9 then holds 0.5 (last 5: 0.5, ÷ 0.8 = 0.625,
+    best 1.125 at 200, fall 0.5); seed 1 holds 0.72 (0.9); seed 2 holds 0.32 (0.4, under the 0.5 floor).
+    Mean 0.642 with a seed at 0.4: missed; two seeds: not read; three good seeds: met."""
+    rows = _phi_rows("door-open", {0: [0.1, 0.9, 0.5, 0.5, 0.5, 0.5, 0.5], 1: [0.72] * 6, 2: [0.32] * 6})
+    table = phi_quality_table(rows).set_index("seed")
+    assert table.loc[0, "rho_last"] == pytest.approx(0.5) and table.loc[0, "rho_last_of_ceiling"] == pytest.approx(0.625)
+    assert table.loc[0, "best_of_ceiling"] == pytest.approx(1.125) and table.loc[0, "best_env_step"] == 200
+    assert table.loc[0, "fall_from_best"] == pytest.approx(0.5) and table.loc[0, "versions"] == 7
+    assert table.loc[1, "rho_last_of_ceiling"] == pytest.approx(0.9) and table.loc[1, "fall_from_best"] == pytest.approx(0)
+    assert table.loc[2, "rho_object_end"] == -0.5 and table.loc[2, "truth_spearman_end"] == pytest.approx(0.16)
+    md = "\n".join(phi_quality_lines(phi_quality_table(rows)))
+    assert "**+0.64**" in md and "target missed (worst seed +0.40)" in md
+    two = "\n".join(phi_quality_lines(phi_quality_table(rows[rows.seed < 2])))
+    assert "target not read: 2 seeds of 3" in two
+    good = _phi_rows("window-open", {s: [0.72] * 5 for s in range(3)})
+    assert "target met (worst seed +0.90)" in "\n".join(phi_quality_lines(phi_quality_table(good)))
+    assert phi_quality_lines(phi_quality_table(rows.iloc[:0])) == []
 
 
 @pytest.mark.slow
