@@ -11,6 +11,10 @@ label (y ∈ {0, 1}) falls in one of three kinds:
 - **one moved**: one frame has it moved and the other not ("moved beats not moved").
 - **neither**: the gripper's distance decides (or nothing does and the label is a tie the rule broke).
 
+The "neither" labels are also split into quarters by the gripper's distance gap |Δ grip_to_obj| between the
+two frames: the rule decides on a gap of more than ``labeler.same_state_tol`` (1 mm by default), far less
+than a pixel of an 84-pixel image, so r_ψ may be unable to see what decided the smallest gaps.
+
 r_ψ is the trainer's last checkpoint (``checkpoints/potential.pt``), scored in eval mode. Accuracy: the share
 of a kind's labels where r_ψ(I¹) > r_ψ(I⁰) exactly when y = 1 (as ``potential/train_accuracy``). Low on
 "both moved" beside high on "one moved" says r_ψ learned that the object moving is progress, but not the
@@ -31,6 +35,7 @@ from common.durable import UnreadableFile, read_checked
 from common.run_dir import RunDir
 
 KINDS = ("both moved", "one moved", "neither")
+GAP_BINS = 4              # quarters of the "neither" labels by |Δ grip_to_obj|
 
 
 def pair_kinds(truth0: np.ndarray, truth1: np.ndarray, moved: float) -> dict[str, np.ndarray]:
@@ -38,6 +43,18 @@ def pair_kinds(truth0: np.ndarray, truth1: np.ndarray, moved: float) -> dict[str
     rest = np.median(np.concatenate([truth0[:, 0], truth1[:, 0]]))
     m0, m1 = np.abs(truth0[:, 0] - rest) > moved, np.abs(truth1[:, 0] - rest) > moved
     return {"both moved": m0 & m1, "one moved": m0 ^ m1, "neither": ~m0 & ~m1}
+
+
+def by_gap(gap: np.ndarray, right: np.ndarray, mask: np.ndarray, bins: int = GAP_BINS) -> list[dict]:
+    """``right``'s mean over ``mask``'s pairs in ``bins`` quantile bins of ``gap`` (each: from, to, labels,
+    accuracy); ties at an edge fall in the lower bin."""
+    g, r = gap[mask], right[mask]
+    if not len(g):
+        return []
+    edges = np.quantile(g, np.linspace(0, 1, bins + 1))
+    which = np.clip(np.searchsorted(edges[1:-1], g, side="left"), 0, bins - 1)
+    return [{"from": float(edges[b]), "to": float(edges[b + 1]), "labels": int((which == b).sum()),
+             "accuracy": float(r[which == b].mean()) if (which == b).any() else None} for b in range(bins)]
 
 
 def read_rounds(run: Path) -> dict[str, np.ndarray]:
@@ -79,6 +96,9 @@ def pair_fit(run: Path, moved: float = 0.01) -> dict:
         m = mask & decisive
         out["kinds"][kind] = {"labels": int(m.sum()), "share": float(m.sum() / max(1, decisive.sum())),
                               "accuracy": float(right[m].mean()) if m.any() else None}
+        if kind == "neither":
+            gap = np.abs(d["truth0"][:, 1] - d["truth1"][:, 1])
+            out["neither_by_grip_gap"] = by_gap(gap, right, m)
     return out
 
 
@@ -102,6 +122,11 @@ def main(argv: list[str] | None = None) -> int:
         k = out["kinds"][kind]
         acc = "–" if k["accuracy"] is None else f"{k['accuracy']:.2f}"
         print(f"  {kind:<11} {k['labels']:5d} labels ({k['share']:6.1%})  accuracy {acc}")
+    if out.get("neither_by_grip_gap"):
+        print("  neither, by the gripper's distance gap |Δ grip_to_obj|:")
+        for b in out["neither_by_grip_gap"]:
+            acc = "–" if b["accuracy"] is None else f"{b['accuracy']:.2f}"
+            print(f"    {b['from']:.3f}–{b['to']:.3f}  {b['labels']:5d} labels  accuracy {acc}")
     return 0
 
 

@@ -6,7 +6,7 @@ import torch
 from common.config import dump_config, load_config
 from common.cores.learner import preference_model
 from common.data.preferences import PreferenceDataset
-from experiments.pair_fit import main, pair_fit, pair_kinds
+from experiments.pair_fit import by_gap, main, pair_fit, pair_kinds
 
 
 def test_pair_kinds_split_on_the_objects_distance_from_its_median():
@@ -16,6 +16,19 @@ def test_pair_kinds_split_on_the_objects_distance_from_its_median():
     assert k["neither"].tolist() == [True, False, False, False, True, True]
     assert k["one moved"].tolist() == [False, True, True, False, False, False]
     assert k["both moved"].tolist() == [False, False, False, True, False, False]
+
+
+def test_the_neither_labels_by_quarter_of_the_grippers_gap():
+    """Eight pairs with gaps 0.01 … 0.08, right only on the four largest: the lower two quarters 0, the upper
+    two 1; a pair outside the mask counts nowhere."""
+    gap = np.array([0.01, 0.02, 0.03, 0.04, 0.05, 0.06, 0.07, 0.08, 0.5])
+    right = np.array([0, 0, 0, 0, 1, 1, 1, 1, 0], bool)
+    mask = np.array([True] * 8 + [False])
+    bins = by_gap(gap, right, mask)
+    assert [b["labels"] for b in bins] == [2, 2, 2, 2]
+    assert [b["accuracy"] for b in bins] == [0.0, 0.0, 1.0, 1.0]
+    assert bins[0]["from"] == 0.01 and bins[-1]["to"] == 0.08
+    assert by_gap(gap, right, np.zeros(9, bool)) == []
 
 
 def test_the_accuracy_of_the_runs_last_r_psi_on_each_kind_of_its_labels(tmp_path, capsys):
