@@ -341,7 +341,7 @@ def run(spec: Spec, exp_dir: Path, executor, scale: float, every_s: float, stop_
     if elsewhere:
         print(f"{len(elsewhere)} cell(s) run in another process now: left alone", flush=True)
     total, done0 = len(cells), sum(s == "done" for s in states.values())
-    print(f"experiment {spec.name}: {total} cells, {done0} done, {len(todo)} to run "
+    print(f"experiment {spec.name}: {total} cell{'' if total == 1 else 's'}, {done0} done, {len(todo)} to run "
           f"(budget {scaled(spec.budget, scale)} env steps each, scale {scale})", flush=True)
     if not todo and not elsewhere:
         return 0
