@@ -319,12 +319,12 @@ def phi_quality_rows(agg: Aggregate) -> pd.DataFrame:
 
 
 PHI_LAST = 5              # the versions a seed's final Φ quality is the mean of (one version swings)
-PHI_TARGET_MEAN, PHI_TARGET_MIN = 0.8, 0.5   # the project's target: mean ≥ 0.8 × ceiling, no seed below 0.5 ×,
-PHI_TARGET_SEEDS = 3                         # over at least 3 seeds
+# the project's target: a mean ≥ 0.8 × the ceiling over at least 3 seeds, and no seed below 0.5 ×
+PHI_TARGET_MEAN, PHI_TARGET_MIN, PHI_TARGET_SEEDS = 0.8, 0.5, 3
 
 
-def _f2(v: float) -> str:
-    return "–" if v is None or not np.isfinite(v) else f"{v:+.2f}"
+def _f2(v: float, sign: str = "+") -> str:
+    return "–" if v is None or not np.isfinite(v) else f"{v:{sign}.2f}"
 
 
 def phi_quality_table(rows: pd.DataFrame) -> pd.DataFrame:
@@ -337,19 +337,17 @@ def phi_quality_table(rows: pd.DataFrame) -> pd.DataFrame:
     for (task, method, axes, seed), g in rows.groupby(["task", "method", "axes", "seed"], dropna=False, sort=True):
         g = g.sort_values("env_step")
         ceiling = float(g.ceiling.iloc[0])
-        last = g.tail(PHI_LAST)
-
-        def ratio(v: float, ceiling: float = ceiling) -> float:
-            return v / ceiling if ceiling > 0 else float("nan")
+        per_ceiling = 1.0 / ceiling if ceiling > 0 else float("nan")
+        rho_last = float(g.tail(PHI_LAST).rho.mean())
         best = g.loc[g.rho.idxmax()] if g.rho.notna().any() else None
+        best_rho = float(best.rho) if best is not None else float("nan")
         end = g.iloc[-1]
         out.append({"task": task, "method": method, "axes": axes if isinstance(axes, str) else "", "seed": int(seed),
                     "versions": len(g), "last_env_step": int(end.env_step), "ceiling": ceiling,
-                    "rho_last": float(last.rho.mean()), "rho_last_of_ceiling": ratio(float(last.rho.mean())),
-                    "best_of_ceiling": ratio(float(best.rho)) if best is not None else float("nan"),
+                    "rho_last": rho_last, "rho_last_of_ceiling": rho_last * per_ceiling,
+                    "best_of_ceiling": best_rho * per_ceiling,
                     "best_env_step": int(best.env_step) if best is not None else -1,
-                    "fall_from_best": (ratio(float(best.rho)) - ratio(float(last.rho.mean())))
-                    if best is not None else float("nan"),
+                    "fall_from_best": (best_rho - rho_last) * per_ceiling,
                     "rho_approach_end": float(end.rho_approach), "rho_object_end": float(end.rho_object),
                     "truth_spearman_end": float(end.truth_spearman), "flat_step_share_end": float(end.flat_step_share)})
     return pd.DataFrame(out)
@@ -377,9 +375,9 @@ def phi_quality_lines(table: pd.DataFrame) -> list[str]:
         label = method + (f" ({axes})" if axes else "")
         for _, r in g.iterrows():
             rows.append([task, label, str(r.seed), str(r.versions), _f2(r.rho_last), _f2(r.rho_last_of_ceiling),
-                         f"{_f2(r.best_of_ceiling)} ({r.best_env_step:,})", f"{r.fall_from_best:.2f}",
+                         f"{_f2(r.best_of_ceiling)} ({r.best_env_step:,})", _f2(r.fall_from_best, "-"),
                          _f2(r.rho_approach_end), _f2(r.rho_object_end), _f2(r.truth_spearman_end),
-                         f"{r.flat_step_share_end:.2f}" if np.isfinite(r.flat_step_share_end) else "–"])
+                         _f2(r.flat_step_share_end, "-")])
         mean, worst = g.rho_last_of_ceiling.mean(), g.rho_last_of_ceiling.min()
         met = mean >= PHI_TARGET_MEAN and worst >= PHI_TARGET_MIN
         verdict = ("met" if met else "missed") if len(g) >= PHI_TARGET_SEEDS else \
