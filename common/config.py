@@ -176,7 +176,11 @@ class LabelerSettings(_Section):
     # preference) — against a VLM's position bias. The label budget is in VLM calls: a round of M
     # (potential.queries_per_round) calls asks M/2 pairs twice (common/cores/labeler.py, both_orders)
     order: Literal["single", "both"] = "single"
+    # the oracle's rule (common/labeling/oracle.py, preference; ours, the paper gives none): the same object state
+    # within same_state_tol (m), then the same gripper state within grip_tol (unset: same_state_tol). Every
+    # reader of the truth (labels, truth agreement, Φ quality's pairs and ceiling) takes both via `same_state`
     same_state_tol: float = Field(1e-3, ge=0.0)
+    grip_tol: float | None = Field(None, ge=0.0)
     seed: int = 0                          # oracle noise; VLM sampling seed (vllm, transformers); run.seed unless set
     timeout_s: float = Field(30.0, gt=0)   # trainer's wait for one reply; 900 by default with a VLM / external labeler
     # the trainer's longest wait for a round's labels, retries and all, before the run fails naming the
@@ -218,6 +222,11 @@ class LabelerSettings(_Section):
     gpu_memory_utilization: float = Field(0.9, gt=0.0, le=1.0)   # vllm
     tensor_parallel_size: int = Field(1, ge=1)       # vllm
     image_placeholder: str = "auto"       # vllm: the model's image token text; auto from its model type
+
+    @property
+    def same_state(self) -> tuple[float, float]:
+        """The oracle rule's (object, gripper) tolerances: same_state_tol, and grip_tol where it is set."""
+        return self.same_state_tol, self.same_state_tol if self.grip_tol is None else self.grip_tol
 
     @model_validator(mode="after")
     def _vlm_settings(self) -> "LabelerSettings":

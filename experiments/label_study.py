@@ -428,7 +428,7 @@ def study(task: str, cfg: Config, out: Path, labeler: str, n_pairs: int | None, 
     labels = np.array([done[(int(i), int(j))][0] for i, j in pairs])
     parsed = np.array([done[(int(i), int(j))][1] for i, j in pairs])
     texts = [done[(int(i), int(j))][2] for i, j in pairs]
-    truth = ground_truth(s.truth, pairs, cfg.labeler.same_state_tol)
+    truth = ground_truth(s.truth, pairs, cfg.labeler.same_state)
     backend = cfg.labeler.backend + (f" ({cfg.labeler.model})" if cfg.labeler.backend != "oracle" else
                                      f" (profile {cfg.labeler.profile})" if cfg.labeler.profile != "none" else
                                      f" (a = {cfg.labeler.accuracy:g})")

@@ -185,7 +185,7 @@ def replay_rounds(cfg: Config, ex: Exploration, render: StateRenderer, heldout: 
     rng = np.random.default_rng(seed + 29)
     pairs = np.random.default_rng(seed + 17)
     initial, k_every, m = cfg.sac.initial_exploration_steps, p.label_every_steps, p.queries_per_round
-    tol = cfg.labeler.same_state_tol
+    tol = cfg.labeler.same_state
     i0s, i1s, ys = [], [], []
     rows = []
     version = 0
@@ -248,7 +248,7 @@ def replay_rounds(cfg: Config, ex: Exploration, render: StateRenderer, heldout: 
 
 def heldout_trajectories(cfg: Config, count: int) -> list[PhiQuality]:
     return [PhiQuality.from_expert(cfg.task_spec(), cfg.env.image_size, cfg.run.seed + HELDOUT_SEED_OFFSET + k,
-                                   same_state_tol=cfg.labeler.same_state_tol, lam=cfg.potential.lam)
+                                   same_state_tol=cfg.labeler.same_state, lam=cfg.potential.lam)
             for k in range(count)]
 
 

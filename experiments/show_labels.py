@@ -29,14 +29,14 @@ def rounds(run_dir: Path) -> list[Path]:
     return sorted(RunDir(run_dir).preferences.glob("round-*.npz"))
 
 
-def same_state_tol(run_dir: Path) -> float:
-    """The run's labeler.same_state_tol (its config.yaml), so the verdicts here are labels/truth_agreement's."""
+def same_state_tol(run_dir: Path) -> tuple[float, float]:
+    """The run's labeler.same_state (same_state_tol, grip_tol; its config.yaml), so the verdicts here are labels/truth_agreement's."""
     from common.config import load_config
 
     path = RunDir(run_dir).config
     if not path.exists():
         raise SystemExit(f"error: {run_dir} has no config.yaml: the verdicts need the run's labeler.same_state_tol")
-    return load_config("paper", [path]).labeler.same_state_tol
+    return load_config("paper", [path]).labeler.same_state
 
 
 def sheet(run_dir: Path, round_index: int | None = None, max_pairs: int = 20, out: Path | None = None) -> Path:

@@ -59,7 +59,7 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
         if router is not None:
             router.close()
         raise SystemExit(EXIT_CONFIG) from None
-    core = LabelerCore(backend, same_state_tol=cfg.labeler.same_state_tol)
+    core = LabelerCore(backend, same_state_tol=cfg.labeler.same_state)
     # a labeler started by a run's launcher ends with that run; a standalone one serves any run
     bus = Bus(cfg.zenoh, "", "labeler", stop=stop, **({} if standalone else cfg.bus_options()))
     bus.declare_token(keys.labeler_alive(cfg.labeler.name, bus.incarnation))

@@ -152,7 +152,7 @@ def main(cfg: Config, args: argparse.Namespace, stop: threading.Event) -> None:
             bus.metrics(core.env_steps, core.score_quality())
     asking = ThreadPoolExecutor(1, thread_name_prefix="label-round")
     failures = LabelFailures()
-    rounds = RoundLog(cfg.files.label_rounds, cfg.labeler.same_state_tol)
+    rounds = RoundLog(cfg.files.label_rounds, cfg.labeler.same_state)
     pending: tuple[Future, LabelRequest, float, int] | None = None    # the round waiting for its labels
 
     def ingest(chunk: TransitionChunk) -> None:

@@ -8,7 +8,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import numpy as np
 import pytest
 
-from common.labeling.oracle import NO_PREFERENCE, Oracle, OracleNoise, preference
+from common.labeling.oracle import NO_PREFERENCE, Oracle, OracleNoise, SameState, preference, same_state
 
 pytestmark = pytest.mark.xdist_group("envs")     # expert_truths steps the envs that conftest.py task_envs shares
 
@@ -42,6 +42,29 @@ def test_ties_are_no_preference():
     # a larger tolerance swallows bigger differences
     assert preference(T(0.40, 0.10), T(0.42, 0.13), same_state_tol=0.05) == NO_PREFERENCE
     assert preference(T(0.40, 0.10), T(0.42, 0.13), same_state_tol=0.0) == 0
+
+
+def test_the_gripper_can_have_a_tolerance_of_its_own():
+    """(object, gripper) tolerances: the object's state within 1 mm is the same, the gripper's within 2 cm."""
+    tol = (0.001, 0.02)
+    assert preference(T(0.400, 0.10), T(0.4005, 0.115), same_state_tol=tol) == NO_PREFERENCE   # 1.5 cm: same
+    assert preference(T(0.400, 0.10), T(0.4005, 0.125), same_state_tol=tol) == 0               # 2.5 cm decides
+    assert preference(T(0.400, 0.10), T(0.4015, 0.115), same_state_tol=tol) == 0   # 1.5 mm: the object decides
+    assert preference(T(0.400, 0.10), T(0.4015, 0.115), same_state_tol=0.02) == NO_PREFERENCE   # one 2 cm for both
+    assert same_state(0.003) == SameState(obj=0.003, grip=0.003)
+    for bad in (-1.0, (0.001,), (0.001, -0.02), (0.001, math.nan), (0.001, 0.02, 0.1), True, "0.01"):
+        with pytest.raises(ValueError, match="same_state_tol"):
+            same_state(bad)
+
+
+def test_the_config_gives_every_reader_both_tolerances():
+    from common.config import load_config
+    from common.labeling import make_backend
+
+    assert load_config("smoke").labeler.same_state == (0.001, 0.001)       # grip_tol unset: same_state_tol
+    cfg = load_config("smoke", overrides=["labeler.grip_tol=0.02"])
+    assert cfg.labeler.same_state == (0.001, 0.02)
+    assert make_backend(cfg.labeler).oracle.same_state_tol == SameState(0.001, 0.02)
 
 
 def test_the_rule_is_antisymmetric():

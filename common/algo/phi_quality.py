@@ -104,7 +104,7 @@ def spearman(x: Sequence[float] | np.ndarray, y: Sequence[float] | np.ndarray) -
     return float(np.clip((rx * ry).sum() / denom, -1.0, 1.0))
 
 
-def truth_pairs(truths: Sequence[Mapping[str, float]], *, same_state_tol: float = 1e-3,
+def truth_pairs(truths: Sequence[Mapping[str, float]], *, same_state_tol: float | Sequence[float] = 1e-3,
                 max_pairs: int = MAX_PAIRS, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Held-out labelled pairs (i, j, y), i < j: y the oracle's ground truth for (image 1 = I_i,
     image 2 = I_j) — 0: I_i better, 1: I_j better; pairs with no preference are left out. At most
@@ -122,7 +122,7 @@ def truth_pairs(truths: Sequence[Mapping[str, float]], *, same_state_tol: float 
     return i, j, y
 
 
-def truth_wins(truths: Sequence[Mapping[str, float]], *, same_state_tol: float = 1e-3) -> np.ndarray:
+def truth_wins(truths: Sequence[Mapping[str, float]], *, same_state_tol: float | Sequence[float] = 1e-3) -> np.ndarray:
     """Each image's score under the oracle's rule: the number of other images it is preferred to, minus
     the number preferred to it (a Copeland score; the rule is pairwise, so this ranks by it exactly
     where it is transitive and sensibly where its same-state tolerance makes it not)."""
@@ -163,7 +163,7 @@ def saturation(scores: Sequence[float] | np.ndarray, lam: float) -> dict[str, fl
             FLAT_STEPS: float(np.mean(np.abs(np.diff(phi)) < 1e-3)) if len(phi) > 1 else float("nan")}
 
 
-def truth_agreement(scores: np.ndarray, truth: np.ndarray, *, same_state_tol: float = 1e-3,
+def truth_agreement(scores: np.ndarray, truth: np.ndarray, *, same_state_tol: float | Sequence[float] = 1e-3,
                     scale: Sequence[float] = (), pairs: int = TRUTH_PAIRS, seed: int = 0) -> dict[str, float]:
     """r_ψ's ``scores`` of images against their truth rows (n, 2): the pair agreement with the oracle's rule
     (over up to ``pairs`` random pairs the rule decides; a tie ½) and, given the truth potential's
@@ -329,7 +329,7 @@ class PhiQuality:
     """The held-out images and their truth; ``score(model)`` the two metrics for one r_ψ."""
 
     def __init__(self, images: np.ndarray, steps: Sequence[int], truths: Sequence[Mapping[str, float]], *,
-                 same_state_tol: float = 1e-3, max_pairs: int = MAX_PAIRS, seed: int = 0, lam: float = 0.9):
+                 same_state_tol: float | Sequence[float] = 1e-3, max_pairs: int = MAX_PAIRS, seed: int = 0, lam: float = 0.9):
         if not (len(images) == len(steps) == len(truths)):
             raise ValueError(f"{len(images)} images, {len(steps)} steps and {len(truths)} truths")
         self.images = np.ascontiguousarray(images)
@@ -344,7 +344,7 @@ class PhiQuality:
 
     @classmethod
     def from_expert(cls, task, image_size: int, seed: int, *, shadows: bool = False,
-                    same_state_tol: float = 1e-3, max_images: int = MAX_IMAGES,
+                    same_state_tol: float | Sequence[float] = 1e-3, max_images: int = MAX_IMAGES,
                     max_pairs: int = MAX_PAIRS, lam: float = 0.9) -> PhiQuality:
         """``task``: a name or a ``TaskSpec`` (a run's, ``cfg.task_spec()``)."""
         traj = render_expert_trajectory(task, image_size, seed, shadows=shadows, max_images=max_images)
@@ -366,7 +366,7 @@ class PhiQuality:
         """The run's held-out trajectory: its task, image size and shadows, seed run.seed + 10,000
         (no actor's), the labeler's same-state tolerance for the truth."""
         return cls.from_expert(cfg.task_spec(), cfg.env.image_size, cfg.run.seed + HELDOUT_SEED_OFFSET,
-                               shadows=cfg.env.shadows, same_state_tol=cfg.labeler.same_state_tol,
+                               shadows=cfg.env.shadows, same_state_tol=cfg.labeler.same_state,
                                lam=cfg.potential.lam)
 
     def metrics(self, scores: Sequence[float] | np.ndarray) -> dict[str, float]:

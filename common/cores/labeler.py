@@ -10,6 +10,7 @@ here only for the agreement metric (common/labeling/vlm/stats.py).
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -46,7 +47,7 @@ def both_orders(forward, reverse) -> tuple[list[int], list[bool], list[str], int
 
 
 class LabelerCore:
-    def __init__(self, backend, same_state_tol: float = 1e-3):
+    def __init__(self, backend, same_state_tol: float | Sequence[float] = 1e-3):
         self.backend, self.same_state_tol = backend, same_state_tol
         self.vlm = not getattr(backend, "uses_truth", False)
         self.stats = LabelerStats()

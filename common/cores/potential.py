@@ -207,7 +207,7 @@ class TrainerCore:
         (σ⁰, σ¹) as this trainer asked it (``truth0``, ``truth1``; a reply of ``order=both`` says its
         labels of the pairs in that order too)."""
         parsed = reply.parsed or [True] * len(reply.labels)
-        tol = self.cfg.labeler.same_state_tol
+        tol = self.cfg.labeler.same_state
         truths = pair_truth(request.truth0, request.truth1, tol)
         for t0, t1, truth in zip(request.truth0, request.truth1, truths):
             if truth is not None:
@@ -236,7 +236,7 @@ class TrainerCore:
             pick = np.random.default_rng(self.version).choice(n, size=min(n, TRUTH_IMAGES), replace=False)
             scores = preference_scores(self.model, self.reservoir.images[pick], self.device)
             values.update(truth_agreement(scores, self.reservoir.truth[pick], seed=self.version,
-                                          same_state_tol=self.cfg.labeler.same_state_tol,
+                                          same_state_tol=self.cfg.labeler.same_state,
                                           scale=self.cfg.potential.truth_scale))
         values = {k: v for k, v in values.items() if math.isfinite(v)}
         self.quality = {}

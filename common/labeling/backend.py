@@ -59,14 +59,14 @@ class OracleBackend:
         self.settings = settings
         self.calibrated = settings.profile != "none" or settings.stats is not None
         noise = OracleNoise(**{f: getattr(settings, f) for f in NOISE_FIELDS})
-        self.oracle = Oracle(noise, seed=settings.seed, same_state_tol=settings.same_state_tol)
+        self.oracle = Oracle(noise, seed=settings.seed, same_state_tol=settings.same_state)
         self._per_task: dict[str, Oracle] = {}      # labeler.profile: each task its simulated VLM
 
     def _oracle(self, task: str) -> Oracle:
         if task not in self._per_task:
             s = self.settings
             seed = [s.seed, int.from_bytes(hashlib.sha256(task.encode()).digest()[:4], "little")]
-            self._per_task[task] = Oracle(calibrated_noise(s, task), seed=seed, same_state_tol=s.same_state_tol)
+            self._per_task[task] = Oracle(calibrated_noise(s, task), seed=seed, same_state_tol=s.same_state)
         return self._per_task[task]
 
     def label(self, batch: PairBatch) -> Labels:

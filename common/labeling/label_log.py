@@ -11,6 +11,8 @@ label, blue when the truth itself is "no preference". The truth is only shown he
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 
 from common.labeling.oracle import NO_PREFERENCE, pair_truth
@@ -57,9 +59,9 @@ def round_table(labels, parsed, truth, answers, max_chars: int = 300) -> str:
 class RoundLog:
     """A TensorBoard writer for label rounds, opened at the first round (nothing written without one)."""
 
-    def __init__(self, folder, same_state_tol: float):
+    def __init__(self, folder, same_state_tol: float | Sequence[float]):
         self.folder, self._writer, self.failed = folder, None, False
-        self.same_state_tol = same_state_tol        # the run's labeler.same_state_tol: the truth's verdicts
+        self.same_state_tol = same_state_tol        # the run's labeler.same_state: the truth's verdicts
 
     def write(self, request, reply, env_step: int) -> None:
         if self.failed:

@@ -11,7 +11,8 @@ Label convention (Sec. "Preference-based learning", prompt templates): for a pai
 Ground-truth rule (``preference``): the state of the target object comes first — the smaller
 object-to-goal distance is better; only when the object is in the same state in both images
 (|Δ obj_to_goal| ≤ ``same_state_tol``) does the smaller gripper-to-object (handle) distance
-decide; when that is also within the tolerance there is no preference.
+decide; when that is also within the tolerance there is no preference. The tolerance is one number for
+both keys (``labeler.same_state_tol``), or two: ``labeler.grip_tol`` sets the gripper's alone (``SameState``).
 
 Noise (``OracleNoise``), applied per label in this order, with two uniform draws u₁, u₂ per
 label (always both, so a label's randomness does not depend on the one before it):
@@ -51,6 +52,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -88,30 +90,47 @@ def _check_truth(truth: Mapping[str, float], which: str) -> tuple[float, float]:
     return values[0], values[1]
 
 
-def object_decides(obj0, obj1, same_state_tol: float):
+class SameState(NamedTuple):
+    """The rule's two tolerances (metres): within ``obj`` the object is in the same state, within ``grip`` the
+    gripper is. ``labeler.same_state_tol`` sets both, ``labeler.grip_tol`` the gripper's alone (ours: the paper
+    gives no tolerance; docs/fidelity.md)."""
+    obj: float
+    grip: float
+
+
+def same_state(tol: float | Sequence[float]) -> SameState:
+    """``tol`` as a validated SameState: one number for both keys, or an (obj, grip) pair."""
+    pair = (tol, tol) if isinstance(tol, (int, float, np.floating, np.integer)) else tuple(tol)
+    if len(pair) != 2 or not all(isinstance(t, (int, float, np.floating, np.integer)) and not isinstance(t, bool)
+                                 and math.isfinite(t) and t >= 0 for t in pair):
+        raise ValueError(f"same_state_tol must be a finite number >= 0 or an (object, gripper) pair of them, "
+                         f"got {tol!r}")
+    return SameState(float(pair[0]), float(pair[1]))
+
+
+def object_decides(obj0, obj1, same_state_tol: float | Sequence[float]):
     """Whether the rule's first key decides a pair: the object's distance to its goal differs by more than
-    ``same_state_tol`` between the two frames (scalars or arrays of obj_to_goal). ``preference``'s first test,
-    and what labels/object_decided_share and the Φ-phase split count."""
-    return abs(obj0 - obj1) > same_state_tol
+    the object's tolerance between the two frames (scalars or arrays of obj_to_goal). ``preference``'s first
+    test, and what labels/object_decided_share and the Φ-phase split count."""
+    return abs(obj0 - obj1) > same_state(same_state_tol).obj
 
 
 def preference(truth0: Mapping[str, float], truth1: Mapping[str, float], *,
-               same_state_tol: float = 1e-3) -> int:
+               same_state_tol: float | Sequence[float] = 1e-3) -> int:
     """Ground-truth label for (image 1 = truth0, image 2 = truth1): 0, 1 or NO_PREFERENCE."""
-    if not (math.isfinite(same_state_tol) and same_state_tol >= 0):
-        raise ValueError(f"same_state_tol must be a finite number >= 0, got {same_state_tol!r}")
+    tol = same_state(same_state_tol)
     obj0, grip0 = _check_truth(truth0, "truth0")
     obj1, grip1 = _check_truth(truth1, "truth1")
-    if object_decides(obj0, obj1, same_state_tol):       # the object moved: its state decides
+    if abs(obj0 - obj1) > tol.obj:           # the object moved: its state decides (object_decides)
         return 0 if obj0 < obj1 else 1
-    if abs(grip0 - grip1) > same_state_tol:      # same object state: the gripper decides
+    if abs(grip0 - grip1) > tol.grip:        # same object state: the gripper decides
         return 0 if grip0 < grip1 else 1
     return NO_PREFERENCE
 
 
-def pair_truth(truth0, truth1, same_state_tol: float) -> list[int | None]:
+def pair_truth(truth0, truth1, same_state_tol: float | Sequence[float]) -> list[int | None]:
     """Each pair's ground-truth label under the oracle's rule (``preference``), with the run's
-    ``labeler.same_state_tol`` (no default: every reader passes the run's); None for a pair whose truth is no
+    ``labeler.same_state`` (no default: every reader passes the run's); None for a pair whose truth is no
     distance (a VLM run that recorded none: NaN). The one definition the trainer's and the labeler's
     truth agreement, the label study and both label pictures use."""
     out: list[int | None] = []
@@ -188,13 +207,11 @@ def table1_noise(task: str) -> OracleNoise:
 class Oracle:
     """Seeded, reproducible noisy oracle; see the module docstring for the exact noise order."""
 
-    def __init__(self, noise: OracleNoise, seed: int, *, same_state_tol: float = 1e-3):
+    def __init__(self, noise: OracleNoise, seed: int, *, same_state_tol: float | Sequence[float] = 1e-3):
         if not isinstance(noise, OracleNoise):
             raise ValueError(f"noise must be an OracleNoise, got {type(noise).__name__}")
-        if not (math.isfinite(same_state_tol) and same_state_tol >= 0):
-            raise ValueError(f"same_state_tol must be a finite number >= 0, got {same_state_tol!r}")
         self.noise = noise
-        self.same_state_tol = float(same_state_tol)
+        self.same_state_tol = same_state(same_state_tol)
         self.rng = np.random.default_rng(seed)
 
     def label(self, truth0: Mapping[str, float], truth1: Mapping[str, float]) -> int:
