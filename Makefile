@@ -20,7 +20,7 @@ PROFILE_ARG := $(if $(PROFILE),--profile $(PROFILE)) $(if $(DRY_RUN),--dry-run)
 
 export MUJOCO_GL ?= egl
 
-.PHONY: lint test-long eval tasks tasks-check up down router credentials test test-fast smoke experiment plot keep label-study show-labels bench bench-system bench-learner bench-relabel bench-labeler bench-auth labeler install clean
+.PHONY: lint test-long test-loaded eval tasks tasks-check up down router credentials test test-fast smoke experiment plot keep label-study show-labels bench bench-system bench-learner bench-relabel bench-labeler bench-auth labeler install clean
 
 # First use: a few minutes of installing, said step by step (pip's own progress bars on a terminal).
 $(STAMP): pyproject.toml
@@ -97,6 +97,10 @@ test: $(STAMP)
 
 test-long: $(STAMP)
 	$(PY) -m pytest -q -m long
+
+# make test beside CPU burners (twice the cores, at normal priority), 3 times: timing that holds under load
+test-loaded: $(STAMP)
+	@BURNERS=$(BURNERS) RUNS=$(RUNS) MAKE="$(MAKE)" tests/under_load.sh
 
 # pyflakes, pycodestyle's defaults and import order over the whole tree ([tool.ruff] in pyproject.toml)
 lint: $(STAMP)
