@@ -121,7 +121,7 @@ def preference(truth0: Mapping[str, float], truth1: Mapping[str, float], *,
     tol = same_state(same_state_tol)
     obj0, grip0 = _check_truth(truth0, "truth0")
     obj1, grip1 = _check_truth(truth1, "truth1")
-    if abs(obj0 - obj1) > tol.obj:           # the object moved: its state decides (object_decides)
+    if object_decides(obj0, obj1, tol):      # the object moved: its state decides
         return 0 if obj0 < obj1 else 1
     if abs(grip0 - grip1) > tol.grip:        # same object state: the gripper decides
         return 0 if grip0 < grip1 else 1
